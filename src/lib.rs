@@ -1,0 +1,44 @@
+//! FreeVoxel: order-independent, attenuation-leakage-free volume splatting.
+//!
+//! Every voxel stores its optical depth toward the outside of the volume along 26 lattice
+//! directions (Subr et al., "Order Independent, Attenuation-Leakage Free Splatting using
+//! FreeVoxels"), so its contribution to the image, `c * alpha * A(d_view)`, is known on its own.
+//! The image is a plain sum, accumulated in fixed point: any voxel order, any number of threads,
+//! the same bytes.
+//!
+//! ```
+//! use freevoxel::model::{attenuation::FreeVoxels, tf::TransferFunction, volume::{Volume, VolumeInfo}};
+//! use freevoxel::render::{camera::Camera, freevoxel::{render, SplatOptions}};
+//!
+//! // A 16^3 ball of translucent material.
+//! let info = VolumeInfo { dims: [16; 3], spacing: [1.0; 3], origin: [0.0; 3] };
+//! let data = (0..16 * 16 * 16).map(|i| {
+//!     let (x, y, z) = ((i % 16) as f32 - 7.5, ((i / 16) % 16) as f32 - 7.5, (i / 256) as f32 - 7.5);
+//!     if x * x + y * y + z * z < 36.0 { 1.0 } else { 0.0 }
+//! }).collect();
+//! let vol = Volume::new(info, data).unwrap();
+//! let tf = TransferFunction::preset("ramp").unwrap().resolve(0.0, 1.0).compile(1.0).unwrap();
+//! let fv = FreeVoxels::build(&vol, &tf, &|_, _| {}).unwrap();
+//! let camera = Camera::orbit(&vol.info, 30.0, 20.0, 1.0, None, 32, 32);
+//! let film = render(&fv, &camera, &SplatOptions::default(), None).unwrap();
+//! let rgb = film.to_rgb();
+//! assert!(rgb[3 * (16 * 32 + 16)] > 0.1); // the centre pixel sees the ball
+//! ```
+//!
+//! # Layout
+//! - [`model`]: volumes and readers, transfer functions, lattice directions, attenuation.
+//! - [`render`]: cameras, the splat kernel and fixed-point film, the FreeVoxel renderer.
+//! - [`judge`]: the reference ray caster, the alpha-blended and WBOIT baselines, metrics.
+//! - [`store`]: image files (the only module that writes).
+//!
+//! # Current state
+//! Level 0 renders in memory. The `.fv` file, octree levels of detail, streaming and MPI are
+//! not built yet. An orthographic camera with its eye inside the volume is refused (the
+//! eye-inside division needs a point eye; use a perspective camera). The attenuation of a view
+//! between lattice directions is approximate (nearest or interpolated): the angular error is
+//! measured with the oracle method.
+
+pub mod judge;
+pub mod model;
+pub mod render;
+pub mod store;

@@ -1,0 +1,7 @@
+//! What is computed: volumes and their readers, transfer functions, the 26 lattice directions,
+//! and FreeVoxel attenuation. No file output and no rendering here.
+
+pub mod attenuation;
+pub mod directions;
+pub mod tf;
+pub mod volume;

@@ -1,0 +1,195 @@
+//! Scalar volumes: the grid, its geometry, and readers that deliver it slab by slab.
+//!
+//! Owns: [`VolumeInfo`] (dims, spacing, origin), [`Volume`] (a whole grid in memory, f32), the
+//! [`SlabReader`] trait that every input format implements, and the raw, NRRD and NIfTI-1
+//! readers. Readers convert samples to f32 as they stream (applying NIfTI's scl_slope/scl_inter)
+//! and reject non-finite samples with the position of the first one: NaN has no place in an
+//! emission-absorption integral, and silently mapping it would hide a broken input.
+//!
+//! Must not: render, or write files. Nothing here trusts a header: every size is checked
+//! against overflow and against the bytes actually present before anything is allocated.
+
+mod nifti;
+mod nrrd;
+mod raw;
+mod stream;
+
+pub use nifti::open_nifti;
+pub use nrrd::open_nrrd;
+pub use raw::{open_raw, Endian, RawOptions, SampleType};
+
+use std::path::{Path, PathBuf};
+
+/// Largest volume, in samples, that a header may claim (2^40, a 10240^3 grid): a hostile
+/// header cannot make us plan for more.
+pub const MAX_SAMPLES: u64 = 1 << 40;
+
+/// Errors of reading a volume. Each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum VolumeError {
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{file}: malformed header: {detail}")]
+    Header { file: PathBuf, detail: String },
+    #[error("{file}: unsupported {what}")]
+    Unsupported { file: PathBuf, what: String },
+    #[error("{file}: impossible dimensions {dims:?}: {detail}")]
+    Dims { file: PathBuf, dims: Vec<i64>, detail: String },
+    #[error("{file}: data ends after {got} bytes, but the header implies {expected}")]
+    Truncated { file: PathBuf, got: u64, expected: u64 },
+    #[error("{file}: holds {got} bytes of samples, but the header implies {expected}")]
+    SizeMismatch { file: PathBuf, got: u64, expected: u64 },
+    #[error("{file}: sample at voxel ({x}, {y}, {z}) is {value}; volumes must be finite")]
+    NonFinite { file: PathBuf, x: usize, y: usize, z: usize, value: f32 },
+    #[error("{file}: unknown volume format (use .nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype)")]
+    UnknownFormat { file: PathBuf },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Geometry of a grid. Sample `(i,j,k)` sits at index-space position `(i+0.5, j+0.5, k+0.5)`;
+/// world position = origin + index position * spacing (DESIGN 2).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VolumeInfo {
+    pub dims: [usize; 3],
+    pub spacing: [f64; 3],
+    pub origin: [f64; 3],
+}
+
+impl VolumeInfo {
+    /// Checks dims and spacing; returns the number of samples.
+    pub fn validate(&self, file: &Path) -> Result<u64, VolumeError> {
+        let d = self.dims;
+        let dims_err = |detail: &str| VolumeError::Dims {
+            file: file.to_path_buf(),
+            dims: d.iter().map(|&v| v as i64).collect(),
+            detail: detail.to_string(),
+        };
+        if d.iter().any(|&n| n == 0) {
+            return Err(dims_err("every dimension must be at least 1"));
+        }
+        let n = (d[0] as u64)
+            .checked_mul(d[1] as u64)
+            .and_then(|v| v.checked_mul(d[2] as u64))
+            .ok_or_else(|| dims_err("the sample count overflows"))?;
+        if n > MAX_SAMPLES {
+            return Err(dims_err("more than 2^40 samples"));
+        }
+        for (axis, &s) in self.spacing.iter().enumerate() {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(VolumeError::Header {
+                    file: file.to_path_buf(),
+                    detail: format!("spacing along axis {axis} is {s}; it must be finite and positive"),
+                });
+            }
+        }
+        if self.origin.iter().any(|o| !o.is_finite()) {
+            return Err(VolumeError::Header { file: file.to_path_buf(), detail: "origin is not finite".into() });
+        }
+        Ok(n)
+    }
+
+    pub fn voxel_count(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    pub fn slice_len(&self) -> usize {
+        self.dims[0] * self.dims[1]
+    }
+
+    /// The smallest voxel spacing: the default unit length of transfer-function opacity.
+    pub fn min_spacing(&self) -> f64 {
+        self.spacing.iter().cloned().fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// Delivers a volume slab by slab, in increasing z, so that large inputs need not fit in memory.
+pub trait SlabReader: Send {
+    fn info(&self) -> &VolumeInfo;
+    /// The file being read, for error messages.
+    fn path(&self) -> &Path;
+    /// Number of z-slices not yet delivered.
+    fn remaining_slices(&self) -> usize;
+    /// Fills `out` (a whole number of slices, x fastest) with the next slices.
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError>;
+}
+
+/// A whole grid in memory, x fastest, then y, then z.
+#[derive(Clone, Debug)]
+pub struct Volume {
+    pub info: VolumeInfo,
+    pub data: Vec<f32>,
+}
+
+impl Volume {
+    pub fn new(info: VolumeInfo, data: Vec<f32>) -> Result<Self, VolumeError> {
+        info.validate(Path::new("<memory>"))?;
+        if data.len() != info.voxel_count() {
+            return Err(VolumeError::Invalid(format!(
+                "volume data has {} samples, dims {:?} need {}",
+                data.len(),
+                info.dims,
+                info.voxel_count()
+            )));
+        }
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            let [nx, ny, _] = info.dims;
+            return Err(VolumeError::NonFinite {
+                file: "<memory>".into(),
+                x: i % nx,
+                y: (i / nx) % ny,
+                z: i / (nx * ny),
+                value: data[i],
+            });
+        }
+        Ok(Volume { info, data })
+    }
+
+    /// Reads every remaining slab of `reader`.
+    pub fn read_all(reader: &mut dyn SlabReader) -> Result<Self, VolumeError> {
+        let info = reader.info().clone();
+        let mut data = vec![0f32; info.voxel_count()];
+        let slab = info.slice_len() * 8;
+        for chunk in data.chunks_mut(slab.max(1)) {
+            reader.read_slices(chunk)?;
+        }
+        Ok(Volume { info, data })
+    }
+
+    #[inline]
+    pub fn index(&self, x: usize, y: usize, z: usize) -> usize {
+        x + self.info.dims[0] * (y + self.info.dims[1] * z)
+    }
+
+    #[inline]
+    pub fn at(&self, x: usize, y: usize, z: usize) -> f32 {
+        self.data[self.index(x, y, z)]
+    }
+
+    /// Smallest and largest sample.
+    pub fn range(&self) -> (f32, f32) {
+        self.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+    }
+}
+
+/// Opens a volume file by its name: `.nrrd`/`.nhdr` (NRRD), `.nii`/`.nii.gz` (NIfTI-1), or raw
+/// when `raw` options are given.
+pub fn open_volume(path: &Path, raw: Option<&RawOptions>) -> Result<Box<dyn SlabReader>, VolumeError> {
+    if let Some(opts) = raw {
+        return Ok(Box::new(open_raw(path, opts)?));
+    }
+    let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
+        Ok(Box::new(open_nrrd(path)?))
+    } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
+        Ok(Box::new(open_nifti(path)?))
+    } else {
+        Err(VolumeError::UnknownFormat { file: path.to_path_buf() })
+    }
+}
+
+/// Opens and reads a whole volume.
+pub fn load_volume(path: &Path, raw: Option<&RawOptions>) -> Result<Volume, VolumeError> {
+    let mut reader = open_volume(path, raw)?;
+    Volume::read_all(reader.as_mut())
+}

@@ -1,0 +1,135 @@
+//! The one sample decoder behind every format: a byte stream of fixed-size samples, in a
+//! given type and byte order, turned into f32 slices as they are asked for.
+
+use super::raw::{Endian, SampleType};
+use super::{SlabReader, VolumeError, VolumeInfo};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// A volume being read sample by sample: what every reader returns.
+pub struct SampleStream {
+    pub(crate) info: VolumeInfo,
+    pub(crate) path: PathBuf,
+    pub(crate) input: Box<dyn Read + Send>,
+    pub(crate) dtype: SampleType,
+    pub(crate) endian: Endian,
+    /// value = raw * slope + inter (NIfTI scaling; 1 and 0 elsewhere).
+    pub(crate) slope: f64,
+    pub(crate) inter: f64,
+    /// Samples delivered so far.
+    pub(crate) done: u64,
+    buf: Vec<u8>,
+}
+
+impl SampleStream {
+    pub(crate) fn new(
+        info: VolumeInfo,
+        path: &Path,
+        input: Box<dyn Read + Send>,
+        dtype: SampleType,
+        endian: Endian,
+        slope: f64,
+        inter: f64,
+    ) -> Self {
+        SampleStream { info, path: path.to_path_buf(), input, dtype, endian, slope, inter, done: 0, buf: Vec::new() }
+    }
+
+    fn total(&self) -> u64 {
+        self.info.voxel_count() as u64
+    }
+}
+
+impl SlabReader for SampleStream {
+    fn info(&self) -> &VolumeInfo {
+        &self.info
+    }
+
+    fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn remaining_slices(&self) -> usize {
+        let slice = self.info.slice_len() as u64;
+        ((self.total() - self.done) / slice) as usize
+    }
+
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
+        let slice = self.info.slice_len();
+        if out.len() % slice != 0 || (out.len() as u64) > self.total() - self.done {
+            return Err(VolumeError::Invalid(format!(
+                "asked for {} samples; {} remain in slices of {}",
+                out.len(),
+                self.total() - self.done,
+                slice
+            )));
+        }
+        let size = self.dtype.size();
+        self.buf.resize(out.len() * size, 0);
+        let mut got = 0usize;
+        while got < self.buf.len() {
+            match self.input.read(&mut self.buf[got..]) {
+                Ok(0) => {
+                    return Err(VolumeError::Truncated {
+                        file: self.path.clone(),
+                        got: self.done * size as u64 + got as u64,
+                        expected: self.total() * size as u64,
+                    })
+                }
+                Ok(n) => got += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(VolumeError::Io { file: self.path.clone(), source: e }),
+            }
+        }
+        let big = self.endian == Endian::Big;
+        let (slope, inter) = (self.slope, self.inter);
+        let scaled = slope != 1.0 || inter != 0.0;
+        for (i, (o, b)) in out.iter_mut().zip(self.buf.chunks_exact(size)).enumerate() {
+            let raw = self.dtype.decode(b, big);
+            let v = if scaled { (raw * slope + inter) as f32 } else { raw as f32 };
+            if !v.is_finite() {
+                let n = self.done as usize + i;
+                let [nx, ny, _] = self.info.dims;
+                return Err(VolumeError::NonFinite {
+                    file: self.path.clone(),
+                    x: n % nx,
+                    y: (n / nx) % ny,
+                    z: n / (nx * ny),
+                    value: v,
+                });
+            }
+            *o = v;
+        }
+        self.done += out.len() as u64;
+        Ok(())
+    }
+}
+
+/// Opens `path` for reading, skipping `skip` bytes, decompressing gzip when asked. For an
+/// uncompressed payload, the file's size is checked against what the header implies first.
+pub(crate) fn open_payload(
+    path: &Path,
+    skip: u64,
+    gzip: bool,
+    expected_bytes: u64,
+) -> Result<Box<dyn Read + Send>, VolumeError> {
+    use std::io::{BufReader, Seek, SeekFrom};
+    let io = |e| VolumeError::Io { file: path.to_path_buf(), source: e };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    if skip > len {
+        return Err(VolumeError::Truncated { file: path.to_path_buf(), got: len, expected: skip });
+    }
+    f.seek(SeekFrom::Start(skip)).map_err(io)?;
+    if gzip {
+        Ok(Box::new(flate2::read::MultiGzDecoder::new(BufReader::with_capacity(1 << 20, f))))
+    } else {
+        let have = len - skip;
+        if have < expected_bytes {
+            return Err(VolumeError::Truncated { file: path.to_path_buf(), got: have, expected: expected_bytes });
+        }
+        if have > expected_bytes {
+            return Err(VolumeError::SizeMismatch { file: path.to_path_buf(), got: have, expected: expected_bytes });
+        }
+        Ok(Box::new(BufReader::with_capacity(1 << 20, f)))
+    }
+}

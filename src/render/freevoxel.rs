@@ -1,0 +1,338 @@
+//! The FreeVoxel splatting renderer over level 0 in memory (DESIGN 2).
+//!
+//! Every voxel's contribution `c_v * alpha_v * A_v(d) * kernel` is computed from the voxel
+//! alone, so workers take chunks of voxels in whatever order they get them, splat into private
+//! fixed-point films, and the films are summed: the same bytes for any order and thread count.
+//!
+//! Voxel contribution, generalised to anisotropic spacing: along the view's dominant index
+//! axis `a` a voxel is a column of length `s_a` and cross-section `V / s_a`, so
+//! `alpha_v = 1 - exp(-sigma_v s_a)` and the footprint integrates to `V / s_a` (for cubic
+//! voxels exactly DESIGN 2's `s` and `s^2`).
+
+use super::camera::Camera;
+use super::light::Lighting;
+use super::splat::{splat, Film, Footprint};
+use crate::model::attenuation::{tau_direct, FreeVoxels};
+use crate::model::directions::{self, DirectionWeights, Lookup, COUNT};
+use crate::model::volume::VolumeInfo;
+use glam::DVec3;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Where a voxel's attenuation toward the eye (and the lights) comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Attenuation {
+    /// Stored lattice directions, looked up by nearest or interpolated direction.
+    Lattice(Lookup),
+    /// Ray-marched along the true direction through the extinction grid: the diagnostic that
+    /// isolates the angular error of the 26 directions.
+    Oracle,
+}
+
+#[derive(Clone, Debug)]
+pub struct SplatOptions {
+    pub attenuation: Attenuation,
+    /// Standard deviation of a voxel's 3-D Gaussian, in voxel spacings per axis.
+    pub kernel_sigma: f64,
+    pub lighting: Lighting,
+    pub threads: usize,
+}
+
+impl Default for SplatOptions {
+    fn default() -> Self {
+        SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), kernel_sigma: DEFAULT_KERNEL_SIGMA, lighting: Lighting::default(), threads: 0 }
+    }
+}
+
+/// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
+pub const DEFAULT_KERNEL_SIGMA: f64 = 0.6;
+
+/// Voxels per work item handed to a worker.
+const CHUNK: usize = 4096;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("the eye is inside the volume with an orthographic camera; use --perspective (the eye-inside division needs a point eye)")]
+    OrthographicEyeInside,
+    #[error("invalid render options: {0}")]
+    Invalid(String),
+}
+
+/// What every voxel of one frame shares: camera, lookups, eye and light terms.
+pub struct FrameContext<'a> {
+    pub camera: &'a Camera,
+    pub info: &'a VolumeInfo,
+    pub opts: &'a SplatOptions,
+    /// Optical depth from the eye to the outside, per lattice direction, when the eye is inside.
+    pub eye_tau: Option<[f64; COUNT]>,
+    /// Per light: lattice weights of its direction (index space).
+    light_weights: Vec<DirectionWeights>,
+    /// Per light: unit direction toward it in index space (for the oracle).
+    light_index_dir: Vec<DVec3>,
+    /// Orthographic view: one lookup for all voxels.
+    fixed_view: Option<(DVec3, DirectionWeights)>,
+}
+
+/// World position of the centre of voxel `c`.
+#[inline]
+pub fn voxel_centre(info: &VolumeInfo, c: [usize; 3]) -> DVec3 {
+    DVec3::new(
+        info.origin[0] + (c[0] as f64 + 0.5) * info.spacing[0],
+        info.origin[1] + (c[1] as f64 + 0.5) * info.spacing[1],
+        info.origin[2] + (c[2] as f64 + 0.5) * info.spacing[2],
+    )
+}
+
+/// A world direction expressed in index space (steps of one voxel per unit), normalised.
+#[inline]
+pub fn to_index_dir(info: &VolumeInfo, w: DVec3) -> DVec3 {
+    DVec3::new(w.x / info.spacing[0], w.y / info.spacing[1], w.z / info.spacing[2]).normalize()
+}
+
+/// Index-space position of a world point.
+#[inline]
+pub fn to_index_pos(info: &VolumeInfo, p: DVec3) -> DVec3 {
+    DVec3::new(
+        (p.x - info.origin[0]) / info.spacing[0],
+        (p.y - info.origin[1]) / info.spacing[1],
+        (p.z - info.origin[2]) / info.spacing[2],
+    )
+}
+
+pub fn eye_inside(info: &VolumeInfo, camera: &Camera) -> bool {
+    let p = to_index_pos(info, camera.eye);
+    (0..3).all(|a| p[a] >= 0.0 && p[a] <= info.dims[a] as f64)
+}
+
+/// Optical depth field of lattice direction `d` at a continuous index-space point: trilinear
+/// between the voxel centres around it, each marched directly.
+pub fn tau_at_point(sigma: &[f32], info: &VolumeInfo, p: DVec3, d: usize) -> f64 {
+    let dir = directions::DIRECTIONS[d];
+    let mut base = [0usize; 3];
+    let mut frac = [0f64; 3];
+    for a in 0..3 {
+        let g = (p[a] - 0.5).clamp(0.0, (info.dims[a] - 1) as f64);
+        let i = (g.floor() as usize).min(info.dims[a].saturating_sub(2));
+        base[a] = i;
+        frac[a] = if info.dims[a] > 1 { g - i as f64 } else { 0.0 };
+    }
+    let mut acc = 0.0;
+    for corner in 0..8 {
+        let mut c = base;
+        let mut w = 1.0;
+        for a in 0..3 {
+            let hi = corner >> a & 1 == 1;
+            if hi {
+                c[a] = (c[a] + 1).min(info.dims[a] - 1);
+            }
+            w *= if hi { frac[a] } else { 1.0 - frac[a] };
+        }
+        if w > 0.0 {
+            acc += w * tau_direct(sigma, info, c, dir);
+        }
+    }
+    acc
+}
+
+/// Trilinear extinction at a continuous index-space point (clamped to the edge samples).
+#[inline]
+pub fn sigma_trilinear(sigma: &[f32], info: &VolumeInfo, p: DVec3) -> f64 {
+    let [nx, ny, nz] = info.dims;
+    let g = |v: f64, n: usize| (v - 0.5).clamp(0.0, (n - 1) as f64);
+    let (gx, gy, gz) = (g(p.x, nx), g(p.y, ny), g(p.z, nz));
+    let (x0, y0, z0) = (gx.floor() as usize, gy.floor() as usize, gz.floor() as usize);
+    let (x1, y1, z1) = ((x0 + 1).min(nx - 1), (y0 + 1).min(ny - 1), (z0 + 1).min(nz - 1));
+    let (fx, fy, fz) = (gx - x0 as f64, gy - y0 as f64, gz - z0 as f64);
+    let at = |x: usize, y: usize, z: usize| sigma[x + nx * (y + ny * z)] as f64;
+    let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
+    lerp(
+        lerp(lerp(at(x0, y0, z0), at(x1, y0, z0), fx), lerp(at(x0, y1, z0), at(x1, y1, z0), fx), fy),
+        lerp(lerp(at(x0, y0, z1), at(x1, y0, z1), fx), lerp(at(x0, y1, z1), at(x1, y1, z1), fx), fy),
+        fz,
+    )
+}
+
+/// The oracle: optical depth from index-space point `p` along unit index direction `dir`,
+/// sampling extinction every voxel step of the dominant axis (on voxel centres for lattice
+/// directions, where it equals the stored value), up to `max_len` world units.
+pub fn tau_marched(sigma: &[f32], info: &VolumeInfo, p: DVec3, dir: DVec3, max_len: f64) -> f64 {
+    let m = dir.x.abs().max(dir.y.abs()).max(dir.z.abs());
+    let step = dir / m;
+    let l = DVec3::new(step.x * info.spacing[0], step.y * info.spacing[1], step.z * info.spacing[2]).length();
+    let n = DVec3::new(info.dims[0] as f64, info.dims[1] as f64, info.dims[2] as f64);
+    let mut tau = 0.0;
+    let mut k = 1.0;
+    loop {
+        let q = p + step * k;
+        if q.x < 0.0 || q.y < 0.0 || q.z < 0.0 || q.x > n.x || q.y > n.y || q.z > n.z || k * l > max_len {
+            return tau;
+        }
+        tau += sigma_trilinear(sigma, info, q) * l;
+        k += 1.0;
+    }
+}
+
+impl<'a> FrameContext<'a> {
+    pub fn new(fv: &'a FreeVoxels, camera: &'a Camera, opts: &'a SplatOptions) -> Result<Self, RenderError> {
+        let info = &fv.info;
+        if !(opts.kernel_sigma.is_finite() && opts.kernel_sigma > 0.0) {
+            return Err(RenderError::Invalid(format!("kernel sigma {}", opts.kernel_sigma)));
+        }
+        let inside = eye_inside(info, camera);
+        if inside && !camera.is_perspective() {
+            return Err(RenderError::OrthographicEyeInside);
+        }
+        let lookup = match opts.attenuation {
+            Attenuation::Lattice(l) => l,
+            Attenuation::Oracle => Lookup::Interpolate,
+        };
+        let eye_tau = if inside && matches!(opts.attenuation, Attenuation::Lattice(_)) {
+            let p = to_index_pos(info, camera.eye);
+            let mut t = [0.0; COUNT];
+            for (d, v) in t.iter_mut().enumerate() {
+                *v = tau_at_point(&fv.sigma_grid, info, p, d);
+            }
+            Some(t)
+        } else {
+            None
+        };
+        let light_index_dir: Vec<DVec3> = opts.lighting.lights.iter().map(|l| to_index_dir(info, l.toward)).collect();
+        let light_weights = light_index_dir.iter().map(|&d| directions::lookup(d, lookup)).collect();
+        let fixed_view = if camera.is_perspective() {
+            None
+        } else {
+            let d = to_index_dir(info, -camera.forward);
+            Some((d, directions::lookup(d, lookup)))
+        };
+        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view })
+    }
+
+    /// Everything about active voxel `r` that a splatter needs this frame, or None if it
+    /// cannot reach the image (behind the eye, footprint off-screen).
+    #[inline]
+    pub fn prepare(&self, fv: &FreeVoxels, r: usize) -> Option<VoxelSplat> {
+        let info = self.info;
+        let c = fv.coord(r);
+        let centre = voxel_centre(info, c);
+        let cam = self.camera;
+        let (px, py, z) = cam.project(centre);
+        if z <= 1e-9 * info.min_spacing() {
+            return None; // behind the eye
+        }
+        let s = info.spacing;
+        let k = self.opts.kernel_sigma;
+        let j = cam.jacobian(centre);
+        let v = [(k * s[0]).powi(2), (k * s[1]).powi(2), (k * s[2]).powi(2)];
+        let cov = [
+            j[0].x * j[0].x * v[0] + j[0].y * j[0].y * v[1] + j[0].z * j[0].z * v[2],
+            j[0].x * j[1].x * v[0] + j[0].y * j[1].y * v[1] + j[0].z * j[1].z * v[2],
+            j[1].x * j[1].x * v[0] + j[1].y * j[1].y * v[1] + j[1].z * j[1].z * v[2],
+        ];
+        let footprint = Footprint { cx: px, cy: py, cov };
+        if !footprint.touches(cam.width, cam.height) {
+            return None;
+        }
+        let (view_dir, view_w) = match &self.fixed_view {
+            Some((d, w)) => (*d, *w),
+            None => {
+                let d = to_index_dir(info, cam.toward_viewer(centre));
+                let lookup = match self.opts.attenuation {
+                    Attenuation::Lattice(l) => l,
+                    Attenuation::Oracle => Lookup::Nearest,
+                };
+                (d, directions::lookup(d, lookup))
+            }
+        };
+        let p_index = DVec3::new(c[0] as f64 + 0.5, c[1] as f64 + 0.5, c[2] as f64 + 0.5);
+        let tau_view = match self.opts.attenuation {
+            Attenuation::Lattice(_) => {
+                let t = view_w.tau(|d| fv.tau[d][r] as f64);
+                match &self.eye_tau {
+                    Some(eye) => (t - view_w.tau(|d| eye[d])).max(0.0),
+                    None => t,
+                }
+            }
+            Attenuation::Oracle => {
+                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { f64::INFINITY };
+                tau_marched(&fv.sigma_grid, info, p_index, view_dir, max_len)
+            }
+        };
+        let a = (0..3).max_by(|&x, &y| view_dir[x].abs().total_cmp(&view_dir[y].abs())).unwrap();
+        let alpha = -(-(fv.sigma[r] as f64) * s[a]).exp_m1();
+        let scale = cam.scale_at(z);
+        let area = s[0] * s[1] * s[2] / s[a] * scale * scale;
+        let col = fv.colour[r];
+        let colour = [col[0] as f64, col[1] as f64, col[2] as f64];
+        let colour = if self.opts.lighting.is_lit() {
+            let n = fv.normal[r];
+            let normal = DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+            self.opts.lighting.shade(colour, normal, |li| {
+                let tau = match self.opts.attenuation {
+                    Attenuation::Lattice(_) => self.light_weights[li].tau(|d| fv.tau[d][r] as f64),
+                    Attenuation::Oracle => tau_marched(&fv.sigma_grid, info, p_index, self.light_index_dir[li], f64::INFINITY),
+                };
+                (-tau).exp()
+            })
+        } else {
+            colour
+        };
+        Some(VoxelSplat { footprint, colour, alpha, area, tau_view, depth: z })
+    }
+
+    /// Splats active voxel `r` of `fv` into `film`: `c * alpha * A * area`, footprint-spread.
+    #[inline]
+    pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut Vec<f64>) {
+        if let Some(v) = self.prepare(fv, r) {
+            let e = v.alpha * (-v.tau_view).exp() * v.area;
+            splat(film, &v.footprint, [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e], scratch);
+        }
+    }
+}
+
+/// One voxel's terms for one frame.
+#[derive(Clone, Copy, Debug)]
+pub struct VoxelSplat {
+    pub footprint: Footprint,
+    /// Lit colour.
+    pub colour: [f64; 3],
+    /// Opacity over the voxel's length along the view.
+    pub alpha: f64,
+    /// Cross-section in pixels^2: the footprint's integral.
+    pub area: f64,
+    /// Optical depth toward the eye.
+    pub tau_view: f64,
+    /// Distance along the viewing direction.
+    pub depth: f64,
+}
+
+/// Renders level 0 in memory. `order`, if given, is the sequence of active-voxel ranks to
+/// splat (any permutation, for testing order independence); otherwise rank order.
+pub fn render(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions, order: Option<&[u32]>) -> Result<Film, RenderError> {
+    let ctx = FrameContext::new(fv, camera, opts)?;
+    let n = order.map_or(fv.len(), |o| o.len());
+    let threads = if opts.threads == 0 { rayon::current_num_threads() } else { opts.threads };
+    let next = AtomicUsize::new(0);
+    let work = |film: &mut Film| {
+        let mut scratch = Vec::new();
+        loop {
+            let start = next.fetch_add(CHUNK, Ordering::Relaxed);
+            if start >= n {
+                break;
+            }
+            for i in start..(start + CHUNK).min(n) {
+                let r = order.map_or(i, |o| o[i] as usize);
+                ctx.splat_voxel(fv, r, film, &mut scratch);
+            }
+        }
+    };
+    let mut films: Vec<Film> = (0..threads.max(1)).map(|_| Film::new(camera.width, camera.height)).collect();
+    std::thread::scope(|s| {
+        for film in films.iter_mut() {
+            s.spawn(|| work(film));
+        }
+    });
+    let mut out = films.pop().expect("at least one film");
+    for f in &films {
+        out.merge(f);
+    }
+    Ok(out)
+}

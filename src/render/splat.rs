@@ -1,0 +1,204 @@
+//! The splat kernel and the fixed-point film. Pure: no I/O, no threads.
+//!
+//! A splat is a 2-D Gaussian footprint, the projection of a voxel's 3-D Gaussian, evaluated at
+//! pixel centres and normalised so that its weights sum exactly to one: the energy a splat
+//! deposits is then exactly what it was given, wherever its centre falls within a pixel and
+//! however small it is. The film sums contributions as integers (DESIGN 2): integer addition is
+//! associative, so the image is bit-identical for any voxel order and thread count.
+
+/// Fixed-point scale: one unit of intensity is 2^32 counts.
+///
+/// Overflow bound: contributions are non-negative, so a pixel's count is its true value times
+/// 2^32 plus at most half a count of rounding per contribution. A u64 holds 1.8e19 counts, so a
+/// pixel may reach an intensity of 2^31 (2.1e9) with 2^31 contributions before wrapping; an
+/// emission-absorption pixel is at most `max colour * (1 + sum of light intensities)`, which is
+/// of order 1. Wrapping addition keeps the sum associative even past that bound.
+pub const FIXED_SCALE: f64 = 4294967296.0;
+
+/// Mahalanobis radius beyond which a footprint is cut off (3 standard deviations).
+pub const CUTOFF: f64 = 3.0;
+
+/// An RGB image accumulated in fixed point.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Film {
+    pub width: usize,
+    pub height: usize,
+    /// 3 counts per pixel, row-major from the top-left.
+    pub counts: Vec<u64>,
+}
+
+impl Film {
+    pub fn new(width: usize, height: usize) -> Self {
+        Film { width, height, counts: vec![0; width * height * 3] }
+    }
+
+    /// Adds `value` (>= 0, per channel) to pixel `i`.
+    #[inline]
+    pub fn add(&mut self, i: usize, value: [f64; 3]) {
+        let c = &mut self.counts[3 * i..3 * i + 3];
+        for k in 0..3 {
+            c[k] = c[k].wrapping_add(to_fixed(value[k]));
+        }
+    }
+
+    /// Sums another film into this one.
+    pub fn merge(&mut self, other: &Film) {
+        debug_assert_eq!((self.width, self.height), (other.width, other.height));
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            *a = a.wrapping_add(*b);
+        }
+    }
+
+    /// Linear RGB floats.
+    pub fn to_rgb(&self) -> Vec<f32> {
+        self.counts.iter().map(|&c| (c as f64 / FIXED_SCALE) as f32).collect()
+    }
+}
+
+#[inline]
+pub fn to_fixed(v: f64) -> u64 {
+    debug_assert!(v >= 0.0 || v.is_nan(), "negative contribution {v}");
+    // `as` saturates and maps NaN to 0; both are outside the model anyway.
+    (v * FIXED_SCALE).round() as u64
+}
+
+/// A projected footprint: centre in continuous pixel coordinates and 2x2 covariance (pixels^2).
+#[derive(Clone, Copy, Debug)]
+pub struct Footprint {
+    pub cx: f64,
+    pub cy: f64,
+    /// Covariance [xx, xy, yy].
+    pub cov: [f64; 3],
+}
+
+impl Footprint {
+    /// Pixel rectangle `[x0, x1) x [y0, y1)` of centres within the cutoff (may lie partly
+    /// outside the image).
+    #[inline]
+    pub fn extent(&self) -> (i64, i64, i64, i64) {
+        let ex = CUTOFF * self.cov[0].sqrt();
+        let ey = CUTOFF * self.cov[2].sqrt();
+        // Pixel i has its centre at i + 0.5.
+        let x0 = (self.cx - ex - 0.5).ceil() as i64;
+        let x1 = (self.cx + ex - 0.5).floor() as i64 + 1;
+        let y0 = (self.cy - ey - 0.5).ceil() as i64;
+        let y1 = (self.cy + ey - 0.5).floor() as i64 + 1;
+        (x0, x1, y0, y1)
+    }
+
+    /// Whether any part of the footprint can touch a `width x height` image.
+    #[inline]
+    pub fn touches(&self, width: usize, height: usize) -> bool {
+        let (x0, x1, y0, y1) = self.extent();
+        (x1 > 0 && y1 > 0 && x0 < width as i64 && y0 < height as i64) || self.nearest_in(width, height).is_some()
+    }
+
+    fn nearest_in(&self, width: usize, height: usize) -> Option<usize> {
+        let (x, y) = (self.cx.floor(), self.cy.floor());
+        if x >= 0.0 && y >= 0.0 && (x as usize) < width && (y as usize) < height {
+            Some(x as usize + width * y as usize)
+        } else {
+            None
+        }
+    }
+}
+
+/// Calls `f(pixel, weight)` for every in-image pixel of `fp`'s stencil, with weights
+/// normalised to sum to one over the footprint's full stencil; the part falling outside the
+/// image is lost, as it would be for rays. A footprint too small or degenerate for the pixel
+/// grid gives all its weight to the pixel under its centre. `scratch` holds the weights.
+#[inline]
+pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mut Vec<f64>, mut f: impl FnMut(usize, f64)) {
+    let [a, b, c] = fp.cov;
+    let det = a * c - b * b;
+    let (x0, x1, y0, y1) = fp.extent();
+    if det > 0.0 && x0 < x1 && y0 < y1 {
+        let (ia, ib, ic) = (c / det, -b / det, a / det);
+        let cut2 = CUTOFF * CUTOFF;
+        scratch.clear();
+        let mut total = 0.0;
+        for y in y0..y1 {
+            let dy = y as f64 + 0.5 - fp.cy;
+            for x in x0..x1 {
+                let dx = x as f64 + 0.5 - fp.cx;
+                let q = ia * dx * dx + 2.0 * ib * dx * dy + ic * dy * dy;
+                let w = if q <= cut2 { (-0.5 * q).exp() } else { 0.0 };
+                total += w;
+                scratch.push(w);
+            }
+        }
+        if total > 0.0 {
+            let inv = 1.0 / total;
+            let cols = (x1 - x0) as usize;
+            for y in y0.max(0)..y1.min(height as i64) {
+                let row = (y - y0) as usize * cols;
+                for x in x0.max(0)..x1.min(width as i64) {
+                    let wt = scratch[row + (x - x0) as usize];
+                    if wt > 0.0 {
+                        f(x as usize + width * y as usize, wt * inv);
+                    }
+                }
+            }
+            return;
+        }
+    }
+    if let Some(i) = fp.nearest_in(width, height) {
+        f(i, 1.0);
+    }
+}
+
+/// Adds `energy` (per channel) to `film`, spread over `fp` (see [`for_each_weight`]).
+#[inline]
+pub fn splat(film: &mut Film, fp: &Footprint, energy: [f64; 3], scratch: &mut Vec<f64>) {
+    let (w, h) = (film.width, film.height);
+    for_each_weight(fp, w, h, scratch, |i, k| film.add(i, [energy[0] * k, energy[1] * k, energy[2] * k]));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn total(f: &Film) -> f64 {
+        f.to_rgb().iter().step_by(3).map(|&v| v as f64).sum()
+    }
+
+    #[test]
+    fn a_splat_deposits_exactly_its_energy() {
+        let mut scratch = Vec::new();
+        for (cx, cy, s) in [(10.3, 11.7, 1.3), (10.5, 10.5, 0.05), (9.99, 3.01, 4.0)] {
+            let mut f = Film::new(24, 24);
+            let fp = Footprint { cx, cy, cov: [s * s, 0.2 * s * s, s * s] };
+            splat(&mut f, &fp, [0.75, 0.0, 0.0], &mut scratch);
+            assert!((total(&f) - 0.75).abs() < 1e-8, "{cx} {cy} {s}: {}", total(&f));
+        }
+    }
+
+    #[test]
+    fn splats_of_a_pixel_aligned_layer_sum_to_one() {
+        // Voxel centres on pixel centres: every pixel receives the whole normalised stencil.
+        let mut f = Film::new(20, 20);
+        let mut scratch = Vec::new();
+        for y in 0..20 {
+            for x in 0..20 {
+                let fp = Footprint { cx: x as f64 + 0.5, cy: y as f64 + 0.5, cov: [0.36, 0.0, 0.36] };
+                splat(&mut f, &fp, [1.0; 3], &mut scratch);
+            }
+        }
+        let v = f.to_rgb()[3 * (10 + 20 * 10)];
+        assert!((v - 1.0).abs() < 1e-7, "{v}");
+    }
+
+    #[test]
+    fn fixed_point_sum_is_order_independent() {
+        let vals: Vec<f64> = (0..1000).map(|i| ((i * 7919) % 1000) as f64 * 1e-3 + 1e-9).collect();
+        let mut a = Film::new(1, 1);
+        let mut b = Film::new(1, 1);
+        for v in &vals {
+            a.add(0, [*v; 3]);
+        }
+        for v in vals.iter().rev() {
+            b.add(0, [*v; 3]);
+        }
+        assert_eq!(a, b);
+    }
+}
