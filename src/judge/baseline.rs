@@ -12,7 +12,7 @@
 use crate::model::attenuation::FreeVoxels;
 use crate::render::camera::Camera;
 use crate::render::freevoxel::{FrameContext, RenderError, SplatOptions, VoxelSplat};
-use crate::render::splat::for_each_weight;
+use crate::render::splat::for_each_coverage;
 
 fn prepared(fv: &FreeVoxels, ctx: &FrameContext) -> Vec<VoxelSplat> {
     (0..fv.len()).filter_map(|r| ctx.prepare(fv, r)).collect()
@@ -28,8 +28,8 @@ pub fn render_blend(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Re
     let mut img = vec![0f64; w * h * 3];
     let mut scratch = Vec::new();
     for v in &voxels {
-        for_each_weight(&v.footprint, w, h, &mut scratch, |i, k| {
-            let a = (v.alpha * v.area * k).min(1.0);
+        for_each_coverage(&v.kernel, w, h, &mut scratch, |i, k| {
+            let a = (v.alpha * k).min(1.0);
             for c in 0..3 {
                 img[3 * i + c] = img[3 * i + c] * (1.0 - a) + v.colour[c] * a;
             }
@@ -53,8 +53,8 @@ pub fn render_wboit(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Re
         // Depth in [1, 2] stands in for view-space z in the weight, nearer weighs more.
         let z = 1.0 + (v.depth - zmin) / span;
         let wz = (10.0 / (1e-5 + (z / 5.0).powi(2) + (z / 200.0).powi(6))).clamp(1e-2, 3e3);
-        for_each_weight(&v.footprint, w, h, &mut scratch, |i, k| {
-            let a = (v.alpha * v.area * k).min(1.0);
+        for_each_coverage(&v.kernel, w, h, &mut scratch, |i, k| {
+            let a = (v.alpha * k).min(1.0);
             for c in 0..3 {
                 accum[4 * i + c] += v.colour[c] * a * wz;
             }

@@ -11,11 +11,11 @@
 
 use super::camera::Camera;
 use super::light::Lighting;
-use super::splat::{splat, Film, Footprint};
+use super::splat::{splat, Film, Footprint, Kernel, RayKernel, CUTOFF};
 use crate::model::attenuation::{tau_direct, FreeVoxels};
 use crate::model::directions::{self, DirectionWeights, Lookup, COUNT};
 use crate::model::volume::VolumeInfo;
-use glam::DVec3;
+use glam::{DMat3, DVec3};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Where a voxel's attenuation toward the eye (and the lights) comes from.
@@ -45,6 +45,35 @@ impl Default for SplatOptions {
 
 /// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
 pub const DEFAULT_KERNEL_SIGMA: f64 = 0.6;
+
+/// A perspective voxel nearer the eye than this many kernel reaches is splatted in ray space.
+const NEAR_REACHES: f64 = 20.0;
+
+/// Pixels whose rays can pass within `reach` of `centre` (the projection of the kernel's
+/// bounding cube), or None if none can; the whole image when the cube holds the eye's plane.
+fn near_rect(cam: &Camera, centre: DVec3, reach: f64) -> Option<(usize, usize, usize, usize)> {
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for c in 0..8 {
+        let corner = centre + DVec3::new(
+            if c & 1 == 0 { -reach } else { reach },
+            if c & 2 == 0 { -reach } else { reach },
+            if c & 4 == 0 { -reach } else { reach },
+        );
+        let (px, py, z) = cam.project(corner);
+        if z <= 0.0 {
+            return Some((0, cam.width, 0, cam.height));
+        }
+        x0 = x0.min(px);
+        x1 = x1.max(px);
+        y0 = y0.min(py);
+        y1 = y1.max(py);
+    }
+    let clampx = |v: f64| v.clamp(0.0, w) as usize;
+    let clampy = |v: f64| v.clamp(0.0, h) as usize;
+    let rect = (clampx(x0.floor()), clampx(x1.ceil()), clampy(y0.floor()), clampy(y1.ceil()));
+    (rect.0 < rect.1 && rect.2 < rect.3).then_some(rect)
+}
 
 /// Voxels per work item handed to a worker.
 const CHUNK: usize = 4096;
@@ -220,17 +249,31 @@ impl<'a> FrameContext<'a> {
         }
         let s = info.spacing;
         let k = self.opts.kernel_sigma;
-        let j = cam.jacobian(centre);
         let v = [(k * s[0]).powi(2), (k * s[1]).powi(2), (k * s[2]).powi(2)];
-        let cov = [
-            j[0].x * j[0].x * v[0] + j[0].y * j[0].y * v[1] + j[0].z * j[0].z * v[2],
-            j[0].x * j[1].x * v[0] + j[0].y * j[1].y * v[1] + j[0].z * j[1].z * v[2],
-            j[1].x * j[1].x * v[0] + j[1].y * j[1].y * v[1] + j[1].z * j[1].z * v[2],
-        ];
-        let footprint = Footprint { cx: px, cy: py, cov };
-        if !footprint.touches(cam.width, cam.height) {
-            return None;
-        }
+        let reach = CUTOFF * v[0].max(v[1]).max(v[2]).sqrt();
+        // Near the eye (the kernel spans more than about 8 degrees) the projection is not
+        // linear over the kernel: integrate along each pixel's ray instead.
+        let near = cam.is_perspective() && z < NEAR_REACHES * reach;
+        let screen_kernel = if near {
+            None
+        } else {
+            let j = cam.jacobian(centre);
+            let cov = [
+                j[0].x * j[0].x * v[0] + j[0].y * j[0].y * v[1] + j[0].z * j[0].z * v[2],
+                j[0].x * j[1].x * v[0] + j[0].y * j[1].y * v[1] + j[0].z * j[1].z * v[2],
+                j[1].x * j[1].x * v[0] + j[1].y * j[1].y * v[1] + j[1].z * j[1].z * v[2],
+            ];
+            let footprint = Footprint { cx: px, cy: py, cov };
+            if !footprint.touches(cam.width, cam.height) {
+                return None;
+            }
+            Some(footprint)
+        };
+        let rect = if near {
+            Some(near_rect(cam, centre, reach)?)
+        } else {
+            None
+        };
         let (view_dir, view_w) = match &self.fixed_view {
             Some((d, w)) => (*d, *w),
             None => {
@@ -258,8 +301,23 @@ impl<'a> FrameContext<'a> {
         };
         let a = (0..3).max_by(|&x, &y| view_dir[x].abs().total_cmp(&view_dir[y].abs())).unwrap();
         let alpha = -(-(fv.sigma[r] as f64) * s[a]).exp_m1();
-        let scale = cam.scale_at(z);
-        let area = s[0] * s[1] * s[2] / s[a] * scale * scale;
+        let cross = s[0] * s[1] * s[2] / s[a];
+        let kernel = match (screen_kernel, rect) {
+            (Some(footprint), _) => {
+                let scale = cam.scale_at(z);
+                Kernel::Screen { footprint, area: cross * scale * scale }
+            }
+            (None, Some(rect)) => Kernel::Ray(RayKernel {
+                centre: centre - cam.eye,
+                inv_cov: DMat3::from_diagonal(DVec3::new(1.0 / v[0], 1.0 / v[1], 1.0 / v[2])),
+                norm: cross / ((std::f64::consts::TAU).powf(1.5) * (v[0] * v[1] * v[2]).sqrt()),
+                rect,
+                basis: [cam.forward, cam.right, cam.up],
+                focal: cam.focal(),
+                size: (cam.width, cam.height),
+            }),
+            (None, None) => unreachable!("a kernel is either projected or ray-space"),
+        };
         let col = fv.colour[r];
         let colour = [col[0] as f64, col[1] as f64, col[2] as f64];
         let colour = if self.opts.lighting.is_lit() {
@@ -275,15 +333,15 @@ impl<'a> FrameContext<'a> {
         } else {
             colour
         };
-        Some(VoxelSplat { footprint, colour, alpha, area, tau_view, depth: z })
+        Some(VoxelSplat { kernel, colour, alpha, tau_view, depth: z })
     }
 
     /// Splats active voxel `r` of `fv` into `film`: `c * alpha * A * area`, footprint-spread.
     #[inline]
     pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut Vec<f64>) {
         if let Some(v) = self.prepare(fv, r) {
-            let e = v.alpha * (-v.tau_view).exp() * v.area;
-            splat(film, &v.footprint, [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e], scratch);
+            let e = v.alpha * (-v.tau_view).exp();
+            splat(film, &v.kernel, [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e], scratch);
         }
     }
 }
@@ -291,13 +349,12 @@ impl<'a> FrameContext<'a> {
 /// One voxel's terms for one frame.
 #[derive(Clone, Copy, Debug)]
 pub struct VoxelSplat {
-    pub footprint: Footprint,
+    /// Coverage of each pixel; sums to the voxel's cross-section in pixels^2.
+    pub kernel: Kernel,
     /// Lit colour.
     pub colour: [f64; 3],
     /// Opacity over the voxel's length along the view.
     pub alpha: f64,
-    /// Cross-section in pixels^2: the footprint's integral.
-    pub area: f64,
     /// Optical depth toward the eye.
     pub tau_view: f64,
     /// Distance along the viewing direction.

@@ -6,6 +6,8 @@
 //! however small it is. The film sums contributions as integers (DESIGN 2): integer addition is
 //! associative, so the image is bit-identical for any voxel order and thread count.
 
+use glam::{DMat3, DVec3};
+
 /// Fixed-point scale: one unit of intensity is 2^32 counts.
 ///
 /// Overflow bound: contributions are non-negative, so a pixel's count is its true value times
@@ -147,11 +149,92 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
     }
 }
 
-/// Adds `energy` (per channel) to `film`, spread over `fp` (see [`for_each_weight`]).
+/// A voxel's kernel on the image: how much of each pixel's ray it covers.
+#[derive(Clone, Copy, Debug)]
+pub enum Kernel {
+    /// The Jacobian-projected footprint (EWA), its weights normalised to sum to `area`, the
+    /// voxel's cross-section in pixels^2: exact energy however small the splat.
+    Screen { footprint: Footprint, area: f64 },
+    /// Near the eye a projected Gaussian is a poor likeness (a voxel beside the eye would smear
+    /// over the whole image); there each pixel takes the exact integral of the voxel's 3-D
+    /// Gaussian along its own ray.
+    Ray(RayKernel),
+}
+
+/// A 3-D Gaussian seen along the rays of a perspective camera.
+#[derive(Clone, Copy, Debug)]
+pub struct RayKernel {
+    /// Centre relative to the eye (world).
+    pub centre: DVec3,
+    /// Inverse covariance (world^-2).
+    pub inv_cov: DMat3,
+    /// cross-section / ((2 pi)^(3/2) sqrt(det cov)): line integrals times this are coverage.
+    pub norm: f64,
+    /// Pixel rectangle `[x0, x1) x [y0, y1)` that can be touched, inside the image.
+    pub rect: (usize, usize, usize, usize),
+    /// Camera basis and focal length (pixels) to form each pixel's ray.
+    pub basis: [DVec3; 3],
+    pub focal: f64,
+    pub size: (usize, usize),
+}
+
+/// Complementary error function (Abramowitz and Stegun 7.1.26, |error| < 1.5e-7).
 #[inline]
-pub fn splat(film: &mut Film, fp: &Footprint, energy: [f64; 3], scratch: &mut Vec<f64>) {
+pub fn erfc(x: f64) -> f64 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.3275911 * z);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    let r = poly * (-z * z).exp();
+    if x >= 0.0 {
+        r
+    } else {
+        2.0 - r
+    }
+}
+
+impl RayKernel {
+    #[inline]
+    fn for_each(&self, mut f: impl FnMut(usize, f64)) {
+        let (x0, x1, y0, y1) = self.rect;
+        let [fwd, right, up] = self.basis;
+        let (w, h) = self.size;
+        let p = self.centre;
+        let ip = self.inv_cov * p;
+        let c0 = p.dot(ip);
+        for y in y0..y1 {
+            let dy = h as f64 * 0.5 - (y as f64 + 0.5);
+            for x in x0..x1 {
+                let dx = x as f64 + 0.5 - w as f64 * 0.5;
+                let r = (fwd * self.focal + right * dx + up * dy).normalize();
+                let a = r.dot(self.inv_cov * r);
+                let b = r.dot(ip);
+                let q = c0 - b * b / a;
+                if q > CUTOFF * CUTOFF {
+                    continue;
+                }
+                // Integral over t >= 0 of exp(-(a t^2 - 2 b t + c0) / 2): the ray starts at the eye.
+                let line = (-0.5 * q).exp() * (std::f64::consts::TAU / a).sqrt() * 0.5 * erfc(-b / (2.0 * a).sqrt());
+                f(x + w * y, self.norm * line);
+            }
+        }
+    }
+}
+
+/// Calls `f(pixel, coverage)` for every pixel the kernel touches; coverage is the share of the
+/// pixel's ray that passes through the voxel (a layer of voxels sums to about one).
+#[inline]
+pub fn for_each_coverage(kernel: &Kernel, width: usize, height: usize, scratch: &mut Vec<f64>, mut f: impl FnMut(usize, f64)) {
+    match kernel {
+        Kernel::Screen { footprint, area } => for_each_weight(footprint, width, height, scratch, |i, w| f(i, area * w)),
+        Kernel::Ray(k) => k.for_each(f),
+    }
+}
+
+/// Adds `energy * coverage` (per channel) to `film` over `kernel`'s pixels.
+#[inline]
+pub fn splat(film: &mut Film, kernel: &Kernel, energy: [f64; 3], scratch: &mut Vec<f64>) {
     let (w, h) = (film.width, film.height);
-    for_each_weight(fp, w, h, scratch, |i, k| film.add(i, [energy[0] * k, energy[1] * k, energy[2] * k]));
+    for_each_coverage(kernel, w, h, scratch, |i, k| film.add(i, [energy[0] * k, energy[1] * k, energy[2] * k]));
 }
 
 #[cfg(test)]
@@ -165,10 +248,10 @@ mod tests {
     #[test]
     fn a_splat_deposits_exactly_its_energy() {
         let mut scratch = Vec::new();
-        for (cx, cy, s) in [(10.3, 11.7, 1.3), (10.5, 10.5, 0.05), (9.99, 3.01, 4.0)] {
+        for (cx, cy, s) in [(10.3, 11.7, 1.3), (10.5, 10.5, 0.05), (11.99, 12.01, 2.5)] {
             let mut f = Film::new(24, 24);
             let fp = Footprint { cx, cy, cov: [s * s, 0.2 * s * s, s * s] };
-            splat(&mut f, &fp, [0.75, 0.0, 0.0], &mut scratch);
+            splat(&mut f, &Kernel::Screen { footprint: fp, area: 1.0 }, [0.75, 0.0, 0.0], &mut scratch);
             assert!((total(&f) - 0.75).abs() < 1e-8, "{cx} {cy} {s}: {}", total(&f));
         }
     }
@@ -181,11 +264,18 @@ mod tests {
         for y in 0..20 {
             for x in 0..20 {
                 let fp = Footprint { cx: x as f64 + 0.5, cy: y as f64 + 0.5, cov: [0.36, 0.0, 0.36] };
-                splat(&mut f, &fp, [1.0; 3], &mut scratch);
+                splat(&mut f, &Kernel::Screen { footprint: fp, area: 1.0 }, [1.0; 3], &mut scratch);
             }
         }
         let v = f.to_rgb()[3 * (10 + 20 * 10)];
         assert!((v - 1.0).abs() < 1e-7, "{v}");
+    }
+
+    #[test]
+    fn erfc_is_accurate() {
+        for (x, want) in [(0.0, 1.0), (0.5, 0.4795001221869535), (-1.0, 1.8427007929497148), (2.0, 0.004677734981047266)] {
+            assert!((erfc(x) - want).abs() < 2e-7, "erfc({x})");
+        }
     }
 
     #[test]

@@ -1,1 +1,171 @@
-fn main(){}
+//! `fvtool`: the command line. Thin glue: parse and validate flags into a plain render job,
+//! show progress, print results. The library does the work.
+
+mod args;
+
+use anyhow::{bail, Context, Result};
+use args::{Cli, Command, CompareArgs, RenderArgs};
+use clap::Parser;
+use freevoxel::judge::{baseline, metrics, reference};
+use freevoxel::model::attenuation::FreeVoxels;
+use freevoxel::model::volume::{self, Volume};
+use freevoxel::render::freevoxel as fvr;
+use freevoxel::store::image::{read_image, write_image, PngDepth, RgbImage};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The volume shipped in the binary for `fvtool demo` (bonsai CT, see data/README.md).
+static DEMO_VOLUME: &[u8] = include_bytes!("../../data/bonsai.nii.gz");
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(a) => demo(a.output),
+        Command::Render(a) => render_cmd(*a),
+        Command::Compare(a) => compare_cmd(a),
+    };
+    if let Err(e) = result {
+        eprintln!("fvtool: error: {e}");
+        for cause in e.chain().skip(1) {
+            eprintln!("  caused by: {cause}");
+        }
+        std::process::exit(1);
+    }
+}
+
+fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn demo(output: PathBuf) -> Result<()> {
+    let mut reader = volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?;
+    let vol = Volume::read_all(&mut reader)?;
+    let mut job = args::parse_render(&args::demo_args(&output))?;
+    job.input_label = "bonsai (built in)".into();
+    run_render(&vol, &job)?;
+    eprintln!("wrote {}", output.display());
+    Ok(())
+}
+
+fn render_cmd(a: RenderArgs) -> Result<()> {
+    let job = args::parse_render(&a)?;
+    if a.input.extension().is_some_and(|e| e == "fv") {
+        bail!("{}: .fv files are not supported yet (the packed format is being built); render the volume itself", a.input.display());
+    }
+    let mut vol = volume::load_volume(&a.input, job.raw.as_ref()).with_context(|| format!("reading {}", a.input.display()))?;
+    if let Some(s) = job.spacing_override {
+        vol.info.spacing = s;
+    }
+    run_render(&vol, &job)
+}
+
+fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
+    let t_all = Instant::now();
+    let (lo, hi) = vol.range();
+    let tf = job.tf.resolve(lo as f64, hi as f64).compile(vol.info.min_spacing())?;
+    let camera = job.camera(&vol.info)?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(job.threads).build()?;
+    let mut stats = serde_json::Map::new();
+    let rgb = pool.install(|| -> Result<Vec<f32>> {
+        match job.method {
+            args::Method::Reference => {
+                let t = Instant::now();
+                let opts = reference::ReferenceOptions { step: job.step, lighting: job.lighting.clone() };
+                let img = reference::render(vol, &tf, &camera, &opts);
+                stats.insert("seconds_render".into(), t.elapsed().as_secs_f64().into());
+                Ok(img)
+            }
+            method => {
+                let t = Instant::now();
+                let bar = progress_bar(26, "attenuation");
+                let fv = FreeVoxels::build(vol, &tf, &|done, _| bar.set_position(done)).map_err(anyhow::Error::msg)?;
+                bar.finish_and_clear();
+                stats.insert("seconds_attenuation".into(), t.elapsed().as_secs_f64().into());
+                stats.insert("voxels".into(), vol.info.voxel_count().into());
+                stats.insert("voxels_active".into(), fv.len().into());
+                let opts = job.splat_options();
+                let t = Instant::now();
+                let img = match method {
+                    args::Method::Blend => baseline::render_blend(&fv, &camera, &opts)?,
+                    args::Method::Wboit => baseline::render_wboit(&fv, &camera, &opts)?,
+                    _ => fvr::render(&fv, &camera, &opts, None)?.to_rgb(),
+                };
+                stats.insert("seconds_render".into(), t.elapsed().as_secs_f64().into());
+                Ok(img)
+            }
+        }
+    })?;
+    let img = RgbImage { width: camera.width, height: camera.height, data: rgb };
+    write_image(&job.output, &img, job.png_depth)?;
+    if let Some(f) = &job.float_out {
+        write_float(f, &img)?;
+    }
+    stats.insert("seconds".into(), t_all.elapsed().as_secs_f64().into());
+    stats.insert("peak_rss_bytes".into(), peak_rss_bytes().into());
+    stats.insert("method".into(), format!("{:?}", job.method).to_lowercase().into());
+    stats.insert("input".into(), job.input_label.clone().into());
+    let json = serde_json::Value::Object(stats);
+    if job.stats {
+        eprintln!("{}", serde_json::to_string_pretty(&json)?);
+    }
+    if let Some(p) = &job.stats_json {
+        freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn write_float(path: &Path, img: &RgbImage) -> Result<()> {
+    let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    match ext.as_str() {
+        "pfm" => write_image(path, img, PngDepth::Eight)?,
+        "exr" => {
+            let buf = image::Rgb32FImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
+                .context("image buffer size")?;
+            let mut bytes = std::io::Cursor::new(Vec::new());
+            image::DynamicImage::ImageRgb32F(buf).write_to(&mut bytes, image::ImageFormat::OpenExr)?;
+            freevoxel::store::write_atomic(path, bytes.get_ref()).with_context(|| format!("writing {}", path.display()))?;
+        }
+        _ => bail!("--float-out {}: use a .exr or .pfm file", path.display()),
+    }
+    Ok(())
+}
+
+fn peak_rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()))
+        .map_or(0, |kb| kb * 1024)
+}
+
+fn load_any_image(p: &Path) -> Result<RgbImage> {
+    let ext = p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    if ext == "exr" {
+        let img = image::open(p).with_context(|| format!("reading {}", p.display()))?.to_rgb32f();
+        return Ok(RgbImage { width: img.width() as usize, height: img.height() as usize, data: img.into_raw() });
+    }
+    Ok(read_image(p)?)
+}
+
+fn compare_cmd(a: CompareArgs) -> Result<()> {
+    let (x, y) = (load_any_image(&a.a)?, load_any_image(&a.b)?);
+    if (x.width, x.height) != (y.width, y.height) {
+        return Err(metrics::SizeMismatch(x.width, x.height, y.width, y.height).into());
+    }
+    let m = metrics::compare(&x.data, &y.data, x.width, x.height);
+    if a.json {
+        let psnr = if m.psnr.is_finite() { serde_json::json!(m.psnr) } else { serde_json::json!("inf") };
+        println!("{}", serde_json::json!({"rmse": m.rmse, "psnr": psnr, "ssim": m.ssim, "flip": m.flip}));
+    } else {
+        println!("rmse {:.6}  psnr {:.2} dB  ssim {:.5}  flip {:.5}", m.rmse, m.psnr, m.ssim, m.flip);
+    }
+    Ok(())
+}

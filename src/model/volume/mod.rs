@@ -14,7 +14,7 @@ mod nrrd;
 mod raw;
 mod stream;
 
-pub use nifti::open_nifti;
+pub use nifti::{nifti_from_bytes, open_nifti};
 pub use nrrd::open_nrrd;
 pub use raw::{open_raw, Endian, RawOptions, SampleType};
 

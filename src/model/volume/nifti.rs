@@ -11,16 +11,33 @@ use std::path::Path;
 const HEADER_LEN: usize = 348;
 
 pub fn open_nifti(path: &Path) -> Result<SampleStream, VolumeError> {
-    let bad = |detail: String| VolumeError::Header { file: path.to_path_buf(), detail };
     let io = |e| VolumeError::Io { file: path.to_path_buf(), source: e };
     let gzip = path.to_string_lossy().to_ascii_lowercase().ends_with(".gz");
     let file = std::fs::File::open(path).map_err(io)?;
     let file_len = file.metadata().map_err(io)?.len();
-    let mut input: Box<dyn Read + Send> = if gzip {
+    let input: Box<dyn Read + Send> = if gzip {
         Box::new(flate2::read::MultiGzDecoder::new(std::io::BufReader::with_capacity(1 << 20, file)))
     } else {
         Box::new(std::io::BufReader::with_capacity(1 << 20, file))
     };
+    nifti_stream(path, input, (!gzip).then_some(file_len))
+}
+
+/// Reads NIfTI-1 from bytes in memory (gzip-compressed or not), named `name` in errors.
+pub fn nifti_from_bytes(name: &Path, bytes: &'static [u8]) -> Result<SampleStream, VolumeError> {
+    let input: Box<dyn Read + Send> = if bytes.starts_with(&[0x1f, 0x8b]) {
+        Box::new(flate2::read::MultiGzDecoder::new(bytes))
+    } else {
+        Box::new(bytes)
+    };
+    nifti_stream(name, input, None)
+}
+
+/// Parses the header from `input` and leaves it at the first sample. `file_len`, when known
+/// (uncompressed files), is checked against the header before anything is read.
+fn nifti_stream(path: &Path, mut input: Box<dyn Read + Send>, file_len: Option<u64>) -> Result<SampleStream, VolumeError> {
+    let bad = |detail: String| VolumeError::Header { file: path.to_path_buf(), detail };
+    let io = |e| VolumeError::Io { file: path.to_path_buf(), source: e };
     let mut h = [0u8; HEADER_LEN];
     read_exact_or(&mut input, &mut h, path, HEADER_LEN as u64)?;
     let big = match (i32::from_le_bytes(h[0..4].try_into().unwrap()), i32::from_be_bytes(h[0..4].try_into().unwrap())) {
@@ -97,8 +114,10 @@ pub fn open_nifti(path: &Path) -> Result<SampleStream, VolumeError> {
     let n = info.validate(path)?;
     let bytes = n * dtype.size() as u64;
     let skip = vox_offset as u64 - HEADER_LEN as u64;
-    if !gzip && file_len < vox_offset as u64 + bytes {
-        return Err(VolumeError::Truncated { file: path.to_path_buf(), got: file_len.saturating_sub(vox_offset as u64), expected: bytes });
+    if let Some(len) = file_len {
+        if len < vox_offset as u64 + bytes {
+            return Err(VolumeError::Truncated { file: path.to_path_buf(), got: len.saturating_sub(vox_offset as u64), expected: bytes });
+        }
     }
     let copied = std::io::copy(&mut (&mut input).take(skip), &mut std::io::sink()).map_err(io)?;
     if copied < skip {

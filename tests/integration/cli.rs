@@ -1,0 +1,101 @@
+//! The command line as a user meets it: the demo, renders, compare, and clear errors with a
+//! non-zero exit and no output file for bad input.
+
+use crate::util::data_file;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn fvtool(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_fvtool")).args(args).output().expect("run fvtool")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+/// Fails the test unless `args` exit non-zero, say `needle` on stderr, and leave no `out`.
+fn fails_with(args: &[&str], needle: &str, out: &Path) {
+    let o = fvtool(args);
+    assert!(!o.status.success(), "{args:?} succeeded");
+    let e = stderr(&o);
+    assert!(e.contains(needle), "{args:?}: stderr lacks {needle:?}:\n{e}");
+    assert!(!e.contains("panicked"), "{args:?} panicked:\n{e}");
+    assert!(!out.exists(), "{args:?} left {}", out.display());
+}
+
+#[test]
+fn demo_writes_a_png_of_the_shipped_volume() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo.png");
+    let o = fvtool(&["demo", "-o", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let img = image::open(&out).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (512, 512));
+    let lit = img.pixels().filter(|p| p.0.iter().any(|&c| c > 40)).count();
+    assert!(lit > 5000, "only {lit} pixels show anything");
+}
+
+#[test]
+fn render_compare_and_float_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let input = data_file("neghip_64x64x64_uint8.raw");
+    let input = input.to_str().unwrap();
+    let common = ["--dims", "64x64x64", "--dtype", "u8", "--tf", "ramp", "--size", "96", "--azimuth", "20", "--elevation", "-10"];
+    let run = |extra: &[&str]| {
+        let mut a = vec!["render", input];
+        a.extend_from_slice(&common);
+        a.extend_from_slice(extra);
+        let o = fvtool(&a);
+        assert!(o.status.success(), "{a:?}: {}", stderr(&o));
+    };
+    run(&["-o", &p("fv.png"), "--float-out", &p("fv.pfm"), "--stats-json", &p("stats.json")]);
+    run(&["-o", &p("ref.png"), "--float-out", &p("ref.exr"), "--method", "reference"]);
+    run(&["-o", &p("blend.png"), "--method", "blend"]);
+    run(&["-o", &p("wboit.png"), "--method", "wboit"]);
+    run(&["-o", &p("oracle.png"), "--method", "oracle", "--light", "30,40,1,0.9,0.8"]);
+    let o = fvtool(&["compare", &p("ref.exr"), &p("fv.pfm"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in ["rmse", "psnr", "ssim", "flip"] {
+        assert!(m[k].is_number(), "{k} missing in {m}");
+    }
+    assert!(m["psnr"].as_f64().unwrap() > 25.0, "{m}");
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("stats.json")).unwrap()).unwrap();
+    assert!(stats["seconds"].as_f64().unwrap() > 0.0 && stats["peak_rss_bytes"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn bad_input_gives_clear_errors_and_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.png");
+    let o = out.to_str().unwrap();
+    let raw = data_file("neghip_64x64x64_uint8.raw");
+    let raw = raw.to_str().unwrap();
+    fails_with(&["render", "/no/such/file.nrrd", "-o", o], "No such file", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x65", "--dtype", "u8"], "header implies", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x63", "--dtype", "u8"], "holds", &out);
+    fails_with(&["render", raw, "-o", o], "unknown volume format", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--tf", "bone-ish"], "unknown transfer-function preset", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--size", "0"], "--size", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x0x64", "--dtype", "u8"], "--dims", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--method", "magic"], "invalid value", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--light", "10,abc"], "not a number", &out);
+    // A truncated copy of a real file.
+    let cut = dir.path().join("cut.nii.gz");
+    let bytes = std::fs::read(data_file("bonsai.nii.gz")).unwrap();
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    fails_with(&["render", cut.to_str().unwrap(), "-o", o], "cut.nii.gz", &out);
+    // NaN in a float volume.
+    let nan = dir.path().join("nan.raw");
+    let mut v = vec![0.25f32; 8];
+    v[5] = f32::NAN;
+    std::fs::write(&nan, v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+    fails_with(&["render", nan.to_str().unwrap(), "-o", o, "--dims", "2x2x2", "--dtype", "f32"], "NaN", &out);
+    // An unsupported NRRD field.
+    let nrrd = dir.path().join("u.nrrd");
+    std::fs::write(&nrrd, b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: hex\n\n").unwrap();
+    fails_with(&["render", nrrd.to_str().unwrap(), "-o", o], "encoding", &out);
+    // Images of different sizes.
+    fails_with(&["compare", "/no/a.png", "/no/b.png"], "a.png", &out);
+}

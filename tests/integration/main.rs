@@ -1,0 +1,8 @@
+//! Integration tests, one binary (as ripgrep keeps them): the rendering model, the readers and
+//! the command line.
+
+mod cli;
+mod model;
+mod readers;
+mod render;
+mod util;

@@ -1,0 +1,359 @@
+//! Flags in two steps (as ripgrep does): clap parses raw flags, [`parse_render`] validates them
+//! into a plain [`RenderJob`] with ready objects, so nothing downstream sees a string.
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use freevoxel::model::directions::Lookup;
+use freevoxel::model::tf::TransferFunction;
+use freevoxel::model::volume::{Endian, RawOptions, SampleType, VolumeInfo};
+use freevoxel::render::camera::{bounds, Camera, Projection, DEFAULT_FOV_DEG};
+use freevoxel::render::freevoxel::{Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
+use freevoxel::render::light::{Light, Lighting};
+use freevoxel::store::image::PngDepth;
+use glam::DVec3;
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+#[command(name = "fvtool", version, about = "FreeVoxel volume renderer: order-independent, attenuation-leakage-free splatting")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Render the volume shipped in the repository (bonsai CT) to a PNG.
+    Demo(DemoArgs),
+    /// Render a volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype).
+    Render(Box<RenderArgs>),
+    /// Compare two images (PNG, EXR or PFM): RMSE, PSNR, SSIM and mean FLIP.
+    Compare(CompareArgs),
+}
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Output PNG.
+    #[arg(short, long, default_value = "demo.png")]
+    pub output: PathBuf,
+}
+
+#[derive(Args)]
+pub struct CompareArgs {
+    /// Reference image.
+    pub a: PathBuf,
+    /// Test image.
+    pub b: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Method {
+    /// FreeVoxel splatting with stored lattice attenuation.
+    Freevoxel,
+    /// The reference ray caster (f64, trilinear, TF after interpolation).
+    Reference,
+    /// Sorted back-to-front alpha-blended splatting (the classic baseline).
+    Blend,
+    /// Weighted-blended order-independent transparency.
+    Wboit,
+    /// FreeVoxel splatting with attenuation marched along the true direction (diagnostic).
+    Oracle,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DirectionsArg {
+    Nearest,
+    Interpolate,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DtypeArg {
+    U8,
+    U16,
+    I16,
+    F32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EndianArg {
+    Little,
+    Big,
+}
+
+#[derive(Args, Clone)]
+pub struct RenderArgs {
+    /// Input volume.
+    pub input: PathBuf,
+    /// Output image (.png, or .pfm for linear floats).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Transfer function: a preset (ct-bone, ct-skin-bone, ct8, mri, ramp) or a JSON file.
+    #[arg(long, default_value = "ramp")]
+    pub tf: String,
+    /// Raw input: dimensions NXxNYxNZ.
+    #[arg(long)]
+    pub dims: Option<String>,
+    /// Raw input: sample type.
+    #[arg(long, value_enum)]
+    pub dtype: Option<DtypeArg>,
+    /// Raw input: byte order.
+    #[arg(long, value_enum, default_value = "little")]
+    pub endian: EndianArg,
+    /// Voxel spacing SX,SY,SZ (raw input; overrides the header otherwise).
+    #[arg(long)]
+    pub spacing: Option<String>,
+    /// Image size W or WxH in pixels.
+    #[arg(long, default_value = "512")]
+    pub size: String,
+    /// Orbit camera: degrees about +y (0 looks along -z from the +z side).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub azimuth: f64,
+    /// Orbit camera: degrees above the horizontal.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub elevation: f64,
+    /// Zoom: 1 fits the bounding sphere to the image height.
+    #[arg(long, default_value_t = 1.0)]
+    pub zoom: f64,
+    /// Perspective projection (orthographic by default).
+    #[arg(long)]
+    pub perspective: bool,
+    /// Perspective vertical field of view in degrees.
+    #[arg(long, default_value_t = DEFAULT_FOV_DEG)]
+    pub fov: f64,
+    /// Explicit camera: eye position X,Y,Z in index space (voxel units).
+    #[arg(long, allow_hyphen_values = true)]
+    pub eye: Option<String>,
+    /// Explicit camera: point looked at, in index space (default: the volume centre).
+    #[arg(long = "look-at", allow_hyphen_values = true)]
+    pub look_at: Option<String>,
+    /// Explicit camera: up vector (default 0,1,0).
+    #[arg(long, allow_hyphen_values = true)]
+    pub up: Option<String>,
+    /// Rendering method.
+    #[arg(long, value_enum, default_value = "freevoxel")]
+    pub method: Method,
+    /// How a view direction is looked up among the 26 stored ones.
+    #[arg(long, value_enum, default_value = "interpolate")]
+    pub directions: DirectionsArg,
+    /// Directional light AZ,EL[,R,G,B] (orbit convention, world-fixed); repeatable.
+    #[arg(long, allow_hyphen_values = true)]
+    pub light: Vec<String>,
+    /// Ambient term when lights are on.
+    #[arg(long, default_value_t = 0.25)]
+    pub ambient: f64,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Splat kernel standard deviation, in voxel spacings.
+    #[arg(long, default_value_t = DEFAULT_KERNEL_SIGMA)]
+    pub kernel_sigma: f64,
+    /// Reference ray caster step, in units of the smallest spacing.
+    #[arg(long, default_value_t = 0.25)]
+    pub step: f64,
+    /// Linear float image beside the PNG (.exr or .pfm).
+    #[arg(long)]
+    pub float_out: Option<PathBuf>,
+    /// Write 16-bit PNG.
+    #[arg(long)]
+    pub png16: bool,
+    /// Print statistics to stderr.
+    #[arg(long)]
+    pub stats: bool,
+    /// Write statistics as JSON to FILE.
+    #[arg(long)]
+    pub stats_json: Option<PathBuf>,
+}
+
+/// A validated render job: everything is a ready object.
+pub struct RenderJob {
+    pub input_label: String,
+    pub output: PathBuf,
+    pub raw: Option<RawOptions>,
+    pub spacing_override: Option<[f64; 3]>,
+    pub tf: TransferFunction,
+    pub width: usize,
+    pub height: usize,
+    pub view: View,
+    pub method: Method,
+    pub lookup: Lookup,
+    pub lighting: Lighting,
+    pub threads: usize,
+    pub kernel_sigma: f64,
+    pub step: f64,
+    pub float_out: Option<PathBuf>,
+    pub png_depth: PngDepth,
+    pub stats: bool,
+    pub stats_json: Option<PathBuf>,
+}
+
+pub enum View {
+    Orbit { azimuth: f64, elevation: f64, zoom: f64, perspective: Option<f64> },
+    Explicit { eye: DVec3, look_at: Option<DVec3>, up: DVec3, zoom: f64, perspective: Option<f64> },
+}
+
+/// The arguments `fvtool demo` renders with.
+pub fn demo_args(output: &Path) -> RenderArgs {
+    let mut a = RenderArgs::parse_from_defaults();
+    a.output = output.to_path_buf();
+    a.tf = "ct8".into();
+    a.azimuth = 30.0;
+    a.elevation = 15.0;
+    a.light = vec!["40,35".into()];
+    a
+}
+
+impl RenderArgs {
+    fn parse_from_defaults() -> RenderArgs {
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            args: RenderArgs,
+        }
+        Wrapper::parse_from(["fvtool", "builtin", "-o", "demo.png"]).args
+    }
+}
+
+fn triple(flag: &str, s: &str) -> Result<[f64; 3]> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>().map_err(|_| anyhow!("--{flag} {s}: '{t}' is not a number")))
+        .collect::<Result<_>>()?;
+    if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
+        bail!("--{flag} {s}: expected three finite numbers X,Y,Z");
+    }
+    Ok([v[0], v[1], v[2]])
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize)> {
+    let parse = |t: &str| t.trim().parse::<usize>().map_err(|_| anyhow!("--size {s}: '{t}' is not a whole number"));
+    let (w, h) = match s.split_once(['x', 'X']) {
+        Some((w, h)) => (parse(w)?, parse(h)?),
+        None => (parse(s)?, parse(s)?),
+    };
+    if w == 0 || h == 0 || w > 65536 || h > 65536 {
+        bail!("--size {s}: width and height must be between 1 and 65536");
+    }
+    Ok((w, h))
+}
+
+fn parse_dims(s: &str) -> Result<[usize; 3]> {
+    let v: Vec<usize> = s
+        .split(['x', 'X'])
+        .map(|t| t.trim().parse::<usize>().map_err(|_| anyhow!("--dims {s}: '{t}' is not a whole number")))
+        .collect::<Result<_>>()?;
+    if v.len() != 3 || v.contains(&0) {
+        bail!("--dims {s}: expected NXxNYxNZ, each at least 1");
+    }
+    Ok([v[0], v[1], v[2]])
+}
+
+pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
+    let (width, height) = parse_size(&a.size)?;
+    let spacing_override = a.spacing.as_deref().map(|s| triple("spacing", s)).transpose()?;
+    if let Some(s) = spacing_override {
+        if s.iter().any(|&v| v <= 0.0) {
+            bail!("--spacing: every spacing must be positive");
+        }
+    }
+    let raw = match (&a.dims, a.dtype) {
+        (Some(d), Some(t)) => Some(RawOptions {
+            dims: parse_dims(d)?,
+            dtype: match t {
+                DtypeArg::U8 => SampleType::U8,
+                DtypeArg::U16 => SampleType::U16,
+                DtypeArg::I16 => SampleType::I16,
+                DtypeArg::F32 => SampleType::F32,
+            },
+            endian: match a.endian {
+                EndianArg::Little => Endian::Little,
+                EndianArg::Big => Endian::Big,
+            },
+            spacing: spacing_override.unwrap_or([1.0; 3]),
+            skip: 0,
+        }),
+        (None, None) => None,
+        _ => bail!("raw input needs both --dims and --dtype"),
+    };
+    let tf = TransferFunction::from_arg(&a.tf).with_context(|| format!("--tf {}", a.tf))?;
+    for (flag, v) in [("zoom", a.zoom), ("kernel-sigma", a.kernel_sigma), ("step", a.step)] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("--{flag} {v}: must be a positive number");
+        }
+    }
+    if !(a.fov > 0.0 && a.fov < 180.0) {
+        bail!("--fov {}: must lie strictly between 0 and 180 degrees", a.fov);
+    }
+    if !(a.ambient.is_finite() && a.ambient >= 0.0) {
+        bail!("--ambient {}: must be a non-negative number", a.ambient);
+    }
+    let perspective = a.perspective.then_some(a.fov);
+    let view = match &a.eye {
+        Some(e) => View::Explicit {
+            eye: DVec3::from_array(triple("eye", e)?),
+            look_at: a.look_at.as_deref().map(|s| triple("look-at", s)).transpose()?.map(DVec3::from_array),
+            up: DVec3::from_array(a.up.as_deref().map(|s| triple("up", s)).transpose()?.unwrap_or([0.0, 1.0, 0.0])),
+            zoom: a.zoom,
+            perspective,
+        },
+        None => {
+            if a.look_at.is_some() || a.up.is_some() {
+                bail!("--look-at and --up need --eye");
+            }
+            View::Orbit { azimuth: a.azimuth, elevation: a.elevation, zoom: a.zoom, perspective }
+        }
+    };
+    let lights = a.light.iter().map(|s| Light::parse(s).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
+    Ok(RenderJob {
+        input_label: a.input.display().to_string(),
+        output: a.output.clone(),
+        raw,
+        spacing_override,
+        tf,
+        width,
+        height,
+        view,
+        method: a.method,
+        lookup: match a.directions {
+            DirectionsArg::Nearest => Lookup::Nearest,
+            DirectionsArg::Interpolate => Lookup::Interpolate,
+        },
+        lighting: Lighting { lights, ambient: a.ambient },
+        threads: a.threads,
+        kernel_sigma: a.kernel_sigma,
+        step: a.step,
+        float_out: a.float_out.clone(),
+        png_depth: if a.png16 { PngDepth::Sixteen } else { PngDepth::Eight },
+        stats: a.stats,
+        stats_json: a.stats_json.clone(),
+    })
+}
+
+impl RenderJob {
+    pub fn camera(&self, info: &VolumeInfo) -> Result<Camera> {
+        let (w, h) = (self.width, self.height);
+        Ok(match &self.view {
+            View::Orbit { azimuth, elevation, zoom, perspective } => Camera::orbit(info, *azimuth, *elevation, *zoom, *perspective, w, h),
+            View::Explicit { eye, look_at, up, zoom, perspective } => {
+                let to_world = |p: DVec3| DVec3::from_array(info.origin) + p * DVec3::from_array(info.spacing);
+                let (centre, radius) = bounds(info);
+                let target = look_at.map(to_world).unwrap_or(centre);
+                let projection = match perspective {
+                    Some(fov) => Projection::Perspective { fov_y: fov.to_radians() },
+                    None => Projection::Orthographic { half_height: radius / zoom },
+                };
+                Camera::look_at(to_world(*eye), target, *up, projection, w, h).map_err(|e| anyhow!("camera: {e}"))?
+            }
+        })
+    }
+
+    pub fn splat_options(&self) -> SplatOptions {
+        SplatOptions {
+            attenuation: if self.method == Method::Oracle { Attenuation::Oracle } else { Attenuation::Lattice(self.lookup) },
+            kernel_sigma: self.kernel_sigma,
+            lighting: self.lighting.clone(),
+            threads: self.threads,
+        }
+    }
+}
