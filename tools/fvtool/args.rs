@@ -198,9 +198,10 @@ pub fn demo_args(output: &Path) -> RenderArgs {
     let mut a = RenderArgs::parse_from_defaults();
     a.output = output.to_path_buf();
     a.tf = "ct8".into();
-    a.azimuth = 30.0;
-    a.elevation = 15.0;
-    a.light = vec!["40,35".into()];
+    // Bonsai grows along +z; this elevation puts +z near the top of the image.
+    a.azimuth = 25.0;
+    a.elevation = -75.0;
+    a.light = vec!["40,-40".into()];
     a
 }
 
