@@ -19,41 +19,77 @@ pub fn step_length(d: [i32; 3], spacing: [f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
+/// The state of one direction's sweep: one slice of optical depths (f64), advanced one
+/// z-slice at a time in the direction's sweep order (far end of `d` first). Streaming pack
+/// feeds it slices from disk; [`sweep_direction`] from memory.
+pub struct DirectionSweep {
+    d: [i32; 3],
+    dims: [usize; 3],
+    l: f64,
+    prev: Vec<f64>,
+    cur: Vec<f64>,
+    xs: Vec<usize>,
+    ys: Vec<usize>,
+}
+
+impl DirectionSweep {
+    pub fn new(d: [i32; 3], info: &VolumeInfo) -> Self {
+        let [nx, ny, _] = info.dims;
+        // Within a slice, a dz = 0 direction reads the same slice, so visit the far end first.
+        let ys: Vec<usize> = if d[1] > 0 { (0..ny).rev().collect() } else { (0..ny).collect() };
+        let xs: Vec<usize> = if d[0] > 0 { (0..nx).rev().collect() } else { (0..nx).collect() };
+        DirectionSweep { d, dims: info.dims, l: step_length(d, info.spacing), prev: vec![0.0; nx * ny], cur: vec![0.0; nx * ny], xs, ys }
+    }
+
+    /// The z-slices in the order this direction must visit them.
+    pub fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
+        let nz = self.dims[2];
+        if self.d[2] > 0 {
+            Box::new((0..nz).rev())
+        } else {
+            Box::new(0..nz)
+        }
+    }
+
+    /// Computes slice `z` from `ahead`, the extinction slice `z + d_z` (for d_z = 0, slice `z`
+    /// itself; ignored when that slice is outside the volume). Returns the optical depths.
+    pub fn step(&mut self, z: usize, ahead: &[f32]) -> &[f64] {
+        let [nx, ny, nz] = self.dims;
+        let [dx, dy, dz] = self.d;
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        let z2 = z as i64 + dz as i64;
+        let z_in = z2 >= 0 && (z2 as usize) < nz;
+        let l = self.l;
+        for &y in &self.ys {
+            let y2 = y as i64 + dy as i64;
+            let y_in = y2 >= 0 && (y2 as usize) < ny;
+            for &x in &self.xs {
+                let x2 = x as i64 + dx as i64;
+                let t = if z_in && y_in && x2 >= 0 && (x2 as usize) < nx {
+                    let j = x2 as usize + nx * y2 as usize;
+                    let behind = if dz == 0 { self.cur[j] } else { self.prev[j] };
+                    ahead[j] as f64 * l + behind
+                } else {
+                    0.0
+                };
+                self.cur[x + nx * y] = t;
+            }
+        }
+        &self.cur
+    }
+}
+
 /// Sweeps direction `d` over the dense extinction grid `sigma` (x fastest), calling
 /// `sink(z, tau)` with each finished slice of optical depths, in the sweep's z order (far end
 /// of `d` first). Accumulates in f64.
 pub fn sweep_direction(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], mut sink: impl FnMut(usize, &[f64])) {
     let [nx, ny, nz] = info.dims;
-    let l = step_length(d, info.spacing);
-    let [dx, dy, dz] = d;
     let slice = nx * ny;
-    let mut prev = vec![0f64; slice];
-    let mut cur = vec![0f64; slice];
-    let zs: Box<dyn Iterator<Item = usize>> = if dz > 0 { Box::new((0..nz).rev()) } else { Box::new(0..nz) };
-    // Within a slice, a dz = 0 direction reads the same slice, so visit the far end first.
-    let ys: Vec<usize> = if dy > 0 { (0..ny).rev().collect() } else { (0..ny).collect() };
-    let xs: Vec<usize> = if dx > 0 { (0..nx).rev().collect() } else { (0..nx).collect() };
-    for z in zs {
-        let z2 = z as i64 + dz as i64;
-        let z_in = z2 >= 0 && (z2 as usize) < nz;
-        for &y in &ys {
-            let y2 = y as i64 + dy as i64;
-            let y_in = y2 >= 0 && (y2 as usize) < ny;
-            for &x in &xs {
-                let x2 = x as i64 + dx as i64;
-                let t = if z_in && y_in && x2 >= 0 && (x2 as usize) < nx {
-                    let (x2, y2, z2) = (x2 as usize, y2 as usize, z2 as usize);
-                    let s = sigma[x2 + nx * (y2 + ny * z2)] as f64 * l;
-                    let behind = if dz == 0 { cur[x2 + nx * y2] } else { prev[x2 + nx * y2] };
-                    s + behind
-                } else {
-                    0.0
-                };
-                cur[x + nx * y] = t;
-            }
-        }
-        sink(z, &cur);
-        std::mem::swap(&mut prev, &mut cur);
+    let mut sweep = DirectionSweep::new(d, info);
+    for z in sweep.z_order() {
+        let za = (z as i64 + d[2] as i64).clamp(0, nz as i64 - 1) as usize;
+        let t = sweep.step(z, &sigma[za * slice..(za + 1) * slice]);
+        sink(z, t);
     }
 }
 

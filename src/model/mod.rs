@@ -3,5 +3,6 @@
 
 pub mod attenuation;
 pub mod directions;
+pub mod synth;
 pub mod tf;
 pub mod volume;

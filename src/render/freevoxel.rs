@@ -4,10 +4,11 @@
 //! alone, so workers take chunks of voxels in whatever order they get them, splat into private
 //! fixed-point films, and the films are summed: the same bytes for any order and thread count.
 //!
-//! Voxel contribution, generalised to anisotropic spacing: along the view's dominant index
-//! axis `a` a voxel is a column of length `s_a` and cross-section `V / s_a`, so
-//! `alpha_v = 1 - exp(-sigma_v s_a)` and the footprint integrates to `V / s_a` (for cubic
-//! voxels exactly DESIGN 2's `s` and `s^2`).
+//! Voxel contribution, generalised to anisotropic spacing: a voxel of volume `V` counts as a
+//! cube of edge `s = V^(1/3)`, so `alpha_v = 1 - exp(-sigma_v s)` and its footprint integrates
+//! to `s^2` (for cubic voxels exactly DESIGN 2). This keeps the thin-medium limit exact
+//! (`sigma V` per voxel, whatever the view), is continuous in the view direction, and is the
+//! same for every view, so a packed file can store it.
 
 use super::camera::Camera;
 use super::light::Lighting;
@@ -99,6 +100,12 @@ pub struct FrameContext<'a> {
     light_index_dir: Vec<DVec3>,
     /// Orthographic view: one lookup for all voxels.
     fixed_view: Option<(DVec3, DirectionWeights)>,
+}
+
+/// Edge of the cube a voxel counts as: the cube root of its volume.
+#[inline]
+pub fn voxel_edge(info: &VolumeInfo) -> f64 {
+    (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt()
 }
 
 /// World position of the centre of voxel `c`.
@@ -299,9 +306,9 @@ impl<'a> FrameContext<'a> {
                 tau_marched(&fv.sigma_grid, info, p_index, view_dir, max_len)
             }
         };
-        let a = (0..3).max_by(|&x, &y| view_dir[x].abs().total_cmp(&view_dir[y].abs())).unwrap();
-        let alpha = -(-(fv.sigma[r] as f64) * s[a]).exp_m1();
-        let cross = s[0] * s[1] * s[2] / s[a];
+        let edge = voxel_edge(info);
+        let alpha = -(-(fv.sigma[r] as f64) * edge).exp_m1();
+        let cross = edge * edge;
         let kernel = match (screen_kernel, rect) {
             (Some(footprint), _) => {
                 let scale = cam.scale_at(z);

@@ -5,7 +5,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use freevoxel::model::directions::Lookup;
 use freevoxel::model::tf::TransferFunction;
-use freevoxel::model::volume::{Endian, RawOptions, SampleType, VolumeInfo};
+use freevoxel::model::synth::{Synth, SynthKind};
+use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
 use freevoxel::render::camera::{bounds, Camera, Projection, DEFAULT_FOV_DEG};
 use freevoxel::render::freevoxel::{Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
 use freevoxel::render::light::{Light, Lighting};
@@ -28,12 +29,85 @@ pub enum Command {
     Render(Box<RenderArgs>),
     /// Compare two images (PNG, EXR or PFM): RMSE, PSNR, SSIM and mean FLIP.
     Compare(CompareArgs),
+    /// Pack a volume and a transfer function into a .fv file of octree bricks.
+    Pack(Box<PackArgs>),
+    /// Describe a .fv file: levels, bricks, bytes.
+    Info(FileArgs),
+    /// Check every checksum and frame of a .fv file (exit status 0 only if all hold).
+    Verify(FileArgs),
+    /// Write a procedural volume of any size as NRRD, slice by slice.
+    Synth(SynthArgs),
 }
 
 #[derive(Args)]
 pub struct DemoArgs {
     /// Output PNG.
     #[arg(short, long, default_value = "demo.png")]
+    pub output: PathBuf,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum QuantArg {
+    U8,
+    U16,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FilterArg {
+    /// The paper's: geometric mean of the children's attenuation.
+    Geometric,
+    /// Emission-weighted arithmetic mean: keeps each block's energy.
+    Energy,
+}
+
+#[derive(Args)]
+pub struct PackArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Output .fv file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Transfer function: a preset or a JSON file (stored in the file).
+    #[arg(long)]
+    pub tf: String,
+    /// Blocks per brick side (a power of two).
+    #[arg(long, default_value_t = 32)]
+    pub brick: u32,
+    /// Quantisation of stored attenuation.
+    #[arg(long, value_enum, default_value = "u8")]
+    pub quant: QuantArg,
+    /// Hierarchy filter for attenuation.
+    #[arg(long, value_enum, default_value = "energy")]
+    pub filter: FilterArg,
+    /// zstd compression level (1 to 22).
+    #[arg(long, default_value_t = 3)]
+    pub zstd_level: i32,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Print a JSON report on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct FileArgs {
+    /// A .fv file.
+    pub file: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct SynthArgs {
+    /// shells, blobs or marschner-lobb.
+    pub kind: String,
+    /// Voxels per side.
+    #[arg(long)]
+    pub size: usize,
+    /// Output NRRD header (.nhdr; the samples go beside it as .raw, float32).
+    #[arg(short, long)]
     pub output: PathBuf,
 }
 
@@ -82,16 +156,15 @@ pub enum EndianArg {
     Big,
 }
 
+/// Where a volume comes from: a file, raw with its geometry, or a synthetic volume.
 #[derive(Args, Clone)]
-pub struct RenderArgs {
-    /// Input volume.
-    pub input: PathBuf,
-    /// Output image (.png, or .pfm for linear floats).
-    #[arg(short, long)]
-    pub output: PathBuf,
-    /// Transfer function: a preset (ct-bone, ct-skin-bone, ct8, mri, ramp) or a JSON file.
-    #[arg(long, default_value = "ramp")]
-    pub tf: String,
+pub struct InputArgs {
+    /// Input volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype).
+    #[arg(required_unless_present = "synthetic")]
+    pub input: Option<PathBuf>,
+    /// A procedural volume instead of a file: KIND:N (shells, blobs, marschner-lobb; N^3 voxels).
+    #[arg(long, conflicts_with = "input")]
+    pub synthetic: Option<String>,
     /// Raw input: dimensions NXxNYxNZ.
     #[arg(long)]
     pub dims: Option<String>,
@@ -104,6 +177,117 @@ pub struct RenderArgs {
     /// Voxel spacing SX,SY,SZ (raw input; overrides the header otherwise).
     #[arg(long)]
     pub spacing: Option<String>,
+}
+
+/// A validated input.
+pub struct Input {
+    pub label: String,
+    pub path: Option<PathBuf>,
+    pub synthetic: Option<(SynthKind, usize)>,
+    pub raw: Option<RawOptions>,
+    pub spacing_override: Option<[f64; 3]>,
+}
+
+impl Input {
+    pub fn is_fv(&self) -> bool {
+        self.path.as_ref().is_some_and(|p| p.extension().is_some_and(|e| e == "fv"))
+    }
+
+    /// Opens the volume for streaming.
+    pub fn open(&self) -> Result<Box<dyn SlabReader>> {
+        let mut reader: Box<dyn SlabReader> = match (&self.synthetic, &self.path) {
+            (Some((kind, n)), _) => Box::new(Synth::new(*kind, *n)?),
+            (None, Some(p)) => volume::open_volume(p, self.raw.as_ref()).with_context(|| format!("reading {}", p.display()))?,
+            (None, None) => bail!("no input volume"),
+        };
+        if let Some(s) = self.spacing_override {
+            let mut info = reader.info().clone();
+            info.spacing = s;
+            reader = Box::new(Respaced { inner: reader, info });
+        }
+        Ok(reader)
+    }
+}
+
+/// A reader whose spacing the user overrode.
+struct Respaced {
+    inner: Box<dyn SlabReader>,
+    info: VolumeInfo,
+}
+
+impl SlabReader for Respaced {
+    fn info(&self) -> &VolumeInfo {
+        &self.info
+    }
+    fn path(&self) -> &Path {
+        self.inner.path()
+    }
+    fn remaining_slices(&self) -> usize {
+        self.inner.remaining_slices()
+    }
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
+        self.inner.read_slices(out)
+    }
+}
+
+pub fn parse_input(a: &InputArgs) -> Result<Input> {
+    let spacing_override = a.spacing.as_deref().map(|s| triple("spacing", s)).transpose()?;
+    if let Some(s) = spacing_override {
+        if s.iter().any(|&v| v <= 0.0) {
+            bail!("--spacing: every spacing must be positive");
+        }
+    }
+    let raw = match (&a.dims, a.dtype) {
+        (Some(d), Some(t)) => Some(RawOptions {
+            dims: parse_dims(d)?,
+            dtype: match t {
+                DtypeArg::U8 => SampleType::U8,
+                DtypeArg::U16 => SampleType::U16,
+                DtypeArg::I16 => SampleType::I16,
+                DtypeArg::F32 => SampleType::F32,
+            },
+            endian: match a.endian {
+                EndianArg::Little => Endian::Little,
+                EndianArg::Big => Endian::Big,
+            },
+            spacing: spacing_override.unwrap_or([1.0; 3]),
+            skip: 0,
+        }),
+        (None, None) => None,
+        _ => bail!("raw input needs both --dims and --dtype"),
+    };
+    let synthetic = match &a.synthetic {
+        Some(s) => {
+            let (k, n) = s.split_once(':').ok_or_else(|| anyhow!("--synthetic {s}: expected KIND:N"))?;
+            let kind = SynthKind::parse(k).ok_or_else(|| anyhow!("--synthetic {s}: unknown kind '{k}' (known: {})", SynthKind::NAMES))?;
+            let n: usize = n.parse().map_err(|_| anyhow!("--synthetic {s}: '{n}' is not a whole number"))?;
+            if n == 0 || n > 10240 {
+                bail!("--synthetic {s}: N must be between 1 and 10240");
+            }
+            Some((kind, n))
+        }
+        None => None,
+    };
+    let label = match (&synthetic, &a.input) {
+        (Some((k, n)), _) => format!("synthetic {k:?} {n}^3"),
+        (None, Some(p)) => p.display().to_string(),
+        (None, None) => bail!("no input volume"),
+    };
+    // Raw input carries its spacing; other inputs take --spacing as an override.
+    let spacing_override = if raw.is_some() { None } else { spacing_override };
+    Ok(Input { label, path: a.input.clone(), synthetic, raw: if synthetic.is_some() { None } else { raw }, spacing_override })
+}
+
+#[derive(Args, Clone)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Output image (.png, or .pfm for linear floats).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Transfer function: a preset (ct-bone, ct-skin-bone, ct8, mri, ramp) or a JSON file.
+    #[arg(long, default_value = "ramp")]
+    pub tf: String,
     /// Image size W or WxH in pixels.
     #[arg(long, default_value = "512")]
     pub size: String,
@@ -168,10 +352,8 @@ pub struct RenderArgs {
 
 /// A validated render job: everything is a ready object.
 pub struct RenderJob {
-    pub input_label: String,
+    pub input: Input,
     pub output: PathBuf,
-    pub raw: Option<RawOptions>,
-    pub spacing_override: Option<[f64; 3]>,
     pub tf: TransferFunction,
     pub width: usize,
     pub height: usize,
@@ -212,7 +394,7 @@ impl RenderArgs {
             #[command(flatten)]
             args: RenderArgs,
         }
-        Wrapper::parse_from(["fvtool", "builtin", "-o", "demo.png"]).args
+        Wrapper::parse_from(["fvtool", "--synthetic", "blobs:1", "-o", "demo.png"]).args
     }
 }
 
@@ -252,31 +434,7 @@ fn parse_dims(s: &str) -> Result<[usize; 3]> {
 
 pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     let (width, height) = parse_size(&a.size)?;
-    let spacing_override = a.spacing.as_deref().map(|s| triple("spacing", s)).transpose()?;
-    if let Some(s) = spacing_override {
-        if s.iter().any(|&v| v <= 0.0) {
-            bail!("--spacing: every spacing must be positive");
-        }
-    }
-    let raw = match (&a.dims, a.dtype) {
-        (Some(d), Some(t)) => Some(RawOptions {
-            dims: parse_dims(d)?,
-            dtype: match t {
-                DtypeArg::U8 => SampleType::U8,
-                DtypeArg::U16 => SampleType::U16,
-                DtypeArg::I16 => SampleType::I16,
-                DtypeArg::F32 => SampleType::F32,
-            },
-            endian: match a.endian {
-                EndianArg::Little => Endian::Little,
-                EndianArg::Big => Endian::Big,
-            },
-            spacing: spacing_override.unwrap_or([1.0; 3]),
-            skip: 0,
-        }),
-        (None, None) => None,
-        _ => bail!("raw input needs both --dims and --dtype"),
-    };
+    let input = parse_input(&a.input)?;
     let tf = TransferFunction::from_arg(&a.tf).with_context(|| format!("--tf {}", a.tf))?;
     for (flag, v) in [("zoom", a.zoom), ("kernel-sigma", a.kernel_sigma), ("step", a.step)] {
         if !(v.is_finite() && v > 0.0) {
@@ -307,10 +465,8 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     };
     let lights = a.light.iter().map(|s| Light::parse(s).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
     Ok(RenderJob {
-        input_label: a.input.display().to_string(),
+        input,
         output: a.output.clone(),
-        raw,
-        spacing_override,
         tf,
         width,
         height,

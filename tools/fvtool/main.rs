@@ -2,6 +2,7 @@
 //! show progress, print results. The library does the work.
 
 mod args;
+mod pack;
 
 use anyhow::{bail, Context, Result};
 use args::{Cli, Command, CompareArgs, RenderArgs};
@@ -24,6 +25,10 @@ fn main() {
         Command::Demo(a) => demo(a.output),
         Command::Render(a) => render_cmd(*a),
         Command::Compare(a) => compare_cmd(a),
+        Command::Pack(a) => pack::pack_cmd(*a),
+        Command::Info(a) => pack::info_cmd(a),
+        Command::Verify(a) => pack::verify_cmd(a),
+        Command::Synth(a) => pack::synth_cmd(a),
     };
     if let Err(e) = result {
         eprintln!("fvtool: error: {e}");
@@ -34,7 +39,7 @@ fn main() {
     }
 }
 
-fn progress_bar(len: u64, what: &str) -> ProgressBar {
+pub(crate) fn progress_bar(len: u64, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(
         ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
@@ -49,7 +54,7 @@ fn demo(output: PathBuf) -> Result<()> {
     let mut reader = volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?;
     let vol = Volume::read_all(&mut reader)?;
     let mut job = args::parse_render(&args::demo_args(&output))?;
-    job.input_label = "bonsai (built in)".into();
+    job.input.label = "bonsai (built in)".into();
     run_render(&vol, &job)?;
     eprintln!("wrote {}", output.display());
     Ok(())
@@ -57,13 +62,11 @@ fn demo(output: PathBuf) -> Result<()> {
 
 fn render_cmd(a: RenderArgs) -> Result<()> {
     let job = args::parse_render(&a)?;
-    if a.input.extension().is_some_and(|e| e == "fv") {
-        bail!("{}: .fv files are not supported yet (the packed format is being built); render the volume itself", a.input.display());
+    if job.input.is_fv() {
+        bail!("{}: rendering .fv files is not built yet (the streaming renderer is the next stage); render the volume itself", job.input.label);
     }
-    let mut vol = volume::load_volume(&a.input, job.raw.as_ref()).with_context(|| format!("reading {}", a.input.display()))?;
-    if let Some(s) = job.spacing_override {
-        vol.info.spacing = s;
-    }
+    let mut reader = job.input.open()?;
+    let vol = Volume::read_all(reader.as_mut()).with_context(|| format!("reading {}", job.input.label))?;
     run_render(&vol, &job)
 }
 
@@ -111,7 +114,7 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
     stats.insert("seconds".into(), t_all.elapsed().as_secs_f64().into());
     stats.insert("peak_rss_bytes".into(), peak_rss_bytes().into());
     stats.insert("method".into(), format!("{:?}", job.method).to_lowercase().into());
-    stats.insert("input".into(), job.input_label.clone().into());
+    stats.insert("input".into(), job.input.label.clone().into());
     let json = serde_json::Value::Object(stats);
     if job.stats {
         eprintln!("{}", serde_json::to_string_pretty(&json)?);
@@ -139,7 +142,7 @@ fn write_float(path: &Path, img: &RgbImage) -> Result<()> {
     Ok(())
 }
 
-fn peak_rss_bytes() -> u64 {
+pub(crate) fn peak_rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()))

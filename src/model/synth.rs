@@ -1,0 +1,119 @@
+//! Procedural volumes of any size, generated slice by slice so that they never exist whole:
+//! large-volume behaviour can be tested and benchmarked without large files. Values lie in
+//! [0, 1].
+//!
+//! - `shells`: concentric spherical shells (sharp, nested occluders);
+//! - `blobs`: 24 Gaussian blobs at pseudo-random (fixed-seed) places and sizes;
+//! - `marschner-lobb`: the Marschner-Lobb test signal (f_M = 6, alpha = 0.25) over [-1, 1]^3.
+
+use super::volume::{SlabReader, VolumeError, VolumeInfo};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SynthKind {
+    Shells,
+    Blobs,
+    MarschnerLobb,
+}
+
+impl SynthKind {
+    pub fn parse(s: &str) -> Option<SynthKind> {
+        Some(match s {
+            "shells" => SynthKind::Shells,
+            "blobs" => SynthKind::Blobs,
+            "marschner-lobb" | "ml" => SynthKind::MarschnerLobb,
+            _ => return None,
+        })
+    }
+
+    pub const NAMES: &'static str = "shells, blobs, marschner-lobb";
+}
+
+pub struct Synth {
+    kind: SynthKind,
+    info: VolumeInfo,
+    z: usize,
+    name: PathBuf,
+    blobs: Vec<[f64; 5]>,
+}
+
+impl Synth {
+    pub fn new(kind: SynthKind, n: usize) -> Result<Synth, VolumeError> {
+        let info = VolumeInfo { dims: [n, n, n], spacing: [1.0; 3], origin: [0.0; 3] };
+        let name = PathBuf::from(format!("<synthetic {kind:?} {n}^3>"));
+        info.validate(&name)?;
+        // xorshift with a fixed seed: the same volume every time.
+        let mut s = 0x2545F4914F6CDD1Du64;
+        let mut rnd = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let blobs = (0..24).map(|_| [0.15 + 0.7 * rnd(), 0.15 + 0.7 * rnd(), 0.15 + 0.7 * rnd(), 0.03 + 0.09 * rnd(), 0.4 + 0.6 * rnd()]).collect();
+        Ok(Synth { kind, info, z: 0, name, blobs })
+    }
+
+    /// The value at normalised position `p` in [0, 1]^3.
+    pub fn value(&self, p: [f64; 3]) -> f64 {
+        match self.kind {
+            SynthKind::Shells => {
+                let r = ((p[0] - 0.5).powi(2) + (p[1] - 0.5).powi(2) + (p[2] - 0.5).powi(2)).sqrt();
+                if r > 0.45 {
+                    0.0
+                } else {
+                    (std::f64::consts::TAU * 5.0 * r).cos().max(0.0).powi(4) * (0.4 + r)
+                }
+            }
+            SynthKind::Blobs => {
+                let v: f64 = self
+                    .blobs
+                    .iter()
+                    .map(|b| b[4] * (-((p[0] - b[0]).powi(2) + (p[1] - b[1]).powi(2) + (p[2] - b[2]).powi(2)) / (b[3] * b[3])).exp())
+                    .sum();
+                v.min(1.0)
+            }
+            SynthKind::MarschnerLobb => {
+                let (x, y, z) = (2.0 * p[0] - 1.0, 2.0 * p[1] - 1.0, 2.0 * p[2] - 1.0);
+                let (fm, a) = (6.0, 0.25);
+                let pi = std::f64::consts::PI;
+                let rho_r = (2.0 * pi * fm * (pi * (x * x + y * y).sqrt() / 2.0).cos()).cos();
+                (1.0 - (pi * z / 2.0).sin() + a * (1.0 + rho_r)) / (2.0 * (1.0 + a))
+            }
+        }
+    }
+}
+
+impl SlabReader for Synth {
+    fn info(&self) -> &VolumeInfo {
+        &self.info
+    }
+
+    fn path(&self) -> &Path {
+        &self.name
+    }
+
+    fn remaining_slices(&self) -> usize {
+        self.info.dims[2] - self.z
+    }
+
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
+        let n = self.info.dims[0];
+        let slice = n * n;
+        if out.len() % slice != 0 || out.len() / slice > self.remaining_slices() {
+            return Err(VolumeError::Invalid(format!("asked for {} samples of a {n}^3 synthetic volume at slice {}", out.len(), self.z)));
+        }
+        use rayon::prelude::*;
+        let z0 = self.z;
+        let this = &*self;
+        out.par_chunks_mut(n).enumerate().for_each(|(row, s)| {
+            let (y, z) = (row % n, z0 + row / n);
+            let (py, pz) = ((y as f64 + 0.5) / n as f64, (z as f64 + 0.5) / n as f64);
+            for (x, v) in s.iter_mut().enumerate() {
+                *v = this.value([(x as f64 + 0.5) / n as f64, py, pz]) as f32;
+            }
+        });
+        self.z += out.len() / slice;
+        Ok(())
+    }
+}

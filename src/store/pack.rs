@@ -1,0 +1,602 @@
+//! `pack`: a volume of any size and a transfer function into one `.fv` file, in bounded memory
+//! (DESIGN 4).
+//!
+//! Pass 1 streams the input once, slice by slice, with a window of three slices for the
+//! normals: it writes extinction and emission weight to a scratch file beside the output and
+//! builds the voxel frames (emission, normal) of every level. Passes 2 to 4 sweep the scratch
+//! file for the directions with d_z = -1, 0 (ascending z) and d_z = +1 (descending z), one
+//! slice of f64 state per direction, and build the attenuation frames of every level with the
+//! hierarchy filter as the slices go by. Memory is a few slices per direction plus one slab of
+//! bricks per level, whatever the depth of the volume.
+//!
+//! Frames are written in a fixed order (pass, level, slab, direction, brick), so the same job
+//! gives the same bytes at any thread count. The output is written under a temporary name and
+//! renamed when complete.
+
+use super::format::*;
+use crate::model::attenuation::DirectionSweep;
+use crate::model::directions::{self, COUNT};
+use crate::model::tf::CompiledTf;
+use crate::model::volume::{SlabReader, VolumeError, VolumeInfo};
+use rayon::prelude::*;
+use std::fs::File;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug)]
+pub struct PackOptions {
+    pub brick: u32,
+    pub quant: Quant,
+    pub filter: Filter,
+    pub zstd_level: i32,
+}
+
+impl Default for PackOptions {
+    fn default() -> Self {
+        PackOptions { brick: 32, quant: Quant::U8, filter: Filter::EnergyPreserving, zstd_level: 3 }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PackError {
+    #[error(transparent)]
+    Volume(#[from] VolumeError),
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{0}")]
+    Format(#[from] FormatError),
+    #[error("invalid pack options: {0}")]
+    Options(String),
+}
+
+/// What pack did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PackReport {
+    pub voxels: u64,
+    pub bricks: u64,
+    pub empty_bricks: u64,
+    pub file_bytes: u64,
+    pub seconds: f64,
+}
+
+/// Writes frames at the end of the output and remembers where they went.
+struct Output {
+    path: PathBuf,
+    file: BufWriter<File>,
+    pos: u64,
+}
+
+impl Output {
+    fn write(&mut self, bytes: &[u8]) -> Result<FrameRef, PackError> {
+        let r = FrameRef { offset: self.pos, len: bytes.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(bytes) };
+        self.file.write_all(bytes).map_err(|e| PackError::Io { file: self.path.clone(), source: e })?;
+        self.pos += bytes.len() as u64;
+        Ok(r)
+    }
+}
+
+/// Deletes a file when dropped unless kept: the temporary output and the scratch file.
+struct TempPath(PathBuf, bool);
+impl Drop for TempPath {
+    fn drop(&mut self) {
+        if !self.1 {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+}
+
+/// A finished brick frame: its brick's index position and the compressed bytes.
+struct Frame {
+    brick: u64,
+    slot: usize,
+    bytes: Vec<u8>,
+    amax: Option<[u16; 1]>,
+    emax: Option<f32>,
+}
+
+/// One level of a slice pyramid: the slab of the current brick row being filled (records
+/// already encoded for storage), and the parent slice being accumulated from this level's
+/// slices at full precision.
+struct Level<A: Copy + Default> {
+    dims: [usize; 3],
+    /// Slab index (z / brick) being filled, and its slices (dims.x * dims.y * brick records).
+    slab: Option<usize>,
+    slab_buf: Vec<u8>,
+    /// Parent slice index being accumulated, and its accumulators.
+    parent: Option<usize>,
+    acc: Vec<A>,
+}
+
+/// Combines child records into parents (the hierarchy filter) and encodes records for
+/// storage, for one kind of record.
+trait Filtering: Sync {
+    type Rec: Copy + Default + Send + Sync;
+    type Acc: Copy + Default + Send + Sync;
+    /// Bytes of one stored record.
+    fn stored_len(&self) -> usize;
+    fn store(&self, r: &Self::Rec, out: &mut [u8]);
+    fn add(&self, acc: &mut Self::Acc, child: &Self::Rec);
+    fn finish(&self, acc: &Self::Acc) -> Self::Rec;
+}
+
+/// A pyramid of levels fed with level-0 slices in either z order; completed slabs come out
+/// through `emit(level, slab_index, stored_records)`.
+struct Pyramid<F: Filtering> {
+    filter: F,
+    brick: usize,
+    levels: Vec<Level<F::Acc>>,
+    parent_scratch: Vec<F::Rec>,
+}
+
+type Emit<'a> = dyn FnMut(usize, usize, &[u8]) + 'a;
+
+impl<F: Filtering> Pyramid<F> {
+    fn new(filter: F, layout: &Layout) -> Self {
+        let levels = layout
+            .level_dims
+            .iter()
+            .enumerate()
+            .map(|(l, d)| {
+                let dims = [d[0] as usize, d[1] as usize, d[2] as usize];
+                let parent_len = layout.level_dims.get(l + 1).map_or(0, |p| (p[0] * p[1]) as usize);
+                Level { dims, slab: None, slab_buf: Vec::new(), parent: None, acc: vec![F::Acc::default(); parent_len] }
+            })
+            .collect();
+        Pyramid { filter, brick: layout.brick as usize, levels, parent_scratch: Vec::new() }
+    }
+
+    /// Feeds slice `z` of level `l`.
+    fn push(&mut self, l: usize, z: usize, slice: &[F::Rec], emit: &mut Emit) {
+        let b = self.brick;
+        let k = self.filter.stored_len();
+        let [nx, ny, _] = self.levels[l].dims;
+        // Into this level's slab.
+        let s = z / b;
+        if self.levels[l].slab != Some(s) {
+            self.flush_slab(l, emit);
+            let lv = &mut self.levels[l];
+            lv.slab = Some(s);
+            lv.slab_buf.clear();
+            lv.slab_buf.resize(nx * ny * b * k, 0);
+        }
+        let o = (z % b) * nx * ny * k;
+        let filter = &self.filter;
+        let lv = &mut self.levels[l];
+        for (r, out) in slice.iter().zip(lv.slab_buf[o..o + nx * ny * k].chunks_exact_mut(k)) {
+            filter.store(r, out);
+        }
+        // Into the parent slice.
+        if l + 1 < self.levels.len() {
+            let pz = z / 2;
+            if self.levels[l].parent != Some(pz) {
+                self.flush_parent(l, emit);
+                self.levels[l].parent = Some(pz);
+            }
+            let pnx = self.levels[l + 1].dims[0];
+            let lv = &mut self.levels[l];
+            for y in 0..ny {
+                let row = &mut lv.acc[pnx * (y / 2)..];
+                for x in 0..nx {
+                    self.filter.add(&mut row[x / 2], &slice[x + nx * y]);
+                }
+            }
+        }
+    }
+
+    fn flush_parent(&mut self, l: usize, emit: &mut Emit) {
+        let Some(pz) = self.levels[l].parent.take() else { return };
+        let mut parent = std::mem::take(&mut self.parent_scratch);
+        parent.clear();
+        for a in self.levels[l].acc.iter_mut() {
+            parent.push(self.filter.finish(a));
+            *a = F::Acc::default();
+        }
+        self.push(l + 1, pz, &parent, emit);
+        self.parent_scratch = parent;
+    }
+
+    fn flush_slab(&mut self, l: usize, emit: &mut Emit) {
+        if let Some(s) = self.levels[l].slab.take() {
+            let buf = std::mem::take(&mut self.levels[l].slab_buf);
+            emit(l, s, &buf);
+            self.levels[l].slab_buf = buf;
+        }
+    }
+
+    /// Completes every pending parent and slab, level by level.
+    fn finish(&mut self, emit: &mut Emit) {
+        for l in 0..self.levels.len() {
+            self.flush_parent(l, emit);
+            self.flush_slab(l, emit);
+        }
+    }
+}
+
+/// Level-0 voxel record: premultiplied emission and unit normal.
+#[derive(Clone, Copy, Default)]
+struct VoxelRec {
+    e: [f32; 3],
+    n: [f32; 3],
+}
+
+#[derive(Clone, Copy, Default)]
+struct VoxelAcc {
+    e: [f64; 3],
+    nw: [f64; 3],
+}
+
+struct VoxelFilter;
+impl Filtering for VoxelFilter {
+    type Rec = VoxelRec;
+    type Acc = VoxelAcc;
+    fn stored_len(&self) -> usize {
+        VOXEL_RECORD_LEN
+    }
+    fn store(&self, r: &VoxelRec, out: &mut [u8]) {
+        for c in 0..3 {
+            out[2 * c..2 * c + 2].copy_from_slice(&half::f16::from_f32(r.e[c]).to_bits().to_le_bytes());
+        }
+        out[6..8].copy_from_slice(&encode_normal(r.n));
+    }
+    fn add(&self, acc: &mut VoxelAcc, c: &VoxelRec) {
+        let w = (c.e[0] + c.e[1] + c.e[2]) as f64;
+        for k in 0..3 {
+            acc.e[k] += c.e[k] as f64;
+            acc.nw[k] += c.n[k] as f64 * w;
+        }
+    }
+    fn finish(&self, a: &VoxelAcc) -> VoxelRec {
+        // A block's splat is 2x wider, so its emission is a quarter of its children's sum.
+        let len = (a.nw[0] * a.nw[0] + a.nw[1] * a.nw[1] + a.nw[2] * a.nw[2]).sqrt();
+        let n = if len > 1e-12 { [(a.nw[0] / len) as f32, (a.nw[1] / len) as f32, (a.nw[2] / len) as f32] } else { [0.0; 3] };
+        VoxelRec { e: [(a.e[0] / 4.0) as f32, (a.e[1] / 4.0) as f32, (a.e[2] / 4.0) as f32], n }
+    }
+}
+
+/// Attenuation record for one direction: optical depth, attenuation (computed only where the
+/// block emits: elsewhere it is never stored nor weighted), and the block's emission weight.
+#[derive(Clone, Copy, Default)]
+struct AttRec {
+    tau: f64,
+    a: f64,
+    w: f64,
+}
+
+#[derive(Clone, Copy, Default)]
+struct AttAcc {
+    tau_sum: f64,
+    count: f64,
+    wa: f64,
+    w: f64,
+}
+
+struct AttFilter(Filter, Quant);
+impl Filtering for AttFilter {
+    type Rec = AttRec;
+    type Acc = AttAcc;
+    fn stored_len(&self) -> usize {
+        self.1.bytes()
+    }
+    fn store(&self, r: &AttRec, out: &mut [u8]) {
+        // Empty blocks store 0: their attenuation is never used.
+        let q = if r.w > 0.0 { quantise(r.a, self.1) } else { 0 };
+        match self.1 {
+            Quant::U8 => out[0] = q as u8,
+            Quant::U16 => out.copy_from_slice(&q.to_le_bytes()),
+        }
+    }
+    fn add(&self, acc: &mut AttAcc, c: &AttRec) {
+        acc.tau_sum += c.tau;
+        acc.count += 1.0;
+        acc.wa += c.w * c.a;
+        acc.w += c.w;
+    }
+    fn finish(&self, a: &AttAcc) -> AttRec {
+        let w = a.w / 4.0;
+        let mean_tau = if a.count > 0.0 { a.tau_sum / a.count } else { 0.0 };
+        match self.0 {
+            Filter::EnergyPreserving if a.w > 0.0 => {
+                let att = a.wa / a.w;
+                AttRec { tau: -att.max(1e-300).ln(), a: att, w }
+            }
+            _ => AttRec { tau: mean_tau, a: if w > 0.0 { (-mean_tau).exp() } else { 0.0 }, w },
+        }
+    }
+}
+
+/// Gathers brick `bx, by` of a slab (slice-major records of `k` bytes) into block order,
+/// x fastest; blocks outside the level are zero.
+fn gather(buf: &[u8], dims: [usize; 3], b: usize, k: usize, bx: usize, by: usize, out: &mut Vec<u8>) {
+    out.clear();
+    out.resize(b * b * b * k, 0);
+    let [nx, ny, _] = dims;
+    let x0 = bx * b;
+    let w = b.min(nx.saturating_sub(x0));
+    for z in 0..b {
+        for y in 0..b {
+            let gy = by * b + y;
+            if gy >= ny || w == 0 {
+                continue;
+            }
+            let src = (x0 + nx * (gy + ny * z)) * k;
+            let dst = b * (y + b * z) * k;
+            out[dst..dst + w * k].copy_from_slice(&buf[src..src + w * k]);
+        }
+    }
+}
+
+fn quantise(v: f64, q: Quant) -> u16 {
+    (v.clamp(0.0, 1.0) * q.max()).round() as u16
+}
+
+/// Packs `reader` with `tf` (resolved) into `out`. `progress(done, total)` is called as slices
+/// complete.
+pub fn pack(
+    reader: &mut dyn SlabReader,
+    tf: &CompiledTf,
+    out: &Path,
+    opts: &PackOptions,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<PackReport, PackError> {
+    let t0 = std::time::Instant::now();
+    let info = reader.info().clone();
+    if reader.remaining_slices() != info.dims[2] {
+        return Err(PackError::Options("the reader has already been read from".into()));
+    }
+    if !(1..=22).contains(&opts.zstd_level) {
+        return Err(PackError::Options(format!("zstd level {} (1 to 22)", opts.zstd_level)));
+    }
+    let layout = Layout::new(info.dims.map(|d| d as u64), opts.brick as u64)?;
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e| PackError::Io { file: p.clone(), source: e }
+    };
+    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = out.file_name().ok_or_else(|| PackError::Options("output has no file name".into()))?.to_string_lossy().to_string();
+    let tmp_path = dir.join(format!(".{name}.partial-{}", std::process::id()));
+    let scratch_path = dir.join(format!(".{name}.scratch-{}", std::process::id()));
+    let mut tmp_guard = TempPath(tmp_path.clone(), false);
+    let _scratch_guard = TempPath(scratch_path.clone(), false);
+    let file = File::create(&tmp_path).map_err(io(&tmp_path))?;
+    let mut output = Output { path: tmp_path.clone(), file: BufWriter::with_capacity(1 << 20, file), pos: 0 };
+    output.write(&[0u8; HEADER_LEN])?;
+    let scratch = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(&scratch_path).map_err(io(&scratch_path))?;
+
+    let [nx, ny, nz] = info.dims;
+    let slice = nx * ny;
+    let total_work = 4 * nz as u64;
+    let mut entries: Vec<IndexEntry> = (0..layout.brick_count())
+        .map(|i| {
+            let (l, c) = layout.brick_at(i);
+            IndexEntry::empty(l as u8, [c[0] as u32, c[1] as u32, c[2] as u32])
+        })
+        .collect();
+    let b = opts.brick as usize;
+    let edge = (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt();
+
+    // ---- Pass 1: voxels.
+    let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    let mut next = vec![0f32; slice];
+    reader.read_slices(&mut next)?;
+    let mut voxels = Pyramid::new(VoxelFilter, &layout);
+    let mut pending: Vec<Frame> = Vec::new();
+    let mut scratch_row = vec![0u8; slice * 8];
+    {
+        let mut emit = |l: usize, s: usize, buf: &[u8]| {
+            let dims = layout.level_dims[l].map(|d| d as usize);
+            let bricks = layout.level_bricks[l];
+            let frames: Vec<Frame> = (0..(bricks[0] * bricks[1]) as usize)
+                .into_par_iter()
+                .filter_map(|k| {
+                    let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
+                    let mut recs = Vec::new();
+                    gather(buf, dims, b, VOXEL_RECORD_LEN, bx, by, &mut recs);
+                    let n = recs.len() / VOXEL_RECORD_LEN;
+                    // Planar: the three emission planes, then the normals.
+                    let mut raw = vec![0u8; recs.len()];
+                    let mut emax = 0f32;
+                    for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
+                        for c in 0..3 {
+                            raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
+                            emax = emax.max(half::f16::from_bits(u16::from_le_bytes([r[2 * c], r[2 * c + 1]])).to_f32());
+                        }
+                        raw[6 * n + 2 * i..6 * n + 2 * i + 2].copy_from_slice(&r[6..8]);
+                    }
+                    if emax <= 0.0 {
+                        return None;
+                    }
+                    let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
+                    let bytes = zstd::bulk::compress(&raw, opts.zstd_level).expect("zstd compresses into memory");
+                    Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax) })
+                })
+                .collect();
+            pending.extend(frames);
+        };
+        for z in 0..nz {
+            window.rotate_left(1);
+            window[1] = std::mem::take(&mut next);
+            if z + 1 < nz {
+                next = vec![0f32; slice];
+                reader.read_slices(&mut next)?;
+            }
+            let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
+            let above = if z + 1 < nz { &next } else { &window[1] };
+            let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
+            let recs: Vec<(VoxelRec, f32, f32)> = (0..slice)
+                .into_par_iter()
+                .map(|i| {
+                    let s = cur[i] as f64;
+                    let sigma = tf.sigma(s) as f32;
+                    if sigma <= 0.0 {
+                        return (VoxelRec::default(), 0.0, 0.0);
+                    }
+                    let c = tf.colour(s);
+                    let alpha = -(-(sigma as f64) * edge).exp_m1();
+                    let e = [(c[0] * alpha) as f32, (c[1] * alpha) as f32, (c[2] * alpha) as f32];
+                    let (x, y) = (i % nx, i / nx);
+                    let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
+                    let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
+                    let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
+                    let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
+                    let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
+                    let gz = g(below[i], above[i], dz_span);
+                    let len = (gx * gx + gy * gy + gz * gz).sqrt();
+                    let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
+                    (VoxelRec { e, n }, sigma, e[0] + e[1] + e[2])
+                })
+                .collect();
+            for (i, (_, sigma, w)) in recs.iter().enumerate() {
+                scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
+                scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
+            }
+            scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
+            let slice_recs: Vec<VoxelRec> = recs.into_iter().map(|r| r.0).collect();
+            voxels.push(0, z, &slice_recs, &mut emit);
+            progress(z as u64 + 1, total_work);
+        }
+        voxels.finish(&mut emit);
+    }
+    drop(window);
+    let mut empty = vec![true; entries.len()];
+    for f in pending.drain(..) {
+        let r = output.write(&f.bytes)?;
+        let e = &mut entries[f.brick as usize];
+        e.frames[0] = r;
+        e.emax = f.emax.unwrap_or(0.0);
+        e.flags = 0;
+        empty[f.brick as usize] = false;
+    }
+
+    // ---- Passes 2-4: attenuation, one group of directions per pass.
+    let groups: [(Vec<usize>, bool); 3] = [
+        ((0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == -1).collect(), false),
+        ((0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == 0).collect(), false),
+        ((0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == 1).collect(), true),
+    ];
+    let q = opts.quant;
+    for (pass, (dirs, descending)) in groups.iter().enumerate() {
+        struct Dir {
+            d: usize,
+            sweep: DirectionSweep,
+            pyramid: Pyramid<AttFilter>,
+            frames: Vec<Frame>,
+            recs: Vec<AttRec>,
+        }
+        let mut work: Vec<Dir> = dirs
+            .iter()
+            .map(|&d| Dir { d, sweep: DirectionSweep::new(directions::DIRECTIONS[d], &info), pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() })
+            .collect();
+        let zs: Vec<usize> = if *descending { (0..nz).rev().collect() } else { (0..nz).collect() };
+        let read_slice = |z: usize| -> Result<(Vec<f32>, Vec<f32>), PackError> {
+            let mut raw = vec![0u8; slice * 8];
+            scratch.read_exact_at(&mut raw, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
+            let sigma = raw.chunks_exact(8).map(|c| f32::from_le_bytes(c[0..4].try_into().unwrap())).collect();
+            let w = raw.chunks_exact(8).map(|c| f32::from_le_bytes(c[4..8].try_into().unwrap())).collect();
+            Ok((sigma, w))
+        };
+        // The slice ahead of z along d_z: z - 1 ascending (d_z = -1), z + 1 descending, z for d_z = 0.
+        let mut prev_sigma: Option<Vec<f32>> = None;
+        for (k, &z) in zs.iter().enumerate() {
+            let (sigma, w) = read_slice(z)?;
+            let ahead: &[f32] = match (directions::DIRECTIONS[dirs[0]][2], &prev_sigma) {
+                (0, _) => &sigma,
+                (_, Some(p)) => p,
+                (_, None) => &sigma, // outside the volume: not read by the sweep
+            };
+            let empty_ref = &empty;
+            let layout_ref = &layout;
+            work.par_iter_mut().for_each(|dw| {
+                let tau = dw.sweep.step(z, ahead);
+                dw.recs.clear();
+                dw.recs.extend(tau.iter().zip(&w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 }));
+                let d = dw.d;
+                let frames = &mut dw.frames;
+                let mut emit = |l: usize, s: usize, buf: &[u8]| {
+                    let dims = layout_ref.level_dims[l].map(|x| x as usize);
+                    let bricks = layout_ref.level_bricks[l];
+                    let mut raw = Vec::new();
+                    for k in 0..(bricks[0] * bricks[1]) as usize {
+                        let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
+                        let brick = layout_ref.brick_index(l, [bx as u64, by as u64, s as u64]);
+                        if empty_ref[brick as usize] {
+                            continue;
+                        }
+                        gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
+                        let amax_q = match q {
+                            Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
+                            Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
+                        };
+                        // An upper bound of the true attenuation: half a quantisation step up.
+                        let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
+                        let bytes = zstd::bulk::compress(&raw, opts.zstd_level).expect("zstd compresses into memory");
+                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some([amax]), emax: None });
+                    }
+                };
+                let recs = std::mem::take(&mut dw.recs);
+                dw.pyramid.push(0, z, &recs, &mut emit);
+                if k + 1 == nz {
+                    dw.pyramid.finish(&mut emit);
+                }
+                dw.recs = recs;
+            });
+            prev_sigma = Some(sigma);
+            // Write whatever finished, in direction order, then brick order.
+            for dw in work.iter_mut() {
+                for f in dw.frames.drain(..) {
+                    let r = output.write(&f.bytes)?;
+                    let e = &mut entries[f.brick as usize];
+                    e.frames[f.slot] = r;
+                    e.amax[f.slot - 1] = f.amax.map_or(0, |a| a[0]);
+                }
+            }
+            progress(((pass + 1) * nz + k + 1) as u64, total_work);
+        }
+    }
+    drop(scratch);
+
+    // ---- Transfer function, index, header.
+    let tf_json = serde_json::to_vec(tf.source()).expect("a transfer function serialises");
+    let tf_ref = output.write(&tf_json)?;
+    let mut index = Vec::with_capacity(entries.len() * INDEX_ENTRY_LEN);
+    for e in &entries {
+        e.encode(&mut index);
+    }
+    let index_offset = output.pos;
+    let index_hash = xxhash_rust::xxh3::xxh3_64(&index);
+    output.write(&index)?;
+    let header = Header {
+        dims: info.dims.map(|d| d as u32),
+        levels: layout.levels() as u32,
+        brick: opts.brick,
+        directions: DirectionSet::Lattice26,
+        quant: q,
+        codec: Codec::Zstd,
+        filter: opts.filter,
+        spacing: info.spacing,
+        origin: info.origin,
+        tf_offset: tf_ref.offset,
+        tf_len: tf_ref.len as u64,
+        index_offset,
+        index_len: index.len() as u64,
+        brick_count: entries.len() as u64,
+        index_hash,
+        tf_hash: tf_ref.hash,
+        kernel_edge: edge,
+    };
+    let file_bytes = output.pos;
+    let mut file = output.file.into_inner().map_err(|e| PackError::Io { file: tmp_path.clone(), source: e.into_error() })?;
+    file.seek(SeekFrom::Start(0)).map_err(io(&tmp_path))?;
+    file.write_all(&header.encode()).map_err(io(&tmp_path))?;
+    file.sync_all().map_err(io(&tmp_path))?;
+    drop(file);
+    std::fs::rename(&tmp_path, out).map_err(io(out))?;
+    tmp_guard.1 = true;
+    let empty_bricks = entries.iter().filter(|e| e.is_empty()).count() as u64;
+    Ok(PackReport { voxels: info.voxel_count() as u64, bricks: entries.len() as u64, empty_bricks, file_bytes, seconds: t0.elapsed().as_secs_f64() })
+}
+
+/// The volume geometry of a packed file.
+pub fn volume_info(h: &Header) -> VolumeInfo {
+    VolumeInfo { dims: h.dims.map(|d| d as usize), spacing: h.spacing, origin: h.origin }
+}

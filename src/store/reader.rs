@@ -1,0 +1,166 @@
+//! Reading a `.fv` file: memory-mapped, and trusted in nothing.
+//!
+//! [`FvFile::open`] validates the header, the transfer function and the whole index before
+//! anything is used (every offset and length with checked arithmetic, every entry against the
+//! hierarchy the header implies, allocations bounded by the file's own size). Frames are
+//! checked against their checksum and decompressed into exactly the size the header implies:
+//! a frame that decompresses to more or less is corrupt.
+
+use super::format::*;
+use crate::model::directions::COUNT;
+use crate::model::tf::TransferFunction;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("{file}: {source}")]
+    Io { file: PathBuf, source: std::io::Error },
+    #[error("{file}: {source}")]
+    Format { file: PathBuf, source: FormatError },
+    #[error("{file}: brick {brick} (level {level}, {coord:?}) frame {frame}: {detail}")]
+    Frame { file: PathBuf, brick: u64, level: u8, coord: [u32; 3], frame: usize, detail: String },
+}
+
+pub struct FvFile {
+    path: PathBuf,
+    map: memmap2::Mmap,
+    pub header: Header,
+    pub layout: Layout,
+    pub tf: TransferFunction,
+    pub entries: Vec<IndexEntry>,
+}
+
+/// A decoded voxel frame: per block, premultiplied emission and unit normal (zero if flat).
+pub struct BrickVoxels {
+    pub emission: Vec<[f32; 3]>,
+    pub normal: Vec<[f32; 3]>,
+}
+
+impl FvFile {
+    pub fn open(path: &Path) -> Result<FvFile, ReadError> {
+        let io = |e| ReadError::Io { file: path.to_path_buf(), source: e };
+        let fmt = |e| ReadError::Format { file: path.to_path_buf(), source: e };
+        let file = std::fs::File::open(path).map_err(io)?;
+        // SAFETY: the map is read-only and private to this process. If another process
+        // truncates the file while it is mapped, reads fault; that is the documented limit of
+        // memory-mapped readers and why pack writes under a temporary name and renames.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        let len = map.len() as u64;
+        let header = Header::decode(&map, len).map_err(fmt)?;
+        let layout = header.layout().map_err(fmt)?;
+        let tf_bytes = &map[header.tf_offset as usize..(header.tf_offset + header.tf_len) as usize];
+        if xxhash_rust::xxh3::xxh3_64(tf_bytes) != header.tf_hash {
+            return Err(fmt(FormatError::Corrupt { what: "transfer function", detail: "checksum mismatch".into() }));
+        }
+        let tf_text = std::str::from_utf8(tf_bytes)
+            .map_err(|_| fmt(FormatError::Corrupt { what: "transfer function", detail: "not UTF-8".into() }))?;
+        let tf = TransferFunction::from_json(tf_text)
+            .map_err(|d| fmt(FormatError::Corrupt { what: "transfer function", detail: d }))?;
+        let index = &map[header.index_offset as usize..(header.index_offset + header.index_len) as usize];
+        if xxhash_rust::xxh3::xxh3_64(index) != header.index_hash {
+            return Err(fmt(FormatError::Corrupt { what: "index", detail: "checksum mismatch".into() }));
+        }
+        // Frames lie between the header and the transfer function.
+        let payload_end = header.tf_offset;
+        let entries = index
+            .chunks_exact(INDEX_ENTRY_LEN)
+            .enumerate()
+            .map(|(i, b)| IndexEntry::decode(b, i as u64, &layout, payload_end))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(fmt)?;
+        Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, entries })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn file_len(&self) -> u64 {
+        self.map.len() as u64
+    }
+
+    fn frame_err(&self, brick: u64, frame: usize, detail: String) -> ReadError {
+        let e = &self.entries[brick as usize];
+        ReadError::Frame { file: self.path.clone(), brick, level: e.level, coord: e.coord, frame, detail }
+    }
+
+    /// The compressed bytes of a frame, checksum verified.
+    pub fn raw_frame(&self, brick: u64, frame: usize) -> Result<&[u8], ReadError> {
+        let e = self.entries.get(brick as usize).ok_or_else(|| ReadError::Frame {
+            file: self.path.clone(),
+            brick,
+            level: 0,
+            coord: [0; 3],
+            frame,
+            detail: "no such brick".into(),
+        })?;
+        if e.is_empty() {
+            return Err(self.frame_err(brick, frame, "the brick is empty and has no frames".into()));
+        }
+        let r = e.frames[frame];
+        // In bounds: checked when the index was decoded.
+        let bytes = &self.map[r.offset as usize..r.offset as usize + r.len as usize];
+        if xxhash_rust::xxh3::xxh3_64(bytes) != r.hash {
+            return Err(self.frame_err(brick, frame, "checksum mismatch".into()));
+        }
+        Ok(bytes)
+    }
+
+    /// A decompressed frame, exactly the size the header implies.
+    pub fn frame(&self, brick: u64, frame: usize) -> Result<Vec<u8>, ReadError> {
+        let raw = self.raw_frame(brick, frame)?;
+        let want = self.header.frame_len(frame);
+        let out = zstd::bulk::decompress(raw, want).map_err(|e| self.frame_err(brick, frame, format!("zstd: {e}")))?;
+        if out.len() != want {
+            return Err(self.frame_err(brick, frame, format!("decompresses to {} bytes, expected {want}", out.len())));
+        }
+        Ok(out)
+    }
+
+    pub fn voxels(&self, brick: u64) -> Result<BrickVoxels, ReadError> {
+        let raw = self.frame(brick, 0)?;
+        let n = (self.header.brick as usize).pow(3);
+        let mut emission = vec![[0f32; 3]; n];
+        let mut normal = vec![[0f32; 3]; n];
+        for i in 0..n {
+            for c in 0..3 {
+                let o = 2 * (c * n + i);
+                let v = half::f16::from_bits(u16::from_le_bytes([raw[o], raw[o + 1]])).to_f32();
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(self.frame_err(brick, 0, format!("emission {v} at block {i}")));
+                }
+                emission[i][c] = v;
+            }
+            normal[i] = decode_normal([raw[6 * n + 2 * i], raw[6 * n + 2 * i + 1]]);
+        }
+        Ok(BrickVoxels { emission, normal })
+    }
+
+    /// Attenuation toward lattice direction `d` of every block of a brick.
+    pub fn attenuation(&self, brick: u64, d: usize) -> Result<Vec<f32>, ReadError> {
+        assert!(d < COUNT, "direction index {d}");
+        let raw = self.frame(brick, 1 + d)?;
+        let q = self.header.quant;
+        let inv = 1.0 / q.max() as f32;
+        Ok(match q {
+            Quant::U8 => raw.iter().map(|&a| a as f32 * inv).collect(),
+            Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f32 * inv).collect(),
+        })
+    }
+
+    /// Reads and checks every frame of every brick; returns the first failure.
+    pub fn verify(&self) -> Result<u64, ReadError> {
+        let mut frames = 0;
+        for (i, e) in self.entries.iter().enumerate() {
+            if e.is_empty() {
+                continue;
+            }
+            for f in 0..FRAMES_PER_BRICK {
+                self.frame(i as u64, f)?;
+                frames += 1;
+            }
+            self.voxels(i as u64)?;
+        }
+        Ok(frames)
+    }
+}
