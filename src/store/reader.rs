@@ -21,9 +21,12 @@ pub enum ReadError {
     Frame { file: PathBuf, brick: u64, level: u8, coord: [u32; 3], frame: usize, detail: String },
 }
 
+/// The bytes of a file: a memory map, or a buffer (tests, fuzzing).
+type Bytes = Box<dyn std::ops::Deref<Target = [u8]> + Send + Sync>;
+
 pub struct FvFile {
     path: PathBuf,
-    map: memmap2::Mmap,
+    map: Bytes,
     pub header: Header,
     pub layout: Layout,
     pub tf: TransferFunction,
@@ -39,12 +42,17 @@ pub struct BrickVoxels {
 impl FvFile {
     pub fn open(path: &Path) -> Result<FvFile, ReadError> {
         let io = |e| ReadError::Io { file: path.to_path_buf(), source: e };
-        let fmt = |e| ReadError::Format { file: path.to_path_buf(), source: e };
         let file = std::fs::File::open(path).map_err(io)?;
         // SAFETY: the map is read-only and private to this process. If another process
         // truncates the file while it is mapped, reads fault; that is the documented limit of
         // memory-mapped readers and why pack writes under a temporary name and renames.
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        Self::from_bytes(path, Box::new(map))
+    }
+
+    /// Validates and opens a file already in memory; `path` names it in errors.
+    pub fn from_bytes(path: &Path, map: Bytes) -> Result<FvFile, ReadError> {
+        let fmt = |e| ReadError::Format { file: path.to_path_buf(), source: e };
         let len = map.len() as u64;
         let header = Header::decode(&map, len).map_err(fmt)?;
         let layout = header.layout().map_err(fmt)?;

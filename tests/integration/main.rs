@@ -5,4 +5,5 @@ mod cli;
 mod model;
 mod readers;
 mod render;
+mod store;
 mod util;

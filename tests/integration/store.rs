@@ -1,0 +1,324 @@
+//! The .fv file: round trip, level 0 against the in-memory model, the hierarchy filters,
+//! determinism, atomic output, and corruption of every part.
+
+use crate::util::*;
+use freevoxel::model::directions::{self, COUNT};
+use freevoxel::model::synth::{Synth, SynthKind};
+use freevoxel::model::tf::CompiledTf;
+use freevoxel::model::volume::{SlabReader, Volume, VolumeError, VolumeInfo};
+use freevoxel::store::format::*;
+use freevoxel::store::pack::{pack, PackOptions};
+use freevoxel::store::reader::FvFile;
+use std::path::{Path, PathBuf};
+
+/// Streams an in-memory volume, optionally failing at slice `fail_at`.
+struct MemReader {
+    vol: Volume,
+    z: usize,
+    fail_at: Option<usize>,
+}
+
+impl SlabReader for MemReader {
+    fn info(&self) -> &VolumeInfo {
+        &self.vol.info
+    }
+    fn path(&self) -> &Path {
+        Path::new("<memory>")
+    }
+    fn remaining_slices(&self) -> usize {
+        self.vol.info.dims[2] - self.z
+    }
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
+        let s = self.vol.info.slice_len();
+        if self.fail_at.is_some_and(|f| self.z + out.len() / s > f) {
+            return Err(VolumeError::Invalid("injected read failure".into()));
+        }
+        out.copy_from_slice(&self.vol.data[self.z * s..self.z * s + out.len()]);
+        self.z += out.len() / s;
+        Ok(())
+    }
+}
+
+fn pack_volume(vol: &Volume, tf: &CompiledTf, out: &Path, opts: &PackOptions) -> Result<(), freevoxel::store::pack::PackError> {
+    let mut r = MemReader { vol: vol.clone(), z: 0, fail_at: None };
+    pack(&mut r, tf, out, opts, &|_, _| {}).map(|_| ())
+}
+
+fn scene() -> Volume {
+    // Anisotropic, non-cubic, dims not multiples of the brick.
+    let mut v = volume([37, 29, 23], [1.0, 0.8, 1.3], |x, y, z| {
+        let b = |cx: f64, cy: f64, cz: f64, r: f64| (-((x - cx).powi(2) + (y - cy).powi(2) + (z - cz).powi(2)) / (r * r)).exp();
+        0.9 * b(18.0, 14.0, 11.0, 8.0) + 0.7 * b(8.0, 20.0, 6.0, 4.0) + 1.0 * b(28.0, 8.0, 17.0, 3.0)
+    });
+    v.info.origin = [2.0, -1.0, 0.5];
+    v
+}
+
+fn tmp(dir: &tempfile::TempDir, name: &str) -> PathBuf {
+    dir.path().join(name)
+}
+
+#[test]
+fn level_zero_from_the_file_equals_the_in_memory_model_within_quantisation() {
+    let vol = scene();
+    let (fv, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    for quant in [Quant::U8, Quant::U16] {
+        let path = tmp(&dir, "s.fv");
+        let opts = PackOptions { brick: 8, quant, ..PackOptions::default() };
+        pack_volume(&vol, &ctf, &path, &opts).unwrap();
+        let f = FvFile::open(&path).unwrap();
+        // Round trip of the header fields.
+        assert_eq!(f.header.dims, [37, 29, 23]);
+        assert_eq!(f.header.spacing, vol.info.spacing);
+        assert_eq!(f.header.origin, vol.info.origin);
+        assert_eq!((f.header.brick, f.header.quant, f.header.filter), (8, quant, Filter::EnergyPreserving));
+        assert_eq!(f.tf, smooth_tf(0.4));
+        assert_eq!(f.header.levels as usize, f.layout.levels());
+        let edge = (vol.info.spacing[0] * vol.info.spacing[1] * vol.info.spacing[2]).cbrt();
+        let step = 0.5 / quant.max() + 1e-6;
+        let mut checked = 0;
+        for r in 0..fv.len() {
+            let c = fv.coord(r);
+            let bc = c.map(|v| (v / 8) as u64);
+            let brick = f.layout.brick_index(0, bc);
+            let local = (c[0] % 8) + 8 * ((c[1] % 8) + 8 * (c[2] % 8));
+            let alpha = 1.0 - (-(fv.sigma[r] as f64) * edge).exp();
+            let want_e: Vec<f64> = fv.colour[r].iter().map(|&k| k as f64 * alpha).collect();
+            if want_e.iter().all(|&e| e == 0.0) {
+                continue;
+            }
+            let vox = f.voxels(brick).unwrap();
+            for k in 0..3 {
+                assert!((vox.emission[local][k] as f64 - want_e[k]).abs() <= want_e[k] * 1e-3 + 1e-7, "emission at {c:?}");
+            }
+            let n = fv.normal[r];
+            let m = vox.normal[local];
+            if n != [0.0; 3] {
+                assert!(n[0] * m[0] + n[1] * m[1] + n[2] * m[2] > 0.995, "normal at {c:?}");
+            }
+            for d in (0..COUNT).step_by(5) {
+                let a = f.attenuation(brick, d).unwrap()[local] as f64;
+                let want = (-(fv.tau[d][r] as f64)).exp();
+                assert!((a - want).abs() <= step, "{quant:?} direction {d} at {c:?}: {a} vs {want}");
+                let bound = f.entries[brick as usize].amax[d] as f64 / 65535.0;
+                assert!(bound + 1e-9 >= want, "amax {bound} below {want}");
+            }
+            checked += 1;
+        }
+        assert!(checked > 1000, "only {checked} voxels checked");
+    }
+}
+
+#[test]
+fn the_hierarchy_filters_do_what_they_say() {
+    let vol = scene();
+    let (_, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    for filter in [Filter::EnergyPreserving, Filter::Geometric] {
+        let path = tmp(&dir, "h.fv");
+        pack_volume(&vol, &ctf, &path, &PackOptions { brick: 8, quant: Quant::U16, filter, ..PackOptions::default() }).unwrap();
+        let f = FvFile::open(&path).unwrap();
+        let block = |l: usize, c: [u64; 3]| -> Option<([f32; 3], Vec<f32>)> {
+            let bc = c.map(|v| v / 8);
+            let i = f.layout.brick_index(l, bc);
+            if f.entries[i as usize].is_empty() {
+                return Some(([0.0; 3], vec![0.0; COUNT]));
+            }
+            let local = (c[0] % 8 + 8 * (c[1] % 8 + 8 * (c[2] % 8))) as usize;
+            let e = f.voxels(i).unwrap().emission[local];
+            Some((e, (0..COUNT).map(|d| f.attenuation(i, d).unwrap()[local]).collect()))
+        };
+        let d1 = f.layout.level_dims[1];
+        let d0 = f.layout.level_dims[0];
+        let mut checked = 0;
+        for pz in 0..d1[2] {
+            for py in 0..d1[1] {
+                for px in 0..d1[0] {
+                    let (ep, ap) = block(1, [px, py, pz]).unwrap();
+                    let mut kids = Vec::new();
+                    for k in 0..8u64 {
+                        let c = [2 * px + (k & 1), 2 * py + (k >> 1 & 1), 2 * pz + (k >> 2 & 1)];
+                        if c[0] < d0[0] && c[1] < d0[1] && c[2] < d0[2] {
+                            kids.push(block(0, c).unwrap());
+                        }
+                    }
+                    let w: Vec<f64> = kids.iter().map(|(e, _)| e.iter().map(|&v| v as f64).sum()).collect();
+                    let wsum: f64 = w.iter().sum();
+                    // Emission: a quarter of the children's sum (the block's kernel is 2x wider).
+                    for ch in 0..3 {
+                        let want: f64 = kids.iter().map(|(e, _)| e[ch] as f64).sum::<f64>() / 4.0;
+                        assert!((ep[ch] as f64 - want).abs() <= 2e-3 * want + 1e-6);
+                    }
+                    if wsum <= 1e-3 || filter == Filter::Geometric {
+                        continue;
+                    }
+                    // Energy-preserving: e_p A_p = (1/4) sum e_c A_c for every direction.
+                    for d in 0..COUNT {
+                        let want: f64 = kids.iter().zip(&w).map(|((_, a), w)| w * a[d] as f64).sum::<f64>() / wsum;
+                        assert!((ap[d] as f64 - want).abs() < 3e-4 + 1e-3 * want, "direction {d}: {} vs {want}", ap[d]);
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        if filter == Filter::EnergyPreserving {
+            assert!(checked > 50, "{checked}");
+        }
+    }
+}
+
+#[test]
+fn packing_is_deterministic_across_thread_counts() {
+    let vol = scene();
+    let (_, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    let mut bytes = Vec::new();
+    for threads in [1, 2, 3] {
+        let path = tmp(&dir, &format!("t{threads}.fv"));
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| pack_volume(&vol, &ctf, &path, &PackOptions { brick: 8, ..PackOptions::default() })).unwrap();
+        bytes.push(std::fs::read(&path).unwrap());
+    }
+    assert_eq!(bytes[0], bytes[1]);
+    assert_eq!(bytes[0], bytes[2]);
+}
+
+#[test]
+fn a_failed_pack_leaves_nothing_behind() {
+    let vol = scene();
+    let (_, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    let out = tmp(&dir, "fail.fv");
+    let mut r = MemReader { vol, z: 0, fail_at: Some(11) };
+    let e = pack(&mut r, &ctf, &out, &PackOptions { brick: 8, ..PackOptions::default() }, &|_, _| {}).unwrap_err();
+    assert!(e.to_string().contains("injected"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+#[test]
+fn synthetic_volumes_stream_and_pack() {
+    let dir = tempfile::tempdir().unwrap();
+    let tf = smooth_tf(0.3).compile(1.0).unwrap();
+    for kind in [SynthKind::Shells, SynthKind::Blobs, SynthKind::MarschnerLobb] {
+        let mut s = Synth::new(kind, 20).unwrap();
+        let path = tmp(&dir, "synth.fv");
+        let report = pack(&mut s, &tf, &path, &PackOptions { brick: 8, ..PackOptions::default() }, &|_, _| {}).unwrap();
+        assert!(report.bricks > 8);
+        let f = FvFile::open(&path).unwrap();
+        f.verify().unwrap();
+    }
+}
+
+/// A small packed file for corruption tests, and its bytes.
+fn small_file() -> Vec<u8> {
+    let vol = blobs(12);
+    let (_, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    let path = tmp(&dir, "c.fv");
+    pack_volume(&vol, &ctf, &path, &PackOptions { brick: 4, ..PackOptions::default() }).unwrap();
+    std::fs::read(path).unwrap()
+}
+
+fn check(bytes: Vec<u8>) -> Result<u64, String> {
+    let f = FvFile::from_bytes(Path::new("corrupt.fv"), Box::new(bytes)).map_err(|e| e.to_string())?;
+    f.verify().map_err(|e| e.to_string())
+}
+
+#[test]
+fn corrupt_header_bytes_are_caught() {
+    let good = small_file();
+    assert!(check(good.clone()).is_ok());
+    for i in 0..HEADER_LEN {
+        let mut b = good.clone();
+        b[i] = b[i].wrapping_add(1);
+        let e = check(b).unwrap_err();
+        assert!(e.contains("corrupt") || e.contains("unsupported"), "byte {i}: {e}");
+    }
+}
+
+#[test]
+fn corrupt_index_and_frames_are_caught_and_named() {
+    let good = small_file();
+    let f = FvFile::from_bytes(Path::new("x"), Box::new(good.clone())).unwrap();
+    let (index_offset, index_len, tf_offset) = (f.header.index_offset as usize, f.header.index_len as usize, f.header.tf_offset as usize);
+    // The index is checksummed: any byte of it.
+    for i in (index_offset..index_offset + index_len).step_by(37) {
+        let mut b = good.clone();
+        b[i] ^= 0x40;
+        assert!(check(b).unwrap_err().contains("index"), "index byte {i}");
+    }
+    // Transfer function bytes.
+    let mut b = good.clone();
+    b[tf_offset + 3] ^= 1;
+    assert!(check(b).unwrap_err().contains("transfer function"));
+    // Frames: every frame is checksummed, and the error names the brick.
+    let brick = f.entries.iter().position(|e| !e.is_empty()).unwrap();
+    for slot in [0, 1, 26] {
+        let r = f.entries[brick].frames[slot];
+        let mut b = good.clone();
+        b[r.offset as usize + r.len as usize / 2] ^= 0x10;
+        let e = check(b).unwrap_err();
+        assert!(e.contains(&format!("brick {brick}")) && e.contains("checksum"), "{e}");
+    }
+}
+
+#[test]
+fn a_consistent_lie_in_the_index_is_caught() {
+    // Rewrite an index entry to point outside the payload and fix the checksums: the reader
+    // must still refuse it.
+    let good = small_file();
+    let f = FvFile::from_bytes(Path::new("x"), Box::new(good.clone())).unwrap();
+    let brick = f.entries.iter().position(|e| !e.is_empty()).unwrap();
+    let mut lies: Vec<(&str, Box<dyn Fn(&mut IndexEntry)>)> = vec![
+        ("past the payload", Box::new(|e: &mut IndexEntry| e.frames[3].offset = u64::MAX - 3)),
+        ("zero length", Box::new(|e: &mut IndexEntry| e.frames[0].len = 0)),
+        ("wrong level", Box::new(|e: &mut IndexEntry| e.level = 1)),
+        ("wrong coord", Box::new(|e: &mut IndexEntry| e.coord[1] += 1)),
+        ("bad emax", Box::new(|e: &mut IndexEntry| e.emax = f32::NAN)),
+        ("huge frame", Box::new(|e: &mut IndexEntry| e.frames[2].len = u32::MAX)),
+    ];
+    for (what, lie) in lies.drain(..) {
+        let mut entry = f.entries[brick].clone();
+        lie(&mut entry);
+        let mut b = good.clone();
+        let o = f.header.index_offset as usize + brick * INDEX_ENTRY_LEN;
+        let mut enc = Vec::new();
+        entry.encode(&mut enc);
+        b[o..o + INDEX_ENTRY_LEN].copy_from_slice(&enc);
+        // Re-sign the index and the header as a careful forger would.
+        let mut h = f.header.clone();
+        h.index_hash = xxhash_rust::xxh3::xxh3_64(&b[f.header.index_offset as usize..(f.header.index_offset + f.header.index_len) as usize]);
+        b[..HEADER_LEN].copy_from_slice(&h.encode());
+        let e = check(b).unwrap_err();
+        assert!(e.contains("corrupt index"), "{what}: {e}");
+    }
+    // A frame that decompresses to the wrong size, correctly checksummed.
+    let mut entry = f.entries[brick].clone();
+    let r = entry.frames[5];
+    let mut b = good.clone();
+    let short = zstd::bulk::compress(&[7u8; 10], 1).unwrap();
+    b[r.offset as usize..r.offset as usize + short.len()].copy_from_slice(&short);
+    entry.frames[5] = FrameRef { offset: r.offset, len: short.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(&short) };
+    let o = f.header.index_offset as usize + brick * INDEX_ENTRY_LEN;
+    let mut enc = Vec::new();
+    entry.encode(&mut enc);
+    b[o..o + INDEX_ENTRY_LEN].copy_from_slice(&enc);
+    let mut h = f.header.clone();
+    h.index_hash = xxhash_rust::xxh3::xxh3_64(&b[f.header.index_offset as usize..(f.header.index_offset + f.header.index_len) as usize]);
+    b[..HEADER_LEN].copy_from_slice(&h.encode());
+    let e = check(b).unwrap_err();
+    assert!(e.contains("decompresses to 10 bytes"), "{e}");
+}
+
+#[test]
+fn truncation_anywhere_is_an_error_not_a_panic() {
+    let good = small_file();
+    let n = good.len();
+    let cuts: Vec<usize> = (0..64).map(|k| k * n / 64).chain([1, HEADER_LEN - 1, HEADER_LEN, n - 1]).collect();
+    for cut in cuts {
+        assert!(check(good[..cut].to_vec()).is_err(), "truncated at {cut} of {n}");
+    }
+    let _ = directions::COUNT;
+}
