@@ -278,11 +278,11 @@ impl Header {
 
     /// Decodes and validates a header against the length of the file it came from.
     pub fn decode(b: &[u8], file_len: u64) -> Result<Header, FormatError> {
+        if b.len() < 8 || b[..8] != MAGIC {
+            return Err(corrupt("header", "bad magic: not a .fv file"));
+        }
         if b.len() < HEADER_LEN {
             return Err(corrupt("header", format!("file is {} bytes, shorter than a header ({HEADER_LEN})", b.len())));
-        }
-        if b[..8] != MAGIC {
-            return Err(corrupt("header", "bad magic: not a .fv file"));
         }
         let version = u32_at(b, at::VERSION);
         if version != VERSION {

@@ -99,3 +99,39 @@ fn bad_input_gives_clear_errors_and_no_output() {
     // Images of different sizes.
     fails_with(&["compare", "/no/a.png", "/no/b.png"], "a.png", &out);
 }
+
+#[test]
+fn pack_info_verify_and_synth() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let o = fvtool(&["synth", "shells", "--size", "24", "-o", &p("shells.nhdr")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = fvtool(&["pack", &p("shells.nhdr"), "-o", &p("s.fv"), "--tf", "ramp", "--brick", "8", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["voxels"], 24 * 24 * 24);
+    let o = fvtool(&["pack", "--synthetic", "shells:24", "-o", &p("t.fv"), "--tf", "ramp", "--brick", "8"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The NRRD round trip through float32 and the synthetic source give the same file.
+    assert_eq!(std::fs::read(p("s.fv")).unwrap(), std::fs::read(p("t.fv")).unwrap());
+    let o = fvtool(&["info", &p("s.fv"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in ["dims", "levels", "bricks", "file_bytes", "bytes_per_voxel"] {
+        assert!(!info[k].is_null(), "info lacks {k}: {info}");
+    }
+    assert_eq!(info["levels"], 3);
+    let o = fvtool(&["verify", &p("s.fv")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A flipped byte in a frame: verify fails and names the brick.
+    let mut b = std::fs::read(p("s.fv")).unwrap();
+    b[300] ^= 0xff;
+    std::fs::write(p("bad.fv"), &b).unwrap();
+    let o = fvtool(&["verify", &p("bad.fv")]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("brick"), "{}", stderr(&o));
+    // Bad input to pack leaves no output.
+    fails_with(&["pack", "--synthetic", "cubes:8", "-o", &p("x.fv"), "--tf", "ramp"], "unknown kind", Path::new(&p("x.fv")));
+    fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--brick", "12"], "brick size", Path::new(&p("x.fv")));
+    fails_with(&["info", &p("shells.nhdr")], "not a .fv file", Path::new(&p("x.fv")));
+}

@@ -32,8 +32,14 @@ fn main() {
     };
     if let Err(e) = result {
         eprintln!("fvtool: error: {e}");
+        // Library errors repeat their source in their own message; print each cause once.
+        let mut last = e.to_string();
         for cause in e.chain().skip(1) {
-            eprintln!("  caused by: {cause}");
+            let text = cause.to_string();
+            if !last.contains(&text) {
+                eprintln!("  caused by: {text}");
+            }
+            last = text;
         }
         std::process::exit(1);
     }
