@@ -60,19 +60,43 @@ impl DirectionSweep {
         let z2 = z as i64 + dz as i64;
         let z_in = z2 >= 0 && (z2 as usize) < nz;
         let l = self.l;
+        // Columns whose neighbour along d lies inside the slice: a contiguous range.
+        let (xa, xb) = match dx {
+            1 => (0, nx.saturating_sub(1)),
+            -1 => (1.min(nx), nx),
+            _ => (0, nx),
+        };
         for &y in &self.ys {
+            let row = nx * y;
             let y2 = y as i64 + dy as i64;
-            let y_in = y2 >= 0 && (y2 as usize) < ny;
-            for &x in &self.xs {
-                let x2 = x as i64 + dx as i64;
-                let t = if z_in && y_in && x2 >= 0 && (x2 as usize) < nx {
-                    let j = x2 as usize + nx * y2 as usize;
-                    let behind = if dz == 0 { self.cur[j] } else { self.prev[j] };
-                    ahead[j] as f64 * l + behind
-                } else {
-                    0.0
-                };
-                self.cur[x + nx * y] = t;
+            if !z_in || y2 < 0 || y2 as usize >= ny {
+                self.cur[row..row + nx].fill(0.0);
+                continue;
+            }
+            let src_row = (nx as i64 * y2 + dx as i64) as usize; // index of (x + dx, y2) minus x
+            self.cur[row..row + xa].fill(0.0);
+            self.cur[row + xb..row + nx].fill(0.0);
+            if dz != 0 {
+                // Reads the previous slice only: no dependency within the row.
+                let behind = &self.prev[src_row + xa..src_row + xb];
+                let sig = &ahead[src_row + xa..src_row + xb];
+                for ((c, &b), &s) in self.cur[row + xa..row + xb].iter_mut().zip(behind).zip(sig) {
+                    *c = s as f64 * l + b;
+                }
+            } else if dy != 0 {
+                // Reads another row of this slice, already finished (rows go far end first).
+                for x in xa..xb {
+                    let j = src_row + x;
+                    self.cur[row + x] = ahead[j] as f64 * l + self.cur[j];
+                }
+            } else {
+                // Along the row itself: visit the far end first.
+                for &x in &self.xs {
+                    if x >= xa && x < xb {
+                        let j = src_row + x;
+                        self.cur[row + x] = ahead[j] as f64 * l + self.cur[j];
+                    }
+                }
             }
         }
         &self.cur

@@ -116,6 +116,8 @@ trait Filtering: Sync {
     /// Bytes of one stored record.
     fn stored_len(&self) -> usize;
     fn store(&self, r: &Self::Rec, out: &mut [u8]);
+    /// Whether a record stores anything but zeros (the slab starts zeroed).
+    fn stores(&self, r: &Self::Rec) -> bool;
     fn add(&self, acc: &mut Self::Acc, child: &Self::Rec);
     fn finish(&self, acc: &Self::Acc) -> Self::Rec;
 }
@@ -164,7 +166,9 @@ impl<F: Filtering> Pyramid<F> {
         let filter = &self.filter;
         let lv = &mut self.levels[l];
         for (r, out) in slice.iter().zip(lv.slab_buf[o..o + nx * ny * k].chunks_exact_mut(k)) {
-            filter.store(r, out);
+            if filter.stores(r) {
+                filter.store(r, out);
+            }
         }
         // Into the parent slice.
         if l + 1 < self.levels.len() {
@@ -180,6 +184,42 @@ impl<F: Filtering> Pyramid<F> {
                 for x in 0..nx {
                     self.filter.add(&mut row[x / 2], &slice[x + nx * y]);
                 }
+            }
+        }
+    }
+
+    /// Feeds slice `z` of level 0 given only its records at `idx` (the rest are default and
+    /// neither stored nor counted by the filter: only for filters where that holds).
+    fn push_sparse(&mut self, z: usize, idx: &[u32], recs: &[F::Rec], emit: &mut Emit) {
+        let b = self.brick;
+        let k = self.filter.stored_len();
+        let [nx, ny, _] = self.levels[0].dims;
+        let s = z / b;
+        if self.levels[0].slab != Some(s) {
+            self.flush_slab(0, emit);
+            let lv = &mut self.levels[0];
+            lv.slab = Some(s);
+            lv.slab_buf.clear();
+            lv.slab_buf.resize(nx * ny * b * k, 0);
+        }
+        let o = (z % b) * nx * ny * k;
+        let filter = &self.filter;
+        let lv = &mut self.levels[0];
+        for (&i, r) in idx.iter().zip(recs) {
+            let at = o + i as usize * k;
+            filter.store(r, &mut lv.slab_buf[at..at + k]);
+        }
+        if self.levels.len() > 1 {
+            let pz = z / 2;
+            if self.levels[0].parent != Some(pz) {
+                self.flush_parent(0, emit);
+                self.levels[0].parent = Some(pz);
+            }
+            let pnx = self.levels[1].dims[0];
+            let lv = &mut self.levels[0];
+            for (&i, r) in idx.iter().zip(recs) {
+                let (x, y) = (i as usize % nx, i as usize / nx);
+                self.filter.add(&mut lv.acc[x / 2 + pnx * (y / 2)], r);
             }
         }
     }
@@ -239,6 +279,9 @@ impl Filtering for VoxelFilter {
         }
         out[6..8].copy_from_slice(&encode_normal(r.n));
     }
+    fn stores(&self, r: &VoxelRec) -> bool {
+        r.e != [0.0; 3] || r.n != [0.0; 3]
+    }
     fn add(&self, acc: &mut VoxelAcc, c: &VoxelRec) {
         let w = (c.e[0] + c.e[1] + c.e[2]) as f64;
         for k in 0..3 {
@@ -286,10 +329,20 @@ impl Filtering for AttFilter {
             Quant::U16 => out.copy_from_slice(&q.to_le_bytes()),
         }
     }
+    fn stores(&self, r: &AttRec) -> bool {
+        r.w > 0.0
+    }
     fn add(&self, acc: &mut AttAcc, c: &AttRec) {
+        if self.0 == Filter::EnergyPreserving {
+            // Only emitting children count; a parent with none is empty and never stored.
+            if c.w > 0.0 {
+                acc.wa += c.w * c.a;
+                acc.w += c.w;
+            }
+            return;
+        }
         acc.tau_sum += c.tau;
         acc.count += 1.0;
-        acc.wa += c.w * c.a;
         acc.w += c.w;
     }
     fn finish(&self, a: &AttAcc) -> AttRec {
@@ -300,7 +353,8 @@ impl Filtering for AttFilter {
                 let att = a.wa / a.w;
                 AttRec { tau: -att.max(1e-300).ln(), a: att, w }
             }
-            _ => AttRec { tau: mean_tau, a: if w > 0.0 { (-mean_tau).exp() } else { 0.0 }, w },
+            Filter::EnergyPreserving => AttRec::default(),
+            Filter::Geometric => AttRec { tau: mean_tau, a: if w > 0.0 { (-mean_tau).exp() } else { 0.0 }, w },
         }
     }
 }
@@ -506,10 +560,21 @@ pub fn pack(
             };
             let empty_ref = &empty;
             let layout_ref = &layout;
+            // Emitting voxels of this slice: with the energy-preserving filter the only ones
+            // a direction must store or filter.
+            let sparse: Option<Vec<u32>> = (opts.filter == Filter::EnergyPreserving)
+                .then(|| w.iter().enumerate().filter(|(_, &v)| v > 0.0).map(|(i, _)| i as u32).collect());
+            let sparse = &sparse;
             work.par_iter_mut().for_each(|dw| {
                 let tau = dw.sweep.step(z, ahead);
                 dw.recs.clear();
-                dw.recs.extend(tau.iter().zip(&w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 }));
+                match sparse {
+                    Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
+                        let t = tau[i as usize];
+                        AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
+                    })),
+                    None => dw.recs.extend(tau.iter().zip(&w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+                }
                 let d = dw.d;
                 let frames = &mut dw.frames;
                 let mut emit = |l: usize, s: usize, buf: &[u8]| {
@@ -534,7 +599,10 @@ pub fn pack(
                     }
                 };
                 let recs = std::mem::take(&mut dw.recs);
-                dw.pyramid.push(0, z, &recs, &mut emit);
+                match sparse {
+                    Some(idx) => dw.pyramid.push_sparse(z, idx, &recs, &mut emit),
+                    None => dw.pyramid.push(0, z, &recs, &mut emit),
+                }
                 if k + 1 == nz {
                     dw.pyramid.finish(&mut emit);
                 }
