@@ -30,11 +30,14 @@ pub struct PackOptions {
     pub quant: Quant,
     pub filter: Filter,
     pub zstd_level: i32,
+    /// Memory the attenuation sweeps may plan for: how many directions share one pass over the
+    /// scratch file. Fewer bytes, more passes.
+    pub memory_budget: u64,
 }
 
 impl Default for PackOptions {
     fn default() -> Self {
-        PackOptions { brick: 32, quant: Quant::U8, filter: Filter::EnergyPreserving, zstd_level: 3 }
+        PackOptions { brick: 32, quant: Quant::U8, filter: Filter::EnergyPreserving, zstd_level: 3, memory_budget: 512 << 20 }
     }
 }
 
@@ -58,6 +61,8 @@ pub struct PackReport {
     pub empty_bricks: u64,
     pub file_bytes: u64,
     pub seconds: f64,
+    /// Seconds of pass 1 (voxels) and of each attenuation pass.
+    pub pass_seconds: Vec<f64>,
 }
 
 /// Writes frames at the end of the output and remembers where they went.
@@ -65,12 +70,23 @@ struct Output {
     path: PathBuf,
     file: BufWriter<File>,
     pos: u64,
+    dirty: usize,
 }
+
+/// Bytes written to a file between forced writebacks.
+const WRITEBACK_BYTES: usize = 64 << 20;
 
 impl Output {
     fn write(&mut self, bytes: &[u8]) -> Result<FrameRef, PackError> {
         let r = FrameRef { offset: self.pos, len: bytes.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(bytes) };
-        self.file.write_all(bytes).map_err(|e| PackError::Io { file: self.path.clone(), source: e })?;
+        let err = |e| PackError::Io { file: self.path.clone(), source: e };
+        self.file.write_all(bytes).map_err(err)?;
+        self.dirty += bytes.len();
+        if self.dirty >= WRITEBACK_BYTES {
+            self.file.flush().map_err(err)?;
+            self.file.get_ref().sync_data().map_err(err)?;
+            self.dirty = 0;
+        }
         self.pos += bytes.len() as u64;
         Ok(r)
     }
@@ -380,6 +396,22 @@ fn gather(buf: &[u8], dims: [usize; 3], b: usize, k: usize, bx: usize, by: usize
     }
 }
 
+thread_local! {
+    /// One zstd context per thread and level: creating one per frame costs more than small
+    /// frames take to compress.
+    static COMPRESSOR: std::cell::RefCell<Option<(i32, zstd::bulk::Compressor<'static>)>> = const { std::cell::RefCell::new(None) };
+}
+
+fn compress(raw: &[u8], level: i32) -> Vec<u8> {
+    COMPRESSOR.with(|c| {
+        let mut c = c.borrow_mut();
+        if c.as_ref().is_none_or(|(l, _)| *l != level) {
+            *c = Some((level, zstd::bulk::Compressor::new(level).expect("a valid zstd level")));
+        }
+        c.as_mut().unwrap().1.compress(raw).expect("zstd compresses into memory")
+    })
+}
+
 fn quantise(v: f64, q: Quant) -> u16 {
     (v.clamp(0.0, 1.0) * q.max()).round() as u16
 }
@@ -413,13 +445,12 @@ pub fn pack(
     let mut tmp_guard = TempPath(tmp_path.clone(), false);
     let _scratch_guard = TempPath(scratch_path.clone(), false);
     let file = File::create(&tmp_path).map_err(io(&tmp_path))?;
-    let mut output = Output { path: tmp_path.clone(), file: BufWriter::with_capacity(1 << 20, file), pos: 0 };
+    let mut output = Output { path: tmp_path.clone(), file: BufWriter::with_capacity(1 << 20, file), pos: 0, dirty: 0 };
     output.write(&[0u8; HEADER_LEN])?;
     let scratch = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(&scratch_path).map_err(io(&scratch_path))?;
 
     let [nx, ny, nz] = info.dims;
     let slice = nx * ny;
-    let total_work = 4 * nz as u64;
     let mut entries: Vec<IndexEntry> = (0..layout.brick_count())
         .map(|i| {
             let (l, c) = layout.brick_at(i);
@@ -429,105 +460,149 @@ pub fn pack(
     let b = opts.brick as usize;
     let edge = (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt();
 
+    // Directions with d_z = -1 and 0 sweep up the scratch file, d_z = +1 down. A direction
+    // in flight holds two f64 state slices, a slice of records and accumulators, and one slab
+    // of stored attenuation per level (a third more for the levels above 0): as many share a
+    // pass as the budget allows.
+    let per_direction = slice as u64 * (16 + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
+    let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, 9);
+    let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
+    for dz in [-1, 0, 1] {
+        let dirs: Vec<usize> = (0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == dz).collect();
+        for chunk in dirs.chunks(group) {
+            groups.push((chunk.to_vec(), dz == 1));
+        }
+    }
+    let total_work = (1 + groups.len()) as u64 * nz as u64;
+
     // ---- Pass 1: voxels.
     let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
-    let mut next = vec![0f32; slice];
-    reader.read_slices(&mut next)?;
+    let mut empty = vec![true; entries.len()];
+    let mut pass_seconds = Vec::new();
+    let t_pass = std::time::Instant::now();
+    // The input is read (and decompressed) on its own thread, a few slices ahead.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<f32>, VolumeError>>(4);
+    std::thread::scope(|scope| -> Result<(), PackError> {
+    scope.spawn(move || {
+        for _ in 0..nz {
+            let mut s = vec![0f32; slice];
+            let r = reader.read_slices(&mut s).map(|_| s);
+            let failed = r.is_err();
+            if tx.send(r).is_err() || failed {
+                return;
+            }
+        }
+    });
+    let recv = || -> Result<Vec<f32>, PackError> {
+        Ok(rx.recv().map_err(|_| PackError::Options("the input reader stopped".into()))??)
+    };
+    let mut next = recv()?;
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
     let mut pending: Vec<Frame> = Vec::new();
     let mut scratch_row = vec![0u8; slice * 8];
-    {
-        let mut emit = |l: usize, s: usize, buf: &[u8]| {
-            let dims = layout.level_dims[l].map(|d| d as usize);
-            let bricks = layout.level_bricks[l];
-            let frames: Vec<Frame> = (0..(bricks[0] * bricks[1]) as usize)
-                .into_par_iter()
-                .filter_map(|k| {
-                    let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
-                    let mut recs = Vec::new();
-                    gather(buf, dims, b, VOXEL_RECORD_LEN, bx, by, &mut recs);
-                    let n = recs.len() / VOXEL_RECORD_LEN;
-                    // Planar: the three emission planes, then the normals.
-                    let mut raw = vec![0u8; recs.len()];
-                    let mut emax = 0f32;
-                    for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
-                        for c in 0..3 {
-                            raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
-                            emax = emax.max(half::f16::from_bits(u16::from_le_bytes([r[2 * c], r[2 * c + 1]])).to_f32());
-                        }
-                        raw[6 * n + 2 * i..6 * n + 2 * i + 2].copy_from_slice(&r[6..8]);
+    // Voxel frames of a finished slab, compressed in parallel, in brick order.
+    let voxel_frames = |l: usize, s: usize, buf: &[u8]| -> Vec<Frame> {
+        let dims = layout.level_dims[l].map(|d| d as usize);
+        let bricks = layout.level_bricks[l];
+        (0..(bricks[0] * bricks[1]) as usize)
+            .into_par_iter()
+            .filter_map(|k| {
+                let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
+                let mut recs = Vec::new();
+                gather(buf, dims, b, VOXEL_RECORD_LEN, bx, by, &mut recs);
+                let n = recs.len() / VOXEL_RECORD_LEN;
+                // Planar: the three emission planes, then the normals.
+                let mut raw = vec![0u8; recs.len()];
+                let mut emax = 0f32;
+                for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
+                    for c in 0..3 {
+                        raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
+                        emax = emax.max(half::f16::from_bits(u16::from_le_bytes([r[2 * c], r[2 * c + 1]])).to_f32());
                     }
-                    if emax <= 0.0 {
-                        return None;
-                    }
-                    let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
-                    let bytes = zstd::bulk::compress(&raw, opts.zstd_level).expect("zstd compresses into memory");
-                    Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax) })
-                })
-                .collect();
-            pending.extend(frames);
-        };
-        for z in 0..nz {
-            window.rotate_left(1);
-            window[1] = std::mem::take(&mut next);
-            if z + 1 < nz {
-                next = vec![0f32; slice];
-                reader.read_slices(&mut next)?;
-            }
-            let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
-            let above = if z + 1 < nz { &next } else { &window[1] };
-            let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
-            let recs: Vec<(VoxelRec, f32, f32)> = (0..slice)
-                .into_par_iter()
-                .map(|i| {
-                    let s = cur[i] as f64;
-                    let sigma = tf.sigma(s) as f32;
-                    if sigma <= 0.0 {
-                        return (VoxelRec::default(), 0.0, 0.0);
-                    }
-                    let c = tf.colour(s);
-                    let alpha = -(-(sigma as f64) * edge).exp_m1();
-                    let e = [(c[0] * alpha) as f32, (c[1] * alpha) as f32, (c[2] * alpha) as f32];
-                    let (x, y) = (i % nx, i / nx);
-                    let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
-                    let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
-                    let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
-                    let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
-                    let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
-                    let gz = g(below[i], above[i], dz_span);
-                    let len = (gx * gx + gy * gy + gz * gz).sqrt();
-                    let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
-                    (VoxelRec { e, n }, sigma, e[0] + e[1] + e[2])
-                })
-                .collect();
-            for (i, (_, sigma, w)) in recs.iter().enumerate() {
-                scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
-                scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
-            }
-            scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
-            let slice_recs: Vec<VoxelRec> = recs.into_iter().map(|r| r.0).collect();
-            voxels.push(0, z, &slice_recs, &mut emit);
-            progress(z as u64 + 1, total_work);
+                    raw[6 * n + 2 * i..6 * n + 2 * i + 2].copy_from_slice(&r[6..8]);
+                }
+                if emax <= 0.0 {
+                    return None;
+                }
+                let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
+                let bytes = compress(&raw, opts.zstd_level);
+                Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax) })
+            })
+            .collect()
+    };
+    let mut write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry]| -> Result<(), PackError> {
+        for f in pending.drain(..) {
+            let r = output.write(&f.bytes)?;
+            let e = &mut entries[f.brick as usize];
+            e.frames[0] = r;
+            e.emax = f.emax.unwrap_or(0.0);
+            e.flags = 0;
+            empty[f.brick as usize] = false;
         }
-        voxels.finish(&mut emit);
+        Ok(())
+    };
+    let mut scratch_dirty = 0usize;
+    for z in 0..nz {
+        window.rotate_left(1);
+        window[1] = std::mem::take(&mut next);
+        if z + 1 < nz {
+            next = recv()?;
+        }
+        let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
+        let above = if z + 1 < nz { &next } else { &window[1] };
+        let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
+        let recs: Vec<(VoxelRec, f32, f32)> = (0..slice)
+            .into_par_iter()
+            .map(|i| {
+                let s = cur[i] as f64;
+                let sigma = tf.sigma(s) as f32;
+                if sigma <= 0.0 {
+                    return (VoxelRec::default(), 0.0, 0.0);
+                }
+                let c = tf.colour(s);
+                let alpha = -(-(sigma as f64) * edge).exp_m1();
+                let e = [(c[0] * alpha) as f32, (c[1] * alpha) as f32, (c[2] * alpha) as f32];
+                let (x, y) = (i % nx, i / nx);
+                let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
+                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
+                let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
+                let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
+                let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
+                let gz = g(below[i], above[i], dz_span);
+                let len = (gx * gx + gy * gy + gz * gz).sqrt();
+                let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
+                (VoxelRec { e, n }, sigma, e[0] + e[1] + e[2])
+            })
+            .collect();
+        for (i, (_, sigma, w)) in recs.iter().enumerate() {
+            scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
+            scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
+        }
+        scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
+        // Write back what the page cache holds, so that dirty pages never pile up past a
+        // memory limit (cgroup v1 counts them and throttles writers poorly).
+        scratch_dirty += scratch_row.len();
+        if scratch_dirty >= WRITEBACK_BYTES {
+            scratch.sync_data().map_err(io(&scratch_path))?;
+            scratch_dirty = 0;
+        }
+        // Only emitting voxels store anything or weigh in their parents.
+        let (idx, emitting): (Vec<u32>, Vec<VoxelRec>) =
+            recs.iter().enumerate().filter(|(_, r)| r.2 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
+        voxels.push_sparse(z, &idx, &emitting, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+        if z + 1 == nz {
+            voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+        }
+        write_voxel_frames(&mut pending, &mut output, &mut entries)?;
+        progress(z as u64 + 1, total_work);
     }
     drop(window);
-    let mut empty = vec![true; entries.len()];
-    for f in pending.drain(..) {
-        let r = output.write(&f.bytes)?;
-        let e = &mut entries[f.brick as usize];
-        e.frames[0] = r;
-        e.emax = f.emax.unwrap_or(0.0);
-        e.flags = 0;
-        empty[f.brick as usize] = false;
-    }
+    drop(write_voxel_frames);
+    Ok(())
+    })?;
+    pass_seconds.push(t_pass.elapsed().as_secs_f64());
 
     // ---- Passes 2-4: attenuation, one group of directions per pass.
-    let groups: [(Vec<usize>, bool); 3] = [
-        ((0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == -1).collect(), false),
-        ((0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == 0).collect(), false),
-        ((0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == 1).collect(), true),
-    ];
     let q = opts.quant;
     for (pass, (dirs, descending)) in groups.iter().enumerate() {
         struct Dir {
@@ -594,7 +669,7 @@ pub fn pack(
                         };
                         // An upper bound of the true attenuation: half a quantisation step up.
                         let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
-                        let bytes = zstd::bulk::compress(&raw, opts.zstd_level).expect("zstd compresses into memory");
+                        let bytes = compress(&raw, opts.zstd_level);
                         frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some([amax]), emax: None });
                     }
                 };
@@ -620,6 +695,7 @@ pub fn pack(
             }
             progress(((pass + 1) * nz + k + 1) as u64, total_work);
         }
+        pass_seconds.push(t_pass.elapsed().as_secs_f64() - pass_seconds.iter().sum::<f64>());
     }
     drop(scratch);
 
@@ -661,7 +737,7 @@ pub fn pack(
     std::fs::rename(&tmp_path, out).map_err(io(out))?;
     tmp_guard.1 = true;
     let empty_bricks = entries.iter().filter(|e| e.is_empty()).count() as u64;
-    Ok(PackReport { voxels: info.voxel_count() as u64, bricks: entries.len() as u64, empty_bricks, file_bytes, seconds: t0.elapsed().as_secs_f64() })
+    Ok(PackReport { voxels: info.voxel_count() as u64, bricks: entries.len() as u64, empty_bricks, file_bytes, seconds: t0.elapsed().as_secs_f64(), pass_seconds })
 }
 
 /// The volume geometry of a packed file.

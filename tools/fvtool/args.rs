@@ -82,6 +82,9 @@ pub struct PackArgs {
     /// zstd compression level (1 to 22).
     #[arg(long, default_value_t = 3)]
     pub zstd_level: i32,
+    /// Memory (MiB) the attenuation sweeps plan for; less means more passes over the scratch file.
+    #[arg(long, default_value_t = 512)]
+    pub memory_mb: u64,
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,

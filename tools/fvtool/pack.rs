@@ -50,6 +50,7 @@ pub fn pack_cmd(a: PackArgs) -> Result<()> {
                 FilterArg::Energy => Filter::EnergyPreserving,
             },
             zstd_level: a.zstd_level,
+            memory_budget: a.memory_mb << 20,
         };
         let bar = progress_bar(4 * reader.info().dims[2] as u64, "pack");
         let report = pack(reader.as_mut(), &ctf, &a.output, &opts, &|done, total| {
