@@ -24,8 +24,8 @@ pub const FRAME_REF_LEN: usize = 8 + 4 + 8;
 /// frames 27 x FRAME_REF_LEN.
 pub const INDEX_ENTRY_LEN: usize = 1 + 1 + 2 + 12 + 4 + 2 * DIRECTION_COUNT + FRAME_REF_LEN * FRAMES_PER_BRICK;
 const _: () = assert!(INDEX_ENTRY_LEN == 612);
-/// Bytes per block in a voxel frame: emission r, g, b as f16, normal as 2 bytes.
-pub const VOXEL_RECORD_LEN: usize = 8;
+/// Bytes per block in a voxel frame: emission r, g, b and extinction as f16, normal as 2 bytes.
+pub const VOXEL_RECORD_LEN: usize = 10;
 /// Deepest hierarchy a header may claim (a 2^30 voxel side at the smallest brick).
 pub const MAX_LEVELS: u32 = 28;
 /// Largest volume a header may claim, as for inputs.
@@ -231,7 +231,7 @@ impl Header {
     }
 
     /// Decompressed length of frame `f` of a brick: the voxel frame holds 3 f16 emission
-    /// planes and an octahedral normal (2 bytes) per block; a direction frame one quantised
+    /// planes, an f16 extinction plane and an octahedral normal (2 bytes) per block; a direction frame one quantised
     /// attenuation per block.
     pub fn frame_len(&self, f: usize) -> usize {
         let blocks = (self.brick as usize).pow(3);
@@ -381,6 +381,7 @@ pub struct FrameRef {
     pub hash: u64,
 }
 
+/// The brick holds no material: nothing emits or absorbs, and it has no frames.
 pub const FLAG_EMPTY: u8 = 1;
 
 /// One brick of one level: where its frames are and what the renderer may decide without them.

@@ -269,16 +269,18 @@ impl<F: Filtering> Pyramid<F> {
     }
 }
 
-/// Level-0 voxel record: premultiplied emission and unit normal.
+/// Voxel record: premultiplied emission, extinction, unit normal.
 #[derive(Clone, Copy, Default)]
 struct VoxelRec {
     e: [f32; 3],
+    sigma: f32,
     n: [f32; 3],
 }
 
 #[derive(Clone, Copy, Default)]
 struct VoxelAcc {
     e: [f64; 3],
+    sigma: f64,
     nw: [f64; 3],
 }
 
@@ -293,10 +295,11 @@ impl Filtering for VoxelFilter {
         for c in 0..3 {
             out[2 * c..2 * c + 2].copy_from_slice(&half::f16::from_f32(r.e[c]).to_bits().to_le_bytes());
         }
-        out[6..8].copy_from_slice(&encode_normal(r.n));
+        out[6..8].copy_from_slice(&half::f16::from_f32(r.sigma).to_bits().to_le_bytes());
+        out[8..10].copy_from_slice(&encode_normal(r.n));
     }
     fn stores(&self, r: &VoxelRec) -> bool {
-        r.e != [0.0; 3] || r.n != [0.0; 3]
+        r.sigma > 0.0
     }
     fn add(&self, acc: &mut VoxelAcc, c: &VoxelRec) {
         let w = (c.e[0] + c.e[1] + c.e[2]) as f64;
@@ -304,12 +307,14 @@ impl Filtering for VoxelFilter {
             acc.e[k] += c.e[k] as f64;
             acc.nw[k] += c.n[k] as f64 * w;
         }
+        acc.sigma += c.sigma as f64;
     }
     fn finish(&self, a: &VoxelAcc) -> VoxelRec {
         // A block's splat is 2x wider, so its emission is a quarter of its children's sum.
         let len = (a.nw[0] * a.nw[0] + a.nw[1] * a.nw[1] + a.nw[2] * a.nw[2]).sqrt();
         let n = if len > 1e-12 { [(a.nw[0] / len) as f32, (a.nw[1] / len) as f32, (a.nw[2] / len) as f32] } else { [0.0; 3] };
-        VoxelRec { e: [(a.e[0] / 4.0) as f32, (a.e[1] / 4.0) as f32, (a.e[2] / 4.0) as f32], n }
+        // Extinction: the mean over the block's 8 child cells (outside the volume counts as 0).
+        VoxelRec { e: [(a.e[0] / 4.0) as f32, (a.e[1] / 4.0) as f32, (a.e[2] / 4.0) as f32], sigma: (a.sigma / 8.0) as f32, n }
     }
 }
 
@@ -511,17 +516,23 @@ pub fn pack(
                 let mut recs = Vec::new();
                 gather(buf, dims, b, VOXEL_RECORD_LEN, bx, by, &mut recs);
                 let n = recs.len() / VOXEL_RECORD_LEN;
-                // Planar: the three emission planes, then the normals.
+                // Planar: the three emission planes, extinction, then the normals.
                 let mut raw = vec![0u8; recs.len()];
                 let mut emax = 0f32;
+                let mut material = false;
                 for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
-                    for c in 0..3 {
+                    for c in 0..4 {
                         raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
-                        emax = emax.max(half::f16::from_bits(u16::from_le_bytes([r[2 * c], r[2 * c + 1]])).to_f32());
+                        let v = half::f16::from_bits(u16::from_le_bytes([r[2 * c], r[2 * c + 1]])).to_f32();
+                        if c < 3 {
+                            emax = emax.max(v);
+                        } else {
+                            material |= v > 0.0;
+                        }
                     }
-                    raw[6 * n + 2 * i..6 * n + 2 * i + 2].copy_from_slice(&r[6..8]);
+                    raw[8 * n + 2 * i..8 * n + 2 * i + 2].copy_from_slice(&r[8..10]);
                 }
-                if emax <= 0.0 {
+                if !material {
                     return None;
                 }
                 let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
@@ -571,7 +582,7 @@ pub fn pack(
                 let gz = g(below[i], above[i], dz_span);
                 let len = (gx * gx + gy * gy + gz * gz).sqrt();
                 let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
-                (VoxelRec { e, n }, sigma, e[0] + e[1] + e[2])
+                (VoxelRec { e, sigma, n }, sigma, e[0] + e[1] + e[2])
             })
             .collect();
         for (i, (_, sigma, w)) in recs.iter().enumerate() {
@@ -586,10 +597,10 @@ pub fn pack(
             scratch.sync_data().map_err(io(&scratch_path))?;
             scratch_dirty = 0;
         }
-        // Only emitting voxels store anything or weigh in their parents.
-        let (idx, emitting): (Vec<u32>, Vec<VoxelRec>) =
-            recs.iter().enumerate().filter(|(_, r)| r.2 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
-        voxels.push_sparse(z, &idx, &emitting, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+        // Only voxels with material store anything or weigh in their parents.
+        let (idx, material): (Vec<u32>, Vec<VoxelRec>) =
+            recs.iter().enumerate().filter(|(_, r)| r.1 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
+        voxels.push_sparse(z, &idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
         if z + 1 == nz {
             voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
         }

@@ -33,9 +33,11 @@ pub struct FvFile {
     pub entries: Vec<IndexEntry>,
 }
 
-/// A decoded voxel frame: per block, premultiplied emission and unit normal (zero if flat).
+/// A decoded voxel frame: per block, premultiplied emission, extinction (per world length) and
+/// unit normal (zero if flat).
 pub struct BrickVoxels {
     pub emission: Vec<[f32; 3]>,
+    pub sigma: Vec<f32>,
     pub normal: Vec<[f32; 3]>,
 }
 
@@ -129,19 +131,24 @@ impl FvFile {
         let raw = self.frame(brick, 0)?;
         let n = (self.header.brick as usize).pow(3);
         let mut emission = vec![[0f32; 3]; n];
+        let mut sigma = vec![0f32; n];
         let mut normal = vec![[0f32; 3]; n];
         for i in 0..n {
-            for c in 0..3 {
+            for c in 0..4 {
                 let o = 2 * (c * n + i);
                 let v = half::f16::from_bits(u16::from_le_bytes([raw[o], raw[o + 1]])).to_f32();
                 if !(v.is_finite() && v >= 0.0) {
-                    return Err(self.frame_err(brick, 0, format!("emission {v} at block {i}")));
+                    return Err(self.frame_err(brick, 0, format!("{} {v} at block {i}", if c < 3 { "emission" } else { "extinction" })));
                 }
-                emission[i][c] = v;
+                if c < 3 {
+                    emission[i][c] = v;
+                } else {
+                    sigma[i] = v;
+                }
             }
-            normal[i] = decode_normal([raw[6 * n + 2 * i], raw[6 * n + 2 * i + 1]]);
+            normal[i] = decode_normal([raw[8 * n + 2 * i], raw[8 * n + 2 * i + 1]]);
         }
-        Ok(BrickVoxels { emission, normal })
+        Ok(BrickVoxels { emission, sigma, normal })
     }
 
     /// Attenuation toward lattice direction `d` of every block of a brick.

@@ -89,6 +89,9 @@ fn level_zero_from_the_file_equals_the_in_memory_model_within_quantisation() {
                 continue;
             }
             let vox = f.voxels(brick).unwrap();
+            let sigma = fv.sigma[r] as f64;
+            // Half floats: 11 significant bits, subnormal steps of 2^-24.
+            assert!((vox.sigma[local] as f64 - sigma).abs() <= sigma * 1e-3 + 3e-8, "extinction at {c:?}");
             for k in 0..3 {
                 assert!((vox.emission[local][k] as f64 - want_e[k]).abs() <= want_e[k] * 1e-3 + 1e-7, "emission at {c:?}");
             }
