@@ -13,7 +13,7 @@
 use super::camera::Camera;
 use super::light::Lighting;
 use super::splat::{splat, Film, Footprint, Kernel, RayKernel, CUTOFF};
-use crate::model::attenuation::{tau_direct, FreeVoxels};
+use crate::model::attenuation::FreeVoxels;
 use crate::model::directions::{self, DirectionWeights, Lookup, COUNT};
 use crate::model::volume::VolumeInfo;
 use glam::{DMat3, DVec3};
@@ -140,8 +140,8 @@ pub fn eye_inside(info: &VolumeInfo, camera: &Camera) -> bool {
 }
 
 /// Optical depth field of lattice direction `d` at a continuous index-space point: trilinear
-/// between the voxel centres around it, each marched directly.
-pub fn tau_at_point(sigma: &[f32], info: &VolumeInfo, p: DVec3, d: usize) -> f64 {
+/// between the voxel centres around it, each marched directly through `sigma_at`.
+pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: DVec3, d: usize) -> f64 {
     let dir = directions::DIRECTIONS[d];
     let mut base = [0usize; 3];
     let mut frac = [0f64; 3];
@@ -151,6 +151,7 @@ pub fn tau_at_point(sigma: &[f32], info: &VolumeInfo, p: DVec3, d: usize) -> f64
         base[a] = i;
         frac[a] = if info.dims[a] > 1 { g - i as f64 } else { 0.0 };
     }
+    let l = crate::model::attenuation::step_length(dir, info.spacing);
     let mut acc = 0.0;
     for corner in 0..8 {
         let mut c = base;
@@ -163,7 +164,19 @@ pub fn tau_at_point(sigma: &[f32], info: &VolumeInfo, p: DVec3, d: usize) -> f64
             w *= if hi { frac[a] } else { 1.0 - frac[a] };
         }
         if w > 0.0 {
-            acc += w * tau_direct(sigma, info, c, dir);
+            // March from the corner voxel along d, the voxel itself excluded.
+            let mut q = [c[0] as i64, c[1] as i64, c[2] as i64];
+            let mut tau = 0.0;
+            loop {
+                for a in 0..3 {
+                    q[a] += dir[a] as i64;
+                }
+                if (0..3).any(|a| q[a] < 0 || q[a] >= info.dims[a] as i64) {
+                    break;
+                }
+                tau += sigma_at([q[0] as usize, q[1] as usize, q[2] as usize]) as f64 * l;
+            }
+            acc += w * tau;
         }
     }
     acc
@@ -209,7 +222,14 @@ pub fn tau_marched(sigma: &[f32], info: &VolumeInfo, p: DVec3, dir: DVec3, max_l
 
 impl<'a> FrameContext<'a> {
     pub fn new(fv: &'a FreeVoxels, camera: &'a Camera, opts: &'a SplatOptions) -> Result<Self, RenderError> {
-        let info = &fv.info;
+        let [nx, ny, _] = fv.info.dims;
+        let grid = &fv.sigma_grid;
+        Self::for_volume(&fv.info, camera, opts, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])
+    }
+
+    /// A frame of a volume whose level-0 extinction `sigma_at` can be read (for the
+    /// eye-inside division).
+    pub fn for_volume(info: &'a VolumeInfo, camera: &'a Camera, opts: &'a SplatOptions, sigma_at: &dyn Fn([usize; 3]) -> f32) -> Result<Self, RenderError> {
         if !(opts.kernel_sigma.is_finite() && opts.kernel_sigma > 0.0) {
             return Err(RenderError::Invalid(format!("kernel sigma {}", opts.kernel_sigma)));
         }
@@ -225,7 +245,7 @@ impl<'a> FrameContext<'a> {
             let p = to_index_pos(info, camera.eye);
             let mut t = [0.0; COUNT];
             for (d, v) in t.iter_mut().enumerate() {
-                *v = tau_at_point(&fv.sigma_grid, info, p, d);
+                *v = tau_at_point(sigma_at, info, p, d);
             }
             Some(t)
         } else {
@@ -246,16 +266,44 @@ impl<'a> FrameContext<'a> {
     /// cannot reach the image (behind the eye, footprint off-screen).
     #[inline]
     pub fn prepare(&self, fv: &FreeVoxels, r: usize) -> Option<VoxelSplat> {
-        let info = self.info;
         let c = fv.coord(r);
-        let centre = voxel_centre(info, c);
+        let n = fv.normal[r];
+        let col = fv.colour[r];
+        let block = Block {
+            centre: DVec3::new(c[0] as f64 + 0.5, c[1] as f64 + 0.5, c[2] as f64 + 0.5),
+            scale: 1.0,
+            colour: [col[0] as f64, col[1] as f64, col[2] as f64],
+            alpha: -(-(fv.sigma[r] as f64) * voxel_edge(self.info)).exp_m1(),
+            normal: DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64),
+        };
+        let grid = &fv.sigma_grid;
+        let info = self.info;
+        let oracle = |p: DVec3, dir: DVec3, max_len: f64| tau_marched(grid, info, p, dir, max_len);
+        let oracle: Option<&dyn Fn(DVec3, DVec3, f64) -> f64> = match self.opts.attenuation {
+            Attenuation::Oracle => Some(&oracle),
+            Attenuation::Lattice(_) => None,
+        };
+        self.prepare_block(&block, &|d| fv.tau[d][r] as f64, oracle)
+    }
+
+    /// The splat of one block of any level: `tau(d)` gives its stored optical depth toward
+    /// lattice direction `d`; `oracle(p, dir, max_len)`, when given, marches the optical depth
+    /// along the true direction instead (from index-space point `p`, unit index direction).
+    #[inline]
+    pub fn prepare_block(&self, b: &Block, tau: &dyn Fn(usize) -> f64, oracle: Option<&dyn Fn(DVec3, DVec3, f64) -> f64>) -> Option<VoxelSplat> {
+        let info = self.info;
+        let centre = DVec3::new(
+            info.origin[0] + b.centre.x * info.spacing[0],
+            info.origin[1] + b.centre.y * info.spacing[1],
+            info.origin[2] + b.centre.z * info.spacing[2],
+        );
         let cam = self.camera;
         let (px, py, z) = cam.project(centre);
         if z <= 1e-9 * info.min_spacing() {
             return None; // behind the eye
         }
         let s = info.spacing;
-        let k = self.opts.kernel_sigma;
+        let k = self.opts.kernel_sigma * b.scale;
         let v = [(k * s[0]).powi(2), (k * s[1]).powi(2), (k * s[2]).powi(2)];
         let reach = CUTOFF * v[0].max(v[1]).max(v[2]).sqrt();
         // Near the eye (the kernel spans more than about 8 degrees) the projection is not
@@ -276,11 +324,7 @@ impl<'a> FrameContext<'a> {
             }
             Some(footprint)
         };
-        let rect = if near {
-            Some(near_rect(cam, centre, reach)?)
-        } else {
-            None
-        };
+        let rect = if near { Some(near_rect(cam, centre, reach)?) } else { None };
         let (view_dir, view_w) = match &self.fixed_view {
             Some((d, w)) => (*d, *w),
             None => {
@@ -292,22 +336,20 @@ impl<'a> FrameContext<'a> {
                 (d, directions::lookup(d, lookup))
             }
         };
-        let p_index = DVec3::new(c[0] as f64 + 0.5, c[1] as f64 + 0.5, c[2] as f64 + 0.5);
-        let tau_view = match self.opts.attenuation {
-            Attenuation::Lattice(_) => {
-                let t = view_w.tau(|d| fv.tau[d][r] as f64);
+        let tau_view = match oracle {
+            None => {
+                let t = view_w.tau(tau);
                 match &self.eye_tau {
                     Some(eye) => (t - view_w.tau(|d| eye[d])).max(0.0),
                     None => t,
                 }
             }
-            Attenuation::Oracle => {
+            Some(march) => {
                 let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { f64::INFINITY };
-                tau_marched(&fv.sigma_grid, info, p_index, view_dir, max_len)
+                march(b.centre, view_dir, max_len)
             }
         };
-        let edge = voxel_edge(info);
-        let alpha = -(-(fv.sigma[r] as f64) * edge).exp_m1();
+        let edge = voxel_edge(info) * b.scale;
         let cross = edge * edge;
         let kernel = match (screen_kernel, rect) {
             (Some(footprint), _) => {
@@ -325,22 +367,54 @@ impl<'a> FrameContext<'a> {
             }),
             (None, None) => unreachable!("a kernel is either projected or ray-space"),
         };
-        let col = fv.colour[r];
-        let colour = [col[0] as f64, col[1] as f64, col[2] as f64];
         let colour = if self.opts.lighting.is_lit() {
-            let n = fv.normal[r];
-            let normal = DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64);
-            self.opts.lighting.shade(colour, normal, |li| {
-                let tau = match self.opts.attenuation {
-                    Attenuation::Lattice(_) => self.light_weights[li].tau(|d| fv.tau[d][r] as f64),
-                    Attenuation::Oracle => tau_marched(&fv.sigma_grid, info, p_index, self.light_index_dir[li], f64::INFINITY),
+            self.opts.lighting.shade(b.colour, b.normal, |li| {
+                let t = match oracle {
+                    None => self.light_weights[li].tau(tau),
+                    Some(march) => march(b.centre, self.light_index_dir[li], f64::INFINITY),
                 };
-                (-tau).exp()
+                (-t).exp()
             })
         } else {
-            colour
+            b.colour
         };
-        Some(VoxelSplat { kernel, colour, alpha, tau_view, depth: z })
+        Some(VoxelSplat { kernel, colour, alpha: b.alpha, tau_view, depth: z })
+    }
+
+    /// The lattice directions the view looks up for a block at world point `p`.
+    pub fn view_directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
+        let lookup = match self.opts.attenuation {
+            Attenuation::Lattice(l) => l,
+            Attenuation::Oracle => Lookup::Interpolate,
+        };
+        let view = match &self.fixed_view {
+            Some((_, w)) => *w,
+            None => directions::lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), lookup),
+        };
+        for (d, _) in view.iter() {
+            if !out.contains(&d) {
+                out.push(d);
+            }
+        }
+    }
+
+    /// The lattice directions a block at world point `p` may look up (view and lights).
+    pub fn directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
+        let lookup = match self.opts.attenuation {
+            Attenuation::Lattice(l) => l,
+            Attenuation::Oracle => Lookup::Interpolate,
+        };
+        let view = match &self.fixed_view {
+            Some((_, w)) => *w,
+            None => directions::lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), lookup),
+        };
+        for w in std::iter::once(&view).chain(&self.light_weights) {
+            for (d, _) in w.iter() {
+                if !out.contains(&d) {
+                    out.push(d);
+                }
+            }
+        }
     }
 
     /// Splats active voxel `r` of `fv` into `film`: `c * alpha * A * area`, footprint-spread.
@@ -351,6 +425,17 @@ impl<'a> FrameContext<'a> {
             splat(film, &v.kernel, [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e], scratch);
         }
     }
+}
+
+/// A block to splat: index-space centre, edge in voxels (2^level), unlit colour and opacity
+/// (for packed blocks: premultiplied emission and opacity 1), unit normal or zero.
+#[derive(Clone, Copy, Debug)]
+pub struct Block {
+    pub centre: DVec3,
+    pub scale: f64,
+    pub colour: [f64; 3],
+    pub alpha: f64,
+    pub normal: DVec3,
 }
 
 /// One voxel's terms for one frame.

@@ -4,4 +4,6 @@
 pub mod camera;
 pub mod freevoxel;
 pub mod light;
+pub mod lod;
+pub mod pipeline;
 pub mod splat;

@@ -2,6 +2,7 @@
 //! file beside the target and renames it into place, so an interrupted run leaves no
 //! half-written output under the target name.
 
+pub mod cache;
 pub mod format;
 pub mod image;
 pub mod pack;

@@ -333,6 +333,19 @@ pub struct RenderArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// .fv input: largest projected block size in pixels before finer levels are used
+    /// (0: level 0 everywhere).
+    #[arg(long, default_value_t = 1.0)]
+    pub lod_pixels: f64,
+    /// .fv input: brick cache budget in MiB.
+    #[arg(long, default_value_t = 1024)]
+    pub cache_mb: u64,
+    /// .fv input: attenuation below which a brick counts as occluded (0: no occlusion culling).
+    #[arg(long, default_value_t = 1.0 / 1024.0)]
+    pub occlusion: f64,
+    /// .fv input: loader threads.
+    #[arg(long, default_value_t = 1)]
+    pub loaders: usize,
     /// Splat kernel standard deviation, in voxel spacings.
     #[arg(long, default_value_t = DEFAULT_KERNEL_SIGMA)]
     pub kernel_sigma: f64,
@@ -365,6 +378,9 @@ pub struct RenderJob {
     pub lookup: Lookup,
     pub lighting: Lighting,
     pub threads: usize,
+    pub lod: freevoxel::render::lod::LodOptions,
+    pub cache_bytes: u64,
+    pub loaders: usize,
     pub kernel_sigma: f64,
     pub step: f64,
     pub float_out: Option<PathBuf>,
@@ -447,6 +463,15 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     if !(a.fov > 0.0 && a.fov < 180.0) {
         bail!("--fov {}: must lie strictly between 0 and 180 degrees", a.fov);
     }
+    if !(a.lod_pixels.is_finite() && a.lod_pixels >= 0.0) {
+        bail!("--lod-pixels {}: must be a non-negative number", a.lod_pixels);
+    }
+    if !(a.occlusion.is_finite() && (0.0..1.0).contains(&a.occlusion)) {
+        bail!("--occlusion {}: must lie in [0, 1)", a.occlusion);
+    }
+    if a.loaders == 0 || a.loaders > 64 {
+        bail!("--loaders {}: must be between 1 and 64", a.loaders);
+    }
     if !(a.ambient.is_finite() && a.ambient >= 0.0) {
         bail!("--ambient {}: must be a non-negative number", a.ambient);
     }
@@ -481,6 +506,9 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         },
         lighting: Lighting { lights, ambient: a.ambient },
         threads: a.threads,
+        lod: freevoxel::render::lod::LodOptions { lod_pixels: a.lod_pixels, occlusion: a.occlusion },
+        cache_bytes: a.cache_mb << 20,
+        loaders: a.loaders,
         kernel_sigma: a.kernel_sigma,
         step: a.step,
         float_out: a.float_out.clone(),

@@ -69,7 +69,7 @@ fn demo(output: PathBuf) -> Result<()> {
 fn render_cmd(a: RenderArgs) -> Result<()> {
     let job = args::parse_render(&a)?;
     if job.input.is_fv() {
-        bail!("{}: rendering .fv files is not built yet (the streaming renderer is the next stage); render the volume itself", job.input.label);
+        return render_fv(&job);
     }
     let mut reader = job.input.open()?;
     let vol = Volume::read_all(reader.as_mut()).with_context(|| format!("reading {}", job.input.label))?;
@@ -128,6 +128,58 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
     if let Some(p) = &job.stats_json {
         freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes())
             .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// Streams a packed file: level of detail, culling, the brick cache, loaders and workers.
+fn render_fv(job: &args::RenderJob) -> Result<()> {
+    use freevoxel::render::pipeline::{render_stream, StreamOptions};
+    use freevoxel::store::cache::BrickCache;
+    use freevoxel::store::reader::FvFile;
+    let t_all = Instant::now();
+    let path = job.input.path.as_ref().context("no input")?;
+    if job.method != args::Method::Freevoxel {
+        bail!("--method {:?}: a .fv file renders with freevoxel only (render the source volume for the others)", job.method);
+    }
+    if job.input.raw.is_some() || job.input.spacing_override.is_some() {
+        bail!("{}: a .fv file carries its own geometry; drop --dims, --dtype and --spacing", path.display());
+    }
+    let file = std::sync::Arc::new(FvFile::open(path)?);
+    let info = freevoxel::store::pack::volume_info(&file.header);
+    let camera = job.camera(&info)?;
+    let cache = BrickCache::new(file.clone(), job.cache_bytes);
+    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None };
+    let (film, st) = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()))?;
+    let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
+    write_image(&job.output, &img, job.png_depth)?;
+    if let Some(f) = &job.float_out {
+        write_float(f, &img)?;
+    }
+    let json = serde_json::json!({
+        "input": job.input.label,
+        "bricks_considered": st.bricks_considered,
+        "bricks_rendered": st.bricks_rendered,
+        "bricks_culled": st.bricks_culled,
+        "bricks_per_level": st.bricks_per_level,
+        "blocks_splatted": st.blocks_splatted,
+        "planes_requested": st.planes_requested,
+        "cache_hits": st.cache.hits,
+        "cache_misses": st.cache.misses,
+        "cache_evictions": st.cache.evictions,
+        "cache_peak_bytes": st.cache.peak_bytes,
+        "bytes_read": st.cache.bytes_read,
+        "bytes_decoded": st.cache.bytes_decoded,
+        "seconds_select": st.seconds_select,
+        "seconds_render": st.seconds_render,
+        "seconds": t_all.elapsed().as_secs_f64(),
+        "peak_rss_bytes": peak_rss_bytes(),
+    });
+    if job.stats {
+        eprintln!("{}", serde_json::to_string_pretty(&json)?);
+    }
+    if let Some(p) = &job.stats_json {
+        freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
 }

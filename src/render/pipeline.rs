@@ -1,0 +1,290 @@
+//! The streaming renderer (DESIGN 5): selection from the index, loader threads that decode the
+//! selected bricks through the cache and pass them over a bounded channel, splat workers that
+//! take bricks in whatever order they arrive into private fixed-point films, and the sum.
+//!
+//! The image is the same bytes for any number of loaders and workers, any cache budget and any
+//! loader order: every block's contribution is a function of the file and the camera alone,
+//! and the films are summed in integers. A failure while loading stops every thread (a shared
+//! flag; workers keep draining the channel so no loader blocks) and is returned naming the
+//! brick.
+
+use super::camera::Camera;
+use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions};
+use super::lod::{select, Culled, LodOptions};
+use super::splat::{splat, Film};
+use crate::model::directions::COUNT;
+use crate::store::cache::{BrickCache, CacheStats};
+use crate::store::reader::{BrickVoxels, FvFile, ReadError};
+use glam::DVec3;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+/// Where decoded bricks come from: the cache, or (in tests) something that fails on purpose.
+pub trait BrickSource: Sync {
+    fn file(&self) -> &FvFile;
+    fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError>;
+    fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError>;
+    fn cache_stats(&self) -> Option<CacheStats> {
+        None
+    }
+}
+
+impl BrickSource for BrickCache {
+    fn file(&self) -> &FvFile {
+        BrickCache::file(self)
+    }
+    fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError> {
+        BrickCache::voxels(self, brick)
+    }
+    fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError> {
+        BrickCache::tau(self, brick, d)
+    }
+    fn cache_stats(&self) -> Option<CacheStats> {
+        Some(self.stats())
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct StreamOptions {
+    pub splat: SplatOptions,
+    pub lod: LodOptions,
+    /// Loader threads (at least 1).
+    pub loaders: usize,
+    /// Splat workers (0: all cores).
+    pub workers: usize,
+    /// Loader order: None walks the selection in order; Some(seed) shuffles it.
+    pub shuffle: Option<u64>,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StreamError {
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    #[error(transparent)]
+    Render(#[from] RenderError),
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StreamStats {
+    pub bricks_considered: u64,
+    pub bricks_rendered: u64,
+    pub bricks_culled: Culled,
+    pub bricks_per_level: Vec<u64>,
+    pub blocks_splatted: u64,
+    pub planes_requested: u64,
+    pub cache: CacheStats,
+    pub seconds_select: f64,
+    pub seconds_render: f64,
+}
+
+/// A brick ready to splat.
+struct Loaded {
+    brick: u64,
+    voxels: Arc<BrickVoxels>,
+    tau: Vec<Option<Arc<Vec<f32>>>>,
+}
+
+/// Renders a packed file.
+pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions) -> Result<(Film, StreamStats), StreamError> {
+    let file = source.file();
+    let info = crate::store::pack::volume_info(&file.header);
+    let layout = &file.layout;
+    let b = layout.brick as usize;
+    let t0 = Instant::now();
+    // Level-0 extinction for the eye-inside division, read through the source.
+    let first_error: Mutex<Option<ReadError>> = Mutex::new(None);
+    let sigma_at = |c: [usize; 3]| -> f32 {
+        let bc = [c[0] / b, c[1] / b, c[2] / b].map(|v| v as u64);
+        let i = layout.brick_index(0, bc);
+        if file.entries[i as usize].is_empty() {
+            return 0.0;
+        }
+        match source.voxels(i) {
+            Ok(v) => v.sigma[c[0] % b + b * (c[1] % b + b * (c[2] % b))],
+            Err(e) => {
+                first_error.lock().unwrap().get_or_insert(e);
+                0.0
+            }
+        }
+    };
+    let ctx = FrameContext::for_volume(&info, camera, &opts.splat, &sigma_at)?;
+    if let Some(e) = first_error.lock().unwrap().take() {
+        return Err(e.into());
+    }
+    let selection = select(file, camera, &ctx, &opts.lod);
+    let seconds_select = t0.elapsed().as_secs_f64();
+    let mut order = selection.bricks.clone();
+    if let Some(seed) = opts.shuffle {
+        let mut s = seed | 1;
+        for i in (1..order.len()).rev() {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            order.swap(i, (s % (i as u64 + 1)) as usize);
+        }
+    }
+    let t1 = Instant::now();
+    let workers = if opts.workers == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { opts.workers };
+    let loaders = opts.loaders.max(1);
+    let next = AtomicUsize::new(0);
+    let cancel = AtomicBool::new(false);
+    let planes = AtomicUsize::new(0);
+    let blocks = AtomicUsize::new(0);
+    let fail = |e: ReadError| {
+        first_error.lock().unwrap().get_or_insert(e);
+        cancel.store(true, Ordering::SeqCst);
+    };
+    let (tx, rx) = crossbeam_channel::bounded::<Loaded>(2 * workers);
+    let perspective = camera.is_perspective();
+    let films: Vec<Film> = std::thread::scope(|s| {
+        for _ in 0..loaders {
+            let tx = tx.clone();
+            let (order, next, cancel, ctx, fail, planes) = (&order, &next, &cancel, &ctx, &fail, &planes);
+            s.spawn(move || {
+                let mut dirs = Vec::new();
+                loop {
+                    if cancel.load(Ordering::SeqCst) {
+                        return;
+                    }
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(&brick) = order.get(k) else { return };
+                    let voxels = match source.voxels(brick) {
+                        Ok(v) => v,
+                        Err(e) => return fail(e),
+                    };
+                    // The planes the view and lights look up here (all of a brick's blocks
+                    // share them under orthographic projection; under perspective the corners
+                    // and centre are sampled, and workers fetch any other on demand).
+                    let (l, c) = file.layout.brick_at(brick);
+                    let (lo, hi) = super::lod::brick_box(&file.layout, l, c);
+                    dirs.clear();
+                    let world = |p: [f64; 3]| DVec3::new(info.origin[0] + p[0] * info.spacing[0], info.origin[1] + p[1] * info.spacing[1], info.origin[2] + p[2] * info.spacing[2]);
+                    ctx.directions_at(world([(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0]), &mut dirs);
+                    if perspective {
+                        for k in 0..8 {
+                            let p = [0, 1, 2].map(|a| if k >> a & 1 == 0 { lo[a] } else { hi[a] });
+                            ctx.directions_at(world(p), &mut dirs);
+                        }
+                    }
+                    let mut tau = vec![None; COUNT];
+                    for &d in &dirs {
+                        match source.tau(brick, d) {
+                            Ok(t) => tau[d] = Some(t),
+                            Err(e) => return fail(e),
+                        }
+                        planes.fetch_add(1, Ordering::Relaxed);
+                    }
+                    if tx.send(Loaded { brick, voxels, tau }).is_err() {
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let handles: Vec<_> = (0..workers)
+            .map(|_| {
+                let rx = rx.clone();
+                let (cancel, ctx, fail, planes, blocks) = (&cancel, &ctx, &fail, &planes, &blocks);
+                s.spawn(move || {
+                    let mut film = Film::new(camera.width, camera.height);
+                    let mut scratch = Vec::new();
+                    for mut item in rx.iter() {
+                        if cancel.load(Ordering::SeqCst) {
+                            continue; // drain, so that no loader waits on a full channel
+                        }
+                        let (l, c) = file.layout.brick_at(item.brick);
+                        let scale = (1u64 << l) as f64;
+                        let mut n = 0;
+                        for i in 0..b * b * b {
+                            let e = item.voxels.emission[i];
+                            if e == [0.0; 3] {
+                                continue;
+                            }
+                            // Planes not predicted by the loader are fetched here.
+                            let tau_of = |d: usize, item: &mut Loaded| -> Option<f32> {
+                                if item.tau[d].is_none() {
+                                    match source.tau(item.brick, d) {
+                                        Ok(t) => {
+                                            planes.fetch_add(1, Ordering::Relaxed);
+                                            item.tau[d] = Some(t);
+                                        }
+                                        Err(e) => {
+                                            fail(e);
+                                            return None;
+                                        }
+                                    }
+                                }
+                                Some(item.tau[d].as_ref().unwrap()[i])
+                            };
+                            let mut needed = Vec::new();
+                            let (bx, by, bz) = (i % b, (i / b) % b, i / (b * b));
+                            let centre = DVec3::new(
+                                ((c[0] as usize * b + bx) as f64 + 0.5) * scale,
+                                ((c[1] as usize * b + by) as f64 + 0.5) * scale,
+                                ((c[2] as usize * b + bz) as f64 + 0.5) * scale,
+                            );
+                            let world = DVec3::new(
+                                info.origin[0] + centre.x * info.spacing[0],
+                                info.origin[1] + centre.y * info.spacing[1],
+                                info.origin[2] + centre.z * info.spacing[2],
+                            );
+                            ctx.directions_at(world, &mut needed);
+                            let mut taus = [0f32; COUNT];
+                            for &d in &needed {
+                                match tau_of(d, &mut item) {
+                                    Some(t) => taus[d] = t,
+                                    None => break,
+                                }
+                            }
+                            if cancel.load(Ordering::Relaxed) {
+                                break;
+                            }
+                            let nn = item.voxels.normal[i];
+                            let block = Block {
+                                centre,
+                                scale,
+                                colour: [e[0] as f64, e[1] as f64, e[2] as f64],
+                                alpha: 1.0,
+                                normal: DVec3::new(nn[0] as f64, nn[1] as f64, nn[2] as f64),
+                            };
+                            if let Some(v) = ctx.prepare_block(&block, &|d| taus[d] as f64, None) {
+                                let k = (-v.tau_view).exp();
+                                splat(&mut film, &v.kernel, [v.colour[0] * k, v.colour[1] * k, v.colour[2] * k], &mut scratch);
+                                n += 1;
+                            }
+                        }
+                        blocks.fetch_add(n, Ordering::Relaxed);
+                    }
+                    film
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("a splat worker panicked")).collect()
+    });
+    if let Some(e) = first_error.into_inner().unwrap() {
+        return Err(e.into());
+    }
+    let mut film = Film::new(camera.width, camera.height);
+    for f in &films {
+        film.merge(f);
+    }
+    let stats = StreamStats {
+        bricks_considered: selection.considered,
+        bricks_rendered: selection.bricks.len() as u64,
+        bricks_culled: selection.culled,
+        bricks_per_level: selection.per_level,
+        blocks_splatted: blocks.into_inner() as u64,
+        planes_requested: planes.into_inner() as u64,
+        cache: source.cache_stats().unwrap_or_default(),
+        seconds_select,
+        seconds_render: t1.elapsed().as_secs_f64(),
+    };
+    Ok((film, stats))
+}
