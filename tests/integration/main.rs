@@ -6,4 +6,5 @@ mod model;
 mod readers;
 mod render;
 mod store;
+mod stream;
 mod util;

@@ -1,0 +1,200 @@
+//! The streaming renderer: the same bytes for any workers, loaders, cache budget and loader
+//! order; level 0 from the file against the in-memory renderer; level of detail keeps the
+//! image's energy; culling; a failing brick stops the render with its name.
+
+use crate::util::*;
+use freevoxel::model::directions::Lookup;
+use freevoxel::model::synth::{Synth, SynthKind};
+use freevoxel::render::camera::Camera;
+use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
+use freevoxel::render::light::{Light, Lighting};
+use freevoxel::render::lod::LodOptions;
+use freevoxel::render::pipeline::{render_stream, BrickSource, StreamOptions};
+use freevoxel::store::cache::BrickCache;
+use freevoxel::store::format::Quant;
+use freevoxel::store::pack::{pack, PackOptions};
+use freevoxel::store::reader::{BrickVoxels, FvFile, ReadError};
+use std::path::Path;
+use std::sync::Arc;
+
+fn packed(n: usize, quant: Quant, brick: u32) -> (tempfile::TempDir, Arc<FvFile>, freevoxel::model::volume::Volume) {
+    let vol = blobs(n);
+    let ctf = smooth_tf(0.3).compile(1.0).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("b.fv");
+    let mut s = MemSource(vol.clone(), 0);
+    pack(&mut s, &ctf, &path, &PackOptions { brick, quant, ..PackOptions::default() }, &|_, _| {}).unwrap();
+    let f = Arc::new(FvFile::open(&path).unwrap());
+    (dir, f, vol)
+}
+
+struct MemSource(freevoxel::model::volume::Volume, usize);
+impl freevoxel::model::volume::SlabReader for MemSource {
+    fn info(&self) -> &freevoxel::model::volume::VolumeInfo {
+        &self.0.info
+    }
+    fn path(&self) -> &Path {
+        Path::new("<memory>")
+    }
+    fn remaining_slices(&self) -> usize {
+        self.0.info.dims[2] - self.1
+    }
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), freevoxel::model::volume::VolumeError> {
+        let s = self.0.info.slice_len();
+        out.copy_from_slice(&self.0.data[self.1 * s..self.1 * s + out.len()]);
+        self.1 += out.len() / s;
+        Ok(())
+    }
+}
+
+fn lit() -> SplatOptions {
+    SplatOptions {
+        attenuation: Attenuation::Lattice(Lookup::Interpolate),
+        lighting: Lighting { lights: vec![Light::from_angles(30.0, 40.0, [1.0, 0.9, 0.8])], ambient: 0.2 },
+        ..SplatOptions::default()
+    }
+}
+
+#[test]
+fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48)] {
+        let mut reference = None;
+        for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 1 << 30, None), (2, 1, 0, Some(7)), (2, 3, 200_000, Some(99)), (1, 2, 50_000, Some(3))] {
+            let cache = BrickCache::new(f.clone(), budget);
+            let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle };
+            let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
+            assert!(st.bricks_rendered > 10);
+            if budget == 0 {
+                assert_eq!(st.cache.hits, 0);
+            }
+            match &reference {
+                None => reference = Some(film),
+                Some(r) => assert!(*r == film, "workers {workers} loaders {loaders} budget {budget} order {shuffle:?} changed the image"),
+            }
+        }
+    }
+}
+
+#[test]
+fn level_zero_from_the_file_matches_the_in_memory_renderer() {
+    let (_d, f, vol) = packed(40, Quant::U16, 8);
+    let (fv, _) = build(&vol, &smooth_tf(0.3));
+    for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 80, 80), Camera::orbit(&vol.info, -50.0, 10.0, 1.3, Some(40.0), 80, 64)] {
+        let mem = render(&fv, &cam, &lit(), None).unwrap().to_rgb();
+        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
+        let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
+        let p = psnr(&mem, &film.to_rgb());
+        // Half-float emission, 16-bit attenuation, octahedral normals: measured 60+ dB.
+        assert!(p > 55.0, "{p:.1} dB");
+    }
+}
+
+#[test]
+fn coarser_levels_keep_the_energy_of_a_translucent_medium() {
+    // A thin, barely absorbing medium: the image is nearly the sum of emission, which the
+    // energy-preserving hierarchy keeps at every level.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.fv");
+    let tf = constant_tf([0.8, 0.6, 0.4], 0.002).compile(1.0).unwrap();
+    let mut s = Synth::new(SynthKind::MarschnerLobb, 48).unwrap();
+    pack(&mut s, &tf, &path, &PackOptions { brick: 8, quant: Quant::U16, ..PackOptions::default() }, &|_, _| {}).unwrap();
+    let f = Arc::new(FvFile::open(&path).unwrap());
+    let info = freevoxel::store::pack::volume_info(&f.header);
+    let cam = Camera::orbit(&info, 15.0, 25.0, 0.8, None, 96, 96);
+    let energy = |lod_pixels: f64| -> (f64, Vec<u64>) {
+        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let opts = StreamOptions { lod: LodOptions { lod_pixels, occlusion: 0.0 }, ..StreamOptions::default() };
+        let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
+        (film.to_rgb().iter().map(|&v| v as f64).sum(), st.bricks_per_level)
+    };
+    let (e0, l0) = energy(0.0);
+    assert_eq!(l0[1..].iter().sum::<u64>(), 0);
+    for lp in [3.0, 6.0, 100.0] {
+        let (e, levels) = energy(lp);
+        assert_eq!(levels[0], 0, "lod {lp}: {levels:?}");
+        assert!((e / e0 - 1.0).abs() < 0.01, "lod {lp} ({levels:?}): energy {e} vs {e0}");
+    }
+}
+
+#[test]
+fn culling_skips_what_the_view_does_not_need() {
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    let cache = BrickCache::new(f.clone(), 1 << 30);
+    let opts = StreamOptions { lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
+    // Zoomed in on one corner: bricks outside the view are not read.
+    let cam = Camera::orbit(&vol.info, 0.0, 0.0, 4.0, None, 48, 48);
+    let (_, st) = render_stream(&cache, &cam, &opts).unwrap();
+    assert!(st.bricks_culled.frustum > 0, "{st:?}");
+    assert!(st.bricks_culled.empty > 0, "{st:?}");
+    let read: u64 = st.cache.misses;
+    let total: u64 = f.entries.iter().filter(|e| !e.is_empty()).count() as u64 * 27;
+    assert!(read * 4 < total, "read {read} of {total} frames");
+    // Only the planes the view looks up: an axis view needs one direction per brick.
+    assert_eq!(st.planes_requested, st.bricks_rendered);
+}
+
+#[test]
+fn occlusion_culling_stays_within_its_bound() {
+    // An opaque slab in front of the blobs (seen from +z).
+    let n = 32;
+    let vol = volume([n, n, n], [1.0; 3], |x, y, z| {
+        let blob = 0.8 * (-((x - 16.0).powi(2) + (y - 16.0).powi(2) + (z - 10.0).powi(2)) / 40.0).exp();
+        if z > 24.0 { 1.2 } else { blob }
+    });
+    let tf = smooth_tf(0.95).compile(1.0).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("o.fv");
+    let mut s = MemSource(vol.clone(), 0);
+    pack(&mut s, &tf, &path, &PackOptions { brick: 8, quant: Quant::U16, ..PackOptions::default() }, &|_, _| {}).unwrap();
+    let f = Arc::new(FvFile::open(&path).unwrap());
+    let cam = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64);
+    let run = |occlusion: f64| {
+        let cache = BrickCache::new(f.clone(), 1 << 30);
+        render_stream(&cache, &cam, &StreamOptions { lod: LodOptions { lod_pixels: 0.0, occlusion }, ..StreamOptions::default() }).unwrap()
+    };
+    let (all, _) = run(0.0);
+    let threshold = 1e-3;
+    let (culled, st) = run(threshold);
+    assert!(st.bricks_culled.occluded > 0, "{st:?}");
+    // Bound: threshold * brick * max emission per pixel (no lights).
+    let bound = threshold * 8.0 * f.entries.iter().map(|e| e.emax as f64).fold(0.0, f64::max);
+    let err = max_abs(&all.to_rgb(), &culled.to_rgb());
+    assert!(err <= bound, "error {err} above the bound {bound}");
+}
+
+/// A source that fails on one brick.
+struct Faulty {
+    inner: BrickCache,
+    bad: u64,
+}
+
+impl BrickSource for Faulty {
+    fn file(&self) -> &FvFile {
+        self.inner.file()
+    }
+    fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError> {
+        if brick == self.bad {
+            return Err(ReadError::Frame { file: "faulty.fv".into(), brick, level: 0, coord: [0; 3], frame: 0, detail: "injected I/O error".into() });
+        }
+        self.inner.voxels(brick)
+    }
+    fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError> {
+        self.inner.tau(brick, d)
+    }
+}
+
+#[test]
+fn a_failing_brick_stops_the_render_and_is_named() {
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    let cam = Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64);
+    let opts = StreamOptions { lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders: 2, workers: 2, ..StreamOptions::default() };
+    let cache = BrickCache::new(f.clone(), 1 << 30);
+    let (_, st) = render_stream(&cache, &cam, &opts).unwrap();
+    assert!(st.bricks_rendered > 5);
+    let bad = f.entries.iter().enumerate().filter(|(_, e)| !e.is_empty() && e.level == 0).nth(3).unwrap().0 as u64;
+    let faulty = Faulty { inner: BrickCache::new(f.clone(), 1 << 30), bad };
+    let e = render_stream(&faulty, &cam, &opts).unwrap_err();
+    assert!(e.to_string().contains(&format!("brick {bad}")) && e.to_string().contains("injected"), "{e}");
+}
