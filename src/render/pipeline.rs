@@ -45,6 +45,16 @@ impl BrickSource for BrickCache {
     }
 }
 
+/// Called with (bricks splatted, bricks selected) as a frame goes.
+#[derive(Clone)]
+pub struct Progress(pub Arc<dyn Fn(u64, u64) + Send + Sync>);
+
+impl std::fmt::Debug for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Progress")
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct StreamOptions {
     pub splat: SplatOptions,
@@ -55,11 +65,12 @@ pub struct StreamOptions {
     pub workers: usize,
     /// Loader order: None walks the selection in order; Some(seed) shuffles it.
     pub shuffle: Option<u64>,
+    pub progress: Option<Progress>,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None }
     }
 }
 
@@ -137,6 +148,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let cancel = AtomicBool::new(false);
     let planes = AtomicUsize::new(0);
     let blocks = AtomicUsize::new(0);
+    let bricks_done = AtomicUsize::new(0);
+    let total = order.len() as u64;
     let fail = |e: ReadError| {
         first_error.lock().unwrap().get_or_insert(e);
         cancel.store(true, Ordering::SeqCst);
@@ -191,7 +204,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let handles: Vec<_> = (0..workers)
             .map(|_| {
                 let rx = rx.clone();
-                let (cancel, ctx, fail, planes, blocks) = (&cancel, &ctx, &fail, &planes, &blocks);
+                let (cancel, ctx, fail, planes, blocks, bricks_done) = (&cancel, &ctx, &fail, &planes, &blocks, &bricks_done);
                 s.spawn(move || {
                     let mut film = Film::new(camera.width, camera.height);
                     let mut scratch = Vec::new();
@@ -261,6 +274,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             }
                         }
                         blocks.fetch_add(n, Ordering::Relaxed);
+                        let done = bricks_done.fetch_add(1, Ordering::Relaxed) as u64 + 1;
+                        if let Some(p) = &opts.progress {
+                            (p.0)(done, total);
+                        }
                     }
                     film
                 })

@@ -343,6 +343,10 @@ pub struct RenderArgs {
     /// .fv input: attenuation below which a brick counts as occluded (0: no occlusion culling).
     #[arg(long, default_value_t = 1.0 / 1024.0)]
     pub occlusion: f64,
+    /// Render a turntable of N frames (azimuth stepping by 360/N): numbered PNGs, or an
+    /// animated GIF when the output ends in .gif. The brick cache is kept between frames.
+    #[arg(long)]
+    pub orbit: Option<usize>,
     /// .fv input: loader threads.
     #[arg(long, default_value_t = 1)]
     pub loaders: usize,
@@ -381,6 +385,7 @@ pub struct RenderJob {
     pub lod: freevoxel::render::lod::LodOptions,
     pub cache_bytes: u64,
     pub loaders: usize,
+    pub orbit: Option<usize>,
     pub kernel_sigma: f64,
     pub step: f64,
     pub float_out: Option<PathBuf>,
@@ -469,6 +474,14 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     if !(a.occlusion.is_finite() && (0.0..1.0).contains(&a.occlusion)) {
         bail!("--occlusion {}: must lie in [0, 1)", a.occlusion);
     }
+    if let Some(n) = a.orbit {
+        if n == 0 || n > 3600 {
+            bail!("--orbit {n}: between 1 and 3600 frames");
+        }
+        if a.eye.is_some() {
+            bail!("--orbit turns the orbit camera; it does not combine with --eye");
+        }
+    }
     if a.loaders == 0 || a.loaders > 64 {
         bail!("--loaders {}: must be between 1 and 64", a.loaders);
     }
@@ -509,6 +522,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         lod: freevoxel::render::lod::LodOptions { lod_pixels: a.lod_pixels, occlusion: a.occlusion },
         cache_bytes: a.cache_mb << 20,
         loaders: a.loaders,
+        orbit: a.orbit,
         kernel_sigma: a.kernel_sigma,
         step: a.step,
         float_out: a.float_out.clone(),
@@ -519,6 +533,16 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
 }
 
 impl RenderJob {
+    /// The camera of turntable frame `i` of `n`.
+    pub fn orbit_camera(&self, info: &VolumeInfo, i: usize, n: usize) -> Result<Camera> {
+        match &self.view {
+            View::Orbit { azimuth, elevation, zoom, perspective } => {
+                Ok(Camera::orbit(info, azimuth + 360.0 * i as f64 / n as f64, *elevation, *zoom, *perspective, self.width, self.height))
+            }
+            View::Explicit { .. } => bail!("--orbit needs the orbit camera"),
+        }
+    }
+
     pub fn camera(&self, info: &VolumeInfo) -> Result<Camera> {
         let (w, h) = (self.width, self.height);
         Ok(match &self.view {

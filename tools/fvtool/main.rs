@@ -71,6 +71,9 @@ fn render_cmd(a: RenderArgs) -> Result<()> {
     if job.input.is_fv() {
         return render_fv(&job);
     }
+    if job.orbit.is_some() {
+        bail!("--orbit renders .fv files (fvtool pack the volume first)");
+    }
     let mut reader = job.input.open()?;
     let vol = Volume::read_all(reader.as_mut()).with_context(|| format!("reading {}", job.input.label))?;
     run_render(&vol, &job)
@@ -147,31 +150,64 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
     }
     let file = std::sync::Arc::new(FvFile::open(path)?);
     let info = freevoxel::store::pack::volume_info(&file.header);
-    let camera = job.camera(&info)?;
     let cache = BrickCache::new(file.clone(), job.cache_bytes);
-    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None };
-    let (film, st) = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()))?;
-    let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
-    write_image(&job.output, &img, job.png_depth)?;
-    if let Some(f) = &job.float_out {
-        write_float(f, &img)?;
+    let frames = job.orbit.unwrap_or(1);
+    let bar = progress_bar(0, "render");
+    let b2 = bar.clone();
+    let progress = freevoxel::render::pipeline::Progress(std::sync::Arc::new(move |done, total| {
+        b2.set_length(total);
+        b2.set_position(done);
+    }));
+    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress) };
+    let mut images = Vec::new();
+    let mut frame_seconds = Vec::new();
+    let mut last = None;
+    for i in 0..frames {
+        let t = Instant::now();
+        let camera = if job.orbit.is_some() { job.orbit_camera(&info, i, frames)? } else { job.camera(&info)? };
+        bar.set_message(if frames > 1 { format!("frame {}/{frames}", i + 1) } else { "render".into() });
+        let (film, st) = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()))?;
+        let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
+        frame_seconds.push(t.elapsed().as_secs_f64());
+        if frames == 1 {
+            write_image(&job.output, &img, job.png_depth)?;
+            if let Some(f) = &job.float_out {
+                write_float(f, &img)?;
+            }
+        } else if is_gif(&job.output) {
+            images.push(img);
+        } else {
+            write_image(&numbered(&job.output, i, frames), &img, job.png_depth)?;
+        }
+        last = Some(st);
     }
+    bar.finish_and_clear();
+    if frames > 1 && is_gif(&job.output) {
+        write_gif(&job.output, &images)?;
+    }
+    let st = last.expect("at least one frame");
+    let cache_stats = cache.stats();
+    let mut warm: Vec<f64> = frame_seconds.iter().skip(1).copied().collect();
+    warm.sort_by(f64::total_cmp);
     let json = serde_json::json!({
         "input": job.input.label,
+        "frames": frames,
         "bricks_considered": st.bricks_considered,
         "bricks_rendered": st.bricks_rendered,
         "bricks_culled": st.bricks_culled,
         "bricks_per_level": st.bricks_per_level,
         "blocks_splatted": st.blocks_splatted,
         "planes_requested": st.planes_requested,
-        "cache_hits": st.cache.hits,
-        "cache_misses": st.cache.misses,
-        "cache_evictions": st.cache.evictions,
-        "cache_peak_bytes": st.cache.peak_bytes,
-        "bytes_read": st.cache.bytes_read,
-        "bytes_decoded": st.cache.bytes_decoded,
+        "cache_hits": cache_stats.hits,
+        "cache_misses": cache_stats.misses,
+        "cache_evictions": cache_stats.evictions,
+        "cache_peak_bytes": cache_stats.peak_bytes,
+        "bytes_read": cache_stats.bytes_read,
+        "bytes_decoded": cache_stats.bytes_decoded,
         "seconds_select": st.seconds_select,
         "seconds_render": st.seconds_render,
+        "seconds_first_frame": frame_seconds[0],
+        "seconds_warm_frame_median": warm.get(warm.len() / 2).copied(),
         "seconds": t_all.elapsed().as_secs_f64(),
         "peak_rss_bytes": peak_rss_bytes(),
     });
@@ -182,6 +218,35 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
         freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
+}
+
+fn is_gif(p: &Path) -> bool {
+    p.extension().is_some_and(|e| e.eq_ignore_ascii_case("gif"))
+}
+
+/// `turn.png` -> `turn_007.png`.
+fn numbered(p: &Path, i: usize, n: usize) -> std::path::PathBuf {
+    let digits = (n - 1).max(1).to_string().len();
+    let stem = p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let ext = p.extension().map(|e| e.to_string_lossy().to_string()).unwrap_or_else(|| "png".into());
+    p.with_file_name(format!("{stem}_{i:0digits$}.{ext}"))
+}
+
+fn write_gif(path: &Path, frames: &[RgbImage]) -> Result<()> {
+    let mut bytes = Vec::new();
+    {
+        let mut enc = image::codecs::gif::GifEncoder::new_with_speed(&mut bytes, 10);
+        enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
+        for f in frames {
+            let rgba: Vec<u8> = f.data.chunks_exact(3).flat_map(|p| {
+                let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+                [q(p[0]), q(p[1]), q(p[2]), 255]
+            }).collect();
+            let buf = image::RgbaImage::from_raw(f.width as u32, f.height as u32, rgba).context("frame size")?;
+            enc.encode_frame(image::Frame::from_parts(buf, 0, 0, image::Delay::from_numer_denom_ms(80, 1)))?;
+        }
+    }
+    freevoxel::store::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 fn write_float(path: &Path, img: &RgbImage) -> Result<()> {
