@@ -37,6 +37,8 @@ pub enum Command {
     Verify(FileArgs),
     /// Write a procedural volume of any size as NRRD, slice by slice.
     Synth(SynthArgs),
+    /// Convert any input volume to a detached float32 NRRD (for other tools), slice by slice.
+    Convert(Box<ConvertArgs>),
 }
 
 #[derive(Args)]
@@ -100,6 +102,15 @@ pub struct FileArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Args)]
+pub struct ConvertArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Output NRRD header (.nhdr; float32 samples go beside it as .raw).
+    #[arg(short, long)]
+    pub output: PathBuf,
 }
 
 #[derive(Args)]

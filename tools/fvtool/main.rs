@@ -29,6 +29,7 @@ fn main() {
         Command::Info(a) => pack::info_cmd(a),
         Command::Verify(a) => pack::verify_cmd(a),
         Command::Synth(a) => pack::synth_cmd(a),
+        Command::Convert(a) => pack::convert_cmd(*a),
     };
     if let Err(e) = result {
         eprintln!("fvtool: error: {e}");

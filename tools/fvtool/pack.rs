@@ -1,6 +1,6 @@
 //! `fvtool pack`, `info`, `verify` and `synth`.
 
-use crate::args::{parse_input, FileArgs, FilterArg, PackArgs, QuantArg, SynthArgs};
+use crate::args::{parse_input, ConvertArgs, FileArgs, FilterArg, PackArgs, QuantArg, SynthArgs};
 use crate::{peak_rss_bytes, progress_bar};
 use anyhow::{anyhow, bail, Context, Result};
 use freevoxel::model::synth::{Synth, SynthKind};
@@ -112,6 +112,7 @@ pub fn info_cmd(a: FileArgs) -> Result<()> {
         "empty_bricks": f.entries.iter().filter(|e| e.is_empty()).count(),
         "quantisation": format!("{:?}", h.quant).to_lowercase(),
         "filter": format!("{:?}", h.filter).to_lowercase(),
+        "tf": f.tf,
         "file_bytes": file_bytes,
         "bytes_per_voxel": file_bytes as f64 / voxels as f64,
         "voxel_frame_bytes": voxel_bytes, "direction_frame_bytes": dir_bytes,
@@ -158,5 +159,17 @@ pub fn synth_cmd(a: SynthArgs) -> Result<()> {
     freevoxel::store::write_nrrd(&a.output, &mut s, &|d, _| bar.set_position(d)).with_context(|| format!("writing {}", a.output.display()))?;
     bar.finish_and_clear();
     eprintln!("wrote {} and its .raw", a.output.display());
+    Ok(())
+}
+
+pub fn convert_cmd(a: ConvertArgs) -> Result<()> {
+    let input = parse_input(&a.input)?;
+    if input.is_fv() {
+        bail!("{}: a .fv file holds attenuation, not the scalar volume", input.label);
+    }
+    let mut r = input.open()?;
+    let bar = progress_bar(r.info().dims[2] as u64, "convert");
+    freevoxel::store::write_nrrd(&a.output, r.as_mut(), &|d, _| bar.set_position(d)).with_context(|| format!("writing {}", a.output.display()))?;
+    bar.finish_and_clear();
     Ok(())
 }
