@@ -47,6 +47,13 @@ impl Default for SplatOptions {
 /// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
 pub const DEFAULT_KERNEL_SIGMA: f64 = 0.6;
 
+/// Contributions below this (in units of full intensity) are not splatted: blocks all but
+/// hidden behind others, or all but transparent. A block covers at most about one unit of a
+/// pixel's ray and a ray meets at most a few thousand blocks, so a pixel loses at most about
+/// 4096 * 2^-30 = 2^-18 of full intensity, a quarter of one 16-bit step. The decision depends
+/// on the block alone, so it does not disturb determinism.
+pub const MIN_CONTRIBUTION: f64 = 1.0 / (1u64 << 30) as f64;
+
 /// A perspective voxel nearer the eye than this many kernel reaches is splatted in ray space.
 const NEAR_REACHES: f64 = 20.0;
 
@@ -100,6 +107,8 @@ pub struct FrameContext<'a> {
     light_index_dir: Vec<DVec3>,
     /// Orthographic view: one lookup for all voxels.
     fixed_view: Option<(DVec3, DirectionWeights)>,
+    /// The edge of a level-0 block's cube (world).
+    edge: f64,
 }
 
 /// Edge of the cube a voxel counts as: the cube root of its volume.
@@ -259,7 +268,7 @@ impl<'a> FrameContext<'a> {
             let d = to_index_dir(info, -camera.forward);
             Some((d, directions::lookup(d, lookup)))
         };
-        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view })
+        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info) })
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
@@ -273,7 +282,7 @@ impl<'a> FrameContext<'a> {
             centre: DVec3::new(c[0] as f64 + 0.5, c[1] as f64 + 0.5, c[2] as f64 + 0.5),
             scale: 1.0,
             colour: [col[0] as f64, col[1] as f64, col[2] as f64],
-            alpha: -(-(fv.sigma[r] as f64) * voxel_edge(self.info)).exp_m1(),
+            alpha: -(-(fv.sigma[r] as f64) * self.edge).exp_m1(),
             normal: DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64),
         };
         let grid = &fv.sigma_grid;
@@ -349,7 +358,7 @@ impl<'a> FrameContext<'a> {
                 march(b.centre, view_dir, max_len)
             }
         };
-        let edge = voxel_edge(info) * b.scale;
+        let edge = self.edge * b.scale;
         let cross = edge * edge;
         let kernel = match (screen_kernel, rect) {
             (Some(footprint), _) => {
@@ -422,7 +431,10 @@ impl<'a> FrameContext<'a> {
     pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut Vec<f64>) {
         if let Some(v) = self.prepare(fv, r) {
             let e = v.alpha * (-v.tau_view).exp();
-            splat(film, &v.kernel, [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e], scratch);
+            let c = [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e];
+            if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
+                splat(film, &v.kernel, c, scratch);
+            }
         }
     }
 }

@@ -9,7 +9,7 @@
 //! brick.
 
 use super::camera::Camera;
-use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions};
+use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
 use super::lod::{select, Culled, LodOptions};
 use super::splat::{splat, Film};
 use crate::model::directions::COUNT;
@@ -208,12 +208,14 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                 s.spawn(move || {
                     let mut film = Film::new(camera.width, camera.height);
                     let mut scratch = Vec::new();
+                    let mut needed = Vec::with_capacity(8);
                     for mut item in rx.iter() {
                         if cancel.load(Ordering::SeqCst) {
                             continue; // drain, so that no loader waits on a full channel
                         }
                         let (l, c) = file.layout.brick_at(item.brick);
                         let scale = (1u64 << l) as f64;
+                        needed.clear();
                         let mut n = 0;
                         for i in 0..b * b * b {
                             let e = item.voxels.emission[i];
@@ -236,7 +238,6 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 }
                                 Some(item.tau[d].as_ref().unwrap()[i])
                             };
-                            let mut needed = Vec::new();
                             let (bx, by, bz) = (i % b, (i / b) % b, i / (b * b));
                             let centre = DVec3::new(
                                 ((c[0] as usize * b + bx) as f64 + 0.5) * scale,
@@ -248,7 +249,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 info.origin[1] + centre.y * info.spacing[1],
                                 info.origin[2] + centre.z * info.spacing[2],
                             );
-                            ctx.directions_at(world, &mut needed);
+                            // Orthographic: every block looks up the same directions.
+                            if perspective || needed.is_empty() {
+                                needed.clear();
+                                ctx.directions_at(world, &mut needed);
+                            }
                             let mut taus = [0f32; COUNT];
                             for &d in &needed {
                                 match tau_of(d, &mut item) {
@@ -269,8 +274,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             };
                             if let Some(v) = ctx.prepare_block(&block, &|d| taus[d] as f64, None) {
                                 let k = (-v.tau_view).exp();
-                                splat(&mut film, &v.kernel, [v.colour[0] * k, v.colour[1] * k, v.colour[2] * k], &mut scratch);
-                                n += 1;
+                                let c = [v.colour[0] * k, v.colour[1] * k, v.colour[2] * k];
+                                if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
+                                    splat(&mut film, &v.kernel, c, &mut scratch);
+                                    n += 1;
+                                }
                             }
                         }
                         blocks.fetch_add(n, Ordering::Relaxed);

@@ -60,8 +60,9 @@ impl Film {
 #[inline]
 pub fn to_fixed(v: f64) -> u64 {
     debug_assert!(v >= 0.0 || v.is_nan(), "negative contribution {v}");
-    // `as` saturates and maps NaN to 0; both are outside the model anyway.
-    (v * FIXED_SCALE).round() as u64
+    // Round half up (v >= 0), without the libm call of f64::round. `as` saturates and maps
+    // NaN to 0; both are outside the model anyway.
+    (v * FIXED_SCALE + 0.5) as u64
 }
 
 /// A projected footprint: centre in continuous pixel coordinates and 2x2 covariance (pixels^2).
@@ -119,14 +120,27 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
         let cut2 = CUTOFF * CUTOFF;
         scratch.clear();
         let mut total = 0.0;
+        // Along a row the exponent is a quadratic in x, so each weight is the previous one
+        // times a ratio that itself changes by a constant factor: two multiplications a pixel
+        // instead of an exp. Rows restart from an exact exp, so errors do not accumulate
+        // past one row (about 1e-15 relative).
+        let step = (-ia).exp(); // ratio of successive ratios: exp(-(ia * ((dx+1)^2 - dx^2) ...)
         for y in y0..y1 {
             let dy = y as f64 + 0.5 - fp.cy;
-            for x in x0..x1 {
-                let dx = x as f64 + 0.5 - fp.cx;
+            let dx0 = x0 as f64 + 0.5 - fp.cx;
+            let q0 = ia * dx0 * dx0 + 2.0 * ib * dx0 * dy + ic * dy * dy;
+            let mut w = (-0.5 * q0).exp();
+            // w(dx + 1) / w(dx) = exp(-0.5 * (ia * (2 dx + 1) + 2 ib dy)).
+            let mut ratio = (-0.5 * (ia * (2.0 * dx0 + 1.0) + 2.0 * ib * dy)).exp();
+            let mut dx = dx0;
+            for _ in x0..x1 {
                 let q = ia * dx * dx + 2.0 * ib * dx * dy + ic * dy * dy;
-                let w = if q <= cut2 { (-0.5 * q).exp() } else { 0.0 };
-                total += w;
-                scratch.push(w);
+                let wt = if q <= cut2 { w } else { 0.0 };
+                total += wt;
+                scratch.push(wt);
+                w *= ratio;
+                ratio *= step;
+                dx += 1.0;
             }
         }
         if total > 0.0 {

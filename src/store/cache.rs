@@ -108,8 +108,7 @@ impl BrickCache {
         let f = &self.file;
         match self.get((brick, 1 + d as u8), || {
             let read = f.entries[brick as usize].frames[1 + d].len as u64;
-            let a = f.attenuation(brick, d)?;
-            let tau: Vec<f32> = a.iter().map(|&a| if a > 0.0 { (-a.ln()).min(TAU_MAX) } else { TAU_MAX }).collect();
+            let tau = f.tau_plane(brick, d, TAU_MAX)?;
             let size = (tau.len() * 4) as u64;
             Ok((Decoded::Tau(Arc::new(tau)), size, read))
         })? {

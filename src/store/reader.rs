@@ -24,6 +24,31 @@ pub enum ReadError {
 /// The bytes of a file: a memory map, or a buffer (tests, fuzzing).
 type Bytes = Box<dyn std::ops::Deref<Target = [u8]> + Send + Sync>;
 
+thread_local! {
+    /// One zstd context per thread: creating one per frame costs more than small frames take.
+    static DECOMPRESSOR: std::cell::RefCell<zstd::bulk::Decompressor<'static>> =
+        std::cell::RefCell::new(zstd::bulk::Decompressor::new().expect("a zstd context"));
+}
+
+/// Half float bits to f32, for every bit pattern.
+fn f16_table() -> &'static [f32] {
+    static T: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    T.get_or_init(|| (0..=u16::MAX).map(|b| half::f16::from_bits(b).to_f32()).collect())
+}
+
+/// Octahedral normal bytes to a unit vector, for every pair.
+fn normal_table() -> &'static [[f32; 3]] {
+    static T: std::sync::OnceLock<Vec<[f32; 3]>> = std::sync::OnceLock::new();
+    T.get_or_init(|| (0..=u16::MAX).map(|b| decode_normal(b.to_le_bytes())).collect())
+}
+
+/// Quantised attenuation to optical depth, for every value of a quantisation (attenuation 0
+/// maps to `tau_max`).
+fn tau_table(q: Quant, tau_max: f32) -> Vec<f32> {
+    let n = q.max() as usize + 1;
+    (0..n).map(|v| if v == 0 { tau_max } else { (-(v as f64 / q.max()).ln()).min(tau_max as f64) as f32 }).collect()
+}
+
 pub struct FvFile {
     path: PathBuf,
     map: Bytes,
@@ -31,6 +56,7 @@ pub struct FvFile {
     pub layout: Layout,
     pub tf: TransferFunction,
     pub entries: Vec<IndexEntry>,
+    tau_tables: std::sync::OnceLock<Vec<f32>>,
 }
 
 /// A decoded voxel frame: per block, premultiplied emission, extinction (per world length) and
@@ -78,7 +104,7 @@ impl FvFile {
             .map(|(i, b)| IndexEntry::decode(b, i as u64, &layout, payload_end))
             .collect::<Result<Vec<_>, _>>()
             .map_err(fmt)?;
-        Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, entries })
+        Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, entries, tau_tables: std::sync::OnceLock::new() })
     }
 
     pub fn path(&self) -> &Path {
@@ -120,7 +146,9 @@ impl FvFile {
     pub fn frame(&self, brick: u64, frame: usize) -> Result<Vec<u8>, ReadError> {
         let raw = self.raw_frame(brick, frame)?;
         let want = self.header.frame_len(frame);
-        let out = zstd::bulk::decompress(raw, want).map_err(|e| self.frame_err(brick, frame, format!("zstd: {e}")))?;
+        let out = DECOMPRESSOR
+            .with(|d| d.borrow_mut().decompress(raw, want))
+            .map_err(|e| self.frame_err(brick, frame, format!("zstd: {e}")))?;
         if out.len() != want {
             return Err(self.frame_err(brick, frame, format!("decompresses to {} bytes, expected {want}", out.len())));
         }
@@ -133,10 +161,11 @@ impl FvFile {
         let mut emission = vec![[0f32; 3]; n];
         let mut sigma = vec![0f32; n];
         let mut normal = vec![[0f32; 3]; n];
+        let (f16s, normals) = (f16_table(), normal_table());
         for i in 0..n {
             for c in 0..4 {
                 let o = 2 * (c * n + i);
-                let v = half::f16::from_bits(u16::from_le_bytes([raw[o], raw[o + 1]])).to_f32();
+                let v = f16s[u16::from_le_bytes([raw[o], raw[o + 1]]) as usize];
                 if !(v.is_finite() && v >= 0.0) {
                     return Err(self.frame_err(brick, 0, format!("{} {v} at block {i}", if c < 3 { "emission" } else { "extinction" })));
                 }
@@ -146,7 +175,7 @@ impl FvFile {
                     sigma[i] = v;
                 }
             }
-            normal[i] = decode_normal([raw[8 * n + 2 * i], raw[8 * n + 2 * i + 1]]);
+            normal[i] = normals[u16::from_le_bytes([raw[8 * n + 2 * i], raw[8 * n + 2 * i + 1]]) as usize];
         }
         Ok(BrickVoxels { emission, sigma, normal })
     }
@@ -160,6 +189,19 @@ impl FvFile {
         Ok(match q {
             Quant::U8 => raw.iter().map(|&a| a as f32 * inv).collect(),
             Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f32 * inv).collect(),
+        })
+    }
+
+    /// Optical depth toward lattice direction `d` of every block of a brick, capped at
+    /// `tau_max` (where the stored attenuation is 0).
+    pub fn tau_plane(&self, brick: u64, d: usize, tau_max: f32) -> Result<Vec<f32>, ReadError> {
+        assert!(d < COUNT, "direction index {d}");
+        let raw = self.frame(brick, 1 + d)?;
+        let q = self.header.quant;
+        let table = self.tau_tables.get_or_init(|| tau_table(q, tau_max));
+        Ok(match q {
+            Quant::U8 => raw.iter().map(|&a| table[a as usize]).collect(),
+            Quant::U16 => raw.chunks_exact(2).map(|c| table[u16::from_le_bytes([c[0], c[1]]) as usize]).collect(),
         })
     }
 

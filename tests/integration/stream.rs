@@ -62,7 +62,7 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
         let mut reference = None;
         for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 1 << 30, None), (2, 1, 0, Some(7)), (2, 3, 200_000, Some(99)), (1, 2, 50_000, Some(3))] {
             let cache = BrickCache::new(f.clone(), budget);
-            let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle };
+            let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle, progress: None };
             let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
             assert!(st.bricks_rendered > 10);
             if budget == 0 {
