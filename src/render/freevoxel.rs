@@ -392,13 +392,9 @@ impl<'a> FrameContext<'a> {
 
     /// The lattice directions the view looks up for a block at world point `p`.
     pub fn view_directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
-        let lookup = match self.opts.attenuation {
-            Attenuation::Lattice(l) => l,
-            Attenuation::Oracle => Lookup::Interpolate,
-        };
         let view = match &self.fixed_view {
             Some((_, w)) => *w,
-            None => directions::lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), lookup),
+            None => directions::lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), self.lookup_mode()),
         };
         for (d, _) in view.iter() {
             if !out.contains(&d) {
@@ -409,15 +405,8 @@ impl<'a> FrameContext<'a> {
 
     /// The lattice directions a block at world point `p` may look up (view and lights).
     pub fn directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
-        let lookup = match self.opts.attenuation {
-            Attenuation::Lattice(l) => l,
-            Attenuation::Oracle => Lookup::Interpolate,
-        };
-        let view = match &self.fixed_view {
-            Some((_, w)) => *w,
-            None => directions::lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), lookup),
-        };
-        for w in std::iter::once(&view).chain(&self.light_weights) {
+        self.view_directions_at(p, out);
+        for w in &self.light_weights {
             for (d, _) in w.iter() {
                 if !out.contains(&d) {
                     out.push(d);
@@ -435,6 +424,14 @@ impl<'a> FrameContext<'a> {
             if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
                 splat(film, &v.kernel, c, scratch);
             }
+        }
+    }
+
+    /// How stored directions are looked up (the oracle uses interpolation where it needs any).
+    fn lookup_mode(&self) -> Lookup {
+        match self.opts.attenuation {
+            Attenuation::Lattice(l) => l,
+            Attenuation::Oracle => Lookup::Interpolate,
         }
     }
 }
