@@ -4,5 +4,6 @@
 pub mod attenuation;
 pub mod directions;
 pub mod synth;
+pub mod refine;
 pub mod tf;
 pub mod volume;

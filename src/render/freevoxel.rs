@@ -27,6 +27,10 @@ pub enum Attenuation {
     /// Ray-marched along the true direction through the extinction grid: the diagnostic that
     /// isolates the angular error of the 26 directions.
     Oracle,
+    /// View-refined (orthographic): one sweep per frame along the true direction over an
+    /// extinction grid gives every block its attenuation toward the eye; lights still use the
+    /// stored directions (interpolated).
+    Refined,
 }
 
 #[derive(Clone, Debug)]
@@ -109,6 +113,8 @@ pub struct FrameContext<'a> {
     fixed_view: Option<(DVec3, DirectionWeights)>,
     /// The edge of a level-0 block's cube (world).
     edge: f64,
+    /// View-refined optical depth field, and the size of its cells in voxels.
+    refined: Option<(crate::model::refine::TauField, f64)>,
 }
 
 /// Edge of the cube a voxel counts as: the cube root of its volume.
@@ -233,7 +239,12 @@ impl<'a> FrameContext<'a> {
     pub fn new(fv: &'a FreeVoxels, camera: &'a Camera, opts: &'a SplatOptions) -> Result<Self, RenderError> {
         let [nx, ny, _] = fv.info.dims;
         let grid = &fv.sigma_grid;
-        Self::for_volume(&fv.info, camera, opts, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])
+        let mut ctx = Self::for_volume(&fv.info, camera, opts, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])?;
+        if opts.attenuation == Attenuation::Refined {
+            let dir = ctx.view_index_dir().expect("refined views are orthographic");
+            ctx.set_refined(crate::model::refine::sweep_true_direction(grid, fv.info.dims, fv.info.spacing, dir), 1.0);
+        }
+        Ok(ctx)
     }
 
     /// A frame of a volume whose level-0 extinction `sigma_at` can be read (for the
@@ -248,7 +259,7 @@ impl<'a> FrameContext<'a> {
         }
         let lookup = match opts.attenuation {
             Attenuation::Lattice(l) => l,
-            Attenuation::Oracle => Lookup::Interpolate,
+            Attenuation::Oracle | Attenuation::Refined => Lookup::Interpolate,
         };
         let eye_tau = if inside && matches!(opts.attenuation, Attenuation::Lattice(_)) {
             let p = to_index_pos(info, camera.eye);
@@ -268,7 +279,20 @@ impl<'a> FrameContext<'a> {
             let d = to_index_dir(info, -camera.forward);
             Some((d, directions::lookup(d, lookup)))
         };
-        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info) })
+        if opts.attenuation == Attenuation::Refined && camera.is_perspective() {
+            return Err(RenderError::Invalid("refined attenuation is built for orthographic views only so far".into()));
+        }
+        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None })
+    }
+
+    /// The view direction in index space (orthographic).
+    pub fn view_index_dir(&self) -> Option<DVec3> {
+        self.fixed_view.map(|(d, _)| d)
+    }
+
+    /// Installs a view-refined field computed on a grid whose cells are `cell` voxels wide.
+    pub fn set_refined(&mut self, field: crate::model::refine::TauField, cell: f64) {
+        self.refined = Some((field, cell));
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
@@ -290,7 +314,7 @@ impl<'a> FrameContext<'a> {
         let oracle = |p: DVec3, dir: DVec3, max_len: f64| tau_marched(grid, info, p, dir, max_len);
         let oracle: Option<&dyn Fn(DVec3, DVec3, f64) -> f64> = match self.opts.attenuation {
             Attenuation::Oracle => Some(&oracle),
-            Attenuation::Lattice(_) => None,
+            Attenuation::Lattice(_) | Attenuation::Refined => None,
         };
         self.prepare_block(&block, &|d| fv.tau[d][r] as f64, oracle)
     }
@@ -340,20 +364,21 @@ impl<'a> FrameContext<'a> {
                 let d = to_index_dir(info, cam.toward_viewer(centre));
                 let lookup = match self.opts.attenuation {
                     Attenuation::Lattice(l) => l,
-                    Attenuation::Oracle => Lookup::Nearest,
+                    Attenuation::Oracle | Attenuation::Refined => Lookup::Nearest,
                 };
                 (d, directions::lookup(d, lookup))
             }
         };
-        let tau_view = match oracle {
-            None => {
+        let tau_view = match (oracle, &self.refined) {
+            (None, Some((field, cell))) => field.sample(b.centre / *cell),
+            (None, None) => {
                 let t = view_w.tau(tau);
                 match &self.eye_tau {
                     Some(eye) => (t - view_w.tau(|d| eye[d])).max(0.0),
                     None => t,
                 }
             }
-            Some(march) => {
+            (Some(march), _) => {
                 let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { f64::INFINITY };
                 march(b.centre, view_dir, max_len)
             }
@@ -431,7 +456,7 @@ impl<'a> FrameContext<'a> {
     fn lookup_mode(&self) -> Lookup {
         match self.opts.attenuation {
             Attenuation::Lattice(l) => l,
-            Attenuation::Oracle => Lookup::Interpolate,
+            Attenuation::Oracle | Attenuation::Refined => Lookup::Interpolate,
         }
     }
 }

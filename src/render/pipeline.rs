@@ -20,6 +20,10 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+/// Largest grid (cells) that view-refined attenuation sweeps each frame: the finest level that
+/// fits is used (level 0 up to a 320^3 volume).
+pub const REFINE_MAX_CELLS: u64 = 1 << 25;
+
 /// Where decoded bricks come from: the cache, or (in tests) something that fails on purpose.
 pub trait BrickSource: Sync {
     fn file(&self) -> &FvFile;
@@ -125,9 +129,42 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             }
         }
     };
-    let ctx = FrameContext::for_volume(&info, camera, &opts.splat, &sigma_at)?;
+    let mut ctx = FrameContext::for_volume(&info, camera, &opts.splat, &sigma_at)?;
     if let Some(e) = first_error.lock().unwrap().take() {
         return Err(e.into());
+    }
+    if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
+        // The finest level whose grid fits the budget, read whole (extinction only), swept
+        // along the true direction.
+        let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= REFINE_MAX_CELLS).unwrap_or(layout.levels() - 1);
+        let d = layout.level_dims[l].map(|v| v as usize);
+        let mut grid = vec![0f32; d[0] * d[1] * d[2]];
+        let lb = layout.level_bricks[l];
+        for bz in 0..lb[2] {
+            for by in 0..lb[1] {
+                for bx in 0..lb[0] {
+                    let i = layout.brick_index(l, [bx, by, bz]);
+                    if file.entries[i as usize].is_empty() {
+                        continue;
+                    }
+                    let v = source.voxels(i)?;
+                    for z in 0..b {
+                        for y in 0..b {
+                            for x in 0..b {
+                                let g = [bx as usize * b + x, by as usize * b + y, bz as usize * b + z];
+                                if g[0] < d[0] && g[1] < d[1] && g[2] < d[2] {
+                                    grid[g[0] + d[0] * (g[1] + d[1] * g[2])] = v.sigma[x + b * (y + b * z)];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let cell = (1u64 << l) as f64;
+        let spacing = info.spacing.map(|s| s * cell);
+        let dir = ctx.view_index_dir().expect("refined views are orthographic");
+        ctx.set_refined(crate::model::refine::sweep_true_direction(&grid, d, spacing, dir), cell);
     }
     let selection = select(file, camera, &ctx, &opts.lod);
     let seconds_select = t0.elapsed().as_secs_f64();

@@ -300,3 +300,31 @@ fn off_lattice_views_interpolation_and_oracle_are_close_to_the_reference() {
     assert!(pi > pn, "interpolation {pi:.1} dB should beat nearest {pn:.1} dB at 30 degrees");
     assert!(pn > 20.0);
 }
+
+#[test]
+fn refined_attenuation_removes_most_of_the_angular_error() {
+    // A dense occluder in front of a bright blob, seen 30 degrees off the z axis.
+    let n = 48;
+    let vol = volume([n, n, n], [1.0; 3], |x, y, z| {
+        let blob = 0.7 * (-((x - 24.0).powi(2) + (y - 24.0).powi(2) + (z - 14.0).powi(2)) / 60.0).exp();
+        let wall = if (30.0..36.0).contains(&z) && (x - 20.0).abs() < 9.0 { 1.1 } else { 0.0 };
+        blob + wall
+    });
+    let (fv, ctf) = build(&vol, &smooth_tf(0.6));
+    let cam = Camera::orbit(&vol.info, 30.0, 10.0, 1.0, None, 72, 72);
+    let reference = reference::render(&vol, &ctf, &cam, &reference::ReferenceOptions::default());
+    let interp = render(&fv, &cam, &opts(Lookup::Interpolate), None).unwrap().to_rgb();
+    let refined = render(&fv, &cam, &SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, None).unwrap().to_rgb();
+    let oracle = render(&fv, &cam, &SplatOptions { attenuation: Attenuation::Oracle, ..SplatOptions::default() }, None).unwrap().to_rgb();
+    let (pi, pr, po) = (psnr(&reference, &interp), psnr(&reference, &refined), psnr(&reference, &oracle));
+    eprintln!("interpolated {pi:.1} dB, refined {pr:.1} dB, oracle {po:.1} dB");
+    assert!(pr > pi + 3.0, "refined {pr:.1} dB against interpolated {pi:.1} dB");
+    // Along a lattice direction it is the stored attenuation.
+    let axis = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 48, 48);
+    let a = render(&fv, &axis, &opts(Lookup::Interpolate), None).unwrap().to_rgb();
+    let b = render(&fv, &axis, &SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, None).unwrap().to_rgb();
+    assert!(max_abs(&a, &b) < 1e-5);
+    // Perspective is refused with a clear error, for now.
+    let persp = Camera::orbit(&vol.info, 30.0, 10.0, 1.0, Some(30.0), 16, 16);
+    assert!(render(&fv, &persp, &SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, None).is_err());
+}

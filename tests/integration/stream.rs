@@ -198,3 +198,17 @@ fn a_failing_brick_stops_the_render_and_is_named() {
     let e = render_stream(&faulty, &cam, &opts).unwrap_err();
     assert!(e.to_string().contains(&format!("brick {bad}")) && e.to_string().contains("injected"), "{e}");
 }
+
+#[test]
+fn refined_attenuation_from_the_file_matches_the_in_memory_one() {
+    let (_d, f, vol) = packed(40, Quant::U16, 8);
+    let (fv, _) = build(&vol, &smooth_tf(0.3));
+    let cam = Camera::orbit(&vol.info, 28.0, 17.0, 1.0, None, 80, 80);
+    let splat = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
+    let mem = render(&fv, &cam, &splat, None).unwrap().to_rgb();
+    let cache = BrickCache::new(f.clone(), 1 << 30);
+    let opts = StreamOptions { splat, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
+    let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
+    let p = psnr(&mem, &film.to_rgb());
+    assert!(p > 50.0, "{p:.1} dB");
+}

@@ -152,8 +152,12 @@ pub enum Method {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum DirectionsArg {
+    /// The nearest of the 26 stored directions (the paper).
     Nearest,
+    /// Bilinear in optical depth on the cube-face lattice of stored directions.
     Interpolate,
+    /// View-refined: attenuation swept along the true direction each frame (orthographic).
+    Refined,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -391,6 +395,7 @@ pub struct RenderJob {
     pub view: View,
     pub method: Method,
     pub lookup: Lookup,
+    pub refined: bool,
     pub lighting: Lighting,
     pub threads: usize,
     pub lod: freevoxel::render::lod::LodOptions,
@@ -526,8 +531,9 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         method: a.method,
         lookup: match a.directions {
             DirectionsArg::Nearest => Lookup::Nearest,
-            DirectionsArg::Interpolate => Lookup::Interpolate,
+            DirectionsArg::Interpolate | DirectionsArg::Refined => Lookup::Interpolate,
         },
+        refined: a.directions == DirectionsArg::Refined,
         lighting: Lighting { lights, ambient: a.ambient },
         threads: a.threads,
         lod: freevoxel::render::lod::LodOptions { lod_pixels: a.lod_pixels, occlusion: a.occlusion },
@@ -573,7 +579,11 @@ impl RenderJob {
 
     pub fn splat_options(&self) -> SplatOptions {
         SplatOptions {
-            attenuation: if self.method == Method::Oracle { Attenuation::Oracle } else { Attenuation::Lattice(self.lookup) },
+            attenuation: match (self.method, self.refined) {
+                (Method::Oracle, _) => Attenuation::Oracle,
+                (_, true) => Attenuation::Refined,
+                _ => Attenuation::Lattice(self.lookup),
+            },
             kernel_sigma: self.kernel_sigma,
             lighting: self.lighting.clone(),
             threads: self.threads,
