@@ -21,8 +21,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 /// Largest grid (cells) that view-refined attenuation sweeps each frame: the finest level that
-/// fits is used (level 0 up to a 320^3 volume).
-pub const REFINE_MAX_CELLS: u64 = 1 << 25;
+/// fits is used (level 0 up to a 400^3 volume; 8 bytes a cell, 512 MiB at most).
+pub const REFINE_MAX_CELLS: u64 = 1 << 26;
 
 /// Where decoded bricks come from: the cache, or (in tests) something that fails on purpose.
 pub trait BrickSource: Sync {
@@ -133,29 +133,36 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     if let Some(e) = first_error.lock().unwrap().take() {
         return Err(e.into());
     }
+    let selection = select(file, camera, &ctx, &opts.lod);
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
-        // The finest level whose grid fits the budget, read whole (extinction only), swept
-        // along the true direction.
+        // The finest level whose grid fits the budget, read whole (extinction only) and swept
+        // along the true direction. Even when coarser levels are splatted: a coarse field
+        // smears thin occluders (bonsai at --lod-pixels 4: 35.4 dB with the level-0 field,
+        // 23.3 with the level-1 one).
         let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= REFINE_MAX_CELLS).unwrap_or(layout.levels() - 1);
         let d = layout.level_dims[l].map(|v| v as usize);
         let mut grid = vec![0f32; d[0] * d[1] * d[2]];
         let lb = layout.level_bricks[l];
-        for bz in 0..lb[2] {
-            for by in 0..lb[1] {
-                for bx in 0..lb[0] {
-                    let i = layout.brick_index(l, [bx, by, bz]);
-                    if file.entries[i as usize].is_empty() {
+        // Decoded in parallel (through the cache, so the splat stage finds them there).
+        use rayon::prelude::*;
+        let bricks: Vec<[u64; 3]> = (0..lb[2]).flat_map(|z| (0..lb[1]).flat_map(move |y| (0..lb[0]).map(move |x| [x, y, z]))).collect();
+        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks
+            .par_iter()
+            .filter(|&&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
+            .map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v)))
+            .collect::<Result<_, _>>()?;
+        for ([bx, by, bz], v) in decoded {
+            for z in 0..b {
+                for y in 0..b {
+                    let gz = bz as usize * b + z;
+                    let gy = by as usize * b + y;
+                    if gz >= d[2] || gy >= d[1] {
                         continue;
                     }
-                    let v = source.voxels(i)?;
-                    for z in 0..b {
-                        for y in 0..b {
-                            for x in 0..b {
-                                let g = [bx as usize * b + x, by as usize * b + y, bz as usize * b + z];
-                                if g[0] < d[0] && g[1] < d[1] && g[2] < d[2] {
-                                    grid[g[0] + d[0] * (g[1] + d[1] * g[2])] = v.sigma[x + b * (y + b * z)];
-                                }
-                            }
+                    for x in 0..b {
+                        let gx = bx as usize * b + x;
+                        if gx < d[0] {
+                            grid[gx + d[0] * (gy + d[1] * gz)] = v.sigma[x + b * (y + b * z)];
                         }
                     }
                 }
@@ -166,7 +173,6 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let dir = ctx.view_index_dir().expect("refined views are orthographic");
         ctx.set_refined(crate::model::refine::sweep_true_direction(&grid, d, spacing, dir), cell);
     }
-    let selection = select(file, camera, &ctx, &opts.lod);
     let seconds_select = t0.elapsed().as_secs_f64();
     let mut order = selection.bricks.clone();
     if let Some(seed) = opts.shuffle {
