@@ -144,7 +144,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
     let t_all = Instant::now();
     let path = job.input.path.as_ref().context("no input")?;
     if job.method != args::Method::Freevoxel {
-        bail!("--method {:?}: a .fv file renders with freevoxel only (render the source volume for the others)", job.method);
+        bail!("--method {}: a .fv file renders with freevoxel only (render the source volume for the others)", format!("{:?}", job.method).to_lowercase());
     }
     if job.input.raw.is_some() || job.input.spacing_override.is_some() {
         bail!("{}: a .fv file carries its own geometry; drop --dims, --dtype and --spacing", path.display());
