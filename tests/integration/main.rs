@@ -7,4 +7,5 @@ mod readers;
 mod render;
 mod store;
 mod stream;
+mod stress;
 mod util;
