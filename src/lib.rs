@@ -32,11 +32,13 @@
 //! - [`store`]: image files (the only module that writes).
 //!
 //! # Current state
-//! Level 0 renders in memory. The `.fv` file, octree levels of detail, streaming and MPI are
-//! not built yet. An orthographic camera with its eye inside the volume is refused (the
-//! eye-inside division needs a point eye; use a perspective camera). The attenuation of a view
-//! between lattice directions is approximate (nearest or interpolated): the angular error is
-//! measured with the oracle method.
+//! Built: level 0 in memory with the reference ray caster and baselines; the `.fv` file and
+//! streaming pack ([`store::pack`], [`store::reader`]); the streaming renderer with levels of
+//! detail, culling, a brick cache and workers ([`render::pipeline`]). Not built: MPI.
+//! Known limits: stored attenuation is exact only along the 26 lattice directions (17 to 20 dB
+//! at 20 to 35 degrees off them); view-refined attenuation ([`model::refine`]) removes most of
+//! that error for orthographic views only. Opaque media overshoot at silhouettes, where the
+//! kernels of two unoccluded faces overlap. See the README and BENCHMARKS.md.
 
 pub mod judge;
 pub mod model;

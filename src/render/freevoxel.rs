@@ -92,8 +92,6 @@ const CHUNK: usize = 4096;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
-    #[error("the eye is inside the volume with an orthographic camera; use --perspective (the eye-inside division needs a point eye)")]
-    OrthographicEyeInside,
     #[error("invalid render options: {0}")]
     Invalid(String),
 }
@@ -115,6 +113,54 @@ pub struct FrameContext<'a> {
     edge: f64,
     /// View-refined optical depth field, and the size of its cells in voxels.
     refined: Option<(crate::model::refine::TauField, f64)>,
+    /// Orthographic, eye inside: optical depth from the eye plane, over the image.
+    near_map: Option<NearMap>,
+    ortho_inside: bool,
+}
+
+/// Optical depth toward each looked-up lattice direction from the points of the eye plane of an
+/// orthographic camera, on a coarse grid over the image (at most 33 x 33 nodes), bilinear
+/// between nodes; zero where the plane lies outside the volume.
+struct NearMap {
+    step: f64,
+    nodes: (usize, usize),
+    tau: Vec<(usize, Vec<f64>)>,
+}
+
+impl NearMap {
+    fn build(info: &VolumeInfo, cam: &Camera, view: &DirectionWeights, sigma_at: &dyn Fn([usize; 3]) -> f32) -> NearMap {
+        let step = (cam.width.max(cam.height) as f64 / 32.0).max(1.0);
+        let nodes = ((cam.width as f64 / step).ceil() as usize + 1, (cam.height as f64 / step).ceil() as usize + 1);
+        let n = DVec3::new(info.dims[0] as f64, info.dims[1] as f64, info.dims[2] as f64);
+        let tau = view
+            .iter()
+            .map(|(d, _)| {
+                let mut t = vec![0.0; nodes.0 * nodes.1];
+                for j in 0..nodes.1 {
+                    for i in 0..nodes.0 {
+                        let (o, _) = cam.ray(i as f64 * step, j as f64 * step);
+                        let p = to_index_pos(info, o);
+                        if (0..3).all(|a| p[a] >= 0.0 && p[a] <= n[a]) {
+                            t[i + nodes.0 * j] = tau_at_point(sigma_at, info, p, d);
+                        }
+                    }
+                }
+                (d, t)
+            })
+            .collect();
+        NearMap { step, nodes, tau }
+    }
+
+    fn sample(&self, d: usize, px: f64, py: f64) -> f64 {
+        let Some((_, t)) = self.tau.iter().find(|(k, _)| *k == d) else { return 0.0 };
+        let (nx, ny) = self.nodes;
+        let x = (px / self.step).clamp(0.0, (nx - 1) as f64);
+        let y = (py / self.step).clamp(0.0, (ny - 1) as f64);
+        let (x0, y0) = ((x.floor() as usize).min(nx.saturating_sub(2)), (y.floor() as usize).min(ny.saturating_sub(2)));
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let at = |i: usize, j: usize| t[i.min(nx - 1) + nx * j.min(ny - 1)];
+        (1.0 - fy) * ((1.0 - fx) * at(x0, y0) + fx * at(x0 + 1, y0)) + fy * ((1.0 - fx) * at(x0, y0 + 1) + fx * at(x0 + 1, y0 + 1))
+    }
 }
 
 /// Edge of the cube a voxel counts as: the cube root of its volume.
@@ -254,9 +300,6 @@ impl<'a> FrameContext<'a> {
             return Err(RenderError::Invalid(format!("kernel sigma {}", opts.kernel_sigma)));
         }
         let inside = eye_inside(info, camera);
-        if inside && !camera.is_perspective() {
-            return Err(RenderError::OrthographicEyeInside);
-        }
         let lookup = match opts.attenuation {
             Attenuation::Lattice(l) => l,
             Attenuation::Oracle | Attenuation::Refined => Lookup::Interpolate,
@@ -282,7 +325,21 @@ impl<'a> FrameContext<'a> {
         if opts.attenuation == Attenuation::Refined && camera.is_perspective() {
             return Err(RenderError::Invalid("refined attenuation is built for orthographic views only so far".into()));
         }
-        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None })
+        // Orthographic with the eye inside: each voxel's light leaves toward the eye plane, not
+        // a point, so the depth to divide by is that of the plane point in front of it.
+        // That is so whenever the eye plane cuts the volume, even with the eye point outside.
+        let plane_cuts = !camera.is_perspective() && {
+            let (lo, hi) = (DVec3::from_array(info.origin), DVec3::from_array(info.origin) + DVec3::from_array(info.spacing) * DVec3::new(info.dims[0] as f64, info.dims[1] as f64, info.dims[2] as f64));
+            (0..8).any(|k| {
+                let p = DVec3::new(if k & 1 == 0 { lo.x } else { hi.x }, if k & 2 == 0 { lo.y } else { hi.y }, if k & 4 == 0 { lo.z } else { hi.z });
+                camera.project(p).2 <= 0.0
+            })
+        };
+        let near_map = match (&fixed_view, opts.attenuation) {
+            (Some((_, w)), Attenuation::Lattice(_)) if plane_cuts => Some(NearMap::build(info, camera, w, sigma_at)),
+            _ => None,
+        };
+        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, near_map, ortho_inside: plane_cuts })
     }
 
     /// The view direction in index space (orthographic).
@@ -370,16 +427,28 @@ impl<'a> FrameContext<'a> {
             }
         };
         let tau_view = match (oracle, &self.refined) {
-            (None, Some((field, cell))) => field.sample(b.centre / *cell),
+            (None, Some((field, cell))) => {
+                let t = field.sample(b.centre / *cell);
+                if self.ortho_inside {
+                    // Subtract what lies beyond the eye plane, if the plane point is inside.
+                    let q = to_index_pos(info, centre - cam.forward * z);
+                    let inside = (0..3).all(|a| q[a] >= 0.0 && q[a] <= info.dims[a] as f64);
+                    if inside { (t - field.sample(q / *cell)).max(0.0) } else { t }
+                } else {
+                    t
+                }
+            }
             (None, None) => {
                 let t = view_w.tau(tau);
-                match &self.eye_tau {
-                    Some(eye) => (t - view_w.tau(|d| eye[d])).max(0.0),
-                    None => t,
+                match (&self.eye_tau, &self.near_map) {
+                    (Some(eye), _) => (t - view_w.tau(|d| eye[d])).max(0.0),
+                    (None, Some(map)) => (t - view_w.tau(|d| map.sample(d, px, py))).max(0.0),
+                    (None, None) => t,
                 }
             }
             (Some(march), _) => {
-                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { f64::INFINITY };
+                // To the eye (perspective) or the eye plane (orthographic).
+                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { z };
                 march(b.centre, view_dir, max_len)
             }
         };

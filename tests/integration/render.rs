@@ -279,11 +279,23 @@ fn eye_inside_the_volume_agrees_with_the_reference() {
 }
 
 #[test]
-fn orthographic_eye_inside_is_refused() {
-    let vol = blobs(8);
-    let (fv, _) = build(&vol, &smooth_tf(0.3));
-    let cam = Camera::look_at(DVec3::splat(4.0), DVec3::ZERO, DVec3::Y, Projection::Orthographic { half_height: 4.0 }, 8, 8).unwrap();
-    assert!(render(&fv, &cam, &opts(Lookup::Nearest), None).is_err());
+fn orthographic_eye_inside_agrees_with_the_reference() {
+    let vol = blobs(32);
+    let (fv, ctf) = build(&vol, &smooth_tf(0.08));
+    // The eye plane cuts the volume at z = 22, looking down -z: the material above it is not seen.
+    let cam = Camera::look_at(DVec3::new(16.0, 16.0, 22.0), DVec3::new(16.0, 16.0, 0.0), DVec3::Y, Projection::Orthographic { half_height: 18.0 }, 64, 64).unwrap();
+    let reference = reference::render(&vol, &ctf, &cam, &reference::ReferenceOptions::default());
+    for att in [Attenuation::Lattice(Lookup::Interpolate), Attenuation::Oracle, Attenuation::Refined] {
+        let img = render(&fv, &cam, &SplatOptions { attenuation: att, ..SplatOptions::default() }, None).unwrap().to_rgb();
+        let p = psnr(&reference, &img);
+        eprintln!("orthographic eye inside, {att:?}: {p:.1} dB");
+        assert!(p > 38.0, "{att:?}: {p:.1} dB");
+    }
+    // Without the division the material above the plane would darken the image.
+    let outside = Camera::look_at(DVec3::new(16.0, 16.0, 90.0), DVec3::new(16.0, 16.0, 0.0), DVec3::Y, Projection::Orthographic { half_height: 18.0 }, 64, 64).unwrap();
+    let far = render(&fv, &outside, &SplatOptions::default(), None).unwrap().to_rgb();
+    let near = render(&fv, &cam, &SplatOptions::default(), None).unwrap().to_rgb();
+    assert!(psnr(&far, &near) < 40.0, "cutting the volume must change the image");
 }
 
 #[test]
