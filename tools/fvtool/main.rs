@@ -123,6 +123,7 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
     }
     stats.insert("seconds".into(), t_all.elapsed().as_secs_f64().into());
     stats.insert("peak_rss_bytes".into(), peak_rss_bytes().into());
+    stats.insert("rss_anon_bytes".into(), rss_anon_bytes().into());
     stats.insert("method".into(), format!("{:?}", job.method).to_lowercase().into());
     stats.insert("input".into(), job.input.label.clone().into());
     let json = serde_json::Value::Object(stats);
@@ -211,6 +212,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
         "seconds_warm_frame_median": warm.get(warm.len() / 2).copied(),
         "seconds": t_all.elapsed().as_secs_f64(),
         "peak_rss_bytes": peak_rss_bytes(),
+        "rss_anon_bytes": rss_anon_bytes(),
     });
     if job.stats {
         eprintln!("{}", serde_json::to_string_pretty(&json)?);
@@ -264,6 +266,15 @@ fn write_float(path: &Path, img: &RgbImage) -> Result<()> {
         _ => bail!("--float-out {}: use a .exr or .pfm file", path.display()),
     }
     Ok(())
+}
+
+/// Anonymous resident memory now (RssAnon): the process's own memory without mapped files,
+/// which VmHWM (the peak) counts.
+pub(crate) fn rss_anon_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("RssAnon:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok()))
+        .map_or(0, |kb| kb * 1024)
 }
 
 pub(crate) fn peak_rss_bytes() -> u64 {
