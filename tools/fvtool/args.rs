@@ -25,7 +25,8 @@ pub struct Cli {
 pub enum Command {
     /// Render the volume shipped in the repository (bonsai CT) to a PNG.
     Demo(DemoArgs),
-    /// Render a volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype).
+    /// Render a packed .fv file (streamed: LOD, culling, cache) or a volume (.nrrd, .nhdr, .nii,
+    /// .nii.gz, or raw with --dims and --dtype; in memory, every method).
     Render(Box<RenderArgs>),
     /// Compare two images (PNG, EXR or PFM): RMSE, PSNR, SSIM and mean FLIP.
     Compare(CompareArgs),
@@ -177,7 +178,8 @@ pub enum EndianArg {
 /// Where a volume comes from: a file, raw with its geometry, or a synthetic volume.
 #[derive(Args, Clone)]
 pub struct InputArgs {
-    /// Input volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype).
+    /// Input: a volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype); for
+    /// render also a packed .fv file.
     #[arg(required_unless_present = "synthetic")]
     pub input: Option<PathBuf>,
     /// A procedural volume instead of a file: KIND:N (shells, blobs, marschner-lobb; N^3 voxels).
