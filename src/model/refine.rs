@@ -130,24 +130,30 @@ pub fn sweep_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], 
 impl TauField {
     /// Trilinear optical depth at grid index-space point `p` (cell centres at +0.5), clamped.
     pub fn sample(&self, p: DVec3) -> f64 {
-        let d = self.dims;
-        let mut i0 = [0usize; 3];
-        let mut i1 = [0usize; 3];
-        let mut f = [0f64; 3];
-        for k in 0..3 {
-            let g = (p[k] - 0.5).clamp(0.0, (d[k] - 1) as f64);
-            i0[k] = g.floor() as usize;
-            i1[k] = (i0[k] + 1).min(d[k] - 1);
-            f[k] = g - i0[k] as f64;
-        }
-        let v = |x: usize, y: usize, z: usize| self.data[x + d[0] * (y + d[1] * z)] as f64;
-        let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
-        lerp(
-            lerp(lerp(v(i0[0], i0[1], i0[2]), v(i1[0], i0[1], i0[2]), f[0]), lerp(v(i0[0], i1[1], i0[2]), v(i1[0], i1[1], i0[2]), f[0]), f[1]),
-            lerp(lerp(v(i0[0], i0[1], i1[2]), v(i1[0], i0[1], i1[2]), f[0]), lerp(v(i0[0], i1[1], i1[2]), v(i1[0], i1[1], i1[2]), f[0]), f[1]),
-            f[2],
-        )
+        trilinear(&self.data, self.dims, p)
     }
+}
+
+/// Trilinear sample of a grid of cell-centred values (x fastest) at index-space point `p`
+/// (cell centres at +0.5), clamped to the edge values. The fast path's one interpolator; the
+/// reference ray caster keeps its own on purpose.
+pub fn trilinear(data: &[f32], dims: [usize; 3], p: DVec3) -> f64 {
+    let mut i0 = [0usize; 3];
+    let mut i1 = [0usize; 3];
+    let mut f = [0f64; 3];
+    for k in 0..3 {
+        let g = (p[k] - 0.5).clamp(0.0, (dims[k] - 1) as f64);
+        i0[k] = g.floor() as usize;
+        i1[k] = (i0[k] + 1).min(dims[k] - 1);
+        f[k] = g - i0[k] as f64;
+    }
+    let v = |x: usize, y: usize, z: usize| data[x + dims[0] * (y + dims[1] * z)] as f64;
+    let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
+    lerp(
+        lerp(lerp(v(i0[0], i0[1], i0[2]), v(i1[0], i0[1], i0[2]), f[0]), lerp(v(i0[0], i1[1], i0[2]), v(i1[0], i1[1], i0[2]), f[0]), f[1]),
+        lerp(lerp(v(i0[0], i0[1], i1[2]), v(i1[0], i0[1], i1[2]), f[0]), lerp(v(i0[0], i1[1], i1[2]), v(i1[0], i1[1], i1[2]), f[0]), f[1]),
+        f[2],
+    )
 }
 
 #[cfg(test)]

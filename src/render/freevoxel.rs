@@ -246,19 +246,7 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
 /// Trilinear extinction at a continuous index-space point (clamped to the edge samples).
 #[inline]
 pub fn sigma_trilinear(sigma: &[f32], info: &VolumeInfo, p: DVec3) -> f64 {
-    let [nx, ny, nz] = info.dims;
-    let g = |v: f64, n: usize| (v - 0.5).clamp(0.0, (n - 1) as f64);
-    let (gx, gy, gz) = (g(p.x, nx), g(p.y, ny), g(p.z, nz));
-    let (x0, y0, z0) = (gx.floor() as usize, gy.floor() as usize, gz.floor() as usize);
-    let (x1, y1, z1) = ((x0 + 1).min(nx - 1), (y0 + 1).min(ny - 1), (z0 + 1).min(nz - 1));
-    let (fx, fy, fz) = (gx - x0 as f64, gy - y0 as f64, gz - z0 as f64);
-    let at = |x: usize, y: usize, z: usize| sigma[x + nx * (y + ny * z)] as f64;
-    let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
-    lerp(
-        lerp(lerp(at(x0, y0, z0), at(x1, y0, z0), fx), lerp(at(x0, y1, z0), at(x1, y1, z0), fx), fy),
-        lerp(lerp(at(x0, y0, z1), at(x1, y0, z1), fx), lerp(at(x0, y1, z1), at(x1, y1, z1), fx), fy),
-        fz,
-    )
+    crate::model::refine::trilinear(sigma, info.dims, p)
 }
 
 /// The oracle: optical depth from index-space point `p` along unit index direction `dir`,

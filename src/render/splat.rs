@@ -124,7 +124,8 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
         // times a ratio that itself changes by a constant factor: two multiplications a pixel
         // instead of an exp. Rows restart from an exact exp, so errors do not accumulate
         // past one row (about 1e-15 relative).
-        let step = (-ia).exp(); // ratio of successive ratios: exp(-(ia * ((dx+1)^2 - dx^2) ...)
+        // Successive ratios differ by the constant factor exp(-ia).
+        let step = (-ia).exp();
         for y in y0..y1 {
             let dy = y as f64 + 0.5 - fp.cy;
             let dx0 = x0 as f64 + 0.5 - fp.cx;

@@ -47,9 +47,6 @@ pub struct BrickCache {
     inner: Mutex<Inner>,
 }
 
-/// Largest optical depth a decoded plane holds: attenuation below e^-40 is zero to any image.
-pub const TAU_MAX: f32 = 40.0;
-
 impl BrickCache {
     pub fn new(file: Arc<FvFile>, budget_bytes: u64) -> Self {
         BrickCache { file, budget: budget_bytes, inner: Mutex::new(Inner { lru: lru::LruCache::unbounded(), bytes: 0, stats: CacheStats::default() }) }
@@ -108,7 +105,7 @@ impl BrickCache {
         let f = &self.file;
         match self.get((brick, 1 + d as u8), || {
             let read = f.entries[brick as usize].frames[1 + d].len as u64;
-            let tau = f.tau_plane(brick, d, TAU_MAX)?;
+            let tau = f.tau_plane(brick, d)?;
             let size = (tau.len() * 4) as u64;
             Ok((Decoded::Tau(Arc::new(tau)), size, read))
         })? {

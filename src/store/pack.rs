@@ -107,7 +107,7 @@ struct Frame {
     brick: u64,
     slot: usize,
     bytes: Vec<u8>,
-    amax: Option<[u16; 1]>,
+    amax: Option<u16>,
     emax: Option<f32>,
 }
 
@@ -681,7 +681,7 @@ pub fn pack(
                         // An upper bound of the true attenuation: half a quantisation step up.
                         let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
                         let bytes = compress(&raw, opts.zstd_level);
-                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some([amax]), emax: None });
+                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
                     }
                 };
                 let recs = std::mem::take(&mut dw.recs);
@@ -701,7 +701,7 @@ pub fn pack(
                     let r = output.write(&f.bytes)?;
                     let e = &mut entries[f.brick as usize];
                     e.frames[f.slot] = r;
-                    e.amax[f.slot - 1] = f.amax.map_or(0, |a| a[0]);
+                    e.amax[f.slot - 1] = f.amax.unwrap_or(0);
                 }
             }
             progress(((pass + 1) * nz + k + 1) as u64, total_work);

@@ -30,6 +30,9 @@ thread_local! {
         std::cell::RefCell::new(zstd::bulk::Decompressor::new().expect("a zstd context"));
 }
 
+/// Largest optical depth a decoded plane holds: attenuation below e^-40 is zero to any image.
+pub const TAU_MAX: f32 = 40.0;
+
 /// Half float bits to f32, for every bit pattern.
 fn f16_table() -> &'static [f32] {
     static T: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
@@ -193,12 +196,12 @@ impl FvFile {
     }
 
     /// Optical depth toward lattice direction `d` of every block of a brick, capped at
-    /// `tau_max` (where the stored attenuation is 0).
-    pub fn tau_plane(&self, brick: u64, d: usize, tau_max: f32) -> Result<Vec<f32>, ReadError> {
+    /// [`TAU_MAX`] (where the stored attenuation is 0).
+    pub fn tau_plane(&self, brick: u64, d: usize) -> Result<Vec<f32>, ReadError> {
         assert!(d < COUNT, "direction index {d}");
         let raw = self.frame(brick, 1 + d)?;
         let q = self.header.quant;
-        let table = self.tau_tables.get_or_init(|| tau_table(q, tau_max));
+        let table = self.tau_tables.get_or_init(|| tau_table(q, TAU_MAX));
         Ok(match q {
             Quant::U8 => raw.iter().map(|&a| table[a as usize]).collect(),
             Quant::U16 => raw.chunks_exact(2).map(|c| table[u16::from_le_bytes([c[0], c[1]]) as usize]).collect(),
