@@ -267,6 +267,18 @@ fn corrupt_index_and_frames_are_caught_and_named() {
     }
 }
 
+/// Writes `entry` over index position `brick` of `b` and re-signs the index and the header,
+/// as a careful forger would.
+fn forge(b: &mut [u8], f: &FvFile, brick: usize, entry: &IndexEntry) {
+    let o = f.header.index_offset as usize + brick * INDEX_ENTRY_LEN;
+    let mut enc = Vec::new();
+    entry.encode(&mut enc);
+    b[o..o + INDEX_ENTRY_LEN].copy_from_slice(&enc);
+    let mut h = f.header.clone();
+    h.index_hash = xxhash_rust::xxh3::xxh3_64(&b[f.header.index_offset as usize..(f.header.index_offset + f.header.index_len) as usize]);
+    b[..HEADER_LEN].copy_from_slice(&h.encode());
+}
+
 #[test]
 fn a_consistent_lie_in_the_index_is_caught() {
     // Rewrite an index entry to point outside the payload and fix the checksums: the reader
@@ -286,14 +298,7 @@ fn a_consistent_lie_in_the_index_is_caught() {
         let mut entry = f.entries[brick].clone();
         lie(&mut entry);
         let mut b = good.clone();
-        let o = f.header.index_offset as usize + brick * INDEX_ENTRY_LEN;
-        let mut enc = Vec::new();
-        entry.encode(&mut enc);
-        b[o..o + INDEX_ENTRY_LEN].copy_from_slice(&enc);
-        // Re-sign the index and the header as a careful forger would.
-        let mut h = f.header.clone();
-        h.index_hash = xxhash_rust::xxh3::xxh3_64(&b[f.header.index_offset as usize..(f.header.index_offset + f.header.index_len) as usize]);
-        b[..HEADER_LEN].copy_from_slice(&h.encode());
+        forge(&mut b, &f, brick, &entry);
         let e = check(b).unwrap_err();
         assert!(e.contains("corrupt index"), "{what}: {e}");
     }
@@ -304,13 +309,7 @@ fn a_consistent_lie_in_the_index_is_caught() {
     let short = zstd::bulk::compress(&[7u8; 10], 1).unwrap();
     b[r.offset as usize..r.offset as usize + short.len()].copy_from_slice(&short);
     entry.frames[5] = FrameRef { offset: r.offset, len: short.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(&short) };
-    let o = f.header.index_offset as usize + brick * INDEX_ENTRY_LEN;
-    let mut enc = Vec::new();
-    entry.encode(&mut enc);
-    b[o..o + INDEX_ENTRY_LEN].copy_from_slice(&enc);
-    let mut h = f.header.clone();
-    h.index_hash = xxhash_rust::xxh3::xxh3_64(&b[f.header.index_offset as usize..(f.header.index_offset + f.header.index_len) as usize]);
-    b[..HEADER_LEN].copy_from_slice(&h.encode());
+    forge(&mut b, &f, brick, &entry);
     let e = check(b).unwrap_err();
     assert!(e.contains("decompresses to 10 bytes"), "{e}");
 }
