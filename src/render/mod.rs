@@ -5,5 +5,6 @@ pub mod camera;
 pub mod freevoxel;
 pub mod light;
 pub mod lod;
+pub mod partition;
 pub mod pipeline;
 pub mod splat;

@@ -11,6 +11,7 @@
 use super::camera::Camera;
 use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
 use super::lod::{select, Culled, LodOptions};
+use super::partition::Part;
 use super::splat::{splat, Film};
 use crate::model::directions::COUNT;
 use crate::store::cache::{BrickCache, CacheStats};
@@ -70,11 +71,13 @@ pub struct StreamOptions {
     /// Loader order: None walks the selection in order; Some(seed) shuffles it.
     pub shuffle: Option<u64>,
     pub progress: Option<Progress>,
+    /// This process's share of the bricks (the whole job by default).
+    pub part: Part,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE }
     }
 }
 
@@ -133,7 +136,15 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     if let Some(e) = first_error.lock().unwrap().take() {
         return Err(e.into());
     }
-    let selection = select(file, camera, &ctx, &opts.lod);
+    let mut selection = select(file, camera, &ctx, &opts.lod);
+    if opts.part != Part::WHOLE {
+        // Culling counts stay those of the whole job; what is rendered is this rank's share.
+        selection.bricks.retain(|&b| opts.part.owns(layout, b));
+        selection.per_level.iter_mut().for_each(|n| *n = 0);
+        for &b in &selection.bricks {
+            selection.per_level[layout.brick_at(b).0] += 1;
+        }
+    }
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
         // The finest level whose grid fits the budget, read whole (extinction only) and swept
         // along the true direction. Even when coarser levels are splatted: a coarse field

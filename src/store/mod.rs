@@ -3,9 +3,11 @@
 //! half-written output under the target name.
 
 pub mod cache;
+pub mod chart;
 pub mod format;
 pub mod image;
 pub mod pack;
+pub mod partial;
 pub mod reader;
 
 use std::io::Write;

@@ -114,6 +114,13 @@ impl FvFile {
         &self.path
     }
 
+    /// A key for the file's content: the header's own checksum, which covers those of the index
+    /// (and so of every frame) and of the transfer function.
+    pub fn content_key(&self) -> u64 {
+        let o = HEADER_LEN - 8; // the header checksum closes the header (docs/format.md)
+        u64::from_le_bytes(self.map[o..o + 8].try_into().unwrap())
+    }
+
     pub fn file_len(&self) -> u64 {
         self.map.len() as u64
     }

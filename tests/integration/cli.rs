@@ -135,3 +135,60 @@ fn pack_info_verify_and_synth() {
     fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--brick", "12"], "brick size", Path::new(&p("x.fv")));
     fails_with(&["info", &p("shells.nhdr")], "not a .fv file", Path::new(&p("x.fv")));
 }
+
+#[test]
+fn partial_renders_composite_to_the_single_process_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let o = fvtool(&["pack", "--synthetic", "blobs:40", "-o", &p("b.fv"), "--tf", "ramp", "--brick", "8"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let view = ["--size", "80x64", "--azimuth", "25", "--elevation", "15", "--perspective", "--lod-pixels", "1.5", "--light", "30,40"];
+    let render = |extra: &[&str]| {
+        let mut a = vec!["render", p("b.fv").leak() as &str];
+        a.extend_from_slice(&view);
+        a.extend_from_slice(extra);
+        let o = fvtool(&a);
+        assert!(o.status.success(), "{a:?}: {}", stderr(&o));
+    };
+    render(&["-o", &p("whole.png")]);
+    for r in 0..3 {
+        render(&["-o", &p(&format!("part{r}.fvp")), "--part", &format!("{r}/3")]);
+    }
+    let o = fvtool(&["composite", &p("part2.fvp"), &p("part0.fvp"), &p("part1.fvp"), "-o", &p("sum.png")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read(p("whole.png")).unwrap(), std::fs::read(p("sum.png")).unwrap(), "the composite differs from the single-process image");
+    // A partial of another view, a missing rank, a repeated rank, a damaged file: refused.
+    render(&["-o", &p("other1.fvp"), "--part", "1/3", "--zoom", "1.1"]);
+    let out = p("bad.png");
+    fails_with(&["composite", &p("part0.fvp"), &p("other1.fvp"), &p("part2.fvp"), "-o", &out], "job key", Path::new(&out));
+    fails_with(&["composite", &p("part0.fvp"), &p("part2.fvp"), "-o", &out], "[1] of 3 missing", Path::new(&out));
+    fails_with(&["composite", &p("part0.fvp"), &p("part0.fvp"), &p("part1.fvp"), &p("part2.fvp"), "-o", &out], "again", Path::new(&out));
+    let mut bytes = std::fs::read(p("part1.fvp")).unwrap();
+    bytes[100] ^= 1;
+    std::fs::write(p("damaged.fvp"), &bytes).unwrap();
+    fails_with(&["composite", &p("part0.fvp"), &p("damaged.fvp"), &p("part2.fvp"), "-o", &out], "checksum", Path::new(&out));
+    fails_with(&["composite", &p("whole.png"), "-o", &out], "not a FreeVoxel partial", Path::new(&out));
+    let fvp = p("x.fvp");
+    fails_with(&["render", &p("b.fv"), "-o", &fvp, "--part", "3/3"], "out of range", Path::new(&fvp));
+    fails_with(&["render", &p("b.fv"), "-o", &fvp, "--part", "0/2", "--orbit", "4"], "--orbit", Path::new(&fvp));
+}
+
+#[test]
+fn balance_writes_the_figure_8_table_csv_and_chart() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let o = fvtool(&["pack", "--synthetic", "blobs:48", "-o", &p("b.fv"), "--tf", "ramp", "--brick", "8"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = fvtool(&["balance", &p("b.fv"), "--ranks", "2,4,8", "--views", "12", "--size", "128", "-o", &p("fig")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(p("fig/balance.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 12 * 3);
+    // Speedup never exceeds the rank count and is at least 1.
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let (r, s): (f64, f64) = (f[3].parse().unwrap(), f[9].parse().unwrap());
+        assert!((1.0..=r + 1e-9).contains(&s), "{line}");
+    }
+    assert!(image::open(p("fig/balance.png")).is_ok());
+    assert!(std::fs::read_to_string(p("fig/balance.md")).unwrap().contains("| 8 |"));
+}

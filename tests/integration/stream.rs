@@ -9,6 +9,7 @@ use freevoxel::render::camera::Camera;
 use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::lod::LodOptions;
+use freevoxel::render::partition::Part;
 use freevoxel::render::pipeline::{render_stream, BrickSource, StreamOptions};
 use freevoxel::store::cache::BrickCache;
 use freevoxel::store::format::Quant;
@@ -62,7 +63,7 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
         let mut reference = None;
         for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 1 << 30, None), (2, 1, 0, Some(7)), (2, 3, 200_000, Some(99)), (1, 2, 50_000, Some(3))] {
             let cache = BrickCache::new(f.clone(), budget);
-            let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle, progress: None };
+            let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle, progress: None, ..StreamOptions::default() };
             let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
             assert!(st.bricks_rendered > 10);
             if budget == 0 {
@@ -72,6 +73,37 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
                 None => reference = Some(film),
                 Some(r) => assert!(*r == film, "workers {workers} loaders {loaders} budget {budget} order {shuffle:?} changed the image"),
             }
+        }
+    }
+}
+
+#[test]
+fn the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
+    // Static round-robin distribution (paper figure 5): every brick is rendered by exactly one
+    // rank, so the fixed-point partials add up to the single-process film, bit for bit, with
+    // levels of detail and occlusion culling on.
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48)] {
+        let lod = LodOptions { lod_pixels: 2.5, occlusion: 1.0 / 1024.0 };
+        let whole_opts = StreamOptions { splat: lit(), lod: lod.clone(), ..StreamOptions::default() };
+        let (whole, whole_stats) = render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &whole_opts).unwrap();
+        assert!(whole_stats.bricks_per_level[1..].iter().sum::<u64>() > 0, "no level of detail: {whole_stats:?}");
+        for ranks in [2u32, 3, 5] {
+            let mut sum = freevoxel::render::splat::Film::new(cam.width, cam.height);
+            let mut rendered = 0;
+            for rank in (0..ranks).rev() {
+                let opts = StreamOptions { part: Part::new(rank, ranks).unwrap(), workers: 1 + rank as usize % 2, shuffle: Some(rank as u64), ..whole_opts.clone() };
+                let source = Recording { inner: BrickCache::new(f.clone(), 1 << 30), read: Default::default() };
+                let (film, st) = render_stream(&source, &cam, &opts).unwrap();
+                assert!(film != whole, "rank {rank}/{ranks} rendered everything");
+                // A rank reads its own bricks only (here no eye inside, no refined field).
+                let read = source.read.lock().unwrap();
+                assert!(!read.is_empty() && read.iter().all(|&b| opts.part.owns(&f.layout, b)), "rank {rank}/{ranks} read another's brick");
+                rendered += st.bricks_rendered;
+                sum.merge(&film);
+            }
+            assert_eq!(rendered, whole_stats.bricks_rendered, "{ranks} ranks");
+            assert!(sum == whole, "{ranks} ranks: the partials do not sum to the whole image");
         }
     }
 }
@@ -165,6 +197,26 @@ fn occlusion_culling_stays_within_its_bound() {
 }
 
 /// A source that fails on one brick.
+/// Records the bricks read through it.
+struct Recording {
+    inner: BrickCache,
+    read: std::sync::Mutex<Vec<u64>>,
+}
+
+impl BrickSource for Recording {
+    fn file(&self) -> &FvFile {
+        self.inner.file()
+    }
+    fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError> {
+        self.read.lock().unwrap().push(brick);
+        self.inner.voxels(brick)
+    }
+    fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError> {
+        self.read.lock().unwrap().push(brick);
+        self.inner.tau(brick, d)
+    }
+}
+
 struct Faulty {
     inner: BrickCache,
     bad: u64,

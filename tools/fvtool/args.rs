@@ -30,6 +30,11 @@ pub enum Command {
     Render(Box<RenderArgs>),
     /// Compare two images (PNG, EXR or PFM): RMSE, PSNR, SSIM and mean FLIP.
     Compare(CompareArgs),
+    /// Sum the partial images of `fvtool render --part r/N` (every rank once) into the image.
+    Composite(CompositeArgs),
+    /// The paper's figure 8: each rank's work under the static distribution, from the real LOD
+    /// selection and culling over random views, and the speedup it allows.
+    Balance(BalanceArgs),
     /// Pack a volume and a transfer function into a .fv file of octree bricks.
     Pack(Box<PackArgs>),
     /// Describe a .fv file: levels, bricks, bytes.
@@ -135,6 +140,56 @@ pub struct CompareArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Args)]
+pub struct CompositeArgs {
+    /// The partial images, one per rank, in any order.
+    #[arg(required = true)]
+    pub parts: Vec<PathBuf>,
+    /// Output image (PNG, EXR or PFM).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Also write linear floats (EXR or PFM).
+    #[arg(long)]
+    pub float_out: Option<PathBuf>,
+    /// Write a 16-bit PNG.
+    #[arg(long)]
+    pub png16: bool,
+}
+
+#[derive(Args)]
+pub struct BalanceArgs {
+    /// A packed .fv file.
+    pub input: PathBuf,
+    /// Rank counts, comma-separated.
+    #[arg(long, default_value = "8,16,32,64,96,128")]
+    pub ranks: String,
+    /// Random viewpoints (uniform over the sphere).
+    #[arg(long, default_value_t = 300)]
+    pub views: usize,
+    /// Image size of each view.
+    #[arg(long, default_value_t = 1024)]
+    pub size: usize,
+    /// Perspective views (field of view 30 degrees) instead of orthographic ones.
+    #[arg(long)]
+    pub perspective: bool,
+    /// Zoom of the orbit camera.
+    #[arg(long, default_value_t = 1.0)]
+    pub zoom: f64,
+    /// Level-of-detail knob, as for render.
+    #[arg(long, default_value_t = 1.0)]
+    pub lod_pixels: f64,
+    /// Occlusion threshold, as for render.
+    #[arg(long, default_value_t = 1.0 / 1024.0)]
+    pub occlusion: f64,
+    /// Seed of the viewpoints.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Output directory: balance.csv (a row per view and rank count), balance.png (the chart),
+    /// balance.md (the table).
+    #[arg(short, long)]
+    pub output: PathBuf,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -385,6 +440,11 @@ pub struct RenderArgs {
     /// Write statistics as JSON to FILE.
     #[arg(long)]
     pub stats_json: Option<PathBuf>,
+    /// Render only rank R's share of a .fv file's bricks (R/N, ranks from 0; a static
+    /// round-robin deal) and write it to -o as a partial image, for `fvtool composite` to sum.
+    /// Under mpirun (a build with the `mpi` feature) the ranks come from MPI instead.
+    #[arg(long)]
+    pub part: Option<String>,
 }
 
 /// A validated render job: everything is a ready object.
@@ -410,6 +470,7 @@ pub struct RenderJob {
     pub png_depth: PngDepth,
     pub stats: bool,
     pub stats_json: Option<PathBuf>,
+    pub part: Option<freevoxel::render::partition::Part>,
 }
 
 pub enum View {
@@ -523,6 +584,18 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         }
     };
     let lights = a.light.iter().map(|s| Light::parse(s).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
+    let part = a.part.as_deref().map(|s| freevoxel::render::partition::Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
+    if part.is_some() {
+        if !input.is_fv() {
+            bail!("--part shares out the bricks of a .fv file (fvtool pack the volume first)");
+        }
+        if a.orbit.is_some() {
+            bail!("--part writes the partial image of one frame; it does not combine with --orbit");
+        }
+        if a.float_out.is_some() || a.png16 {
+            bail!("--part writes a partial image; give --float-out and --png16 to fvtool composite");
+        }
+    }
     Ok(RenderJob {
         input,
         output: a.output.clone(),
@@ -548,6 +621,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         png_depth: if a.png16 { PngDepth::Sixteen } else { PngDepth::Eight },
         stats: a.stats,
         stats_json: a.stats_json.clone(),
+        part,
     })
 }
 

@@ -2,6 +2,8 @@
 //! show progress, print results. The library does the work.
 
 mod args;
+mod balance;
+mod cluster;
 mod pack;
 
 use anyhow::{bail, Context, Result};
@@ -11,7 +13,12 @@ use freevoxel::judge::{baseline, metrics, reference};
 use freevoxel::model::attenuation::FreeVoxels;
 use freevoxel::model::volume::{self, Volume};
 use freevoxel::render::freevoxel as fvr;
+use freevoxel::render::camera::Camera;
+use freevoxel::render::partition::Part;
+use freevoxel::render::pipeline::StreamOptions;
 use freevoxel::store::image::{read_image, write_image, PngDepth, RgbImage};
+use freevoxel::store::partial::{composite, Partial};
+use freevoxel::store::reader::FvFile;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -25,6 +32,8 @@ fn main() {
         Command::Demo(a) => demo(a.output),
         Command::Render(a) => render_cmd(*a),
         Command::Compare(a) => compare_cmd(a),
+        Command::Composite(a) => composite_cmd(a),
+        Command::Balance(a) => balance::balance_cmd(a),
         Command::Pack(a) => pack::pack_cmd(*a),
         Command::Info(a) => pack::info_cmd(a),
         Command::Verify(a) => pack::verify_cmd(a),
@@ -139,9 +148,8 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
 
 /// Streams a packed file: level of detail, culling, the brick cache, loaders and workers.
 fn render_fv(job: &args::RenderJob) -> Result<()> {
-    use freevoxel::render::pipeline::{render_stream, StreamOptions};
+    use freevoxel::render::pipeline::render_stream;
     use freevoxel::store::cache::BrickCache;
-    use freevoxel::store::reader::FvFile;
     let t_all = Instant::now();
     let path = job.input.path.as_ref().context("no input")?;
     if job.method != args::Method::Freevoxel {
@@ -153,22 +161,53 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
     let file = std::sync::Arc::new(FvFile::open(path)?);
     let info = freevoxel::store::pack::volume_info(&file.header);
     let cache = BrickCache::new(file.clone(), job.cache_bytes);
+    // Under mpirun the ranks come from MPI; otherwise --part, or the whole job.
+    let cluster = cluster::Cluster::join()?;
+    let part = match (&cluster, job.part) {
+        (Some(_), Some(_)) => bail!("--part and mpirun both share out the bricks: use one"),
+        (Some(c), None) => c.part(),
+        (None, p) => p.unwrap_or(Part::WHOLE),
+    };
+    let root = cluster.as_ref().is_none_or(|c| c.is_root());
     let frames = job.orbit.unwrap_or(1);
-    let bar = progress_bar(0, "render");
+    let bar = if root { progress_bar(0, "render") } else { ProgressBar::hidden() };
     let b2 = bar.clone();
     let progress = freevoxel::render::pipeline::Progress(std::sync::Arc::new(move |done, total| {
         b2.set_length(total);
         b2.set_position(done);
     }));
-    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress) };
+    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part };
     let mut images = Vec::new();
     let mut frame_seconds = Vec::new();
     let mut last = None;
+    let mut rank_stats = None;
     for i in 0..frames {
         let t = Instant::now();
         let camera = if job.orbit.is_some() { job.orbit_camera(&info, i, frames)? } else { job.camera(&info)? };
         bar.set_message(if frames > 1 { format!("frame {}/{frames}", i + 1) } else { "render".into() });
-        let (film, st) = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()))?;
+        let rendered = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()));
+        let (film, st) = match &cluster {
+            Some(c) => {
+                // Every rank reaches this point, so no rank is left waiting on one that failed.
+                let (film, st) = c.settle(rendered)?;
+                rank_stats = c.gather_stats(&st, &cache.stats());
+                match c.reduce(&film) {
+                    Some(f) => (f, st),
+                    None => {
+                        last = Some(st);
+                        continue;
+                    }
+                }
+            }
+            None => rendered?,
+        };
+        if job.part.is_some() {
+            let key = job_key(&file, &camera, &opts);
+            Partial { part, job: key, film }.write(&job.output)?;
+            frame_seconds.push(t.elapsed().as_secs_f64());
+            last = Some(st);
+            continue;
+        }
         let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
         frame_seconds.push(t.elapsed().as_secs_f64());
         if frames == 1 {
@@ -184,6 +223,9 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
         last = Some(st);
     }
     bar.finish_and_clear();
+    if !root {
+        return Ok(());
+    }
     if frames > 1 && is_gif(&job.output) {
         write_gif(&job.output, &images)?;
     }
@@ -213,6 +255,8 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
         "seconds": t_all.elapsed().as_secs_f64(),
         "peak_rss_bytes": peak_rss_bytes(),
         "rss_anon_bytes": rss_anon_bytes(),
+        "part": part,
+        "ranks": rank_stats,
     });
     if job.stats {
         eprintln!("{}", serde_json::to_string_pretty(&json)?);
@@ -220,6 +264,25 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
     if let Some(p) = &job.stats_json {
         freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
     }
+    Ok(())
+}
+
+/// A key for everything that shapes a partial image (the file's content, the camera, the
+/// splatting and level-of-detail settings), so that partials of different jobs are not summed.
+fn job_key(file: &FvFile, camera: &Camera, opts: &StreamOptions) -> u64 {
+    let text = format!("{:016x} {camera:?} {:?} {:?}", file.content_key(), opts.splat, opts.lod);
+    xxhash_rust::xxh3::xxh3_64(text.as_bytes())
+}
+
+fn composite_cmd(a: args::CompositeArgs) -> Result<()> {
+    let parts = a.parts.iter().map(|p| Ok((p.clone(), Partial::read(p)?))).collect::<Result<Vec<_>>>()?;
+    let film = composite(&parts)?;
+    let img = RgbImage { width: film.width, height: film.height, data: film.to_rgb() };
+    write_image(&a.output, &img, if a.png16 { PngDepth::Sixteen } else { PngDepth::Eight })?;
+    if let Some(f) = &a.float_out {
+        write_float(f, &img)?;
+    }
+    eprintln!("wrote {} from {} partial images", a.output.display(), parts.len());
     Ok(())
 }
 
