@@ -11,7 +11,7 @@
 use super::camera::Camera;
 use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
 use super::lod::{select, Culled, LodOptions};
-use super::partition::Part;
+use super::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, Film};
 use crate::model::directions::COUNT;
 use crate::store::cache::{BrickCache, CacheStats};
@@ -71,13 +71,15 @@ pub struct StreamOptions {
     /// Loader order: None walks the selection in order; Some(seed) shuffles it.
     pub shuffle: Option<u64>,
     pub progress: Option<Progress>,
-    /// This process's share of the bricks (the whole job by default).
+    /// This process's share of the bricks (the whole job by default), and how bricks are
+    /// dealt to ranks.
     pub part: Part,
+    pub distribution: Distribution,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default() }
     }
 }
 
@@ -139,7 +141,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let mut selection = select(file, camera, &ctx, &opts.lod);
     if opts.part != Part::WHOLE {
         // Culling counts stay those of the whole job; what is rendered is this rank's share.
-        selection.bricks.retain(|&b| opts.part.owns(layout, b));
+        let deal = Assignment::new(layout, &file.entries, opts.part.ranks, opts.distribution);
+        selection.bricks.retain(|&b| opts.part.owns(&deal, b));
         selection.per_level.iter_mut().for_each(|n| *n = 0);
         for &b in &selection.bricks {
             selection.per_level[layout.brick_at(b).0] += 1;

@@ -73,6 +73,8 @@ fn bad_input_gives_clear_errors_and_no_output() {
     let raw = data_file("neghip_64x64x64_uint8.raw");
     let raw = raw.to_str().unwrap();
     fails_with(&["render", "/no/such/file.nrrd", "-o", o], "No such file", &out);
+    let nodir = dir.path().join("missing/out.png");
+    fails_with(&["render", raw, "--dims", "64x64x64", "--dtype", "u8", "-o", nodir.to_str().unwrap()], "does not exist", &nodir);
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x65", "--dtype", "u8"], "header implies", &out);
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x63", "--dtype", "u8"], "holds", &out);
     fails_with(&["render", raw, "-o", o], "unknown volume format", &out);
@@ -182,11 +184,12 @@ fn balance_writes_the_figure_8_table_csv_and_chart() {
     let o = fvtool(&["balance", &p("b.fv"), "--ranks", "2,4,8", "--views", "12", "--size", "128", "-o", &p("fig")]);
     assert!(o.status.success(), "{}", stderr(&o));
     let csv = std::fs::read_to_string(p("fig/balance.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 1 + 12 * 3);
+    // A row per view, distribution and rank count.
+    assert_eq!(csv.lines().count(), 1 + 12 * 2 * 3);
     // Speedup never exceeds the rank count and is at least 1.
     for line in csv.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
-        let (r, s): (f64, f64) = (f[3].parse().unwrap(), f[9].parse().unwrap());
+        let (r, s): (f64, f64) = (f[4].parse().unwrap(), f[10].parse().unwrap());
         assert!((1.0..=r + 1e-9).contains(&s), "{line}");
     }
     assert!(image::open(p("fig/balance.png")).is_ok());

@@ -9,7 +9,7 @@ use freevoxel::render::camera::Camera;
 use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::lod::LodOptions;
-use freevoxel::render::partition::Part;
+use freevoxel::render::partition::{Assignment, Distribution, Part};
 use freevoxel::render::pipeline::{render_stream, BrickSource, StreamOptions};
 use freevoxel::store::cache::BrickCache;
 use freevoxel::store::format::Quant;
@@ -88,22 +88,23 @@ fn the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
         let whole_opts = StreamOptions { splat: lit(), lod: lod.clone(), ..StreamOptions::default() };
         let (whole, whole_stats) = render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &whole_opts).unwrap();
         assert!(whole_stats.bricks_per_level[1..].iter().sum::<u64>() > 0, "no level of detail: {whole_stats:?}");
-        for ranks in [2u32, 3, 5] {
+        for (ranks, distribution) in [(2u32, Distribution::Weighted), (3, Distribution::RoundRobin), (5, Distribution::Weighted), (5, Distribution::RoundRobin)] {
+            let deal = Assignment::new(&f.layout, &f.entries, ranks, distribution);
             let mut sum = freevoxel::render::splat::Film::new(cam.width, cam.height);
             let mut rendered = 0;
             for rank in (0..ranks).rev() {
-                let opts = StreamOptions { part: Part::new(rank, ranks).unwrap(), workers: 1 + rank as usize % 2, shuffle: Some(rank as u64), ..whole_opts.clone() };
+                let opts = StreamOptions { part: Part::new(rank, ranks).unwrap(), distribution, workers: 1 + rank as usize % 2, shuffle: Some(rank as u64), ..whole_opts.clone() };
                 let source = Recording { inner: BrickCache::new(f.clone(), 1 << 30), read: Default::default() };
                 let (film, st) = render_stream(&source, &cam, &opts).unwrap();
                 assert!(film != whole, "rank {rank}/{ranks} rendered everything");
                 // A rank reads its own bricks only (here no eye inside, no refined field).
                 let read = source.read.lock().unwrap();
-                assert!(!read.is_empty() && read.iter().all(|&b| opts.part.owns(&f.layout, b)), "rank {rank}/{ranks} read another's brick");
+                assert!(!read.is_empty() && read.iter().all(|&b| opts.part.owns(&deal, b)), "rank {rank}/{ranks} read another's brick");
                 rendered += st.bricks_rendered;
                 sum.merge(&film);
             }
-            assert_eq!(rendered, whole_stats.bricks_rendered, "{ranks} ranks");
-            assert!(sum == whole, "{ranks} ranks: the partials do not sum to the whole image");
+            assert_eq!(rendered, whole_stats.bricks_rendered, "{ranks} ranks, {distribution:?}");
+            assert!(sum == whole, "{ranks} ranks, {distribution:?}: the partials do not sum to the whole image");
         }
     }
 }

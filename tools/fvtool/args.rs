@@ -445,6 +445,25 @@ pub struct RenderArgs {
     /// Under mpirun (a build with the `mpi` feature) the ranks come from MPI instead.
     #[arg(long)]
     pub part: Option<String>,
+    /// How bricks are dealt to ranks (--part and mpirun): weighted (largest voxel frame first,
+    /// to the least-loaded rank) or round-robin in index order (the paper's figure 5).
+    #[arg(long, value_enum, default_value = "weighted")]
+    pub distribution: DistributionArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DistributionArg {
+    Weighted,
+    RoundRobin,
+}
+
+impl From<DistributionArg> for freevoxel::render::partition::Distribution {
+    fn from(d: DistributionArg) -> Self {
+        match d {
+            DistributionArg::Weighted => Self::Weighted,
+            DistributionArg::RoundRobin => Self::RoundRobin,
+        }
+    }
 }
 
 /// A validated render job: everything is a ready object.
@@ -471,6 +490,7 @@ pub struct RenderJob {
     pub stats: bool,
     pub stats_json: Option<PathBuf>,
     pub part: Option<freevoxel::render::partition::Part>,
+    pub distribution: freevoxel::render::partition::Distribution,
 }
 
 pub enum View {
@@ -584,6 +604,14 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         }
     };
     let lights = a.light.iter().map(|s| Light::parse(s).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
+    // Outputs are written after the render: a missing directory is an error before it.
+    for (flag, out) in [("-o", Some(&a.output)), ("--float-out", a.float_out.as_ref()), ("--stats-json", a.stats_json.as_ref())] {
+        if let Some(dir) = out.and_then(|o| o.parent()).filter(|d| !d.as_os_str().is_empty()) {
+            if !dir.is_dir() {
+                bail!("{flag} {}: the directory {} does not exist", out.unwrap().display(), dir.display());
+            }
+        }
+    }
     let part = a.part.as_deref().map(|s| freevoxel::render::partition::Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
     if part.is_some() {
         if !input.is_fv() {
@@ -622,6 +650,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         stats: a.stats,
         stats_json: a.stats_json.clone(),
         part,
+        distribution: a.distribution.into(),
     })
 }
 

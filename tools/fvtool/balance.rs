@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use freevoxel::render::camera::Camera;
 use freevoxel::render::freevoxel::{FrameContext, SplatOptions};
 use freevoxel::render::lod::{select, LodOptions};
-use freevoxel::render::partition::owner;
+use freevoxel::render::partition::{Assignment, Distribution};
 use freevoxel::store::chart::{Chart, Mark};
 use freevoxel::store::reader::FvFile;
 use glam::DVec3;
@@ -48,9 +48,11 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
     bar.finish_and_clear();
     let lod = LodOptions { lod_pixels: a.lod_pixels, occlusion: a.occlusion };
     let splat = SplatOptions::default();
-    let mut csv = String::from("view,azimuth,elevation,ranks,bricks,blocks_total,blocks_max,blocks_mean,imbalance,speedup_blocks,bytes_total,bytes_max,speedup_bytes\n");
+    const DEALS: [(Distribution, &str); 2] = [(Distribution::Weighted, "weighted"), (Distribution::RoundRobin, "round-robin")];
+    let deals: Vec<Vec<Assignment>> = DEALS.iter().map(|&(d, _)| ranks.iter().map(|&r| Assignment::new(&file.layout, &file.entries, r, d)).collect()).collect();
+    let mut csv = String::from("view,azimuth,elevation,distribution,ranks,bricks,blocks_total,blocks_max,blocks_mean,imbalance,speedup_blocks,bytes_total,bytes_max,speedup_bytes\n");
     // Per rank count, per view: the speedup allowed by blocks and by bytes.
-    let mut speedups: Vec<Vec<(f64, f64)>> = vec![Vec::new(); ranks.len()];
+    let mut speedups: Vec<Vec<Vec<(f64, f64)>>> = vec![vec![Vec::new(); ranks.len()]; DEALS.len()];
     let mut rng = a.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
     let mut uniform = move || {
         rng ^= rng << 13;
@@ -84,21 +86,23 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
             })
             .collect();
         let (blocks_total, bytes_total) = cost.iter().fold((0, 0), |(x, y), c| (x + c.1, y + c.2));
-        for (k, &r) in ranks.iter().enumerate() {
-            let mut per = vec![(0u64, 0u64); r as usize];
-            for &(b, n, by) in &cost {
-                let o = owner(&file.layout, b, r) as usize;
-                per[o].0 += n;
-                per[o].1 += by;
+        for (j, (_, dname)) in DEALS.iter().enumerate() {
+            for (k, &r) in ranks.iter().enumerate() {
+                let mut per = vec![(0u64, 0u64); r as usize];
+                for &(b, n, by) in &cost {
+                    let o = deals[j][k].owner(b) as usize;
+                    per[o].0 += n;
+                    per[o].1 += by;
+                }
+                let max_blocks = per.iter().map(|p| p.0).max().unwrap_or(0);
+                let max_bytes = per.iter().map(|p| p.1).max().unwrap_or(0);
+                let mean = blocks_total as f64 / r as f64;
+                let ratio = |t: u64, m: u64| if m == 0 { r as f64 } else { t as f64 / m as f64 };
+                let (sb, sy) = (ratio(blocks_total, max_blocks), ratio(bytes_total, max_bytes));
+                speedups[j][k].push((sb, sy));
+                let imbalance = if mean > 0.0 { max_blocks as f64 / mean } else { 1.0 };
+                writeln!(csv, "{v},{azimuth:.3},{elevation:.3},{dname},{r},{},{blocks_total},{max_blocks},{mean:.1},{imbalance:.4},{sb:.3},{bytes_total},{max_bytes},{sy:.3}", cost.len())?;
             }
-            let max_blocks = per.iter().map(|p| p.0).max().unwrap_or(0);
-            let max_bytes = per.iter().map(|p| p.1).max().unwrap_or(0);
-            let mean = blocks_total as f64 / r as f64;
-            let ratio = |t: u64, m: u64| if m == 0 { r as f64 } else { t as f64 / m as f64 };
-            let (sb, sy) = (ratio(blocks_total, max_blocks), ratio(bytes_total, max_bytes));
-            speedups[k].push((sb, sy));
-            let imbalance = if mean > 0.0 { max_blocks as f64 / mean } else { 1.0 };
-            writeln!(csv, "{v},{azimuth:.3},{elevation:.3},{r},{},{blocks_total},{max_blocks},{mean:.1},{imbalance:.4},{sb:.3},{bytes_total},{max_bytes},{sy:.3}", cost.len())?;
         }
         bar.inc(1);
     }
@@ -111,9 +115,10 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
     };
     let name = a.input.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     let mut md = format!(
-        "Static round-robin distribution of `{name}`: {} random {} views at {}x{}, --lod-pixels {}, --occlusion {}.\n\
-         Speedup = total work / the busiest rank's work (blocks splatted; bytes read).\n\n\
-         | ranks | speedup median | 5th pct | min | efficiency median | speedup by bytes, median | by bytes, min |\n|---|---|---|---|---|---|---|\n",
+        "Static distribution of `{name}`: {} random {} views at {}x{}, --lod-pixels {}, --occlusion {}.\n\
+         Speedup = total work / the busiest rank's work (blocks splatted; bytes read); median, 5th \
+         percentile and worst over the views.\n\n\
+         | ranks | weighted: median | 5th pct | worst | by bytes, median | round-robin: median | 5th pct | worst | by bytes, median |\n|---|---|---|---|---|---|---|---|---|\n",
         a.views,
         if a.perspective { "perspective" } else { "orthographic" },
         a.size,
@@ -121,21 +126,26 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
         a.lod_pixels,
         a.occlusion
     );
-    let (mut med, mut p5, mut lo) = (Vec::new(), Vec::new(), Vec::new());
+    let top = *ranks.iter().max().unwrap() as f64;
+    let mut chart = Chart::new(&format!("Speedup the static distribution allows ({name}, {} views)", a.views), "ranks", "speedup (total / busiest rank)");
+    chart.add("ideal", vec![(0.0, 0.0), (top, top)], Mark::Dashed);
+    let mut curves = vec![(Vec::new(), Vec::new()); DEALS.len()];
     for (k, &r) in ranks.iter().enumerate() {
-        let mut s: Vec<f64> = speedups[k].iter().map(|x| x.0).collect();
-        let mut y: Vec<f64> = speedups[k].iter().map(|x| x.1).collect();
-        let (m, q5, mn) = (quantile(&mut s, 0.5), quantile(&mut s, 0.05), quantile(&mut s, 0.0));
-        let (ym, ymn) = (quantile(&mut y, 0.5), quantile(&mut y, 0.0));
-        writeln!(md, "| {r} | {m:.1} | {q5:.1} | {mn:.1} | {:.0}% | {ym:.1} | {ymn:.1} |", 100.0 * m / r as f64)?;
-        med.push((r as f64, m));
-        p5.push((r as f64, q5));
-        lo.push((r as f64, mn));
+        write!(md, "| {r} ")?;
+        for (j, curve) in curves.iter_mut().enumerate() {
+            let mut s: Vec<f64> = speedups[j][k].iter().map(|x| x.0).collect();
+            let mut y: Vec<f64> = speedups[j][k].iter().map(|x| x.1).collect();
+            let (m, q5, mn) = (quantile(&mut s, 0.5), quantile(&mut s, 0.05), quantile(&mut s, 0.0));
+            write!(md, "| {m:.1} | {q5:.1} | {mn:.1} | {:.1} ", quantile(&mut y, 0.5))?;
+            curve.0.push((r as f64, m));
+            curve.1.push((r as f64, mn));
+        }
+        md.push_str("|\n");
+    }
+    for ((_, dname), (med, worst)) in DEALS.iter().zip(curves) {
+        chart.add(&format!("{dname}: median"), med, Mark::LinePoints).add(&format!("{dname}: worst view"), worst, Mark::LinePoints);
     }
     freevoxel::store::write_atomic(&a.output.join("balance.md"), md.as_bytes())?;
-    let mut chart = Chart::new(&format!("Speedup allowed by the static distribution ({name}, {} views)", a.views), "ranks", "speedup (total / busiest rank)");
-    let top = *ranks.iter().max().unwrap() as f64;
-    chart.add("ideal", vec![(0.0, 0.0), (top, top)], Mark::Dashed).add("median", med, Mark::LinePoints).add("5th percentile", p5, Mark::LinePoints).add("worst view", lo, Mark::LinePoints);
     chart.write(&a.output.join("balance.png")).map_err(anyhow::Error::msg)?;
     print!("{md}");
     eprintln!("wrote balance.csv, balance.md, balance.png in {}", a.output.display());

@@ -71,6 +71,11 @@ mod imp {
             self.world.rank() == 0
         }
 
+        /// Ends every rank of the job (MPI_Abort), exit status 1.
+        pub fn abort(&self) -> ! {
+            self.world.abort(1)
+        }
+
         /// Every rank's outcome: if any rank failed, all stop. A failed rank prints its error
         /// before the collective call, so that it is out before mpirun ends the job on the
         /// first non-zero exit.
@@ -136,6 +141,9 @@ mod imp {
                 ),
                 _ => Ok(None),
             }
+        }
+        pub fn abort(&self) -> ! {
+            match *self {}
         }
         pub fn part(&self) -> Part {
             match *self {}

@@ -148,6 +148,19 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
 
 /// Streams a packed file: level of detail, culling, the brick cache, loaders and workers.
 fn render_fv(job: &args::RenderJob) -> Result<()> {
+    // Under mpirun the ranks come from MPI; otherwise --part, or the whole job.
+    let cluster = cluster::Cluster::join()?;
+    let result = render_fv_ranks(job, cluster.as_ref());
+    if let (Err(e), Some(c)) = (&result, &cluster) {
+        // A rank that stops while others wait in a collective call would hang the job (and
+        // MPI_Finalize with it): say why, then end every rank.
+        eprintln!("fvtool: error: {e:#}");
+        c.abort();
+    }
+    result
+}
+
+fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) -> Result<()> {
     use freevoxel::render::pipeline::render_stream;
     use freevoxel::store::cache::BrickCache;
     let t_all = Instant::now();
@@ -161,14 +174,12 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
     let file = std::sync::Arc::new(FvFile::open(path)?);
     let info = freevoxel::store::pack::volume_info(&file.header);
     let cache = BrickCache::new(file.clone(), job.cache_bytes);
-    // Under mpirun the ranks come from MPI; otherwise --part, or the whole job.
-    let cluster = cluster::Cluster::join()?;
-    let part = match (&cluster, job.part) {
+    let part = match (cluster, job.part) {
         (Some(_), Some(_)) => bail!("--part and mpirun both share out the bricks: use one"),
         (Some(c), None) => c.part(),
         (None, p) => p.unwrap_or(Part::WHOLE),
     };
-    let root = cluster.as_ref().is_none_or(|c| c.is_root());
+    let root = cluster.is_none_or(|c| c.is_root());
     let frames = job.orbit.unwrap_or(1);
     let bar = if root { progress_bar(0, "render") } else { ProgressBar::hidden() };
     let b2 = bar.clone();
@@ -176,7 +187,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
         b2.set_length(total);
         b2.set_position(done);
     }));
-    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part };
+    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part, distribution: job.distribution };
     let mut images = Vec::new();
     let mut frame_seconds = Vec::new();
     let mut last = None;
@@ -186,7 +197,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
         let camera = if job.orbit.is_some() { job.orbit_camera(&info, i, frames)? } else { job.camera(&info)? };
         bar.set_message(if frames > 1 { format!("frame {}/{frames}", i + 1) } else { "render".into() });
         let rendered = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()));
-        let (film, st) = match &cluster {
+        let (film, st) = match cluster {
             Some(c) => {
                 // Every rank reaches this point, so no rank is left waiting on one that failed.
                 let (film, st) = c.settle(rendered)?;
@@ -270,7 +281,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
 /// A key for everything that shapes a partial image (the file's content, the camera, the
 /// splatting and level-of-detail settings), so that partials of different jobs are not summed.
 fn job_key(file: &FvFile, camera: &Camera, opts: &StreamOptions) -> u64 {
-    let text = format!("{:016x} {camera:?} {:?} {:?}", file.content_key(), opts.splat, opts.lod);
+    let text = format!("{:016x} {camera:?} {:?} {:?} {:?}", file.content_key(), opts.splat, opts.lod, opts.distribution);
     xxhash_rust::xxh3::xxh3_64(text.as_bytes())
 }
 
