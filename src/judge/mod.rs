@@ -2,5 +2,6 @@
 //! image metrics. Nothing in the fast path depends on this module.
 
 pub mod baseline;
+pub mod bench;
 pub mod metrics;
 pub mod reference;

@@ -32,6 +32,10 @@ pub enum Command {
     Compare(CompareArgs),
     /// Sum the partial images of `fvtool render --part r/N` (every rank once) into the image.
     Composite(CompositeArgs),
+    /// The LOD-quality benchmark: run time against error for datasets x views x knobs x
+    /// variants, with the error split into its sources (results.csv, sources.csv, report.md,
+    /// PNG charts in DIR).
+    Bench(BenchArgs),
     /// The paper's figure 8: each rank's work under the static distribution, from the real LOD
     /// selection and culling over random views, and the speedup it allows.
     Balance(BalanceArgs),
@@ -156,6 +160,29 @@ pub struct CompositeArgs {
     /// Write a 16-bit PNG.
     #[arg(long)]
     pub png16: bool,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// A small run (the synthetic volume and bonsai, four views, 128^2): a minute or two.
+    #[arg(long)]
+    pub quick: bool,
+    /// Output directory.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Where the real volumes are (engine, cranium, mni152, vhf_pelvis; bonsai is built in).
+    #[arg(long, default_value = "../shared/data")]
+    pub data: PathBuf,
+    /// Only these datasets (comma-separated: synthetic, bonsai, engine, cranium, mni152,
+    /// vhf_pelvis).
+    #[arg(long)]
+    pub datasets: Option<String>,
+    /// Image size (default 384, quick 128).
+    #[arg(long)]
+    pub size: Option<usize>,
+    /// Timing runs per point (default 3, quick 1).
+    #[arg(long)]
+    pub runs: Option<usize>,
 }
 
 #[derive(Args)]

@@ -34,6 +34,7 @@ fn main() {
         Command::Compare(a) => compare_cmd(a),
         Command::Composite(a) => composite_cmd(a),
         Command::Balance(a) => balance::balance_cmd(a),
+        Command::Bench(a) => bench_cmd(a),
         Command::Pack(a) => pack::pack_cmd(*a),
         Command::Info(a) => pack::info_cmd(a),
         Command::Verify(a) => pack::verify_cmd(a),
@@ -275,6 +276,89 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
     if let Some(p) = &job.stats_json {
         freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
     }
+    Ok(())
+}
+
+/// The benchmark's datasets: name, file under --data (None: built in or synthetic), preset.
+const BENCH_DATASETS: [(&str, Option<&str>, &str); 6] = [
+    ("synthetic", None, "ramp"),
+    ("bonsai", None, "ct8"),
+    ("engine", Some("engine.nhdr"), "ct8"),
+    ("cranium", Some("cranium.nhdr"), "ct-bone"),
+    ("mni152", Some("mni152_t1.nii.gz"), "mri"),
+    ("vhf_pelvis", Some("vhf_pelvis.nhdr"), "ct-bone"),
+];
+
+fn bench_cmd(a: args::BenchArgs) -> Result<()> {
+    use freevoxel::judge::bench;
+    use freevoxel::model::tf::TransferFunction;
+    let names: Vec<String> = match &a.datasets {
+        Some(list) => list.split(',').map(|s| s.trim().to_string()).collect(),
+        None if a.quick => vec!["synthetic".into(), "bonsai".into()],
+        None => BENCH_DATASETS.iter().map(|d| d.0.to_string()).collect(),
+    };
+    let work = a.output.join(".work");
+    let mut cfg = if a.quick { bench::Config::quick(work.clone()) } else { bench::Config::full(work.clone()) };
+    if let Some(s) = a.size {
+        if s == 0 || s > 4096 {
+            bail!("--size {s}: between 1 and 4096");
+        }
+        cfg.size = s;
+    }
+    if let Some(r) = a.runs {
+        if r == 0 || r > 100 {
+            bail!("--runs {r}: between 1 and 100");
+        }
+        cfg.runs = r;
+    }
+    let mut views = bench::standard_views();
+    if a.quick {
+        views.retain(|v| ["lattice", "off-22.5", "perspective", "eye-inside"].contains(&v.name.as_str()));
+    }
+    std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
+    let mut datasets = Vec::new();
+    for name in &names {
+        let &(_, file, preset) = BENCH_DATASETS.iter().find(|d| d.0 == name).with_context(|| {
+            format!("--datasets: no dataset {name:?} (choose from {})", BENCH_DATASETS.iter().map(|d| d.0).collect::<Vec<_>>().join(", "))
+        })?;
+        let vol = match (name.as_str(), file) {
+            ("synthetic", _) => {
+                let n = if a.quick { 40 } else { 64 };
+                Volume::read_all(&mut freevoxel::model::synth::Synth::new(freevoxel::model::synth::SynthKind::MarschnerLobb, n)?)?
+            }
+            ("bonsai", _) => Volume::read_all(&mut volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?)?,
+            (_, Some(f)) => {
+                let path = a.data.join(f);
+                volume::load_volume(&path, None).with_context(|| format!("dataset {name}: reading {} (give the folder with --data)", path.display()))?
+            }
+            _ => unreachable!("every dataset has a source"),
+        };
+        let (lo, hi) = vol.range();
+        let tf = TransferFunction::preset(preset)?.resolve(lo as f64, hi as f64).compile(vol.info.min_spacing())?;
+        datasets.push(bench::Dataset { name: name.clone(), volume: vol, tf });
+    }
+    let steps = datasets.len() as u64 * (2 * views.len() as u64 + 2);
+    let bar = progress_bar(steps, "bench");
+    let t = Instant::now();
+    let results = bench::run(&datasets, &views, &cfg, &|msg| {
+        bar.inc(1);
+        bar.set_message(msg.to_string());
+    });
+    bar.finish_and_clear();
+    let _ = std::fs::remove_dir_all(&work);
+    let results = results.map_err(anyhow::Error::msg)?;
+    let write = |name: &str, bytes: &[u8]| freevoxel::store::write_atomic(&a.output.join(name), bytes).with_context(|| format!("writing {name}"));
+    write("results.csv", results.csv().as_bytes())?;
+    write("sources.csv", results.sources_csv().as_bytes())?;
+    write("packs.json", serde_json::to_string_pretty(&results.packs)?.as_bytes())?;
+    let mut report = format!("# LOD-quality benchmark ({})\n\n", if a.quick { "quick" } else { "full" });
+    report.push_str(&results.markdown(&cfg));
+    let _ = std::fmt::Write::write_fmt(&mut report, format_args!("\n{} images in {:.0} s.\n", results.rows.len(), t.elapsed().as_secs_f64()));
+    write("report.md", report.as_bytes())?;
+    for (name, chart) in results.charts() {
+        chart.write(&a.output.join(&name)).map_err(anyhow::Error::msg)?;
+    }
+    eprintln!("wrote results.csv, sources.csv, report.md and charts in {} ({} images, {:.0} s)", a.output.display(), results.rows.len(), t.elapsed().as_secs_f64());
     Ok(())
 }
 

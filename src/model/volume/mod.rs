@@ -170,6 +170,39 @@ impl Volume {
     pub fn range(&self) -> (f32, f32) {
         self.data.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
     }
+
+    /// Delivers this volume slab by slab (to pack a volume already in memory).
+    pub fn slabs(&self) -> VolumeSlabs<'_> {
+        VolumeSlabs { volume: self, next: 0 }
+    }
+}
+
+/// A [`SlabReader`] over a volume in memory.
+pub struct VolumeSlabs<'a> {
+    volume: &'a Volume,
+    next: usize,
+}
+
+impl SlabReader for VolumeSlabs<'_> {
+    fn info(&self) -> &VolumeInfo {
+        &self.volume.info
+    }
+    fn path(&self) -> &Path {
+        Path::new("<memory>")
+    }
+    fn remaining_slices(&self) -> usize {
+        self.volume.info.dims[2] - self.next
+    }
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
+        let s = self.volume.info.slice_len();
+        let n = out.len() / s.max(1);
+        if out.len() % s.max(1) != 0 || n > self.remaining_slices() {
+            return Err(VolumeError::Invalid(format!("asked for {} samples: not a whole number of the {} slices left", out.len(), self.remaining_slices())));
+        }
+        out.copy_from_slice(&self.volume.data[self.next * s..(self.next + n) * s]);
+        self.next += n;
+        Ok(())
+    }
 }
 
 /// Opens a volume file by its name: `.nrrd`/`.nhdr` (NRRD), `.nii`/`.nii.gz` (NIfTI-1), or raw
