@@ -27,9 +27,10 @@ pub enum Attenuation {
     /// Ray-marched along the true direction through the extinction grid: the diagnostic that
     /// isolates the angular error of the 26 directions.
     Oracle,
-    /// View-refined (orthographic): one sweep per frame along the true direction over an
-    /// extinction grid gives every block its attenuation toward the eye; lights still use the
-    /// stored directions (interpolated).
+    /// View-refined: one sweep per frame over an extinction grid gives every block its
+    /// attenuation toward the eye along its true ray (parallel rays for orthographic views, a
+    /// fan through the eye for perspective ones, the eye inside included), and one sweep per
+    /// light along the light's true direction its shadow.
     Refined,
 }
 
@@ -111,11 +112,37 @@ pub struct FrameContext<'a> {
     fixed_view: Option<(DVec3, DirectionWeights)>,
     /// The edge of a level-0 block's cube (world).
     edge: f64,
-    /// View-refined optical depth field, and the size of its cells in voxels.
-    refined: Option<(crate::model::refine::TauField, f64)>,
+    /// View-refined optical depth: the field and its coarser levels, and the size of the
+    /// field's cells in voxels.
+    refined: Option<(Refined, f64)>,
+    /// Per light, the refined optical depth toward it (same cells).
+    refined_lights: Vec<Refined>,
     /// Orthographic, eye inside: optical depth from the eye plane, over the image.
     near_map: Option<NearMap>,
     ortho_inside: bool,
+}
+
+/// A refined field with its coarser levels (for the blocks of coarser octree levels).
+struct Refined {
+    levels: Vec<crate::model::refine::TauField>,
+}
+
+impl Refined {
+    fn new(field: crate::model::refine::TauField, sigma: &[f32]) -> Refined {
+        let mut levels = vec![];
+        let coarse = crate::model::refine::coarsen(&field, sigma);
+        levels.push(field);
+        levels.extend(coarse);
+        Refined { levels }
+    }
+
+    /// Optical depth for a block at index-space point `p` (voxels) of `scale` voxels, the
+    /// field's cells being `cell` voxels: the field itself for blocks no larger than its
+    /// cells, else the level whose cells are the block.
+    fn sample(&self, p: DVec3, scale: f64, cell: f64) -> f64 {
+        let k = ((scale / cell).max(1.0).log2().round() as usize).min(self.levels.len() - 1);
+        self.levels[k].sample(p / (cell * (1u64 << k) as f64))
+    }
 }
 
 /// Optical depth toward each looked-up lattice direction from the points of the eye plane of an
@@ -275,8 +302,7 @@ impl<'a> FrameContext<'a> {
         let grid = &fv.sigma_grid;
         let mut ctx = Self::for_volume(&fv.info, camera, opts, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])?;
         if opts.attenuation == Attenuation::Refined {
-            let dir = ctx.view_index_dir().expect("refined views are orthographic");
-            ctx.set_refined(crate::model::refine::sweep_true_direction(grid, fv.info.dims, fv.info.spacing, dir), 1.0);
+            ctx.refine(grid, fv.info.dims, 1.0);
         }
         Ok(ctx)
     }
@@ -310,9 +336,6 @@ impl<'a> FrameContext<'a> {
             let d = to_index_dir(info, -camera.forward);
             Some((d, directions::lookup(d, lookup)))
         };
-        if opts.attenuation == Attenuation::Refined && camera.is_perspective() {
-            return Err(RenderError::Invalid("refined attenuation is built for orthographic views only so far".into()));
-        }
         // Orthographic with the eye inside: each voxel's light leaves toward the eye plane, not
         // a point, so the depth to divide by is that of the plane point in front of it.
         // That is so whenever the eye plane cuts the volume, even with the eye point outside.
@@ -327,7 +350,7 @@ impl<'a> FrameContext<'a> {
             (Some((_, w)), Attenuation::Lattice(_)) if plane_cuts => Some(NearMap::build(info, camera, w, sigma_at)),
             _ => None,
         };
-        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, near_map, ortho_inside: plane_cuts })
+        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts })
     }
 
     /// The view direction in index space (orthographic).
@@ -335,9 +358,17 @@ impl<'a> FrameContext<'a> {
         self.fixed_view.map(|(d, _)| d)
     }
 
-    /// Installs a view-refined field computed on a grid whose cells are `cell` voxels wide.
-    pub fn set_refined(&mut self, field: crate::model::refine::TauField, cell: f64) {
-        self.refined = Some((field, cell));
+    /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
+    /// cells, each `cell` voxels wide (a level of the octree).
+    pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64) {
+        use crate::model::refine::{sweep_toward_point, sweep_true_direction};
+        let spacing = self.info.spacing.map(|s| s * cell);
+        let field = match self.fixed_view {
+            Some((dir, _)) => sweep_true_direction(grid, dims, spacing, dir),
+            None => sweep_toward_point(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell),
+        };
+        self.refined = Some((Refined::new(field, grid), cell));
+        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction(grid, dims, spacing, d), grid)).collect();
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
@@ -416,12 +447,12 @@ impl<'a> FrameContext<'a> {
         };
         let tau_view = match (oracle, &self.refined) {
             (None, Some((field, cell))) => {
-                let t = field.sample(b.centre / *cell);
+                let t = field.sample(b.centre, b.scale, *cell);
                 if self.ortho_inside {
                     // Subtract what lies beyond the eye plane, if the plane point is inside.
                     let q = to_index_pos(info, centre - cam.forward * z);
                     let inside = (0..3).all(|a| q[a] >= 0.0 && q[a] <= info.dims[a] as f64);
-                    if inside { (t - field.sample(q / *cell)).max(0.0) } else { t }
+                    if inside { (t - field.levels[0].sample(q / *cell)).max(0.0) } else { t }
                 } else {
                     t
                 }
@@ -460,9 +491,10 @@ impl<'a> FrameContext<'a> {
         };
         let colour = if self.opts.lighting.is_lit() {
             self.opts.lighting.shade(b.colour, b.normal, |li| {
-                let t = match oracle {
-                    None => self.light_weights[li].tau(tau),
-                    Some(march) => march(b.centre, self.light_index_dir[li], f64::INFINITY),
+                let t = match (oracle, self.refined_lights.get(li), &self.refined) {
+                    (Some(march), _, _) => march(b.centre, self.light_index_dir[li], f64::INFINITY),
+                    (None, Some(field), Some((_, cell))) => field.sample(b.centre, b.scale, *cell),
+                    (None, _, _) => self.light_weights[li].tau(tau),
                 };
                 (-t).exp()
             })
@@ -485,8 +517,12 @@ impl<'a> FrameContext<'a> {
         }
     }
 
-    /// The lattice directions a block at world point `p` may look up (view and lights).
+    /// The lattice directions a block at world point `p` may look up (view and lights): none
+    /// once refined fields stand in for them.
     pub fn directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
+        if self.refined.is_some() {
+            return;
+        }
         self.view_directions_at(p, out);
         for w in &self.light_weights {
             for (d, _) in w.iter() {

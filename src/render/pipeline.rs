@@ -101,6 +101,9 @@ pub struct StreamStats {
     pub planes_requested: u64,
     pub cache: CacheStats,
     pub seconds_select: f64,
+    /// Of which: reading the grid and sweeping the refined fields (view and lights).
+    pub seconds_refine_read: f64,
+    pub seconds_refine_sweep: f64,
     pub seconds_render: f64,
 }
 
@@ -148,7 +151,9 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             selection.per_level[layout.brick_at(b).0] += 1;
         }
     }
+    let (mut seconds_refine_read, mut seconds_refine_sweep) = (0.0, 0.0);
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
+        let tr = Instant::now();
         // The finest level whose grid fits the budget, read whole (extinction only) and swept
         // along the true direction. Even when coarser levels are splatted: a coarse field
         // smears thin occluders (bonsai at --lod-pixels 4: 35.4 dB with the level-0 field,
@@ -182,10 +187,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                 }
             }
         }
-        let cell = (1u64 << l) as f64;
-        let spacing = info.spacing.map(|s| s * cell);
-        let dir = ctx.view_index_dir().expect("refined views are orthographic");
-        ctx.set_refined(crate::model::refine::sweep_true_direction(&grid, d, spacing, dir), cell);
+        seconds_refine_read = tr.elapsed().as_secs_f64();
+        let ts = Instant::now();
+        ctx.refine(&grid, d, (1u64 << l) as f64);
+        seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
     let seconds_select = t0.elapsed().as_secs_f64();
     let mut order = selection.bricks.clone();
@@ -366,6 +371,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         planes_requested: planes.into_inner() as u64,
         cache: source.cache_stats().unwrap_or_default(),
         seconds_select,
+        seconds_refine_read,
+        seconds_refine_sweep,
         seconds_render: t1.elapsed().as_secs_f64(),
     };
     Ok((film, stats))

@@ -336,7 +336,25 @@ fn refined_attenuation_removes_most_of_the_angular_error() {
     let a = render(&fv, &axis, &opts(Lookup::Interpolate), None).unwrap().to_rgb();
     let b = render(&fv, &axis, &SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, None).unwrap().to_rgb();
     assert!(max_abs(&a, &b) < 1e-5);
-    // Perspective is refused with a clear error, for now.
-    let persp = Camera::orbit(&vol.info, 30.0, 10.0, 1.0, Some(30.0), 16, 16);
-    assert!(render(&fv, &persp, &SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, None).is_err());
+    // Perspective (a fan of rays through the eye), the eye inside, and lights off the
+    // lattice: the refined image stays within 1 dB of the oracle's.
+    let lit = Lighting { lights: vec![Light::from_angles(35.0, -25.0, [1.0, 0.9, 0.8])], ambient: 0.2 };
+    let inside = Camera::look_at(DVec3::new(26.0, 22.0, 40.0), DVec3::new(22.0, 24.0, 10.0), DVec3::Y, Projection::Perspective { fov_y: 1.0 }, 64, 64).unwrap();
+    for (name, cam, lighting) in [
+        ("perspective", Camera::orbit(&vol.info, 30.0, 10.0, 1.0, Some(30.0), 64, 64), Lighting::default()),
+        ("eye inside", inside, Lighting::default()),
+        ("lit", Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64), lit),
+    ] {
+        let with = |attenuation| SplatOptions { attenuation, lighting: lighting.clone(), ..SplatOptions::default() };
+        let reference = reference::render(&vol, &ctf, &cam, &reference::ReferenceOptions { lighting: lighting.clone(), ..reference::ReferenceOptions::default() });
+        let p = |a| psnr(&reference, &render(&fv, &cam, &with(a), None).unwrap().to_rgb());
+        let (pi, pr, po) = (p(Attenuation::Lattice(Lookup::Interpolate)), p(Attenuation::Refined), p(Attenuation::Oracle));
+        eprintln!("{name}: interpolated {pi:.1} dB, refined {pr:.1} dB, oracle {po:.1} dB");
+        assert!(pr > po - 1.0, "{name}: interpolated {pi:.1} dB, refined {pr:.1} dB, oracle {po:.1} dB");
+        // With the eye inside, and lit, this scene's error is mostly reconstruction (the
+        // oracle too is at or below the stored directions there).
+        if name == "perspective" {
+            assert!(pr > pi + 3.0, "{name}: interpolated {pi:.1} dB, refined {pr:.1} dB");
+        }
+    }
 }

@@ -239,7 +239,7 @@ pub enum DirectionsArg {
     Nearest,
     /// Bilinear in optical depth on the cube-face lattice of stored directions.
     Interpolate,
-    /// View-refined: attenuation swept along the true direction each frame (orthographic).
+    /// View-refined: attenuation swept along each true ray every frame (view and lights).
     Refined,
 }
 
@@ -420,8 +420,10 @@ pub struct RenderArgs {
     /// Rendering method.
     #[arg(long, value_enum, default_value = "freevoxel")]
     pub method: Method,
-    /// How a view direction is looked up among the 26 stored ones.
-    #[arg(long, value_enum, default_value = "interpolate")]
+    /// Where a block's attenuation toward the eye and the lights comes from: refined (swept
+    /// along each true ray every frame: accurate at any angle, the default), or the 26 stored
+    /// directions, interpolated or nearest (the paper's; faster, exact only along them).
+    #[arg(long, value_enum, default_value = "refined")]
     pub directions: DirectionsArg,
     /// Directional light AZ,EL[,R,G,B] (orbit convention, world-fixed); repeatable.
     #[arg(long, allow_hyphen_values = true)]
@@ -713,7 +715,7 @@ impl RenderJob {
         SplatOptions {
             attenuation: match (self.method, self.refined) {
                 (Method::Oracle, _) => Attenuation::Oracle,
-                (_, true) => Attenuation::Refined,
+                (Method::Freevoxel, true) => Attenuation::Refined,
                 _ => Attenuation::Lattice(self.lookup),
             },
             kernel_sigma: self.kernel_sigma,

@@ -261,6 +261,8 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         "bytes_read": cache_stats.bytes_read,
         "bytes_decoded": cache_stats.bytes_decoded,
         "seconds_select": st.seconds_select,
+        "seconds_refine_read": st.seconds_refine_read,
+        "seconds_refine_sweep": st.seconds_refine_sweep,
         "seconds_render": st.seconds_render,
         "seconds_first_frame": frame_seconds[0],
         "seconds_warm_frame_median": warm.get(warm.len() / 2).copied(),
