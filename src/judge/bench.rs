@@ -25,6 +25,7 @@ use crate::model::tf::CompiledTf;
 use crate::model::volume::Volume;
 use crate::render::camera::{bounds, Camera, Projection};
 use crate::render::freevoxel::{render, Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
+use crate::render::light::{Light, Lighting};
 use crate::render::lod::LodOptions;
 use crate::render::pipeline::{render_stream, StreamOptions, StreamStats};
 use crate::store::cache::BrickCache;
@@ -58,11 +59,21 @@ pub enum ViewKind {
 pub struct View {
     pub name: String,
     pub kind: ViewKind,
+    /// A directional light off the lattice (shadows), or emission only.
+    pub lit: bool,
 }
 
 impl View {
     fn orbit(name: &str, azimuth: f64, elevation: f64, perspective: bool) -> View {
-        View { name: name.into(), kind: ViewKind::Orbit { azimuth, elevation, perspective } }
+        View { name: name.into(), kind: ViewKind::Orbit { azimuth, elevation, perspective }, lit: false }
+    }
+
+    pub fn lighting(&self) -> Lighting {
+        if self.lit {
+            Lighting { lights: vec![Light::from_angles(40.0, -30.0, [1.0, 0.95, 0.9])], ambient: 0.25 }
+        } else {
+            Lighting::default()
+        }
     }
 
     pub fn camera(&self, vol: &Volume, size: usize) -> Camera {
@@ -76,22 +87,24 @@ impl View {
             }
         }
     }
-
-    pub fn is_perspective(&self) -> bool {
-        !matches!(self.kind, ViewKind::Orbit { perspective: false, .. })
-    }
 }
 
 /// Along a lattice direction; 10, 22.5 and 35 degrees off it (azimuth, about +y: 35 is 10 from
-/// the face diagonal); perspective off the lattice; the eye inside.
+/// the face diagonal), orthographic and perspective; the eye inside; lit by a light off the
+/// lattice (shadows), seen from off the lattice.
 pub fn standard_views() -> Vec<View> {
+    let mut lit = View::orbit("lit-22.5", 22.5, 0.0, false);
+    lit.lit = true;
     vec![
         View::orbit("lattice", 0.0, 0.0, false),
         View::orbit("off-10", 10.0, 0.0, false),
         View::orbit("off-22.5", 22.5, 0.0, false),
         View::orbit("off-35", 35.0, 0.0, false),
-        View::orbit("perspective", 22.5, 15.0, true),
-        View { name: "eye-inside".into(), kind: ViewKind::EyeInside },
+        View::orbit("persp-10", 10.0, 0.0, true),
+        View::orbit("persp-22.5", 22.5, 0.0, true),
+        View::orbit("persp-35", 35.0, 0.0, true),
+        View { name: "eye-inside".into(), kind: ViewKind::EyeInside, lit: false },
+        lit,
     ]
 }
 
@@ -109,7 +122,7 @@ pub struct Config {
 
 impl Config {
     pub fn full(work_dir: PathBuf) -> Config {
-        Config { size: 384, lod_pixels: vec![0.0, 1.0, 2.0, 4.0, 8.0], kernels: vec![0.5, 0.8, 1.0], reference_steps: vec![0.5, 1.0], runs: 3, work_dir }
+        Config { size: 320, lod_pixels: vec![0.0, 1.0, 2.0, 4.0, 8.0], kernels: vec![0.8, 1.0], reference_steps: vec![0.5, 1.0], runs: 2, work_dir }
     }
 
     pub fn quick(work_dir: PathBuf) -> Config {
@@ -142,13 +155,18 @@ pub struct Row {
 pub struct Sources {
     pub dataset: String,
     pub view: String,
-    /// Reference against the default image at level 0.
+    /// Reference against the default (refined) image at level 0, and against the stored
+    /// directions' (interpolated).
     pub total: f64,
+    pub total_interpolate: f64,
     pub reconstruction: f64,
+    /// The oracle against stored directions (in memory), and against refined attenuation
+    /// (from the file, level 0).
     pub angular: f64,
+    pub angular_refined: f64,
     pub quantisation_u8: f64,
     pub quantisation_u16: f64,
-    /// (lod_pixels, PSNR against level 0) for each knob above 0.
+    /// (lod_pixels, PSNR against level 0) for each knob above 0, of the default (refined).
     pub lod: Vec<(f64, f64)>,
 }
 
@@ -223,11 +241,16 @@ pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn
         }
         progress(&format!("{}: attenuation in memory", ds.name));
         let fv = FreeVoxels::build(vol, &ds.tf, &|_, _| {})?;
-        let lattice = |l| SplatOptions { attenuation: Attenuation::Lattice(l), ..SplatOptions::default() };
         for view in views {
             progress(&format!("{}: {} (reference)", ds.name, view.name));
+            let lighting = view.lighting();
+            let with = |attenuation| SplatOptions { attenuation, lighting: lighting.clone(), ..SplatOptions::default() };
+            let lattice = |l| with(Attenuation::Lattice(l));
             let cam = view.camera(vol, cfg.size);
-            let reference = reference::render(vol, &ds.tf, &cam, &reference::ReferenceOptions::default());
+            // With the eye inside, blocks near the eye cover much of the image and one splatted
+            // frame costs many ordinary ones: level 0 only, one run, no knob sweeps.
+            let inside = view.kind == ViewKind::EyeInside;
+            let reference = reference::render(vol, &ds.tf, &cam, &reference::ReferenceOptions { lighting: lighting.clone(), ..reference::ReferenceOptions::default() });
             let mut push = |variant: &str, knob: &str, value: f64, img: &[f32], seconds: f64, st: Option<&StreamStats>| {
                 let m = metrics::compare(&reference, img, w, h);
                 out.rows.push(Row {
@@ -248,60 +271,59 @@ pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn
             };
             progress(&format!("{}: {} (variants)", ds.name, view.name));
             // In memory: the oracle, blend, and stored attenuation without quantisation.
-            let oracle_opts = SplatOptions { attenuation: Attenuation::Oracle, ..SplatOptions::default() };
-            let (oracle, t) = timed(cfg.runs, || render(&fv, &cam, &oracle_opts, None).map(|f| f.to_rgb()).map_err(|e| e.to_string()))?;
+            // (Diagnostics: one run each, their time is not the point.)
+            let oracle_opts = with(Attenuation::Oracle);
+            let (oracle, t) = timed(1, || render(&fv, &cam, &oracle_opts, None).map(|f| f.to_rgb()).map_err(|e| e.to_string()))?;
             push("oracle (memory)", "-", 0.0, &oracle, t, None);
-            let (memory, t) = timed(cfg.runs, || render(&fv, &cam, &lattice(Lookup::Interpolate), None).map(|f| f.to_rgb()).map_err(|e| e.to_string()))?;
+            let (memory, t) = timed(1, || render(&fv, &cam, &lattice(Lookup::Interpolate), None).map(|f| f.to_rgb()).map_err(|e| e.to_string()))?;
             push("interpolate (memory)", "-", 0.0, &memory, t, None);
-            let (blend, t) = timed(cfg.runs, || baseline::render_blend(&fv, &cam, &lattice(Lookup::Interpolate)).map_err(|e| e.to_string()))?;
+            let (blend, t) = timed(1, || baseline::render_blend(&fv, &cam, &lattice(Lookup::Interpolate)).map_err(|e| e.to_string()))?;
             push("blend (memory)", "-", 0.0, &blend, t, None);
-            for &step in &cfg.reference_steps {
-                let opts = reference::ReferenceOptions { step, ..reference::ReferenceOptions::default() };
+            for &step in if inside { &[][..] } else { &cfg.reference_steps[..] } {
+                let opts = reference::ReferenceOptions { step, lighting: lighting.clone() };
                 let (img, t) = timed(1, || Ok(reference::render(vol, &ds.tf, &cam, &opts)))?;
                 push("reference", "step", step, &img, t, None);
             }
             // Streamed from the file, over the level-of-detail knob.
-            let mut level0 = None;
+            let (mut level0, mut interp0, mut u16_level0) = (None, None, None);
             let mut lod_images = Vec::new();
-            let mut u16_level0 = None;
-            let mut variants: Vec<(&str, usize, SplatOptions)> = vec![
+            let variants: Vec<(&str, usize, SplatOptions)> = vec![
+                ("refined", 0, with(Attenuation::Refined)),
                 ("interpolate", 0, lattice(Lookup::Interpolate)),
                 ("nearest", 0, lattice(Lookup::Nearest)),
                 ("geometric filter", 1, lattice(Lookup::Interpolate)),
                 ("u16", 2, lattice(Lookup::Interpolate)),
             ];
-            if !view.is_perspective() {
-                variants.push(("refined", 0, SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }));
-            }
+            let (lods, runs): (&[f64], usize) = if inside { (&[0.0], 1) } else { (&cfg.lod_pixels, cfg.runs) };
             for (name, file, splat) in &variants {
-                for &lp in &cfg.lod_pixels {
-                    let ((img, st), t) = timed(cfg.runs, || stream(&files[*file], &cam, splat, lp))?;
+                for &lp in lods {
+                    let ((img, st), t) = timed(runs, || stream(&files[*file], &cam, splat, lp))?;
                     push(name, "lod_pixels", lp, &img, t, Some(&st));
-                    if *name == "interpolate" {
-                        if lp == 0.0 {
-                            level0 = Some(img);
-                        } else {
-                            lod_images.push((lp, img));
-                        }
-                    } else if *name == "u16" && lp == 0.0 {
-                        u16_level0 = Some(img);
+                    match (*name, lp == 0.0) {
+                        ("refined", true) => level0 = Some(img),
+                        ("refined", false) => lod_images.push((lp, img)),
+                        ("interpolate", true) => interp0 = Some(img),
+                        ("u16", true) => u16_level0 = Some(img),
+                        _ => {}
                     }
                 }
             }
-            for &k in &cfg.kernels {
-                let splat = SplatOptions { kernel_sigma: k, ..lattice(Lookup::Interpolate) };
+            for &k in if inside { &[][..] } else { &cfg.kernels[..] } {
+                let splat = SplatOptions { kernel_sigma: k, ..with(Attenuation::Refined) };
                 let ((img, st), t) = timed(cfg.runs, || stream(&files[0], &cam, &splat, 0.0))?;
-                push("interpolate", "kernel_sigma", k, &img, t, Some(&st));
+                push("refined", "kernel_sigma", k, &img, t, Some(&st));
             }
-            let level0 = level0.ok_or("the level-of-detail knobs must include 0")?;
+            let (Some(level0), Some(interp0)) = (level0, interp0) else { return Err("the level-of-detail knobs must include 0".into()) };
             let p = |a: &[f32], b: &[f32]| metrics::psnr(a, b);
             out.sources.push(Sources {
                 dataset: ds.name.clone(),
                 view: view.name.clone(),
                 total: p(&reference, &level0),
+                total_interpolate: p(&reference, &interp0),
                 reconstruction: p(&reference, &oracle),
                 angular: p(&oracle, &memory),
-                quantisation_u8: p(&memory, &level0),
+                angular_refined: p(&oracle, &level0),
+                quantisation_u8: p(&memory, &interp0),
                 quantisation_u16: u16_level0.as_ref().map_or(f64::NAN, |u| p(&memory, u)),
                 lod: lod_images.iter().map(|(lp, img)| (*lp, p(&level0, img))).collect(),
             });
@@ -334,12 +356,16 @@ impl Results {
     }
 
     pub fn sources_csv(&self) -> String {
-        let mut s = String::from("dataset,view,total,reconstruction,angular,quantisation_u8,quantisation_u16,lod_pixels,lod\n");
+        let mut s = String::from("dataset,view,total,total_interpolate,reconstruction,angular,angular_refined,quantisation_u8,quantisation_u16,lod_pixels,lod\n");
         for r in &self.sources {
             let lod = |i: usize| r.lod.get(i).map_or(("-".to_string(), "-".to_string()), |(k, v)| (k.to_string(), format!("{v:.3}")));
             for i in 0..r.lod.len().max(1) {
                 let (k, v) = lod(i);
-                let _ = writeln!(s, "{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{k},{v}", r.dataset, r.view, r.total, r.reconstruction, r.angular, r.quantisation_u8, r.quantisation_u16);
+                let _ = writeln!(
+                    s,
+                    "{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{k},{v}",
+                    r.dataset, r.view, r.total, r.total_interpolate, r.reconstruction, r.angular, r.angular_refined, r.quantisation_u8, r.quantisation_u16
+                );
             }
         }
         s
@@ -400,8 +426,10 @@ impl Results {
             let names: Vec<String> = src.iter().enumerate().map(|(i, s)| format!("{}={}", i + 1, s.view)).collect();
             let mut c = Chart::new(&format!("{ds}: error sources (PSNR of each alone; lower is larger)"), &format!("view ({})", names.join(", ")), "PSNR (dB)");
             let series = |f: &dyn Fn(&Sources) -> f64| src.iter().enumerate().map(|(i, s)| ((i + 1) as f64, f(s))).collect::<Vec<_>>();
-            c.add("total (default, level 0)", series(&|s| s.total), Mark::LinePoints);
+            c.add("total (refined, level 0)", series(&|s| s.total), Mark::LinePoints);
+            c.add("total (interpolated, level 0)", series(&|s| s.total_interpolate), Mark::LinePoints);
             c.add("angular (26 directions)", series(&|s| s.angular), Mark::LinePoints);
+            c.add("angular left by refined", series(&|s| s.angular_refined), Mark::LinePoints);
             c.add("reconstruction (kernel)", series(&|s| s.reconstruction), Mark::LinePoints);
             c.add("quantisation (u8)", series(&|s| s.quantisation_u8), Mark::LinePoints);
             if let Some(&(lp, _)) = src.first().and_then(|s| s.lod.first()) {
@@ -426,16 +454,33 @@ impl Results {
                     let _ = writeln!(md, "| {variant} | {knob} | {} | {} | {:.3} | {} | {:.4} | {:.2} |", p.0, p.5, p.1, num(p.2), p.3, p.4 / 1e6);
                 }
             }
-            let _ = writeln!(md, "\nError sources (PSNR in dB of each source alone; the smallest, the largest error, in bold):\n");
+            let _ = writeln!(md, "\nError sources (PSNR in dB of each source alone; of the default image's, the largest in bold; LOD columns are the refined image against its level 0):\n");
             let lod_names: Vec<String> = self.sources.iter().find(|s| s.dataset == ds).map(|s| s.lod.iter().map(|l| format!("LOD {} px", l.0)).collect()).unwrap_or_default();
-            let _ = writeln!(md, "| view | total | angular | reconstruction | quantisation u8 | quantisation u16 | {} |", lod_names.join(" | "));
-            let _ = writeln!(md, "|---|---|---|---|---|---|{}", "---|".repeat(lod_names.len()));
+            let _ = writeln!(
+                md,
+                "| view | total refined | total interpolated | angular (stored) | angular (refined) | reconstruction | quantisation u8 | quantisation u16 | {} |",
+                lod_names.join(" | ")
+            );
+            let _ = writeln!(md, "|---|---|---|---|---|---|---|---|{}", "---|".repeat(lod_names.len()));
             for s in self.sources.iter().filter(|s| s.dataset == ds) {
-                let cells = [s.angular, s.reconstruction, s.quantisation_u8];
+                // The largest error of the default (refined) image, in bold.
+                let cells = [s.angular_refined, s.reconstruction, s.quantisation_u8];
                 let worst = cells.iter().copied().fold(f64::INFINITY, f64::min);
                 let cell = |v: f64| if v == worst { format!("**{}**", num(v)) } else { num(v) };
                 let lods: Vec<String> = s.lod.iter().map(|l| num(l.1)).collect();
-                let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} | {} |", s.view, num(s.total), cell(s.angular), cell(s.reconstruction), cell(s.quantisation_u8), num(s.quantisation_u16), lods.join(" | "));
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                    s.view,
+                    num(s.total),
+                    num(s.total_interpolate),
+                    num(s.angular),
+                    cell(s.angular_refined),
+                    cell(s.reconstruction),
+                    cell(s.quantisation_u8),
+                    num(s.quantisation_u16),
+                    lods.join(" | ")
+                );
             }
             md.push('\n');
         }
@@ -470,7 +515,21 @@ impl Results {
         say(&mut md, "interpolate minus nearest (views off the lattice, every LOD)", self.delta("interpolate", "nearest", "lod_pixels", &off));
         say(&mut md, "energy-preserving minus geometric filter (coarser levels only)", self.delta("interpolate", "geometric filter", "lod_pixels", &|r| r.value > 0.0));
         say(&mut md, "u16 minus u8 attenuation (every LOD)", self.delta("u16", "interpolate", "lod_pixels", &|_| true));
-        say(&mut md, "refined minus interpolate (orthographic views off the lattice)", self.delta("refined", "interpolate", "lod_pixels", &off));
+        say(&mut md, "refined minus interpolate (views off the lattice, every LOD)", self.delta("refined", "interpolate", "lod_pixels", &off));
+        say(&mut md, "refined minus interpolate (level 0, views off the lattice)", self.delta("refined", "interpolate", "lod_pixels", &|r| off(r) && r.value == 0.0));
+        // Against the oracle (the target of issue 7): refined at level 0.
+        let mut worst: Option<(f64, f64, String)> = None;
+        for r in self.rows.iter().filter(|r| r.variant == "refined" && r.knob == "lod_pixels" && r.value == 0.0) {
+            if let Some(o) = self.rows.iter().find(|o| o.variant == "oracle (memory)" && o.dataset == r.dataset && o.view == r.view) {
+                let (dp, df) = (o.psnr - r.psnr, r.flip - o.flip);
+                if worst.as_ref().is_none_or(|w| dp > w.0) {
+                    worst = Some((dp, df, format!("{} {}", r.dataset, r.view)));
+                }
+            }
+        }
+        if let Some((dp, df, at)) = worst {
+            let _ = writeln!(md, "- refined (level 0) against the oracle: at worst {dp:.2} dB below it ({at}; FLIP {df:+.4} there).");
+        }
         // Kernel: the default (0.6, from the level-0 interpolate row) against the others.
         for r in self.rows.iter().filter(|r| r.knob == "kernel_sigma").map(|r| r.value).fold(Vec::new(), |mut v, x| {
             if !v.contains(&x) {
@@ -480,7 +539,7 @@ impl Results {
         }) {
             let mut d = Vec::new();
             for rk in self.rows.iter().filter(|x| x.knob == "kernel_sigma" && x.value == r) {
-                if let Some(r0) = self.rows.iter().find(|x| x.variant == "interpolate" && x.knob == "lod_pixels" && x.value == 0.0 && x.dataset == rk.dataset && x.view == rk.view) {
+                if let Some(r0) = self.rows.iter().find(|x| x.variant == "refined" && x.knob == "lod_pixels" && x.value == 0.0 && x.dataset == rk.dataset && x.view == rk.view) {
                     d.push(rk.psnr - r0.psnr);
                 }
             }
@@ -510,17 +569,18 @@ mod tests {
         let tf = TransferFunction::preset("ramp").unwrap().resolve(lo as f64, hi as f64).compile(1.0).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let cfg = Config { size: 48, lod_pixels: vec![0.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, work_dir: dir.path().to_path_buf() };
-        let views = vec![View::orbit("lattice", 0.0, 0.0, false), View::orbit("off-22.5", 22.5, 0.0, false), View { name: "eye-inside".into(), kind: ViewKind::EyeInside }];
+        let views = vec![View::orbit("lattice", 0.0, 0.0, false), View::orbit("off-22.5", 22.5, 0.0, false), View { name: "eye-inside".into(), kind: ViewKind::EyeInside, lit: false }];
         let res = run(&[Dataset { name: "blobs".into(), volume: vol, tf }], &views, &cfg, &|_| {}).unwrap();
-        // Per view: oracle, memory, blend, 1 reference step, 4 variants x 2 LODs, 1 kernel, and
-        // refined x 2 LODs for the two orthographic views.
-        assert_eq!(res.rows.len(), 3 * (4 + 4 * 2 + 1) + 2 * 2);
+        // Per view: oracle, memory, blend, 1 reference step, 5 variants x 2 LODs, 1 kernel.
+        assert_eq!(res.rows.len(), 3 * (4 + 5 * 2 + 1));
         assert_eq!(res.sources.len(), 3);
         let lattice = &res.sources[0];
         let off = &res.sources[1];
         // Along the lattice the stored attenuation is the oracle's up to the discrete model
         // (the DDA along an exact direction); off it the angular error grows.
         assert!(lattice.angular > off.angular, "{lattice:?} {off:?}");
+        // Refined attenuation leaves far less angular error than the stored directions.
+        assert!(off.angular_refined > off.angular + 3.0, "{off:?}");
         assert!(lattice.quantisation_u16 > lattice.quantisation_u8, "{lattice:?}");
         assert!(res.rows.iter().all(|r| r.psnr > 10.0 && r.flip < 0.5), "{:?}", res.rows);
         assert!(res.csv().lines().count() == res.rows.len() + 1);

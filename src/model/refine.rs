@@ -6,7 +6,7 @@
 //! (along the direction's dominant axis, from the viewer's side) by a lattice of rays, one per
 //! cell of an extended slice. Each ray sums extinction sampled bilinearly where it crosses each
 //! slice (on cell centres for a lattice direction). A cell's optical depth is its own ray's,
-//! sampled exactly over the first [`NEAR_SLICES`] slices toward the viewer (the near field,
+//! sampled exactly over the first few slices toward the viewer ([`near_slices`]: the near field,
 //! where occluders are sharp), plus beyond them the bilinear interpolation of the four lattice
 //! rays around its own (the far field). Every depth is interpolated once, not once per slice: a
 //! sweep that interpolated the accumulated depth slice after slice would blur shadows by several
@@ -27,6 +27,17 @@ pub struct TauField {
 /// Slices toward the viewer over which a cell's own ray is sampled exactly.
 pub const NEAR_SLICES: usize = 3;
 const _: () = assert!(NEAR_SLICES >= 1);
+/// Most slices of near field: near a lattice direction a ray drifts slowly across the cells,
+/// so the near field is stretched until the drift reaches a whole cell, up to this many.
+pub const MAX_NEAR_SLICES: usize = 8;
+
+/// Near-field slices for a ray drifting `drift` cells per slice (the larger lateral component).
+pub fn near_slices(drift: f64) -> usize {
+    if drift <= 0.0 {
+        return NEAR_SLICES;
+    }
+    ((1.0 / drift).ceil() as usize).clamp(NEAR_SLICES, MAX_NEAR_SLICES)
+}
 
 /// Adds to every cell `(i, j)` of `dst` (`dw` wide, rows of `dw`) the bilinear sample of `src`
 /// (`sw x sh`, zero outside) at `(i + shift_x, j + shift_y)`. One shift for the whole plane, so
@@ -93,27 +104,28 @@ pub fn sweep_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], 
     let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
     let mut rays = vec![0f64; rb * rc];
     let mut out = vec![0f32; sigma.len()];
-    // The last NEAR_SLICES planes of extinction times step (most recent last), and the ray
-    // depths as they were before each of the last NEAR_SLICES + 1 steps (oldest first).
+    // The last `near` planes of extinction times step (most recent last), and the ray
+    // depths as they were before each of the last `near` + 1 steps (oldest first).
     let mut planes: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
     let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
     let mut cells = vec![0f64; nb * nc];
+    let near = near_slices(sb.abs().max(sc.abs()));
     for (t, &ia) in order.iter().enumerate() {
         let tf = t as f64;
         snapshots.push_back(rays.clone());
-        if snapshots.len() > NEAR_SLICES + 1 {
+        if snapshots.len() > near + 1 {
             snapshots.pop_front();
         }
-        // Far field: the lattice rays' depth before step t - NEAR_SLICES, where the cell's own
+        // Far field: the lattice rays' depth before step t - near, where the cell's own
         // ray crosses that slice; near field: its own ray over the slices in between.
         cells.fill(0.0);
-        if t >= NEAR_SLICES {
+        if t >= near {
             add_shifted(&snapshots[0], rb, rc, &mut cells, nb, tf * sb - ub0 as f64, tf * sc - uc0 as f64);
         }
-        for j in 1..=t.min(NEAR_SLICES) {
+        for j in 1..=t.min(near) {
             add_shifted(&planes[planes.len() - j], nb, nc, &mut cells, nb, j as f64 * sb, j as f64 * sc);
         }
-        let mut plane = if planes.len() == NEAR_SLICES { planes.pop_front().unwrap() } else { vec![0f64; nb * nc] };
+        let mut plane = if planes.len() == near { planes.pop_front().unwrap() } else { vec![0f64; nb * nc] };
         for ic in 0..nc {
             for ib in 0..nb {
                 out[idx(ia, ib, ic)] = cells[ib + nb * ic] as f32;
@@ -183,7 +195,7 @@ fn pyramid_of(d: [f64; 3]) -> Option<(usize, bool)> {
 /// sign). Each is swept slice by slice away from the eye by a fan of rays through the eye,
 /// one per cell of the farthest slice (so rays are never sparser than cells); a ray's depth
 /// is the sum of extinction sampled bilinearly where it crosses each slice. A cell takes its
-/// own ray exactly over the nearest [`NEAR_SLICES`] slices toward the eye and beyond them the
+/// own ray exactly over the nearest slices toward the eye ([`near_slices`]) and beyond them the
 /// bilinear interpolation of the fan's rays around its own: rays through one point keep their
 /// relative position, so the weights are exact at every depth. The cell itself is excluded.
 pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
@@ -220,11 +232,16 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
             };
             let ((ub, rb), (uc, rc)) = (extent(nb, e[b]), extent(nc, e[c]));
             let mut rays = vec![0f64; rb * rc];
+            // Near-field depth from the drift of the ray toward the volume's centre (the
+            // pyramid's rays drift more toward its edges, and need fewer slices there).
+            let centre = dims.map(|n| n as f64 / 2.0);
+            let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
+            let near_max = near_slices(drift);
             let mut planes: std::collections::VecDeque<(Vec<f64>, f64)> = std::collections::VecDeque::new();
             let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
             for (t, &(ia, delta)) in slices.iter().enumerate() {
                 snapshots.push_back(rays.clone());
-                if snapshots.len() > NEAR_SLICES + 1 {
+                if snapshots.len() > near_max + 1 {
                     snapshots.pop_front();
                 }
                 let k = far / delta;
@@ -232,12 +249,12 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
                 // the planes in front, times the cell's own step length per slice. A cell's
                 // crossing of another plane moves along b with ib only and along c with ic
                 // only, so the taps are per column and per row.
-                let near = t.min(NEAR_SLICES);
+                let near = t.min(near_max);
                 let ratio = |j: usize| if j == 0 { k } else { planes[planes.len() - j].1 / delta };
                 let origin = |j: usize, ec: f64, u0: f64| if j == 0 { ec - u0 } else { ec };
                 let taps_b: Vec<Vec<Tap>> = (0..=near).map(|j| (0..nb).map(|ib| Tap::at(origin(j, e[b], ub) + (ib as f64 + 0.5 - e[b]) * ratio(j))).collect()).collect();
                 let taps_c: Vec<Vec<Tap>> = (0..=near).map(|j| (0..nc).map(|ic| Tap::at(origin(j, e[c], uc) + (ic as f64 + 0.5 - e[c]) * ratio(j))).collect()).collect();
-                let far_ok = t >= NEAR_SLICES;
+                let far_ok = t >= near_max;
                 let mut slice_out = vec![f32::NAN; nb * nc];
                 slice_out.par_chunks_mut(nb).enumerate().for_each(|(ic, row)| {
                     let dc = ic as f64 + 0.5 - e[c];
@@ -264,7 +281,7 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
                         *o = (sum * step) as f32;
                     }
                 });
-                let mut plane = if planes.len() == NEAR_SLICES { planes.pop_front().unwrap().0 } else { vec![0f64; nb * nc] };
+                let mut plane = if planes.len() == near_max { planes.pop_front().unwrap().0 } else { vec![0f64; nb * nc] };
                 for ic in 0..nc {
                     for ib in 0..nb {
                         let v = slice_out[ib + nb * ic];

@@ -358,9 +358,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     if let Some(e) = first_error.into_inner().unwrap() {
         return Err(e.into());
     }
-    let mut film = Film::new(camera.width, camera.height);
-    for f in &films {
-        film.merge(f);
+    // Sum the workers' films into the first (no extra image-sized buffer: at 16384^2 a film is
+    // 6.4 GB).
+    let mut films = films.into_iter();
+    let mut film = films.next().unwrap_or_else(|| Film::new(camera.width, camera.height));
+    for f in films {
+        film.merge(&f);
     }
     let stats = StreamStats {
         bricks_considered: selection.considered,

@@ -148,6 +148,41 @@ fn the_fixed_point_film_is_exact_up_to_its_stated_bound() {
     assert_eq!(f.counts[2], third << 20);
 }
 
+/// Long mode (`cargo test --release -- --ignored`): a 16384^2 image, 6.4 GB of fixed-point
+/// film. Its mean pixel equals that of the same view at 1024^2 (the kernels carry exact
+/// energy at any scale), and nothing overflows or goes non-finite.
+#[test]
+#[ignore]
+fn a_16384_squared_image_keeps_its_energy() {
+    use freevoxel::render::pipeline::{render_stream, StreamOptions};
+    use freevoxel::store::cache::BrickCache;
+    use freevoxel::store::pack::{pack, PackOptions};
+    use freevoxel::store::reader::FvFile;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("b.fv");
+    let tf = smooth_tf(0.4).compile(1.0).unwrap();
+    let mut s = freevoxel::model::synth::Synth::new(freevoxel::model::synth::SynthKind::Blobs, 32).unwrap();
+    pack(&mut s, &tf, &path, &PackOptions { brick: 8, ..PackOptions::default() }, &|_, _| {}).unwrap();
+    let f = std::sync::Arc::new(FvFile::open(&path).unwrap());
+    let info = freevoxel::store::pack::volume_info(&f.header);
+    let opts = StreamOptions { workers: 1, lod: freevoxel::render::lod::LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
+    let mean = |n: usize| {
+        let cam = Camera::orbit(&info, 25.0, 15.0, 1.0, None, n, n);
+        let (film, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
+        let mut sum = [0f64; 3];
+        for (i, &c) in film.counts.iter().enumerate() {
+            let v = c as f64 / FIXED_SCALE;
+            assert!(v.is_finite() && v < 4.0, "pixel count {c} at {i}");
+            sum[i % 3] += v;
+        }
+        sum.map(|s| s / (n * n) as f64)
+    };
+    let (small, big) = (mean(1024), mean(16384));
+    for k in 0..3 {
+        assert!((big[k] / small[k] - 1.0).abs() < 0.01, "channel {k}: {} at 16384^2, {} at 1024^2", big[k], small[k]);
+    }
+}
+
 fn random_volume(seed: u64, dims: [usize; 3]) -> Volume {
     let mut s = seed | 1;
     let mut data = Vec::new();

@@ -164,7 +164,8 @@ pub struct CompositeArgs {
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// A small run (the synthetic volume and bonsai, four views, 128^2): a minute or two.
+    /// A small run (the synthetic volume and bonsai; lattice, 22.5 degrees off orthographic,
+    /// perspective and lit; 128^2): a minute or two.
     #[arg(long)]
     pub quick: bool,
     /// Output directory.
@@ -177,10 +178,10 @@ pub struct BenchArgs {
     /// vhf_pelvis).
     #[arg(long)]
     pub datasets: Option<String>,
-    /// Image size (default 384, quick 128).
+    /// Image size (default 320, quick 128).
     #[arg(long)]
     pub size: Option<usize>,
-    /// Timing runs per point (default 3, quick 1).
+    /// Timing runs per point (default 2, quick 1).
     #[arg(long)]
     pub runs: Option<usize>,
 }

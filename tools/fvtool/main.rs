@@ -315,7 +315,7 @@ fn bench_cmd(a: args::BenchArgs) -> Result<()> {
     }
     let mut views = bench::standard_views();
     if a.quick {
-        views.retain(|v| ["lattice", "off-22.5", "perspective", "eye-inside"].contains(&v.name.as_str()));
+        views.retain(|v| ["lattice", "off-22.5", "persp-22.5", "lit-22.5"].contains(&v.name.as_str()));
     }
     std::fs::create_dir_all(&a.output).with_context(|| format!("creating {}", a.output.display()))?;
     let mut datasets = Vec::new();
@@ -342,9 +342,14 @@ fn bench_cmd(a: args::BenchArgs) -> Result<()> {
     let steps = datasets.len() as u64 * (2 * views.len() as u64 + 2);
     let bar = progress_bar(steps, "bench");
     let t = Instant::now();
+    // Without a terminal (a log file, CI) the bar is hidden: print the steps instead.
+    let log = !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let results = bench::run(&datasets, &views, &cfg, &|msg| {
         bar.inc(1);
         bar.set_message(msg.to_string());
+        if log {
+            eprintln!("[{:>6.0} s] {msg}", t.elapsed().as_secs_f64());
+        }
     });
     bar.finish_and_clear();
     let _ = std::fs::remove_dir_all(&work);
