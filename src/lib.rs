@@ -28,17 +28,22 @@
 //! # Layout
 //! - [`model`]: volumes and readers, transfer functions, lattice directions, attenuation.
 //! - [`render`]: cameras, the splat kernel and fixed-point film, the FreeVoxel renderer.
-//! - [`judge`]: the reference ray caster, the alpha-blended and WBOIT baselines, metrics.
-//! - [`store`]: image files (the only module that writes).
+//! - [`judge`]: the reference ray caster, the alpha-blended and WBOIT baselines, metrics, the
+//!   LOD-quality benchmark.
+//! - [`store`]: the `.fv` format, pack, reader and cache; images, partial images, charts (the
+//!   only module that writes).
 //!
 //! # Current state
 //! Built: level 0 in memory with the reference ray caster and baselines; the `.fv` file and
 //! streaming pack ([`store::pack`], [`store::reader`]); the streaming renderer with levels of
-//! detail, culling, a brick cache and workers ([`render::pipeline`]). Not built: MPI.
-//! Known limits: stored attenuation is exact only along the 26 lattice directions (17 to 20 dB
-//! at 20 to 35 degrees off them); view-refined attenuation ([`model::refine`]) removes most of
-//! that error for orthographic views only. Opaque media overshoot at silhouettes, where the
-//! kernels of two unoccluded faces overlap. See the README and BENCHMARKS.md.
+//! detail, culling, a brick cache and workers ([`render::pipeline`]); view-refined attenuation
+//! for any view and light ([`model::refine`]); the LOD-quality benchmark ([`judge::bench`]);
+//! the static distribution of bricks among cluster ranks ([`render::partition`]) and partial
+//! images ([`store::partial`]); MPI lives in the `fvtool` binary behind the `mpi` feature.
+//! Known limits: the 26 stored directions are exact only along themselves (17 to 22 dB off
+//! them; refined attenuation, [`render::freevoxel::Attenuation::Refined`], is within 1 dB of
+//! marching the true ray, at 2 to 3.5 times the cost). Opaque media overshoot at silhouettes,
+//! where the kernels of two unoccluded faces overlap. See the README and BENCHMARKS.md.
 
 pub mod judge;
 pub mod model;
