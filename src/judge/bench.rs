@@ -571,8 +571,9 @@ mod tests {
         let cfg = Config { size: 48, lod_pixels: vec![0.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, work_dir: dir.path().to_path_buf() };
         let views = vec![View::orbit("lattice", 0.0, 0.0, false), View::orbit("off-22.5", 22.5, 0.0, false), View { name: "eye-inside".into(), kind: ViewKind::EyeInside, lit: false }];
         let res = run(&[Dataset { name: "blobs".into(), volume: vol, tf }], &views, &cfg, &|_| {}).unwrap();
-        // Per view: oracle, memory, blend, 1 reference step, 5 variants x 2 LODs, 1 kernel.
-        assert_eq!(res.rows.len(), 3 * (4 + 5 * 2 + 1));
+        // Per orthographic view: oracle, memory, blend, 1 reference step, 5 variants x 2 LODs,
+        // 1 kernel; with the eye inside: oracle, memory, blend and the 5 variants at level 0.
+        assert_eq!(res.rows.len(), 2 * (4 + 5 * 2 + 1) + (3 + 5));
         assert_eq!(res.sources.len(), 3);
         let lattice = &res.sources[0];
         let off = &res.sources[1];

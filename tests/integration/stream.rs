@@ -15,7 +15,6 @@ use freevoxel::store::cache::BrickCache;
 use freevoxel::store::format::Quant;
 use freevoxel::store::pack::{pack, PackOptions};
 use freevoxel::store::reader::{BrickVoxels, FvFile, ReadError};
-use std::path::Path;
 use std::sync::Arc;
 
 fn packed(n: usize, quant: Quant, brick: u32) -> (tempfile::TempDir, Arc<FvFile>, freevoxel::model::volume::Volume) {
@@ -23,29 +22,10 @@ fn packed(n: usize, quant: Quant, brick: u32) -> (tempfile::TempDir, Arc<FvFile>
     let ctf = smooth_tf(0.3).compile(1.0).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("b.fv");
-    let mut s = MemSource(vol.clone(), 0);
+    let mut s = vol.slabs();
     pack(&mut s, &ctf, &path, &PackOptions { brick, quant, ..PackOptions::default() }, &|_, _| {}).unwrap();
     let f = Arc::new(FvFile::open(&path).unwrap());
     (dir, f, vol)
-}
-
-struct MemSource(freevoxel::model::volume::Volume, usize);
-impl freevoxel::model::volume::SlabReader for MemSource {
-    fn info(&self) -> &freevoxel::model::volume::VolumeInfo {
-        &self.0.info
-    }
-    fn path(&self) -> &Path {
-        Path::new("<memory>")
-    }
-    fn remaining_slices(&self) -> usize {
-        self.0.info.dims[2] - self.1
-    }
-    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), freevoxel::model::volume::VolumeError> {
-        let s = self.0.info.slice_len();
-        out.copy_from_slice(&self.0.data[self.1 * s..self.1 * s + out.len()]);
-        self.1 += out.len() / s;
-        Ok(())
-    }
 }
 
 fn lit() -> SplatOptions {
@@ -179,7 +159,7 @@ fn occlusion_culling_stays_within_its_bound() {
     let tf = smooth_tf(0.95).compile(1.0).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("o.fv");
-    let mut s = MemSource(vol.clone(), 0);
+    let mut s = vol.slabs();
     pack(&mut s, &tf, &path, &PackOptions { brick: 8, quant: Quant::U16, ..PackOptions::default() }, &|_, _| {}).unwrap();
     let f = Arc::new(FvFile::open(&path).unwrap());
     let cam = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64);
