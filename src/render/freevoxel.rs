@@ -353,11 +353,6 @@ impl<'a> FrameContext<'a> {
         Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts })
     }
 
-    /// The view direction in index space (orthographic).
-    pub fn view_index_dir(&self) -> Option<DVec3> {
-        self.fixed_view.map(|(d, _)| d)
-    }
-
     /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
     /// cells, each `cell` voxels wide (a level of the octree).
     pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64) {

@@ -39,13 +39,23 @@ fn lit() -> SplatOptions {
 #[test]
 fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
     let (_d, f, vol) = packed(40, Quant::U8, 8);
-    for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48)] {
+    // Stored directions, and refined attenuation (its fields are swept before any splat, cell
+    // by cell in a fixed order, and it reads no direction plane).
+    let refined = SplatOptions { attenuation: Attenuation::Refined, ..lit() };
+    for (cam, splat) in [
+        (Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), lit()),
+        (Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
+        (Camera::orbit(&vol.info, -35.0, 12.0, 1.4, Some(40.0), 64, 48), refined),
+    ] {
         let mut reference = None;
         for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 1 << 30, None), (2, 1, 0, Some(7)), (2, 3, 200_000, Some(99)), (1, 2, 50_000, Some(3))] {
             let cache = BrickCache::new(f.clone(), budget);
-            let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle, progress: None, ..StreamOptions::default() };
+            let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle, progress: None, ..StreamOptions::default() };
             let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
             assert!(st.bricks_rendered > 10);
+            if splat.attenuation == Attenuation::Refined {
+                assert_eq!(st.planes_requested, 0, "refined attenuation needs no stored direction plane");
+            }
             if budget == 0 {
                 assert_eq!(st.cache.hits, 0);
             }
@@ -58,28 +68,8 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
 }
 
 #[test]
-fn refined_attenuation_gives_the_same_bytes_for_any_workers_loaders_budget_and_order() {
-    // The refined fields are swept before any splat, cell by cell in a fixed order, so the
-    // image is as order-free as with stored directions; perspective and a light included.
-    let (_d, f, vol) = packed(40, Quant::U8, 8);
-    let splat = SplatOptions { attenuation: Attenuation::Refined, ..lit() };
-    let cam = Camera::orbit(&vol.info, -35.0, 12.0, 1.4, Some(40.0), 64, 48);
-    let mut reference = None;
-    for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 0, Some(5)), (2, 3, 100_000, Some(11))] {
-        let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 1.5, occlusion: 0.0 }, loaders, workers, shuffle, ..StreamOptions::default() };
-        let (film, st) = render_stream(&BrickCache::new(f.clone(), budget), &cam, &opts).unwrap();
-        assert_eq!(st.planes_requested, 0, "refined attenuation needs no stored direction plane");
-        match &reference {
-            None => reference = Some(film),
-            Some(r) => assert!(*r == film, "workers {workers} loaders {loaders} budget {budget} order {shuffle:?} changed the image"),
-        }
-    }
-}
-
-#[test]
 fn the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
-    // Static round-robin distribution (paper figure 5): every brick is rendered by exactly one
-    // rank, so the fixed-point partials add up to the single-process film, bit for bit, with
+    // Static distribution (both deals): every brick is rendered by exactly one rank, so the fixed-point partials add up to the single-process film, bit for bit, with
     // levels of detail and occlusion culling on.
     let (_d, f, vol) = packed(40, Quant::U8, 8);
     for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48)] {
