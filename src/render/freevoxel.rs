@@ -14,7 +14,7 @@ use super::camera::Camera;
 use super::light::Lighting;
 use super::splat::{splat, Film, Footprint, Kernel, RayKernel, CUTOFF};
 use crate::model::attenuation::FreeVoxels;
-use crate::model::directions::{self, DirectionWeights, Lookup, COUNT};
+use crate::model::directions::{DirectionWeights, Lookup, Set};
 use crate::model::volume::VolumeInfo;
 use glam::{DMat3, DVec3};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -102,8 +102,10 @@ pub struct FrameContext<'a> {
     pub camera: &'a Camera,
     pub info: &'a VolumeInfo,
     pub opts: &'a SplatOptions,
+    /// The stored direction set the lattice lookups index.
+    pub set: Set,
     /// Optical depth from the eye to the outside, per lattice direction, when the eye is inside.
-    pub eye_tau: Option<[f64; COUNT]>,
+    pub eye_tau: Option<Vec<f64>>,
     /// Per light: lattice weights of its direction (index space).
     light_weights: Vec<DirectionWeights>,
     /// Per light: unit direction toward it in index space (for the oracle).
@@ -155,7 +157,7 @@ struct NearMap {
 }
 
 impl NearMap {
-    fn build(info: &VolumeInfo, cam: &Camera, view: &DirectionWeights, sigma_at: &dyn Fn([usize; 3]) -> f32) -> NearMap {
+    fn build(info: &VolumeInfo, cam: &Camera, set: Set, view: &DirectionWeights, sigma_at: &dyn Fn([usize; 3]) -> f32) -> NearMap {
         let step = (cam.width.max(cam.height) as f64 / 32.0).max(1.0);
         let nodes = ((cam.width as f64 / step).ceil() as usize + 1, (cam.height as f64 / step).ceil() as usize + 1);
         let n = DVec3::new(info.dims[0] as f64, info.dims[1] as f64, info.dims[2] as f64);
@@ -168,7 +170,7 @@ impl NearMap {
                         let (o, _) = cam.ray(i as f64 * step, j as f64 * step);
                         let p = to_index_pos(info, o);
                         if (0..3).all(|a| p[a] >= 0.0 && p[a] <= n[a]) {
-                            t[i + nodes.0 * j] = tau_at_point(sigma_at, info, p, d);
+                            t[i + nodes.0 * j] = tau_at_point(sigma_at, info, p, set, d);
                         }
                     }
                 }
@@ -227,10 +229,13 @@ pub fn eye_inside(info: &VolumeInfo, camera: &Camera) -> bool {
     (0..3).all(|a| p[a] >= 0.0 && p[a] <= info.dims[a] as f64)
 }
 
-/// Optical depth field of lattice direction `d` at a continuous index-space point: trilinear
-/// between the voxel centres around it, each marched directly through `sigma_at`.
-pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: DVec3, d: usize) -> f64 {
-    let dir = directions::DIRECTIONS[d];
+/// Optical depth field of direction `d` of `set` at a continuous index-space point: trilinear
+/// between the voxel centres around it, each marched directly through `sigma_at` in steps of
+/// `d / m` (extinction interpolated where a step lands between voxels, zero outside).
+pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: DVec3, set: Set, d: usize) -> f64 {
+    let dir = set.vector(d);
+    let m = set.order() as f64;
+    let step = [0, 1, 2].map(|a| dir[a] as f64 / m);
     let mut base = [0usize; 3];
     let mut frac = [0f64; 3];
     for a in 0..3 {
@@ -239,7 +244,30 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
         base[a] = i;
         frac[a] = if info.dims[a] > 1 { g - i as f64 } else { 0.0 };
     }
-    let l = crate::model::attenuation::step_length(dir, info.spacing);
+    let l = crate::model::attenuation::rational_step_length(dir, set.order(), info.spacing);
+    let n = info.dims.map(|v| v as i64);
+    // Extinction at index point q (voxel coordinates), linear between voxels, zero outside.
+    let sigma_lerp = |q: [f64; 3]| -> f64 {
+        let fl = q.map(f64::floor);
+        let mut acc = 0.0;
+        for corner in 0..8 {
+            let mut w = 1.0;
+            let mut c = [0i64; 3];
+            for a in 0..3 {
+                let f = q[a] - fl[a];
+                let hi = corner >> a & 1 == 1;
+                if f == 0.0 && hi {
+                    w = 0.0;
+                }
+                w *= if hi { f } else { 1.0 - f };
+                c[a] = fl[a] as i64 + hi as i64;
+            }
+            if w > 0.0 && (0..3).all(|a| c[a] >= 0 && c[a] < n[a]) {
+                acc += w * sigma_at([c[0] as usize, c[1] as usize, c[2] as usize]) as f64;
+            }
+        }
+        acc
+    };
     let mut acc = 0.0;
     for corner in 0..8 {
         let mut c = base;
@@ -253,16 +281,16 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
         }
         if w > 0.0 {
             // March from the corner voxel along d, the voxel itself excluded.
-            let mut q = [c[0] as i64, c[1] as i64, c[2] as i64];
             let mut tau = 0.0;
+            let mut k = 1.0;
             loop {
-                for a in 0..3 {
-                    q[a] += dir[a] as i64;
-                }
-                if (0..3).any(|a| q[a] < 0 || q[a] >= info.dims[a] as i64) {
+                let q = [0, 1, 2].map(|a| c[a] as f64 + k * step[a]);
+                // The dominant axis moves a whole voxel per step: it decides when the ray leaves.
+                if (0..3).any(|a| q[a] <= -1.0 || q[a] >= n[a] as f64) {
                     break;
                 }
-                tau += sigma_at([q[0] as usize, q[1] as usize, q[2] as usize]) as f64 * l;
+                tau += sigma_lerp(q) * l;
+                k += 1.0;
             }
             acc += w * tau;
         }
@@ -300,16 +328,16 @@ impl<'a> FrameContext<'a> {
     pub fn new(fv: &'a FreeVoxels, camera: &'a Camera, opts: &'a SplatOptions) -> Result<Self, RenderError> {
         let [nx, ny, _] = fv.info.dims;
         let grid = &fv.sigma_grid;
-        let mut ctx = Self::for_volume(&fv.info, camera, opts, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])?;
+        let mut ctx = Self::for_volume(&fv.info, camera, opts, Set::PAPER, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])?;
         if opts.attenuation == Attenuation::Refined {
             ctx.refine(grid, fv.info.dims, 1.0);
         }
         Ok(ctx)
     }
 
-    /// A frame of a volume whose level-0 extinction `sigma_at` can be read (for the
-    /// eye-inside division).
-    pub fn for_volume(info: &'a VolumeInfo, camera: &'a Camera, opts: &'a SplatOptions, sigma_at: &dyn Fn([usize; 3]) -> f32) -> Result<Self, RenderError> {
+    /// A frame of a volume whose attenuation is stored for the directions of `set` and whose
+    /// level-0 extinction `sigma_at` can be read (for the eye-inside division).
+    pub fn for_volume(info: &'a VolumeInfo, camera: &'a Camera, opts: &'a SplatOptions, set: Set, sigma_at: &dyn Fn([usize; 3]) -> f32) -> Result<Self, RenderError> {
         if !(opts.kernel_sigma.is_finite() && opts.kernel_sigma > 0.0) {
             return Err(RenderError::Invalid(format!("kernel sigma {}", opts.kernel_sigma)));
         }
@@ -320,21 +348,17 @@ impl<'a> FrameContext<'a> {
         };
         let eye_tau = if inside && matches!(opts.attenuation, Attenuation::Lattice(_)) {
             let p = to_index_pos(info, camera.eye);
-            let mut t = [0.0; COUNT];
-            for (d, v) in t.iter_mut().enumerate() {
-                *v = tau_at_point(sigma_at, info, p, d);
-            }
-            Some(t)
+            Some((0..set.count()).map(|d| tau_at_point(sigma_at, info, p, set, d)).collect())
         } else {
             None
         };
         let light_index_dir: Vec<DVec3> = opts.lighting.lights.iter().map(|l| to_index_dir(info, l.toward)).collect();
-        let light_weights = light_index_dir.iter().map(|&d| directions::lookup(d, lookup)).collect();
+        let light_weights = light_index_dir.iter().map(|&d| set.lookup(d, lookup)).collect();
         let fixed_view = if camera.is_perspective() {
             None
         } else {
             let d = to_index_dir(info, -camera.forward);
-            Some((d, directions::lookup(d, lookup)))
+            Some((d, set.lookup(d, lookup)))
         };
         // Orthographic with the eye inside: each voxel's light leaves toward the eye plane, not
         // a point, so the depth to divide by is that of the plane point in front of it.
@@ -347,10 +371,10 @@ impl<'a> FrameContext<'a> {
             })
         };
         let near_map = match (&fixed_view, opts.attenuation) {
-            (Some((_, w)), Attenuation::Lattice(_)) if plane_cuts => Some(NearMap::build(info, camera, w, sigma_at)),
+            (Some((_, w)), Attenuation::Lattice(_)) if plane_cuts => Some(NearMap::build(info, camera, set, w, sigma_at)),
             _ => None,
         };
-        Ok(FrameContext { camera, info, opts, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts })
+        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts })
     }
 
     /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
@@ -437,7 +461,7 @@ impl<'a> FrameContext<'a> {
                     Attenuation::Lattice(l) => l,
                     Attenuation::Oracle | Attenuation::Refined => Lookup::Nearest,
                 };
-                (d, directions::lookup(d, lookup))
+                (d, self.set.lookup(d, lookup))
             }
         };
         let tau_view = match (oracle, &self.refined) {
@@ -503,7 +527,7 @@ impl<'a> FrameContext<'a> {
     pub fn view_directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
         let view = match &self.fixed_view {
             Some((_, w)) => *w,
-            None => directions::lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), self.lookup_mode()),
+            None => self.set.lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), self.lookup_mode()),
         };
         for (d, _) in view.iter() {
             if !out.contains(&d) {

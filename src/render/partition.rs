@@ -121,7 +121,7 @@ mod tests {
     fn every_brick_has_exactly_one_owner_and_ranks_get_even_shares() {
         let layout = Layout::new([100, 37, 64], 8).unwrap();
         let total = *layout.level_start.last().unwrap();
-        let entries: Vec<IndexEntry> = (0..total).map(|b| IndexEntry::empty(layout.brick_at(b).0 as u8, [0; 3])).collect();
+        let entries: Vec<IndexEntry> = (0..total).map(|b| IndexEntry::empty(layout.brick_at(b).0 as u8, [0; 3], crate::model::directions::Set::PAPER)).collect();
         for ranks in [1u32, 2, 3, 7, 16] {
             let rr = Assignment::new(&layout, &entries, ranks, Distribution::RoundRobin);
             let mut count = vec![0u64; ranks as usize];
@@ -142,7 +142,7 @@ mod tests {
         // brick's weight of each other, and the deal depends on nothing but the index.
         let layout = Layout::new([32, 32, 32], 8).unwrap();
         let total = *layout.level_start.last().unwrap();
-        let mut entries: Vec<IndexEntry> = (0..total).map(|b| IndexEntry::empty(layout.brick_at(b).0 as u8, [0; 3])).collect();
+        let mut entries: Vec<IndexEntry> = (0..total).map(|b| IndexEntry::empty(layout.brick_at(b).0 as u8, [0; 3], crate::model::directions::Set::PAPER)).collect();
         for (b, e) in entries.iter_mut().enumerate().take(64) {
             e.frames[0].len = (b as u32 * 37) % 64 + 1;
         }

@@ -13,7 +13,6 @@ use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTR
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, Film};
-use crate::model::directions::COUNT;
 use crate::store::cache::{BrickCache, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
 use glam::DVec3;
@@ -137,7 +136,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             }
         }
     };
-    let mut ctx = FrameContext::for_volume(&info, camera, &opts.splat, &sigma_at)?;
+    let mut ctx = FrameContext::for_volume(&info, camera, &opts.splat, file.header.directions, &sigma_at)?;
     if let Some(e) = first_error.lock().unwrap().take() {
         return Err(e.into());
     }
@@ -248,7 +247,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             ctx.directions_at(world(p), &mut dirs);
                         }
                     }
-                    let mut tau = vec![None; COUNT];
+                    let mut tau = vec![None; file.header.directions.count()];
                     for &d in &dirs {
                         match source.tau(brick, d) {
                             Ok(t) => tau[d] = Some(t),
@@ -271,6 +270,9 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     let mut film = Film::new(camera.width, camera.height);
                     let mut scratch = Vec::new();
                     let mut needed = Vec::with_capacity(8);
+                    // Optical depth of the current block per direction: only the needed
+                    // directions' entries are written, and only they are read.
+                    let mut taus = vec![0f32; file.header.directions.count()];
                     for mut item in rx.iter() {
                         if cancel.load(Ordering::SeqCst) {
                             continue; // drain, so that no loader waits on a full channel
@@ -316,7 +318,6 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 needed.clear();
                                 ctx.directions_at(world, &mut needed);
                             }
-                            let mut taus = [0f32; COUNT];
                             for &d in &needed {
                                 match tau_of(d, &mut item) {
                                     Some(t) => taus[d] = t,

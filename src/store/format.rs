@@ -4,26 +4,37 @@
 //! offset 0       header (256 bytes, fixed)
 //! 256            payload frames (zstd), in the order pack produced them
 //! tf_offset      the transfer function as JSON (UTF-8)
-//! index_offset   brick_count index entries of INDEX_ENTRY_LEN bytes
+//! index_offset   brick_count index entries of index_entry_len(directions) bytes
 //! ```
 //! Every multi-byte field is little-endian. Enums have explicit values that are never reused.
 //! Nothing here trusts the bytes: [`Header::decode`] and [`IndexEntry::decode`] check every
 //! field before it is used in arithmetic, and the layout constants are derived from each other
 //! and checked at compile time.
 
-use crate::model::directions::COUNT as DIRECTION_COUNT;
+use crate::model::directions::Set;
 
 pub const MAGIC: [u8; 8] = *b"FVOXEL\r\n";
 pub const VERSION: u32 = 1;
 pub const HEADER_LEN: usize = 256;
-/// Frames per brick: one voxel frame (emission, normal), then one per lattice direction.
-pub const FRAMES_PER_BRICK: usize = 1 + DIRECTION_COUNT;
+/// Frames per brick with the paper's 26 directions: one voxel frame (emission, normal), then
+/// one per direction ([`frames_per_brick`] for any set).
+pub const FRAMES_PER_BRICK: usize = 1 + 26;
 /// One frame reference: offset u64, length u32, xxh3-64 of the compressed bytes u64.
 pub const FRAME_REF_LEN: usize = 8 + 4 + 8;
-/// Index entry: level u8, flags u8, reserved u16, coord 3 x u32, emax f32, amax 26 x u16,
-/// frames 27 x FRAME_REF_LEN.
-pub const INDEX_ENTRY_LEN: usize = 1 + 1 + 2 + 12 + 4 + 2 * DIRECTION_COUNT + FRAME_REF_LEN * FRAMES_PER_BRICK;
+/// Index entry with the paper's 26 directions ([`index_entry_len`] for any set).
+pub const INDEX_ENTRY_LEN: usize = index_entry_len(26);
 const _: () = assert!(INDEX_ENTRY_LEN == 612);
+
+/// Frames per brick of a file with `directions` directions.
+pub const fn frames_per_brick(directions: usize) -> usize {
+    1 + directions
+}
+
+/// Index entry: level u8, flags u8, reserved u16, coord 3 x u32, emax f32, amax one u16 per
+/// direction, frames one FRAME_REF_LEN per frame (the voxel frame, then one per direction).
+pub const fn index_entry_len(directions: usize) -> usize {
+    1 + 1 + 2 + 12 + 4 + 2 * directions + FRAME_REF_LEN * frames_per_brick(directions)
+}
 /// Bytes per block in a voxel frame: emission r, g, b and extinction as f16, normal as 2 bytes.
 pub const VOXEL_RECORD_LEN: usize = 10;
 /// Deepest hierarchy a header may claim (a 2^30 voxel side at the smallest brick).
@@ -60,12 +71,6 @@ mod at {
     pub const HEADER_HASH: usize = 248; // u64: xxh3 of bytes 0..248
 }
 const _: () = assert!(at::HEADER_HASH + 8 == HEADER_LEN);
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u32)]
-pub enum DirectionSet {
-    Lattice26 = 1,
-}
 
 /// How attenuation and emission are quantised.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -125,7 +130,8 @@ pub struct Header {
     pub dims: [u32; 3],
     pub levels: u32,
     pub brick: u32,
-    pub directions: DirectionSet,
+    /// The stored direction set; its order is the header value (1: the paper's 26).
+    pub directions: Set,
     pub quant: Quant,
     pub codec: Codec,
     pub filter: Filter,
@@ -233,6 +239,16 @@ impl Header {
     /// Decompressed length of frame `f` of a brick: the voxel frame holds 3 f16 emission
     /// planes, an f16 extinction plane and an octahedral normal (2 bytes) per block; a direction frame one quantised
     /// attenuation per block.
+    /// Bytes of one index entry of this file.
+    pub fn index_entry_len(&self) -> usize {
+        index_entry_len(self.directions.count())
+    }
+
+    /// Frames per brick of this file: the voxel frame and one per direction.
+    pub fn frames_per_brick(&self) -> usize {
+        frames_per_brick(self.directions.count())
+    }
+
     pub fn frame_len(&self, f: usize) -> usize {
         let blocks = (self.brick as usize).pow(3);
         if f == 0 {
@@ -253,7 +269,7 @@ impl Header {
         }
         put32(at::LEVELS, self.levels);
         put32(at::BRICK, self.brick);
-        put32(at::DIRECTIONS, self.directions as u32);
+        put32(at::DIRECTIONS, self.directions.order() as u32);
         put32(at::QUANT, self.quant as u32);
         put32(at::CODEC, self.codec as u32);
         put32(at::FILTER, self.filter as u32);
@@ -298,8 +314,7 @@ impl Header {
         let dims = [u32_at(b, at::DIMS), u32_at(b, at::DIMS + 4), u32_at(b, at::DIMS + 8)];
         let enum_err = |what: &'static str, v: u32| FormatError::Unsupported { what, detail: format!("value {v}") };
         let directions = match u32_at(b, at::DIRECTIONS) {
-            1 => DirectionSet::Lattice26,
-            v => return Err(enum_err("direction set", v)),
+            v => Set::of_order(v as usize).ok_or_else(|| enum_err("direction set", v))?,
         };
         let quant = match u32_at(b, at::QUANT) {
             1 => Quant::U8,
@@ -350,7 +365,7 @@ impl Header {
         if !(h.kernel_edge.is_finite() && h.kernel_edge > 0.0) {
             return Err(corrupt("header", format!("kernel edge {}", h.kernel_edge)));
         }
-        let want_index = h.brick_count.checked_mul(INDEX_ENTRY_LEN as u64).ok_or_else(|| corrupt("header", "index size overflows"))?;
+        let want_index = h.brick_count.checked_mul(h.index_entry_len() as u64).ok_or_else(|| corrupt("header", "index size overflows"))?;
         if h.index_len != want_index {
             return Err(corrupt("header", format!("index is {} bytes, {} bricks need {want_index}", h.index_len, h.brick_count)));
         }
@@ -394,13 +409,14 @@ pub struct IndexEntry {
     pub emax: f32,
     /// Largest attenuation toward each lattice direction over the brick's non-empty blocks,
     /// quantised up (A * 65535, rounded toward +inf), so a bound, never an underestimate.
-    pub amax: [u16; DIRECTION_COUNT],
-    pub frames: [FrameRef; FRAMES_PER_BRICK],
+    pub amax: Vec<u16>,
+    /// The voxel frame, then one per direction.
+    pub frames: Vec<FrameRef>,
 }
 
 impl IndexEntry {
-    pub fn empty(level: u8, coord: [u32; 3]) -> Self {
-        IndexEntry { level, flags: FLAG_EMPTY, coord, emax: 0.0, amax: [0; DIRECTION_COUNT], frames: [FrameRef::default(); FRAMES_PER_BRICK] }
+    pub fn empty(level: u8, coord: [u32; 3], set: Set) -> Self {
+        IndexEntry { level, flags: FLAG_EMPTY, coord, emax: 0.0, amax: vec![0; set.count()], frames: vec![FrameRef::default(); frames_per_brick(set.count())] }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -415,7 +431,7 @@ impl IndexEntry {
             out.extend_from_slice(&c.to_le_bytes());
         }
         out.extend_from_slice(&self.emax.to_le_bytes());
-        for a in self.amax {
+        for &a in &self.amax {
             out.extend_from_slice(&a.to_le_bytes());
         }
         for f in &self.frames {
@@ -426,8 +442,9 @@ impl IndexEntry {
     }
 
     /// Decodes entry `i` and checks it against the layout and the payload region.
-    pub fn decode(b: &[u8], i: u64, layout: &Layout, payload_end: u64) -> Result<IndexEntry, FormatError> {
-        debug_assert_eq!(b.len(), INDEX_ENTRY_LEN);
+    pub fn decode(b: &[u8], i: u64, layout: &Layout, payload_end: u64, set: Set) -> Result<IndexEntry, FormatError> {
+        let directions = set.count();
+        debug_assert_eq!(b.len(), index_entry_len(directions));
         let bad = |detail: String| corrupt("index", format!("brick {i}: {detail}"));
         let level = b[0];
         let flags = b[1];
@@ -443,12 +460,9 @@ impl IndexEntry {
         if !(emax.is_finite() && emax >= 0.0) {
             return Err(bad(format!("emax {emax}")));
         }
-        let mut amax = [0u16; DIRECTION_COUNT];
-        for (k, a) in amax.iter_mut().enumerate() {
-            *a = u16::from_le_bytes(b[20 + 2 * k..22 + 2 * k].try_into().unwrap());
-        }
-        let mut frames = [FrameRef::default(); FRAMES_PER_BRICK];
-        let base = 20 + 2 * DIRECTION_COUNT;
+        let amax: Vec<u16> = (0..directions).map(|k| u16::from_le_bytes(b[20 + 2 * k..22 + 2 * k].try_into().unwrap())).collect();
+        let mut frames = vec![FrameRef::default(); frames_per_brick(directions)];
+        let base = 20 + 2 * directions;
         for (k, f) in frames.iter_mut().enumerate() {
             let o = base + k * FRAME_REF_LEN;
             *f = FrameRef { offset: u64_at(b, o), len: u32_at(b, o + 8), hash: u64_at(b, o + 12) };
@@ -506,7 +520,7 @@ mod tests {
             dims: [100, 60, 33],
             levels: Layout::new([100, 60, 33], 16).unwrap().levels() as u32,
             brick: 16,
-            directions: DirectionSet::Lattice26,
+            directions: Set::PAPER,
             quant: Quant::U16,
             codec: Codec::Zstd,
             filter: Filter::EnergyPreserving,

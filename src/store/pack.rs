@@ -15,7 +15,7 @@
 
 use super::format::*;
 use crate::model::attenuation::DirectionSweep;
-use crate::model::directions::{self, COUNT};
+use crate::model::directions::Set;
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{SlabReader, VolumeError, VolumeInfo};
 use rayon::prelude::*;
@@ -33,11 +33,13 @@ pub struct PackOptions {
     /// Memory the attenuation sweeps may plan for: how many directions share one pass over the
     /// scratch file. Fewer bytes, more passes.
     pub memory_budget: u64,
+    /// The stored direction set (issue 7): the paper's 26, or a denser cube-face lattice.
+    pub directions: Set,
 }
 
 impl Default for PackOptions {
     fn default() -> Self {
-        PackOptions { brick: 32, quant: Quant::U8, filter: Filter::EnergyPreserving, zstd_level: 3, memory_budget: 512 << 20 }
+        PackOptions { brick: 32, quant: Quant::U8, filter: Filter::EnergyPreserving, zstd_level: 3, memory_budget: 512 << 20, directions: Set::PAPER }
     }
 }
 
@@ -459,7 +461,7 @@ pub fn pack(
     let mut entries: Vec<IndexEntry> = (0..layout.brick_count())
         .map(|i| {
             let (l, c) = layout.brick_at(i);
-            IndexEntry::empty(l as u8, [c[0] as u32, c[1] as u32, c[2] as u32])
+            IndexEntry::empty(l as u8, [c[0] as u32, c[1] as u32, c[2] as u32], opts.directions)
         })
         .collect();
     let b = opts.brick as usize;
@@ -471,9 +473,10 @@ pub fn pack(
     // pass as the budget allows.
     let per_direction = slice as u64 * (16 + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
     let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, 9);
+    let set = opts.directions;
     let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
     for dz in [-1, 0, 1] {
-        let dirs: Vec<usize> = (0..COUNT).filter(|&d| directions::DIRECTIONS[d][2] == dz).collect();
+        let dirs: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2].signum() == dz).collect();
         for chunk in dirs.chunks(group) {
             groups.push((chunk.to_vec(), dz == 1));
         }
@@ -625,7 +628,7 @@ pub fn pack(
         }
         let mut work: Vec<Dir> = dirs
             .iter()
-            .map(|&d| Dir { d, sweep: DirectionSweep::new(directions::DIRECTIONS[d], &info), pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() })
+            .map(|&d| Dir { d, sweep: DirectionSweep::rational(set.vector(d), set.order(), &info), pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() })
             .collect();
         let zs: Vec<usize> = if *descending { (0..nz).rev().collect() } else { (0..nz).collect() };
         let read_slice = |z: usize| -> Result<(Vec<f32>, Vec<f32>), PackError> {
@@ -639,7 +642,7 @@ pub fn pack(
         let mut prev_sigma: Option<Vec<f32>> = None;
         for (k, &z) in zs.iter().enumerate() {
             let (sigma, w) = read_slice(z)?;
-            let ahead: &[f32] = match (directions::DIRECTIONS[dirs[0]][2], &prev_sigma) {
+            let ahead: &[f32] = match (set.vector(dirs[0])[2].signum(), &prev_sigma) {
                 (0, _) => &sigma,
                 (_, Some(p)) => p,
                 (_, None) => &sigma, // outside the volume: not read by the sweep
@@ -652,7 +655,7 @@ pub fn pack(
                 .then(|| w.iter().enumerate().filter(|(_, &v)| v > 0.0).map(|(i, _)| i as u32).collect());
             let sparse = &sparse;
             work.par_iter_mut().for_each(|dw| {
-                let tau = dw.sweep.step(z, ahead);
+                let tau = dw.sweep.step(z, &sigma, ahead);
                 dw.recs.clear();
                 match sparse {
                     Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
@@ -724,7 +727,7 @@ pub fn pack(
         dims: info.dims.map(|d| d as u32),
         levels: layout.levels() as u32,
         brick: opts.brick,
-        directions: DirectionSet::Lattice26,
+        directions: set,
         quant: q,
         codec: Codec::Zstd,
         filter: opts.filter,

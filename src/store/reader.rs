@@ -7,7 +7,6 @@
 //! a frame that decompresses to more or less is corrupt.
 
 use super::format::*;
-use crate::model::directions::COUNT;
 use crate::model::tf::TransferFunction;
 use std::path::{Path, PathBuf};
 
@@ -102,9 +101,9 @@ impl FvFile {
         // Frames lie between the header and the transfer function.
         let payload_end = header.tf_offset;
         let entries = index
-            .chunks_exact(INDEX_ENTRY_LEN)
+            .chunks_exact(header.index_entry_len())
             .enumerate()
-            .map(|(i, b)| IndexEntry::decode(b, i as u64, &layout, payload_end))
+            .map(|(i, b)| IndexEntry::decode(b, i as u64, &layout, payload_end, header.directions))
             .collect::<Result<Vec<_>, _>>()
             .map_err(fmt)?;
         Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, entries, tau_tables: std::sync::OnceLock::new() })
@@ -192,7 +191,7 @@ impl FvFile {
 
     /// Attenuation toward lattice direction `d` of every block of a brick.
     pub fn attenuation(&self, brick: u64, d: usize) -> Result<Vec<f32>, ReadError> {
-        assert!(d < COUNT, "direction index {d}");
+        assert!(d < self.header.directions.count(), "direction index {d}");
         let raw = self.frame(brick, 1 + d)?;
         let q = self.header.quant;
         let inv = 1.0 / q.max() as f32;
@@ -205,7 +204,7 @@ impl FvFile {
     /// Optical depth toward lattice direction `d` of every block of a brick, capped at
     /// [`TAU_MAX`] (where the stored attenuation is 0).
     pub fn tau_plane(&self, brick: u64, d: usize) -> Result<Vec<f32>, ReadError> {
-        assert!(d < COUNT, "direction index {d}");
+        assert!(d < self.header.directions.count(), "direction index {d}");
         let raw = self.frame(brick, 1 + d)?;
         let q = self.header.quant;
         let table = self.tau_tables.get_or_init(|| tau_table(q, TAU_MAX));
@@ -222,7 +221,7 @@ impl FvFile {
             if e.is_empty() {
                 continue;
             }
-            for f in 0..FRAMES_PER_BRICK {
+            for f in 0..self.header.frames_per_brick() {
                 self.frame(i as u64, f)?;
                 frames += 1;
             }

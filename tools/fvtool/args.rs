@@ -94,6 +94,11 @@ pub struct PackArgs {
     /// zstd compression level (1 to 22).
     #[arg(long, default_value_t = 3)]
     pub zstd_level: i32,
+    /// Stored direction set: the cube-face lattice of this order (1: the paper's 26; 2: 98,
+    /// 3: 218, 4: 386 directions). Denser sets make the stored lookup more accurate off the 26
+    /// directions at the cost of pack time and disk; refined attenuation needs none of them.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
+    pub direction_order: u8,
     /// Memory (MiB) the attenuation sweeps plan for; less means more passes over the scratch file.
     #[arg(long, default_value_t = 512)]
     pub memory_mb: u64,

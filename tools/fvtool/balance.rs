@@ -66,7 +66,7 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
         let azimuth = 360.0 * uniform() - 180.0;
         let elevation = (2.0 * uniform() - 1.0).asin().to_degrees();
         let cam = Camera::orbit(&info, azimuth, elevation, a.zoom, a.perspective.then_some(30.0), a.size, a.size);
-        let ctx = FrameContext::for_volume(&info, &cam, &splat, &|_| 0.0)?;
+        let ctx = FrameContext::for_volume(&info, &cam, &splat, file.header.directions, &|_| 0.0)?;
         let sel = select(&file, &cam, &ctx, &lod);
         let mut dirs = Vec::new();
         let cost: Vec<(u64, u64, u64)> = sel

@@ -5,7 +5,8 @@ use crate::{peak_rss_bytes, progress_bar};
 use anyhow::{anyhow, bail, Context, Result};
 use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::model::tf::TransferFunction;
-use freevoxel::store::format::{Filter, Quant, FRAMES_PER_BRICK};
+use freevoxel::model::directions::Set;
+use freevoxel::store::format::{Filter, Quant};
 use freevoxel::store::pack::{pack, PackOptions};
 use freevoxel::store::reader::FvFile;
 
@@ -51,6 +52,7 @@ pub fn pack_cmd(a: PackArgs) -> Result<()> {
             },
             zstd_level: a.zstd_level,
             memory_budget: a.memory_mb << 20,
+            directions: Set::of_order(a.direction_order as usize).expect("clap checks the range"),
         };
         let bar = progress_bar(4 * reader.info().dims[2] as u64, "pack");
         let report = pack(reader.as_mut(), &ctf, &a.output, &opts, &|done, total| {
@@ -95,7 +97,7 @@ pub fn info_cmd(a: FileArgs) -> Result<()> {
         let vb: u64 = entries.iter().map(|e| e.frames[0].len as u64).sum();
         let db: u64 = entries.iter().map(|e| e.frames[1..].iter().map(|r| r.len as u64).sum::<u64>()).sum();
         let full = (entries.len() - empty) as u64;
-        raw_bytes += full * (0..FRAMES_PER_BRICK).map(|k| h.frame_len(k) as u64).sum::<u64>();
+        raw_bytes += full * (0..h.frames_per_brick()).map(|k| h.frame_len(k) as u64).sum::<u64>();
         voxel_bytes += vb;
         dir_bytes += db;
         let d = f.layout.level_dims[l];
@@ -112,6 +114,7 @@ pub fn info_cmd(a: FileArgs) -> Result<()> {
         "empty_bricks": f.entries.iter().filter(|e| e.is_empty()).count(),
         "quantisation": format!("{:?}", h.quant).to_lowercase(),
         "filter": format!("{:?}", h.filter).to_lowercase(),
+        "direction_order": h.directions.order(), "directions": h.directions.count(),
         "tf": f.tf,
         "file_bytes": file_bytes,
         "bytes_per_voxel": file_bytes as f64 / voxels as f64,
@@ -123,7 +126,7 @@ pub fn info_cmd(a: FileArgs) -> Result<()> {
         println!("{json}");
     } else {
         println!("{}: {}x{}x{} voxels, spacing {:?}", a.file.display(), h.dims[0], h.dims[1], h.dims[2], h.spacing);
-        println!("  {} levels of {}^3-block bricks, attenuation {:?}, filter {:?}, zstd", h.levels, h.brick, h.quant, h.filter);
+        println!("  {} levels of {}^3-block bricks, {} directions (order {}), attenuation {:?}, filter {:?}, zstd", h.levels, h.brick, h.directions.count(), h.directions.order(), h.quant, h.filter);
         println!("  {} bytes: {:.3} bytes per voxel (the paper stores 27), compression {:.1}x", file_bytes, json["bytes_per_voxel"].as_f64().unwrap(), json["compression_ratio"].as_f64().unwrap());
         println!("  frames: voxels {} bytes, directions {} bytes", voxel_bytes, dir_bytes);
         println!("  level  blocks             bricks  empty  voxel-bytes  direction-bytes");
