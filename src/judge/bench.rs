@@ -5,7 +5,8 @@
 //! (median time of `runs`, bytes read, bricks and blocks). Variants:
 //! - streamed from a `.fv` file over `--lod-pixels`: interpolated and nearest direction
 //!   lookup, view-refined attenuation (orthographic views), the paper's geometric-mean filter
-//!   against the energy-preserving one, 16-bit against 8-bit attenuation;
+//!   against the energy-preserving one, 16-bit against 8-bit attenuation, and denser stored
+//!   direction sets (98, 218, 386 directions, interpolated; `Config::direction_orders`);
 //! - the kernel width (level 0, interpolated);
 //! - in memory: the oracle (attenuation marched along the true direction), the sorted
 //!   alpha-blended splatter, FreeVoxel at level 0 without quantisation;
@@ -20,7 +21,7 @@
 
 use super::{baseline, metrics, reference};
 use crate::model::attenuation::FreeVoxels;
-use crate::model::directions::Lookup;
+use crate::model::directions::{Lookup, Set};
 use crate::model::tf::CompiledTf;
 use crate::model::volume::Volume;
 use crate::render::camera::{bounds, Camera, Projection};
@@ -116,17 +117,20 @@ pub struct Config {
     pub reference_steps: Vec<f64>,
     /// Timing repetitions (the median is kept).
     pub runs: usize,
+    /// Denser stored direction sets to pack and render with the interpolated lookup (orders
+    /// 2 to 4: 98, 218, 386 directions).
+    pub direction_orders: Vec<usize>,
     /// Where the packed variants go (removed by the caller).
     pub work_dir: PathBuf,
 }
 
 impl Config {
     pub fn full(work_dir: PathBuf) -> Config {
-        Config { size: 320, lod_pixels: vec![0.0, 1.0, 2.0, 4.0, 8.0], kernels: vec![0.8, 1.0], reference_steps: vec![0.5, 1.0], runs: 2, work_dir }
+        Config { size: 320, lod_pixels: vec![0.0, 1.0, 2.0, 4.0, 8.0], kernels: vec![0.8, 1.0], reference_steps: vec![0.5, 1.0], runs: 2, direction_orders: vec![2, 3, 4], work_dir }
     }
 
     pub fn quick(work_dir: PathBuf) -> Config {
-        Config { size: 128, lod_pixels: vec![0.0, 2.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, work_dir }
+        Config { size: 128, lod_pixels: vec![0.0, 2.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, direction_orders: vec![2], work_dir }
     }
 }
 
@@ -188,6 +192,11 @@ pub struct Results {
     pub views: Vec<String>,
 }
 
+/// The variant (and packed file) of a denser stored direction set.
+pub fn dense_name(set: Set) -> String {
+    format!("interpolate {}", set.count())
+}
+
 /// The packed variants: (name, filter, quantisation).
 const PACKS: [(&str, Filter, Quant); 3] = [("energy-u8", Filter::EnergyPreserving, Quant::U8), ("geometric-u8", Filter::Geometric, Quant::U8), ("energy-u16", Filter::EnergyPreserving, Quant::U16)];
 
@@ -224,11 +233,17 @@ pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn
     let (w, h) = (cfg.size, cfg.size);
     for ds in datasets {
         let vol = &ds.volume;
-        progress(&format!("{}: packing {} variants", ds.name, PACKS.len()));
+        progress(&format!("{}: packing {} variants", ds.name, PACKS.len() + cfg.direction_orders.len()));
         let mut files = Vec::new();
-        for (name, filter, quant) in PACKS {
-            let path = cfg.work_dir.join(format!("{}-{name}.fv", ds.name));
-            let opts = PackOptions { filter, quant, ..PackOptions::default() };
+        let dense: Vec<(String, Set)> = cfg
+            .direction_orders
+            .iter()
+            .map(|&m| Set::of_order(m).map(|set| (dense_name(set), set)).ok_or_else(|| format!("direction order {m}: must be 1 to 4")))
+            .collect::<Result<_, _>>()?;
+        let packs = PACKS.iter().map(|&(name, filter, quant)| (name.to_string(), filter, quant, Set::PAPER)).chain(dense.iter().map(|(name, set)| (name.clone(), Filter::EnergyPreserving, Quant::U8, *set)));
+        for (name, filter, quant, directions) in packs {
+            let path = cfg.work_dir.join(format!("{}-{}.fv", ds.name, name.replace(' ', "-")));
+            let opts = PackOptions { filter, quant, directions, ..PackOptions::default() };
             let report = pack(&mut vol.slabs(), &ds.tf, &path, &opts, &|_, _| {}).map_err(|e| format!("{}: {e}", ds.name))?;
             out.packs.push(PackRow {
                 dataset: ds.name.clone(),
@@ -287,13 +302,16 @@ pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn
             // Streamed from the file, over the level-of-detail knob.
             let (mut level0, mut interp0, mut u16_level0) = (None, None, None);
             let mut lod_images = Vec::new();
-            let variants: Vec<(&str, usize, SplatOptions)> = vec![
+            let mut variants: Vec<(&str, usize, SplatOptions)> = vec![
                 ("refined", 0, with(Attenuation::Refined)),
                 ("interpolate", 0, lattice(Lookup::Interpolate)),
                 ("nearest", 0, lattice(Lookup::Nearest)),
                 ("geometric filter", 1, lattice(Lookup::Interpolate)),
                 ("u16", 2, lattice(Lookup::Interpolate)),
             ];
+            for (k, (name, _)) in dense.iter().enumerate() {
+                variants.push((name, PACKS.len() + k, lattice(Lookup::Interpolate)));
+            }
             let (lods, runs): (&[f64], usize) = if inside { (&[0.0], 1) } else { (&cfg.lod_pixels, cfg.runs) };
             for (name, file, splat) in &variants {
                 for &lp in lods {
@@ -548,9 +566,35 @@ impl Results {
             }
         }
         let bytes = |v: &str| self.packs.iter().filter(|p| p.variant == v).map(|p| p.file_bytes).sum::<u64>();
+        let pack_s = |v: &str| self.packs.iter().filter(|p| p.variant == v).map(|p| p.seconds).sum::<f64>();
         let (b8, b16) = (bytes("energy-u8"), bytes("energy-u16"));
         if b8 > 0 {
             let _ = writeln!(md, "- u16 files are {:.2} times the size of u8 ones.", b16 as f64 / b8 as f64);
+        }
+        // Denser stored direction sets against the paper's 26 (both interpolated).
+        for m in 2..=crate::model::directions::MAX_ORDER {
+            let name = dense_name(Set::of_order(m).unwrap());
+            if bytes(&name) == 0 {
+                continue;
+            }
+            let at0 = |r: &Row| off(r) && r.value == 0.0;
+            let dp = self.delta(&name, "interpolate", "lod_pixels", &at0);
+            let dr = self.delta("refined", &name, "lod_pixels", &at0);
+            let time = |v: &str| {
+                let t: Vec<f64> = self.rows.iter().filter(|r| r.variant == v && r.knob == "lod_pixels" && at0(r)).map(|r| r.seconds).collect();
+                if t.is_empty() { f64::NAN } else { median(t) }
+            };
+            if let (Some((dp, df, n)), Some((drp, _, _))) = (dp, dr) {
+                let _ = writeln!(
+                    md,
+                    "- {name} stored directions minus the 26 (level 0, views off the lattice): {dp:+.2} dB PSNR, {df:+.4} FLIP over {n} images; refined is {drp:+.2} dB above it; files {:.2} times the size, pack {:.2} times the time, frame {:.2} times (median level-0 seconds {:.3} against {:.3}).",
+                    bytes(&name) as f64 / b8 as f64,
+                    pack_s(&name) / pack_s("energy-u8"),
+                    time(&name) / time("interpolate"),
+                    time(&name),
+                    time("interpolate")
+                );
+            }
         }
         md
     }
@@ -568,12 +612,16 @@ mod tests {
         let (lo, hi) = vol.range();
         let tf = TransferFunction::preset("ramp").unwrap().resolve(lo as f64, hi as f64).compile(1.0).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        let cfg = Config { size: 48, lod_pixels: vec![0.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, work_dir: dir.path().to_path_buf() };
+        let cfg = Config { size: 48, lod_pixels: vec![0.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, direction_orders: vec![3], work_dir: dir.path().to_path_buf() };
         let views = vec![View::orbit("lattice", 0.0, 0.0, false), View::orbit("off-22.5", 22.5, 0.0, false), View { name: "eye-inside".into(), kind: ViewKind::EyeInside, lit: false }];
         let res = run(&[Dataset { name: "blobs".into(), volume: vol, tf }], &views, &cfg, &|_| {}).unwrap();
-        // Per orthographic view: oracle, memory, blend, 1 reference step, 5 variants x 2 LODs,
-        // 1 kernel; with the eye inside: oracle, memory, blend and the 5 variants at level 0.
-        assert_eq!(res.rows.len(), 2 * (4 + 5 * 2 + 1) + (3 + 5));
+        // Per orthographic view: oracle, memory, blend, 1 reference step, 6 variants x 2 LODs,
+        // 1 kernel; with the eye inside: oracle, memory, blend and the 6 variants at level 0.
+        assert_eq!(res.rows.len(), 2 * (4 + 6 * 2 + 1) + (3 + 6));
+        assert_eq!(res.packs.len(), 4);
+        // The 218 stored directions lie closer to the view 22.5 degrees off the lattice.
+        let at = |variant: &str| res.rows.iter().find(|r| r.variant == variant && r.view == "off-22.5" && r.value == 0.0).unwrap().psnr;
+        assert!(at("interpolate 218") > at("interpolate"), "{} vs {}", at("interpolate 218"), at("interpolate"));
         assert_eq!(res.sources.len(), 3);
         let lattice = &res.sources[0];
         let off = &res.sources[1];
@@ -586,7 +634,7 @@ mod tests {
         assert!(res.rows.iter().all(|r| r.psnr > 10.0 && r.flip < 0.5), "{:?}", res.rows);
         assert!(res.csv().lines().count() == res.rows.len() + 1);
         let md = res.markdown(&cfg);
-        assert!(md.contains("### blobs") && md.contains("interpolate minus nearest"), "{md}");
+        assert!(md.contains("### blobs") && md.contains("interpolate minus nearest") && md.contains("interpolate 218 stored directions minus the 26"), "{md}");
         for (name, chart) in res.charts() {
             assert!(chart.to_png().is_ok(), "{name}");
         }

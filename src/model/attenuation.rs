@@ -25,60 +25,70 @@ pub fn rational_step_length(d: [i32; 3], m: usize, spacing: [f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
-/// Where a step `d / m` lands when some of its components are fractional: up to four taps
-/// (offset in voxels, bilinear weight) around `v + d / m`, on the plane one voxel further along
-/// the dominant axis.
-#[derive(Clone, Debug)]
-struct Taps {
-    /// The axis stepped by one whole voxel (z when |d_z| = m, else y when |d_y| = m, else x).
-    axis: usize,
-    taps: Vec<([i64; 3], f64)>,
+fn gcd(a: i32, b: i32) -> i32 {
+    if b == 0 { a.abs() } else { gcd(b, a % b) }
 }
 
-impl Taps {
-    fn new(d: [i32; 3], m: usize) -> Taps {
-        let m = m as i32;
-        let axis = if d[2].abs() == m { 2 } else if d[1].abs() == m { 1 } else { 0 };
-        let mut taps = vec![([0i64; 3], 1.0f64)];
-        for a in 0..3 {
-            let s = d[a] as f64 / m as f64;
-            let parts: Vec<(i64, f64)> = if s == s.trunc() {
-                vec![(s as i64, 1.0)]
-            } else if s > 0.0 {
-                vec![(0, 1.0 - s), (1, s)]
-            } else {
-                vec![(-1, -s), (0, 1.0 + s)]
-            };
-            taps = taps.iter().flat_map(|(o, w)| parts.iter().map(move |&(k, wk)| {
-                let mut o = *o;
-                o[a] = k;
-                (o, w * wk)
-            })).collect();
+/// Direction `d` of order `m` reduced to its shortest lattice step `d / g` and the number of
+/// samples `m / g` taken along one such step (g, the components' gcd, divides m).
+pub fn reduce(d: [i32; 3], m: usize) -> ([i32; 3], usize) {
+    let g = gcd(gcd(d[0], d[1]), d[2]).max(1);
+    (d.map(|c| c / g), m / g as usize)
+}
+
+/// The extinction a lattice step `d` gathers, as a stencil: the samples at `v + j d / n`,
+/// j = 1..n, each trilinear between voxels, merged into (offset x, offset y, slices ahead
+/// along d_z, weight). For n = 1 it is the one voxel `v + d`.
+fn stencil(d: [i32; 3], n: usize) -> Vec<(i64, i64, usize, f64)> {
+    let mut taps: Vec<(i64, i64, usize, f64)> = Vec::new();
+    for j in 1..=n {
+        let p = [0, 1, 2].map(|a| j as f64 * d[a] as f64 / n as f64);
+        for corner in 0..8 {
+            let mut o = [0i64; 3];
+            let mut w = 1.0;
+            for a in 0..3 {
+                let lo = p[a].floor();
+                let f = p[a] - lo;
+                let hi = corner >> a & 1 == 1;
+                w *= if hi { f } else { 1.0 - f };
+                o[a] = lo as i64 + hi as i64;
+            }
+            if w <= 0.0 {
+                continue;
+            }
+            let k = o[2].unsigned_abs() as usize; // d_z and the offset share a sign
+            match taps.iter_mut().find(|t| (t.0, t.1, t.2) == (o[0], o[1], k)) {
+                Some(t) => t.3 += w,
+                None => taps.push((o[0], o[1], k, w)),
+            }
         }
-        Taps { axis, taps }
     }
+    taps
 }
 
-/// The state of one direction's sweep: one slice of optical depths (f64), advanced one
+/// The state of one direction's sweep: the last slices of optical depths (f64), advanced one
 /// z-slice at a time in the direction's sweep order (far end of `d` first). Streaming pack
 /// feeds it slices from disk; [`sweep_direction`] from memory.
 ///
-/// A direction `d` of order `m` (see [`Set`](super::directions::Set)) steps by `d / m`; where
-/// that is a whole voxel (the paper's 26, and their multiples in denser sets) the optical depth
-/// of a voxel is the next voxel's extinction times the step plus the next voxel's depth, exactly;
-/// where a component is fractional, both are interpolated bilinearly where the step lands
-/// (`tau(v) = sum_t w_t (sigma(v + o_t) l + tau(v + o_t))`, outside the volume zero), on the
-/// plane one voxel further along the dominant axis. That plane is the previous slice (dominant
-/// z) or a row or column of this slice and the previous one, finished before it is read.
+/// A direction `d` of order `m` (see [`Set`](super::directions::Set)) is swept in whole
+/// lattice steps `d' = d / gcd(d)`, so the recurrence never interpolates optical depth:
+/// `tau(v) = l * sum_{j=1..n} sigma~(v + j d' / n) + tau(v + d')`, n = m / gcd(d), where
+/// `sigma~` is trilinear between voxels (zero outside) and `l` the world length of `d' / n`.
+/// That is exactly the march `sum_{k>=1} sigma~(v + k d / m) l` of [`tau_direct_rational`]:
+/// the ray through the voxel, sampled once per voxel along its dominant axis. For the paper's
+/// 26 (n = 1) it is `sigma(v + d) l + tau(v + d)`. A step reaches back up to |d'_z| slices,
+/// so as many are kept.
 pub struct DirectionSweep {
     d: [i32; 3],
     dims: [usize; 3],
     l: f64,
-    prev: Vec<f64>,
+    /// Optical depths of the last |d'_z| slices, the most recent last.
+    ring: std::collections::VecDeque<Vec<f64>>,
     cur: Vec<f64>,
     xs: Vec<usize>,
     ys: Vec<usize>,
-    taps: Option<Taps>,
+    /// For directions of denser sets (n > 1): the extinction a step gathers.
+    stencil: Option<Vec<(i64, i64, usize, f64)>>,
 }
 
 impl DirectionSweep {
@@ -90,13 +100,18 @@ impl DirectionSweep {
     /// Direction `d` of the set of order `m`.
     pub fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Self {
         let [nx, ny, _] = info.dims;
-        let whole = d.iter().all(|&c| c % m as i32 == 0);
-        let l = rational_step_length(d, m, info.spacing);
-        let (taps, d) = if whole { (None, d.map(|c| c / m as i32)) } else { (Some(Taps::new(d, m)), d.map(|c| c.signum())) };
+        let (d, n) = reduce(d, m);
+        let l = rational_step_length(d, n, info.spacing);
+        let stencil = (n > 1).then(|| stencil(d, n));
         // Within a slice, a direction reads the same slice further along it: visit that end first.
         let ys: Vec<usize> = if d[1] > 0 { (0..ny).rev().collect() } else { (0..ny).collect() };
         let xs: Vec<usize> = if d[0] > 0 { (0..nx).rev().collect() } else { (0..nx).collect() };
-        DirectionSweep { d, dims: info.dims, l, prev: vec![0.0; nx * ny], cur: vec![0.0; nx * ny], xs, ys, taps }
+        DirectionSweep { d, dims: info.dims, l, ring: Default::default(), cur: Vec::new(), xs, ys, stencil }
+    }
+
+    /// How many slices ahead along d_z a step reads (extinction and depth): |d'_z|.
+    pub fn reach(&self) -> usize {
+        self.d[2].unsigned_abs() as usize
     }
 
     /// The z-slices in the order this direction must visit them.
@@ -109,92 +124,116 @@ impl DirectionSweep {
         }
     }
 
-    /// Computes slice `z` from the extinction of slice `z` (`here`) and of `ahead`, the slice
-    /// `z + sign(d_z)` (for d_z = 0, slice `z` itself; ignored when that slice is outside the
-    /// volume). Returns the optical depths.
-    pub fn step(&mut self, z: usize, here: &[f32], ahead: &[f32]) -> &[f64] {
-        std::mem::swap(&mut self.prev, &mut self.cur);
-        if let Some(taps) = self.taps.take() {
-            self.step_fractional(z, &taps, here, ahead);
-            self.taps = Some(taps);
-            return &self.cur;
+    /// Computes the next slice of the sweep order. `window[k]` is the extinction of slice
+    /// `z + k sign(d_z)` for k = 0..=[`reach`](Self::reach) (slice z itself first); slices
+    /// past the volume's end are simply missing. Returns the optical depths.
+    pub fn step(&mut self, window: &[&[f32]]) -> &[f64] {
+        let reach = self.reach();
+        let len = self.dims[0] * self.dims[1];
+        if reach > 0 && !self.cur.is_empty() {
+            self.ring.push_back(std::mem::take(&mut self.cur));
         }
-        let [nx, ny, nz] = self.dims;
-        let [dx, dy, dz] = self.d;
-        let z2 = z as i64 + dz as i64;
-        let z_in = z2 >= 0 && (z2 as usize) < nz;
-        let l = self.l;
-        // Columns whose neighbour along d lies inside the slice: a contiguous range.
-        let (xa, xb) = match dx {
-            1 => (0, nx.saturating_sub(1)),
-            -1 => (1.min(nx), nx),
-            _ => (0, nx),
-        };
-        for &y in &self.ys {
-            let row = nx * y;
-            let y2 = y as i64 + dy as i64;
-            if !z_in || y2 < 0 || y2 as usize >= ny {
-                self.cur[row..row + nx].fill(0.0);
-                continue;
-            }
-            let src_row = (nx as i64 * y2 + dx as i64) as usize; // index of (x + dx, y2) minus x
-            self.cur[row..row + xa].fill(0.0);
-            self.cur[row + xb..row + nx].fill(0.0);
-            if dz != 0 {
-                // Reads the previous slice only: no dependency within the row.
-                let behind = &self.prev[src_row + xa..src_row + xb];
-                let sig = &ahead[src_row + xa..src_row + xb];
-                for ((c, &b), &s) in self.cur[row + xa..row + xb].iter_mut().zip(behind).zip(sig) {
-                    *c = s as f64 * l + b;
-                }
-            } else if dy != 0 {
-                // Reads another row of this slice, already finished (rows go far end first).
-                for x in xa..xb {
-                    let j = src_row + x;
-                    self.cur[row + x] = here[j] as f64 * l + self.cur[j];
-                }
-            } else {
-                // Along the row itself: visit the far end first.
-                for &x in &self.xs {
-                    if x >= xa && x < xb {
-                        let j = src_row + x;
-                        self.cur[row + x] = here[j] as f64 * l + self.cur[j];
-                    }
-                }
-            }
+        // Recycle the slice that fell out of reach.
+        let mut out = if self.ring.len() > reach { self.ring.pop_front().unwrap() } else { std::mem::take(&mut self.cur) };
+        out.resize(len, 0.0);
+        // The depth slice a step lands in: `reach` slices back (none yet: outside the volume).
+        let behind: Option<&[f64]> = (reach > 0 && self.ring.len() == reach).then(|| &self.ring[0][..]);
+        match &self.stencil {
+            None => whole_step(&mut out, self.d, self.dims, self.l, window, behind, &self.xs, &self.ys),
+            Some(st) => stencil_step(&mut out, self.d, self.dims, self.l, st, window, behind, &self.xs, &self.ys),
         }
+        self.cur = out;
         &self.cur
     }
+}
 
-    fn step_fractional(&mut self, z: usize, taps: &Taps, here: &[f32], ahead: &[f32]) {
-        let [nx, ny, nz] = self.dims;
-        let l = self.l;
-        let (prev, cur) = (&self.prev, &mut self.cur);
-        let cell = |x: usize, y: usize, cur: &mut Vec<f64>| {
-            let mut t = 0.0;
-            for &(o, w) in &taps.taps {
-                let (x2, y2, z2) = (x as i64 + o[0], y as i64 + o[1], z as i64 + o[2]);
-                if x2 < 0 || y2 < 0 || z2 < 0 || x2 >= nx as i64 || y2 >= ny as i64 || z2 >= nz as i64 {
-                    continue;
-                }
-                let j = x2 as usize + nx * y2 as usize;
-                t += w * if o[2] == 0 { here[j] as f64 * l + cur[j] } else { ahead[j] as f64 * l + prev[j] };
+/// A unit lattice step (the paper's 26): `tau(v) = sigma(v + d) l + tau(v + d)`.
+#[allow(clippy::too_many_arguments)]
+fn whole_step(out: &mut [f64], d: [i32; 3], dims: [usize; 3], l: f64, window: &[&[f32]], behind: Option<&[f64]>, xs: &[usize], ys: &[usize]) {
+    let [nx, ny, _] = dims;
+    let [dx, dy, dz] = d;
+    let ahead = if dz == 0 { window.first() } else { window.get(1) };
+    let (Some(ahead), true) = (ahead, dz == 0 || behind.is_some()) else {
+        out.fill(0.0);
+        return;
+    };
+    // Columns whose neighbour along d lies inside the slice: a contiguous range.
+    let (xa, xb) = match dx {
+        1 => (0, nx.saturating_sub(1)),
+        -1 => (1.min(nx), nx),
+        _ => (0, nx),
+    };
+    for &y in ys {
+        let row = nx * y;
+        let y2 = y as i64 + dy as i64;
+        if y2 < 0 || y2 as usize >= ny {
+            out[row..row + nx].fill(0.0);
+            continue;
+        }
+        let src_row = (nx as i64 * y2 + dx as i64) as usize; // index of (x + dx, y2) minus x
+        out[row..row + xa].fill(0.0);
+        out[row + xb..row + nx].fill(0.0);
+        if let Some(behind) = behind {
+            // Reads the previous slice only: no dependency within the row.
+            let b = &behind[src_row + xa..src_row + xb];
+            let sig = &ahead[src_row + xa..src_row + xb];
+            for ((c, &b), &s) in out[row + xa..row + xb].iter_mut().zip(b).zip(sig) {
+                *c = s as f64 * l + b;
             }
-            cur[x + nx * y] = t;
-        };
-        if taps.axis == 0 {
-            // Reads the column one further along x, in this slice too: columns far end first.
-            for &x in &self.xs {
-                for y in 0..ny {
-                    cell(x, y, cur);
-                }
+        } else if dy != 0 {
+            // Reads another row of this slice, already finished (rows go far end first).
+            for x in xa..xb {
+                let j = src_row + x;
+                out[row + x] = ahead[j] as f64 * l + out[j];
             }
         } else {
-            // Dominant y reads the row one further along y; dominant z the previous slice only.
-            for &y in &self.ys {
-                for x in 0..nx {
-                    cell(x, y, cur);
+            // Along the row itself: visit the far end first.
+            for &x in xs {
+                if x >= xa && x < xb {
+                    let j = src_row + x;
+                    out[row + x] = ahead[j] as f64 * l + out[j];
                 }
+            }
+        }
+    }
+}
+
+/// A lattice step of a denser set: the stencil's extinction plus the depth where it lands.
+#[allow(clippy::too_many_arguments)]
+fn stencil_step(out: &mut [f64], d: [i32; 3], dims: [usize; 3], l: f64, st: &[(i64, i64, usize, f64)], window: &[&[f32]], behind: Option<&[f64]>, xs: &[usize], ys: &[usize]) {
+    let [nx, ny, _] = dims;
+    let [dx, dy, dz] = d;
+    let inside = |x: i64, y: i64| x >= 0 && y >= 0 && x < nx as i64 && y < ny as i64;
+    let cell = |x: usize, y: usize, out: &mut [f64]| {
+        let mut sigma = 0.0;
+        for &(ox, oy, k, w) in st {
+            let (x2, y2) = (x as i64 + ox, y as i64 + oy);
+            if let (true, Some(slice)) = (inside(x2, y2), window.get(k)) {
+                sigma += w * slice[x2 as usize + nx * y2 as usize] as f64;
+            }
+        }
+        let (x2, y2) = (x as i64 + dx as i64, y as i64 + dy as i64);
+        let rest = if !inside(x2, y2) {
+            0.0
+        } else if dz == 0 {
+            out[x2 as usize + nx * y2 as usize]
+        } else {
+            behind.map_or(0.0, |b| b[x2 as usize + nx * y2 as usize])
+        };
+        out[x + nx * y] = sigma * l + rest;
+    };
+    if dz == 0 && dy == 0 {
+        // Lands in this row: visit its far end first.
+        for y in 0..ny {
+            for &x in xs {
+                cell(x, y, out);
+            }
+        }
+    } else {
+        // Lands in another row of this slice (rows far end first) or in an earlier slice.
+        for &y in ys {
+            for x in 0..nx {
+                cell(x, y, out);
             }
         }
     }
@@ -212,46 +251,44 @@ pub fn sweep_rational(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], m: usize, m
     let [nx, ny, nz] = info.dims;
     let slice = nx * ny;
     let mut sweep = DirectionSweep::rational(d, m, info);
+    let sz = d[2].signum() as i64;
     for z in sweep.z_order() {
-        let za = (z as i64 + d[2].signum() as i64).clamp(0, nz as i64 - 1) as usize;
-        let t = sweep.step(z, &sigma[z * slice..(z + 1) * slice], &sigma[za * slice..(za + 1) * slice]);
+        let window: Vec<&[f32]> = (0..=sweep.reach() as i64)
+            .map(|k| z as i64 + k * sz)
+            .take_while(|&z2| z2 >= 0 && z2 < nz as i64)
+            .map(|z2| &sigma[z2 as usize * slice..(z2 as usize + 1) * slice])
+            .collect();
+        let t = sweep.step(&window);
         sink(z, t);
     }
 }
 
-/// The brute-force twin of [`sweep_rational`]: the same recurrence over the whole grid, plane
-/// by plane along the dominant axis (no slices, no sweep state). Returns the optical depth of
-/// every voxel, x fastest.
-pub fn tau_rational_planes(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], m: usize) -> Vec<f64> {
-    let [nx, ny, nz] = info.dims;
-    let n = [nx, ny, nz];
+/// The brute-force twin of [`sweep_rational`] for one voxel: the ray `v + k d / m`, k >= 1,
+/// sampled trilinearly (zero outside) until it has left the volume.
+pub fn tau_direct_rational(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
+    let n = info.dims;
     let l = rational_step_length(d, m, info.spacing);
-    let taps = Taps::new(d, m);
-    let a = taps.axis;
-    let s_a = d[a].signum() as i64;
-    let mut tau = vec![0f64; sigma.len()];
-    let far_first: Vec<usize> = if s_a > 0 { (0..n[a]).rev().collect() } else { (0..n[a]).collect() };
-    for ia in far_first {
-        for z in 0..nz {
-            for y in 0..ny {
-                for x in 0..nx {
-                    let v = [x, y, z];
-                    if v[a] != ia {
-                        continue;
-                    }
-                    let mut t = 0.0;
-                    for &(o, w) in &taps.taps {
-                        let q = [0, 1, 2].map(|k| v[k] as i64 + o[k]);
-                        if (0..3).any(|k| q[k] < 0 || q[k] >= n[k] as i64) {
-                            continue;
-                        }
-                        let j = q[0] as usize + nx * (q[1] as usize + ny * q[2] as usize);
-                        t += w * (sigma[j] as f64 * l + tau[j]);
-                    }
-                    tau[x + nx * (y + ny * z)] = t;
-                }
+    let mut tau = 0.0;
+    for k in 1.. {
+        let p = [0, 1, 2].map(|a| v[a] as f64 + k as f64 * d[a] as f64 / m as f64);
+        if (0..3).any(|a| p[a] <= -1.0 || p[a] >= n[a] as f64) {
+            break;
+        }
+        let mut s = 0.0;
+        for corner in 0..8 {
+            let mut w = 1.0;
+            let mut c = [0i64; 3];
+            for a in 0..3 {
+                let lo = p[a].floor();
+                let hi = corner >> a & 1 == 1;
+                w *= if hi { p[a] - lo } else { 1.0 - (p[a] - lo) };
+                c[a] = lo as i64 + hi as i64;
+            }
+            if w > 0.0 && (0..3).all(|a| c[a] >= 0 && c[a] < n[a] as i64) {
+                s += w * sigma[c[0] as usize + n[0] * (c[1] as usize + n[1] * c[2] as usize)] as f64;
             }
         }
+        tau += s * l;
     }
     tau
 }
@@ -414,19 +451,21 @@ mod tests {
     }
 
     #[test]
-    fn denser_sets_sweep_like_their_plane_by_plane_twin() {
+    fn denser_sets_sweep_like_the_direct_march() {
         use crate::model::directions::Set;
         let (sigma, info) = grid([7, 5, 6], |x, y, z| ((x * 31 + y * 17 + z * 7) % 11) as f32 * 0.03);
         let [nx, ny, _] = info.dims;
         for m in 1..=crate::model::directions::MAX_ORDER {
             let set = Set::of_order(m).unwrap();
             for (di, &d) in set.vectors().iter().enumerate() {
-                let want = tau_rational_planes(&sigma, &info, d, m);
                 let mut seen = 0;
                 sweep_rational(&sigma, &info, d, m, |z, t| {
                     seen += 1;
-                    for i in 0..nx * ny {
-                        assert!((t[i] - want[z * nx * ny + i]).abs() < 1e-12, "order {m} dir {di} {d:?} at {i} of slice {z}: {} vs {}", t[i], want[z * nx * ny + i]);
+                    for y in 0..ny {
+                        for x in 0..nx {
+                            let want = tau_direct_rational(&sigma, &info, [x, y, z], d, m);
+                            assert!((t[x + nx * y] - want).abs() < 1e-9, "order {m} dir {di} {d:?} at ({x},{y},{z}): {} vs {want}", t[x + nx * y]);
+                        }
                     }
                 });
                 assert_eq!(seen, 6);
@@ -434,45 +473,37 @@ mod tests {
         }
         // Order 1 through the twin is the paper's march.
         for d in directions::DIRECTIONS {
-            let want = tau_rational_planes(&sigma, &info, d, 1);
-            assert!((want[3 + nx * (2 + ny * 4)] - tau_direct(&sigma, &info, [3, 2, 4], d)).abs() < 1e-12);
+            assert!((tau_direct_rational(&sigma, &info, [3, 2, 4], d, 1) - tau_direct(&sigma, &info, [3, 2, 4], d)).abs() < 1e-12);
         }
     }
 
     #[test]
-    fn fractional_steps_through_a_uniform_medium_count_whole_steps() {
-        // Away from the sides, a ray of (2, 1, 0) / 2 through a uniform medium crosses one
-        // step per voxel of x until it leaves: its depth is exactly that many steps.
+    fn a_fractional_ray_through_a_uniform_medium_counts_its_samples() {
+        // A ray of (2, 1, 0) / 2 through a uniform medium takes one sample per voxel of x;
+        // while it stays inside, each sample is the medium's.
         let n = 12;
         let s = 0.1f32;
         let (sigma, mut info) = grid([n, n, n], |_, _, _| s);
         info.spacing = [1.0, 2.0, 0.5];
-        for (d, m) in [([2, 1, 0], 2), ([-3, 1, 2], 3), ([1, -2, 4], 4), ([3, 3, -1], 3)] {
-            let tau = tau_rational_planes(&sigma, &info, d, m);
+        for (d, m) in [([2i32, 1, 0], 2usize), ([-3, 1, 2], 3), ([1, -2, 4], 4), ([3, 3, -1], 3), ([4, 2, 2], 4)] {
             let a = (0..3).max_by_key(|&k| (d[k].abs(), k)).unwrap();
             let l = rational_step_length(d, m, info.spacing);
             let mut checked = 0;
-            for z in 0..n {
+            sweep_rational(&sigma, &info, d, m, |z, tau| {
                 for y in 0..n {
                     for x in 0..n {
                         let v = [x, y, z];
                         let steps = if d[a] > 0 { n - 1 - v[a] } else { v[a] };
-                        // Every path of the interpolation (it spreads like a binomial, each
-                        // step landing on the voxel below or above the ray) stays inside.
-                        let inside = (0..3).all(|k| {
-                            let sk = d[k] as f64 / m as f64;
-                            let (lo, hi) = (v[k] as f64 + sk.floor() * steps as f64, v[k] as f64 + sk.ceil() * steps as f64);
-                            k == a || (lo >= 0.0 && hi <= (n - 1) as f64)
-                        });
-                        if inside {
+                        let end = |k: usize| v[k] as f64 + d[k] as f64 / m as f64 * steps as f64;
+                        if (0..3).all(|k| end(k) >= 0.0 && end(k) <= (n - 1) as f64) {
                             let want = s as f64 * l * steps as f64;
-                            assert!((tau[x + n * (y + n * z)] - want).abs() < 1e-6 * want.max(1.0), "{d:?}/{m} at {v:?}: {} vs {want}", tau[x + n * (y + n * z)]);
+                            assert!((tau[x + n * y] - want).abs() < 1e-9, "{d:?}/{m} at {v:?}: {} vs {want}", tau[x + n * y]);
                             checked += 1;
                         }
                     }
                 }
-            }
-            assert!(checked > 50, "{d:?}: only {checked} voxels checked");
+            });
+            assert!(checked > 100, "{d:?}: only {checked} voxels checked");
         }
     }
 

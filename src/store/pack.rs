@@ -471,7 +471,8 @@ pub fn pack(
     // in flight holds two f64 state slices, a slice of records and accumulators, and one slab
     // of stored attenuation per level (a third more for the levels above 0): as many share a
     // pass as the budget allows.
-    let per_direction = slice as u64 * (16 + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
+    // Denser sets keep up to `order` state slices and the shared extinction window.
+    let per_direction = slice as u64 * (8 * (1 + opts.directions.order() as u64) + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
     let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, 9);
     let set = opts.directions;
     let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
@@ -638,15 +639,14 @@ pub fn pack(
             let w = raw.chunks_exact(8).map(|c| f32::from_le_bytes(c[4..8].try_into().unwrap())).collect();
             Ok((sigma, w))
         };
-        // The slice ahead of z along d_z: z - 1 ascending (d_z = -1), z + 1 descending, z for d_z = 0.
-        let mut prev_sigma: Option<Vec<f32>> = None;
+        // The slices ahead of z along d_z (z - 1, z - 2... ascending, z + 1... descending), as
+        // far as the group's directions reach.
+        let reach = work.iter().map(|dw| dw.sweep.reach()).max().unwrap_or(0);
+        let mut recent: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
         for (k, &z) in zs.iter().enumerate() {
             let (sigma, w) = read_slice(z)?;
-            let ahead: &[f32] = match (set.vector(dirs[0])[2].signum(), &prev_sigma) {
-                (0, _) => &sigma,
-                (_, Some(p)) => p,
-                (_, None) => &sigma, // outside the volume: not read by the sweep
-            };
+            let window: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
+            let window = &window;
             let empty_ref = &empty;
             let layout_ref = &layout;
             // Emitting voxels of this slice: with the energy-preserving filter the only ones
@@ -655,7 +655,7 @@ pub fn pack(
                 .then(|| w.iter().enumerate().filter(|(_, &v)| v > 0.0).map(|(i, _)| i as u32).collect());
             let sparse = &sparse;
             work.par_iter_mut().for_each(|dw| {
-                let tau = dw.sweep.step(z, &sigma, ahead);
+                let tau = dw.sweep.step(&window[..(dw.sweep.reach() + 1).min(window.len())]);
                 dw.recs.clear();
                 match sparse {
                     Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
@@ -697,7 +697,12 @@ pub fn pack(
                 }
                 dw.recs = recs;
             });
-            prev_sigma = Some(sigma);
+            if reach > 0 {
+                recent.push_back(sigma);
+                if recent.len() > reach {
+                    recent.pop_front();
+                }
+            }
             // Write whatever finished, in direction order, then brick order.
             for dw in work.iter_mut() {
                 for f in dw.frames.drain(..) {

@@ -189,6 +189,10 @@ pub struct BenchArgs {
     /// Timing runs per point (default 2, quick 1).
     #[arg(long)]
     pub runs: Option<usize>,
+    /// Denser stored direction sets to pack and measure, by order (2: 98, 3: 218, 4: 386
+    /// directions; default 2,3,4, quick 2; "none" for none).
+    #[arg(long)]
+    pub direction_orders: Option<String>,
 }
 
 #[derive(Args)]

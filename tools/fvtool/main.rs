@@ -313,6 +313,18 @@ fn bench_cmd(a: args::BenchArgs) -> Result<()> {
         }
         cfg.runs = r;
     }
+    if let Some(list) = &a.direction_orders {
+        cfg.direction_orders = if list == "none" {
+            Vec::new()
+        } else {
+            list.split(',')
+                .map(|s| match s.trim().parse::<usize>() {
+                    Ok(m) if (2..=4).contains(&m) => Ok(m),
+                    _ => Err(anyhow::anyhow!("--direction-orders: '{s}' is not an order from 2 to 4 (or 'none')")),
+                })
+                .collect::<Result<_>>()?
+        };
+    }
     let mut views = bench::standard_views();
     if a.quick {
         views.retain(|v| ["lattice", "off-22.5", "persp-22.5", "lit-22.5"].contains(&v.name.as_str()));
