@@ -247,7 +247,7 @@ pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn
             let report = pack(&mut vol.slabs(), &ds.tf, &path, &opts, &|_, _| {}).map_err(|e| format!("{}: {e}", ds.name))?;
             out.packs.push(PackRow {
                 dataset: ds.name.clone(),
-                variant: name.into(),
+                variant: name,
                 file_bytes: report.file_bytes,
                 bytes_per_voxel: report.file_bytes as f64 / report.voxels as f64,
                 seconds: report.seconds,

@@ -12,7 +12,7 @@ use super::reader::{BrickVoxels, FvFile, ReadError};
 use std::sync::{Arc, Mutex};
 
 /// Which frame: a brick's voxel frame (slot 0) or direction `d` (slot `1 + d`).
-pub type FrameKey = (u64, u8);
+pub type FrameKey = (u64, u16);
 
 #[derive(Clone)]
 pub enum Decoded {
@@ -103,7 +103,7 @@ impl BrickCache {
     /// Optical depth toward lattice direction `d` of every block of a brick.
     pub fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError> {
         let f = &self.file;
-        match self.get((brick, 1 + d as u8), || {
+        match self.get((brick, 1 + d as u16), || {
             let read = f.entries[brick as usize].frames[1 + d].len as u64;
             let tau = f.tau_plane(brick, d)?;
             let size = (tau.len() * 4) as u64;

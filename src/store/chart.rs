@@ -80,7 +80,7 @@ impl Chart {
         let (y0, y1) = pad(y0, y1);
         let mut builder = ChartBuilder::on(&root);
         builder.caption(&self.title, ("sans-serif", 22)).margin(14).x_label_area_size(44).y_label_area_size(64);
-        let colours = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14), RGBColor(23, 190, 207), RGBColor(140, 86, 75), RGBColor(227, 119, 194), RGBColor(127, 127, 127)];
+        let colours = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189), RGBColor(255, 127, 14), RGBColor(23, 190, 207), RGBColor(140, 86, 75), RGBColor(227, 119, 194), RGBColor(127, 127, 127), RGBColor(188, 189, 34), RGBColor(0, 0, 0), RGBColor(120, 60, 0), RGBColor(0, 70, 140), RGBColor(160, 0, 100), RGBColor(0, 120, 90)];
         macro_rules! body {
             ($chart:expr) => {{
                 let mut chart = $chart;

@@ -313,9 +313,8 @@ impl Header {
         }
         let dims = [u32_at(b, at::DIMS), u32_at(b, at::DIMS + 4), u32_at(b, at::DIMS + 8)];
         let enum_err = |what: &'static str, v: u32| FormatError::Unsupported { what, detail: format!("value {v}") };
-        let directions = match u32_at(b, at::DIRECTIONS) {
-            v => Set::of_order(v as usize).ok_or_else(|| enum_err("direction set", v))?,
-        };
+        let order = u32_at(b, at::DIRECTIONS);
+        let directions = Set::of_order(order as usize).ok_or_else(|| enum_err("direction set", order))?;
         let quant = match u32_at(b, at::QUANT) {
             1 => Quant::U8,
             2 => Quant::U16,

@@ -114,6 +114,97 @@ fn level_zero_from_the_file_equals_the_in_memory_model_within_quantisation() {
 }
 
 #[test]
+fn denser_sets_store_the_march_along_each_direction() {
+    use freevoxel::model::attenuation::tau_direct_rational;
+    use freevoxel::model::directions::Set;
+    let vol = scene();
+    let (fv, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    for order in [2, 4] {
+        let set = Set::of_order(order).unwrap();
+        let path = tmp(&dir, &format!("o{order}.fv"));
+        pack_volume(&vol, &ctf, &path, &PackOptions { brick: 8, quant: Quant::U16, directions: set, memory_budget: 1 << 20, ..PackOptions::default() }).unwrap();
+        let f = FvFile::open(&path).unwrap();
+        assert_eq!(f.header.directions, set);
+        assert!(f.entries.iter().all(|e| e.amax.len() == set.count() && e.frames.len() == 1 + set.count()));
+        let full = f.entries.iter().filter(|e| !e.is_empty()).count() as u64;
+        assert_eq!(f.verify().unwrap(), full * (1 + set.count() as u64));
+        let step = 0.5 / 65535.0 + 1e-6;
+        let mut checked = 0;
+        for r in (0..fv.len()).step_by(7) {
+            let c = fv.coord(r);
+            let brick = f.layout.brick_index(0, [c[0] as u64 / 8, c[1] as u64 / 8, c[2] as u64 / 8]);
+            let local = c[0] % 8 + 8 * (c[1] % 8 + 8 * (c[2] % 8));
+            if f.voxels(brick).unwrap().emission[local] == [0.0; 3] {
+                continue;
+            }
+            for d in (r % 5..set.count()).step_by(11) {
+                let want = (-tau_direct_rational(&fv.sigma_grid, &vol.info, c, set.vector(d), order)).exp();
+                let a = f.attenuation(brick, d).unwrap()[local] as f64;
+                assert!((a - want).abs() <= step, "order {order} direction {d} {:?} at {c:?}: {a} vs {want}", set.vector(d));
+                assert!(f.entries[brick as usize].amax[d] as f64 / 65535.0 + 1e-9 >= want);
+            }
+            checked += 1;
+        }
+        assert!(checked > 300, "only {checked} voxels checked");
+        // Through the cache, every direction is its own plane (keys beyond 255 included).
+        let shared = std::sync::Arc::new(FvFile::open(&path).unwrap());
+        let cache = freevoxel::store::cache::BrickCache::new(shared.clone(), 1 << 30);
+        let brick = f.entries.iter().position(|e| !e.is_empty()).unwrap() as u64;
+        for d in 0..set.count() {
+            assert_eq!(*cache.tau(brick, d).unwrap(), f.tau_plane(brick, d).unwrap(), "direction {d}");
+        }
+        assert_eq!(cache.voxels(brick).unwrap().sigma, f.voxels(brick).unwrap().sigma);
+        // The paper's directions within the denser set hold the paper's values.
+        let paper = Set::PAPER;
+        for d in [0, 4, 13, 25] {
+            let v = paper.vector(d).map(|c| c * order as i32);
+            let k = set.index_of(v).unwrap();
+            let r = fv.len() / 2;
+            let c = fv.coord(r);
+            let brick = f.layout.brick_index(0, [c[0] as u64 / 8, c[1] as u64 / 8, c[2] as u64 / 8]);
+            let local = c[0] % 8 + 8 * (c[1] % 8 + 8 * (c[2] % 8));
+            let want = (-(fv.tau[d][r] as f64)).exp();
+            assert!((f.attenuation(brick, k).unwrap()[local] as f64 - want).abs() <= step);
+        }
+    }
+}
+
+#[test]
+fn a_dense_file_is_checked_like_any_other() {
+    use freevoxel::model::directions::Set;
+    let vol = scene();
+    let (_, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    let path = tmp(&dir, "d.fv");
+    pack_volume(&vol, &ctf, &path, &PackOptions { brick: 8, directions: Set::of_order(3).unwrap(), ..PackOptions::default() }).unwrap();
+    let good = std::fs::read(&path).unwrap();
+    let f = FvFile::from_bytes(Path::new("x"), Box::new(good.clone())).unwrap();
+    assert_eq!(f.header.index_len, f.header.brick_count * index_entry_len(218) as u64);
+    // The last direction's frame is checksummed and named.
+    let brick = f.entries.iter().position(|e| !e.is_empty()).unwrap();
+    let r = f.entries[brick].frames[218];
+    let mut b = good.clone();
+    b[r.offset as usize + r.len as usize / 2] ^= 0x10;
+    let e = check(b).unwrap_err();
+    assert!(e.contains(&format!("brick {brick}")) && e.contains("checksum"), "{e}");
+    // A direction set the reader does not know, correctly signed: refused by name.
+    for order in [0u32, 5, 26, u32::MAX] {
+        let mut b = good.clone();
+        b[36..40].copy_from_slice(&order.to_le_bytes());
+        let hash = xxhash_rust::xxh3::xxh3_64(&b[..248]);
+        b[248..256].copy_from_slice(&hash.to_le_bytes());
+        let e = check(b).unwrap_err();
+        assert!(e.contains("direction set"), "order {order}: {e}");
+    }
+    // Truncation anywhere.
+    for k in 0..32 {
+        let cut = k * good.len() / 32;
+        assert!(check(good[..cut].to_vec()).is_err(), "truncated at {cut}");
+    }
+}
+
+#[test]
 fn the_hierarchy_filters_do_what_they_say() {
     let vol = scene();
     let (_, ctf) = build(&vol, &smooth_tf(0.4));

@@ -3,7 +3,7 @@
 //! image's energy; culling; a failing brick stops the render with its name.
 
 use crate::util::*;
-use freevoxel::model::directions::Lookup;
+use freevoxel::model::directions::{Lookup, Set};
 use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::render::camera::Camera;
 use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
@@ -18,12 +18,16 @@ use freevoxel::store::reader::{BrickVoxels, FvFile, ReadError};
 use std::sync::Arc;
 
 fn packed(n: usize, quant: Quant, brick: u32) -> (tempfile::TempDir, Arc<FvFile>, freevoxel::model::volume::Volume) {
+    packed_with(n, PackOptions { brick, quant, ..PackOptions::default() })
+}
+
+fn packed_with(n: usize, opts: PackOptions) -> (tempfile::TempDir, Arc<FvFile>, freevoxel::model::volume::Volume) {
     let vol = blobs(n);
     let ctf = smooth_tf(0.3).compile(1.0).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("b.fv");
     let mut s = vol.slabs();
-    pack(&mut s, &ctf, &path, &PackOptions { brick, quant, ..PackOptions::default() }, &|_, _| {}).unwrap();
+    pack(&mut s, &ctf, &path, &opts, &|_, _| {}).unwrap();
     let f = Arc::new(FvFile::open(&path).unwrap());
     (dir, f, vol)
 }
@@ -39,13 +43,16 @@ fn lit() -> SplatOptions {
 #[test]
 fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
     let (_d, f, vol) = packed(40, Quant::U8, 8);
+    // A denser stored direction set (218 directions, fetched by workers as blocks need them).
+    let (_d3, f3, _) = packed_with(40, PackOptions { brick: 8, directions: Set::of_order(3).unwrap(), ..PackOptions::default() });
     // Stored directions, and refined attenuation (its fields are swept before any splat, cell
     // by cell in a fixed order, and it reads no direction plane).
     let refined = SplatOptions { attenuation: Attenuation::Refined, ..lit() };
-    for (cam, splat) in [
-        (Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), lit()),
-        (Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
-        (Camera::orbit(&vol.info, -35.0, 12.0, 1.4, Some(40.0), 64, 48), refined),
+    for (f, cam, splat) in [
+        (&f, Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), lit()),
+        (&f, Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
+        (&f, Camera::orbit(&vol.info, -35.0, 12.0, 1.4, Some(40.0), 64, 48), refined),
+        (&f3, Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
     ] {
         let mut reference = None;
         for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 1 << 30, None), (2, 1, 0, Some(7)), (2, 3, 200_000, Some(99)), (1, 2, 50_000, Some(3))] {
@@ -253,4 +260,31 @@ fn refined_attenuation_from_the_file_matches_the_in_memory_one() {
     let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
     let p = psnr(&mem, &film.to_rgb());
     assert!(p > 50.0, "{p:.1} dB");
+}
+
+#[test]
+fn a_denser_direction_set_is_exact_along_its_own_directions() {
+    // Seen along (1, 0, 2), a direction of order 2 but between the paper's 26: the 98 stored
+    // directions give the oracle's image (attenuation marched along the true direction) up to
+    // quantisation; the 26 are far from it.
+    let vol = blobs(40);
+    let tf = smooth_tf(0.3);
+    let (fv, _) = build(&vol, &tf);
+    let [sx, _, sz] = vol.info.spacing;
+    let cam = Camera::orbit(&vol.info, (sx).atan2(2.0 * sz).to_degrees(), 0.0, 1.0, None, 64, 64);
+    let stored = SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), ..SplatOptions::default() };
+    let oracle = render(&fv, &cam, &SplatOptions { attenuation: Attenuation::Oracle, ..SplatOptions::default() }, None).unwrap().to_rgb();
+    let mut got = Vec::new();
+    for order in [1, 2] {
+        let (_d, f, _) = packed_with(40, PackOptions { brick: 8, quant: Quant::U16, directions: Set::of_order(order).unwrap(), ..PackOptions::default() });
+        assert_eq!(f.header.directions.count(), [26, 98][order - 1]);
+        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let opts = StreamOptions { splat: stored.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
+        let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
+        // Orthographic: one plane per brick along a stored direction, else the two it lies
+        // between (on the edge of a face cell).
+        assert_eq!(st.planes_requested as usize, st.bricks_rendered as usize * if order == 2 { 1 } else { 2 }, "order {order}");
+        got.push(psnr(&oracle, &film.to_rgb()));
+    }
+    assert!(got[1] > 45.0 && got[1] > got[0] + 6.0, "PSNR against the oracle: 26 directions {:.2} dB, 98 directions {:.2} dB", got[0], got[1]);
 }
