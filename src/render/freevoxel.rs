@@ -256,9 +256,6 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
             for a in 0..3 {
                 let f = q[a] - fl[a];
                 let hi = corner >> a & 1 == 1;
-                if f == 0.0 && hi {
-                    w = 0.0;
-                }
                 w *= if hi { f } else { 1.0 - f };
                 c[a] = fl[a] as i64 + hi as i64;
             }
