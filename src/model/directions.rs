@@ -92,6 +92,8 @@ pub struct Set {
 
 struct SetTable {
     vectors: Vec<[i32; 3]>,
+    /// The vectors normalised.
+    units: Vec<DVec3>,
     /// (2m+1)^3 cube cell -> index + 1, 0 for the interior.
     index: Vec<u16>,
 }
@@ -113,7 +115,8 @@ fn table(order: usize) -> &'static SetTable {
                 }
             }
         }
-        SetTable { vectors, index }
+        let units = vectors.iter().map(|v| DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64).normalize()).collect();
+        SetTable { vectors, units, index }
     })
 }
 
@@ -179,7 +182,7 @@ impl Set {
                 v[b] = ub;
                 v[c] = wb;
                 let i = self.index_of(v).expect("a face point is in the set");
-                let cos = self.float(i).normalize().dot(unit);
+                let cos = table(self.order()).units[i].dot(unit);
                 if cos > best.0 + 1e-12 || ((cos - best.0).abs() <= 1e-12 && i < best.1) {
                     best = (cos, i);
                 }
@@ -192,8 +195,8 @@ impl Set {
     pub fn nearest_exhaustive(self, dir: DVec3) -> usize {
         let unit = dir.normalize();
         let mut best = (f64::NEG_INFINITY, 0);
-        for i in 0..self.count() {
-            let cos = self.float(i).normalize().dot(unit);
+        for (i, u) in table(self.order()).units.iter().enumerate() {
+            let cos = u.dot(unit);
             if cos > best.0 + 1e-12 {
                 best = (cos, i);
             }

@@ -56,9 +56,13 @@ fn add_shifted(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize, sh
             // Source columns x0 = i + ox and x0 + 1; interior where both are inside.
             let lo = (-ox).clamp(0, dw as i64) as usize; // first i with x0 >= 0
             let hi = (sw as i64 - 1 - ox).clamp(0, dw as i64) as usize; // first i with x0 + 1 >= sw
-            for (i, d) in row.iter_mut().enumerate().take(hi).skip(lo) {
-                let x0 = (i as i64 + ox) as usize;
-                *d += wl * r[x0] + wr * r[x0 + 1];
+            if lo < hi {
+                // Slices of equal length, so the loop has no bounds checks and vectorises.
+                let x0 = (lo as i64 + ox) as usize;
+                let (left, right) = (&r[x0..x0 + hi - lo], &r[x0 + 1..x0 + 1 + hi - lo]);
+                for ((d, &a), &b) in row[lo..hi].iter_mut().zip(left).zip(right) {
+                    *d += wl * a + wr * b;
+                }
             }
             // Edges: one of the two columns outside.
             for i in (0..lo.min(dw)).chain(hi.max(lo)..dw) {
@@ -74,6 +78,16 @@ fn add_shifted(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize, sh
             }
         }
     });
+}
+
+/// Appends a copy of `rays` to the last `keep` snapshots, reusing the oldest one's buffer once
+/// `keep` are held (a fresh allocation per slice costs page faults and TLB shootdowns that
+/// outweigh the copy).
+fn push_snapshot(snapshots: &mut std::collections::VecDeque<Vec<f64>>, rays: &[f64], keep: usize) {
+    let mut buf = if snapshots.len() >= keep { snapshots.pop_front().unwrap() } else { Vec::with_capacity(rays.len()) };
+    buf.clear();
+    buf.extend_from_slice(rays);
+    snapshots.push_back(buf);
 }
 
 /// Optical depth along the unit index-space direction `toward` (toward the viewer) for every
@@ -112,10 +126,7 @@ pub fn sweep_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], 
     let near = near_slices(sb.abs().max(sc.abs()));
     for (t, &ia) in order.iter().enumerate() {
         let tf = t as f64;
-        snapshots.push_back(rays.clone());
-        if snapshots.len() > near + 1 {
-            snapshots.pop_front();
-        }
+        push_snapshot(&mut snapshots, &rays, near + 1);
         // Far field: the lattice rays' depth before step t - near, where the cell's own
         // ray crosses that slice; near field: its own ray over the slices in between.
         cells.fill(0.0);
@@ -240,10 +251,7 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
             let mut planes: std::collections::VecDeque<(Vec<f64>, f64)> = std::collections::VecDeque::new();
             let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
             for (t, &(ia, delta)) in slices.iter().enumerate() {
-                snapshots.push_back(rays.clone());
-                if snapshots.len() > near_max + 1 {
-                    snapshots.pop_front();
-                }
+                push_snapshot(&mut snapshots, &rays, near_max + 1);
                 let k = far / delta;
                 // Cells of this slice in this pyramid: far field from the fan, near field from
                 // the planes in front, times the cell's own step length per slice. A cell's
@@ -337,8 +345,8 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
 /// where its material is, and the mean of `exp(-tau)`, not of `tau`, is what keeps the light
 /// of a block whose front hides its back), as the energy-preserving filter does for stored
 /// attenuation. Level `k` of the result has cells `2^(k + 1)` of the field's wide; cells with
-/// no material take the plain mean. Stops at a single cell.
-pub fn coarsen(field: &TauField, sigma: &[f32]) -> Vec<TauField> {
+/// no material take the plain mean. Stops at a single cell, or after `max_levels` levels.
+pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauField> {
     // Per cell of the level being built: (sum of weight * transmittance, sum of weight, sum of
     // transmittance, count); each level is built from the one below, planes in parallel.
     fn halve(dims: [usize; 3], at: &(dyn Fn(usize) -> [f32; 4] + Sync)) -> ([usize; 3], Vec<[f32; 4]>) {
@@ -364,7 +372,7 @@ pub fn coarsen(field: &TauField, sigma: &[f32]) -> Vec<TauField> {
         data: acc.iter().map(|a| -(if a[1] > 0.0 { a[0] / a[1] } else { a[2] / a[3] }).max(1e-30).ln()).collect(),
     };
     let mut levels = Vec::new();
-    if field.dims.iter().all(|&n| n <= 1) {
+    if field.dims.iter().all(|&n| n <= 1) || max_levels == 0 {
         return levels;
     }
     let (mut dims, mut acc) = halve(field.dims, &|i| {
@@ -372,7 +380,7 @@ pub fn coarsen(field: &TauField, sigma: &[f32]) -> Vec<TauField> {
         [sigma[i] * tr, sigma[i], tr, 1.0]
     });
     levels.push(finish(dims, &acc));
-    while dims.iter().any(|&n| n > 1) {
+    while dims.iter().any(|&n| n > 1) && levels.len() < max_levels {
         let prev = acc;
         (dims, acc) = halve(dims, &|i| prev[i]);
         levels.push(finish(dims, &acc));
@@ -542,17 +550,20 @@ mod tests {
         // Two cells: an opaque-ish front (tau 0) and a back behind it (tau 4), equal material:
         // the pair's level keeps the mean light, (1 + e^-4) / 2, not e^-2.
         let field = TauField { dims: [2, 1, 1], data: vec![0.0, 4.0] };
-        let levels = coarsen(&field, &[1.0, 1.0]);
+        let levels = coarsen(&field, &[1.0, 1.0], usize::MAX);
         assert_eq!(levels.len(), 1);
         let t = (-(levels[0].data[0] as f64)).exp();
         assert!((t - (1.0 + (-4f64).exp()) / 2.0).abs() < 1e-6, "{t}");
         // Material only in the back cell: its transmittance alone.
-        let levels = coarsen(&field, &[0.0, 2.0]);
+        let levels = coarsen(&field, &[0.0, 2.0], usize::MAX);
         assert!((levels[0].data[0] - 4.0).abs() < 1e-5);
         // Odd dims round up and end at one cell.
         let f = TauField { dims: [5, 3, 1], data: vec![1.0; 15] };
-        let l = coarsen(&f, &[0.0; 15]);
+        let l = coarsen(&f, &[0.0; 15], usize::MAX);
         assert_eq!(l.iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1], [1, 1, 1]]);
+        // As many levels as asked for, the same ones.
+        assert_eq!(coarsen(&f, &[0.0; 15], 2).iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1]]);
+        assert!(coarsen(&f, &[0.0; 15], 0).is_empty());
         assert!(l.iter().all(|l| l.data.iter().all(|&v| (v - 1.0).abs() < 1e-6)));
     }
 

@@ -130,9 +130,9 @@ struct Refined {
 }
 
 impl Refined {
-    fn new(field: crate::model::refine::TauField, sigma: &[f32]) -> Refined {
+    fn new(field: crate::model::refine::TauField, sigma: &[f32], coarse_levels: usize) -> Refined {
         let mut levels = vec![];
-        let coarse = crate::model::refine::coarsen(&field, sigma);
+        let coarse = crate::model::refine::coarsen(&field, sigma, coarse_levels);
         levels.push(field);
         levels.extend(coarse);
         Refined { levels }
@@ -327,7 +327,7 @@ impl<'a> FrameContext<'a> {
         let grid = &fv.sigma_grid;
         let mut ctx = Self::for_volume(&fv.info, camera, opts, Set::PAPER, &|c: [usize; 3]| grid[c[0] + nx * (c[1] + ny * c[2])])?;
         if opts.attenuation == Attenuation::Refined {
-            ctx.refine(grid, fv.info.dims, 1.0);
+            ctx.refine(grid, fv.info.dims, 1.0, 0);
         }
         Ok(ctx)
     }
@@ -375,16 +375,18 @@ impl<'a> FrameContext<'a> {
     }
 
     /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
-    /// cells, each `cell` voxels wide (a level of the octree).
-    pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64) {
+    /// cells, each `cell` voxels wide (a level of the octree), with `coarse_levels` coarser
+    /// levels for blocks larger than the cells (as many as the coarsest block rendered needs:
+    /// building them costs an exponential per cell, wasted at level 0).
+    pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize) {
         use crate::model::refine::{sweep_toward_point, sweep_true_direction};
         let spacing = self.info.spacing.map(|s| s * cell);
         let field = match self.fixed_view {
             Some((dir, _)) => sweep_true_direction(grid, dims, spacing, dir),
             None => sweep_toward_point(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell),
         };
-        self.refined = Some((Refined::new(field, grid), cell));
-        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction(grid, dims, spacing, d), grid)).collect();
+        self.refined = Some((Refined::new(field, grid, coarse_levels), cell));
+        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction(grid, dims, spacing, d), grid, coarse_levels)).collect();
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
@@ -450,16 +452,19 @@ impl<'a> FrameContext<'a> {
             Some(footprint)
         };
         let rect = if near { Some(near_rect(cam, centre, reach)?) } else { None };
-        let (view_dir, view_w) = match &self.fixed_view {
-            Some((d, w)) => (*d, *w),
-            None => {
-                let d = to_index_dir(info, cam.toward_viewer(centre));
+        let (view_dir, fixed_w) = match &self.fixed_view {
+            Some((d, w)) => (*d, Some(*w)),
+            None => (to_index_dir(info, cam.toward_viewer(centre)), None),
+        };
+        // The stored directions' weights, looked up only where they are used.
+        let view_w = || {
+            fixed_w.unwrap_or_else(|| {
                 let lookup = match self.opts.attenuation {
                     Attenuation::Lattice(l) => l,
                     Attenuation::Oracle | Attenuation::Refined => Lookup::Nearest,
                 };
-                (d, self.set.lookup(d, lookup))
-            }
+                self.set.lookup(view_dir, lookup)
+            })
         };
         let tau_view = match (oracle, &self.refined) {
             (None, Some((field, cell))) => {
@@ -474,6 +479,7 @@ impl<'a> FrameContext<'a> {
                 }
             }
             (None, None) => {
+                let view_w = view_w();
                 let t = view_w.tau(tau);
                 match (&self.eye_tau, &self.near_map) {
                     (Some(eye), _) => (t - view_w.tau(|d| eye[d])).max(0.0),

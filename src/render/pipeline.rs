@@ -188,7 +188,9 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         }
         seconds_refine_read = tr.elapsed().as_secs_f64();
         let ts = Instant::now();
-        ctx.refine(&grid, d, (1u64 << l) as f64);
+        // Blocks of level L take field level L - l: build as many as the coarsest needs.
+        let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
+        ctx.refine(&grid, d, (1u64 << l) as f64, top.saturating_sub(l));
         seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
     let seconds_select = t0.elapsed().as_secs_f64();
