@@ -81,8 +81,7 @@ fn add_shifted(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize, sh
 }
 
 /// Appends a copy of `rays` to the last `keep` snapshots, reusing the oldest one's buffer once
-/// `keep` are held (a fresh allocation per slice costs page faults and TLB shootdowns that
-/// outweigh the copy).
+/// `keep` are held (no allocation per slice).
 fn push_snapshot(snapshots: &mut std::collections::VecDeque<Vec<f64>>, rays: &[f64], keep: usize) {
     let mut buf = if snapshots.len() >= keep { snapshots.pop_front().unwrap() } else { Vec::with_capacity(rays.len()) };
     buf.clear();
