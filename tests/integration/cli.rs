@@ -136,6 +136,15 @@ fn pack_info_verify_and_synth() {
     fails_with(&["pack", "--synthetic", "cubes:8", "-o", &p("x.fv"), "--tf", "ramp"], "unknown kind", Path::new(&p("x.fv")));
     fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--brick", "12"], "brick size", Path::new(&p("x.fv")));
     fails_with(&["info", &p("shells.nhdr")], "not a .fv file", Path::new(&p("x.fv")));
+    // A denser direction set: said by info, rendered by the stored lookup, refused out of range.
+    let o = fvtool(&["pack", "--synthetic", "shells:24", "-o", &p("d.fv"), "--tf", "ramp", "--brick", "8", "--direction-order", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = fvtool(&["info", &p("d.fv"), "--json"]);
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((info["directions"].as_u64(), info["direction_order"].as_u64()), (Some(98), Some(2)), "{info}");
+    let o = fvtool(&["render", &p("d.fv"), "--directions", "interpolate", "--azimuth", "26.565", "--size", "48", "-o", &p("d.png")]);
+    assert!(o.status.success() && Path::new(&p("d.png")).exists(), "{}", stderr(&o));
+    fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--direction-order", "5"], "direction-order", Path::new(&p("x.fv")));
 }
 
 #[test]
