@@ -263,34 +263,48 @@ pub fn sweep_rational(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], m: usize, m
     }
 }
 
-/// The brute-force twin of [`sweep_rational`] for one voxel: the ray `v + k d / m`, k >= 1,
-/// sampled trilinearly (zero outside) until it has left the volume.
-pub fn tau_direct_rational(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
+/// Extinction at the continuous index point `p` (voxel centres at whole coordinates),
+/// trilinear between voxels and zero outside the volume; `sigma_at` reads one voxel.
+pub fn sigma_between(sigma_at: &dyn Fn([usize; 3]) -> f32, dims: [usize; 3], p: [f64; 3]) -> f64 {
+    let mut s = 0.0;
+    for corner in 0..8 {
+        let mut w = 1.0;
+        let mut c = [0i64; 3];
+        for a in 0..3 {
+            let lo = p[a].floor();
+            let hi = corner >> a & 1 == 1;
+            w *= if hi { p[a] - lo } else { 1.0 - (p[a] - lo) };
+            c[a] = lo as i64 + hi as i64;
+        }
+        if w > 0.0 && (0..3).all(|a| c[a] >= 0 && c[a] < dims[a] as i64) {
+            s += w * sigma_at([c[0] as usize, c[1] as usize, c[2] as usize]) as f64;
+        }
+    }
+    s
+}
+
+/// Optical depth from voxel `v` along direction `d` of order `m`, marched: the ray
+/// `v + k d / m`, k >= 1, sampled trilinearly through `sigma_at` (zero outside) until it has
+/// left the volume.
+pub fn march_rational(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
     let n = info.dims;
     let l = rational_step_length(d, m, info.spacing);
     let mut tau = 0.0;
     for k in 1.. {
         let p = [0, 1, 2].map(|a| v[a] as f64 + k as f64 * d[a] as f64 / m as f64);
+        // The dominant axis moves a whole voxel per step: it decides when the ray leaves.
         if (0..3).any(|a| p[a] <= -1.0 || p[a] >= n[a] as f64) {
             break;
         }
-        let mut s = 0.0;
-        for corner in 0..8 {
-            let mut w = 1.0;
-            let mut c = [0i64; 3];
-            for a in 0..3 {
-                let lo = p[a].floor();
-                let hi = corner >> a & 1 == 1;
-                w *= if hi { p[a] - lo } else { 1.0 - (p[a] - lo) };
-                c[a] = lo as i64 + hi as i64;
-            }
-            if w > 0.0 && (0..3).all(|a| c[a] >= 0 && c[a] < n[a] as i64) {
-                s += w * sigma[c[0] as usize + n[0] * (c[1] as usize + n[1] * c[2] as usize)] as f64;
-            }
-        }
-        tau += s * l;
+        tau += sigma_between(sigma_at, n, p) * l;
     }
     tau
+}
+
+/// The brute-force twin of [`sweep_rational`] for one voxel of the dense grid `sigma`.
+pub fn tau_direct_rational(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
+    let n = info.dims;
+    march_rational(&|c: [usize; 3]| sigma[c[0] + n[0] * (c[1] + n[1] * c[2])], info, v, d, m)
 }
 
 /// The brute-force twin of [`sweep_direction`] for one voxel: walks the ray and sums.

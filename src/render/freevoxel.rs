@@ -233,9 +233,6 @@ pub fn eye_inside(info: &VolumeInfo, camera: &Camera) -> bool {
 /// between the voxel centres around it, each marched directly through `sigma_at` in steps of
 /// `d / m` (extinction interpolated where a step lands between voxels, zero outside).
 pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: DVec3, set: Set, d: usize) -> f64 {
-    let dir = set.vector(d);
-    let m = set.order() as f64;
-    let step = [0, 1, 2].map(|a| dir[a] as f64 / m);
     let mut base = [0usize; 3];
     let mut frac = [0f64; 3];
     for a in 0..3 {
@@ -244,27 +241,6 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
         base[a] = i;
         frac[a] = if info.dims[a] > 1 { g - i as f64 } else { 0.0 };
     }
-    let l = crate::model::attenuation::rational_step_length(dir, set.order(), info.spacing);
-    let n = info.dims.map(|v| v as i64);
-    // Extinction at index point q (voxel coordinates), linear between voxels, zero outside.
-    let sigma_lerp = |q: [f64; 3]| -> f64 {
-        let fl = q.map(f64::floor);
-        let mut acc = 0.0;
-        for corner in 0..8 {
-            let mut w = 1.0;
-            let mut c = [0i64; 3];
-            for a in 0..3 {
-                let f = q[a] - fl[a];
-                let hi = corner >> a & 1 == 1;
-                w *= if hi { f } else { 1.0 - f };
-                c[a] = fl[a] as i64 + hi as i64;
-            }
-            if w > 0.0 && (0..3).all(|a| c[a] >= 0 && c[a] < n[a]) {
-                acc += w * sigma_at([c[0] as usize, c[1] as usize, c[2] as usize]) as f64;
-            }
-        }
-        acc
-    };
     let mut acc = 0.0;
     for corner in 0..8 {
         let mut c = base;
@@ -278,18 +254,7 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
         }
         if w > 0.0 {
             // March from the corner voxel along d, the voxel itself excluded.
-            let mut tau = 0.0;
-            let mut k = 1.0;
-            loop {
-                let q = [0, 1, 2].map(|a| c[a] as f64 + k * step[a]);
-                // The dominant axis moves a whole voxel per step: it decides when the ray leaves.
-                if (0..3).any(|a| q[a] <= -1.0 || q[a] >= n[a] as f64) {
-                    break;
-                }
-                tau += sigma_lerp(q) * l;
-                k += 1.0;
-            }
-            acc += w * tau;
+            acc += w * crate::model::attenuation::march_rational(sigma_at, info, c, set.vector(d), set.order());
         }
     }
     acc
