@@ -92,11 +92,6 @@ pub struct DirectionSweep {
 }
 
 impl DirectionSweep {
-    /// A direction of the paper's 26 (a unit lattice step).
-    pub fn new(d: [i32; 3], info: &VolumeInfo) -> Self {
-        Self::rational(d, 1, info)
-    }
-
     /// Direction `d` of the set of order `m`.
     pub fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Self {
         let [nx, ny, _] = info.dims;
