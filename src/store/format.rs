@@ -236,9 +236,6 @@ impl Header {
         Layout::new([self.dims[0] as u64, self.dims[1] as u64, self.dims[2] as u64], self.brick as u64)
     }
 
-    /// Decompressed length of frame `f` of a brick: the voxel frame holds 3 f16 emission
-    /// planes, an f16 extinction plane and an octahedral normal (2 bytes) per block; a direction frame one quantised
-    /// attenuation per block.
     /// Bytes of one index entry of this file.
     pub fn index_entry_len(&self) -> usize {
         index_entry_len(self.directions.count())
@@ -249,6 +246,9 @@ impl Header {
         frames_per_brick(self.directions.count())
     }
 
+    /// Decompressed length of frame `f` of a brick: the voxel frame holds 3 f16 emission
+    /// planes, an f16 extinction plane and an octahedral normal (2 bytes) per block; a direction frame one quantised
+    /// attenuation per block.
     pub fn frame_len(&self, f: usize) -> usize {
         let blocks = (self.brick as usize).pow(3);
         if f == 0 {
