@@ -267,15 +267,18 @@ fn packing_is_deterministic_across_thread_counts() {
     let vol = scene();
     let (_, ctf) = build(&vol, &smooth_tf(0.4));
     let dir = tempfile::tempdir().unwrap();
-    let mut bytes = Vec::new();
-    for threads in [1, 2, 3] {
-        let path = tmp(&dir, &format!("t{threads}.fv"));
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| pack_volume(&vol, &ctf, &path, &PackOptions { brick: 8, ..PackOptions::default() })).unwrap();
-        bytes.push(std::fs::read(&path).unwrap());
+    // The paper's 26 directions and a denser set (its sweeps keep several slices of state).
+    for directions in [freevoxel::model::directions::Set::PAPER, freevoxel::model::directions::Set::of_order(3).unwrap()] {
+        let mut bytes = Vec::new();
+        for threads in [1, 2, 3] {
+            let path = tmp(&dir, &format!("t{threads}.fv"));
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| pack_volume(&vol, &ctf, &path, &PackOptions { brick: 8, directions, ..PackOptions::default() })).unwrap();
+            bytes.push(std::fs::read(&path).unwrap());
+        }
+        assert_eq!(bytes[0], bytes[1], "{directions:?}");
+        assert_eq!(bytes[0], bytes[2], "{directions:?}");
     }
-    assert_eq!(bytes[0], bytes[1]);
-    assert_eq!(bytes[0], bytes[2]);
 }
 
 #[test]
