@@ -39,153 +39,352 @@ pub fn near_slices(drift: f64) -> usize {
     ((1.0 / drift).ceil() as usize).clamp(NEAR_SLICES, MAX_NEAR_SLICES)
 }
 
-/// Adds to every cell `(i, j)` of `dst` (`dw` wide, rows of `dw`) the bilinear sample of `src`
-/// (`sw x sh`, zero outside) at `(i + shift_x, j + shift_y)`. One shift for the whole plane, so
-/// the weights are computed once; rows in parallel.
-fn add_shifted(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize, shift_x: f64, shift_y: f64) {
-    let (ox, oy) = (shift_x.floor(), shift_y.floor());
-    let (fx, fy) = (shift_x - ox, shift_y - oy);
-    let (ox, oy) = (ox as i64, oy as i64);
-    let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-    dst.par_chunks_mut(dw).enumerate().for_each(|(j, row)| {
-        let y0 = j as i64 + oy;
-        let rows = [y0, y0 + 1].map(|y| (y >= 0 && y < sh as i64).then(|| &src[y as usize * sw..(y as usize + 1) * sw]));
-        for (k, r) in rows.iter().enumerate() {
-            let Some(r) = r else { continue };
-            let (wl, wr) = (w[2 * k], w[2 * k + 1]);
-            // Source columns x0 = i + ox and x0 + 1; interior where both are inside.
-            let lo = (-ox).clamp(0, dw as i64) as usize; // first i with x0 >= 0
-            let hi = (sw as i64 - 1 - ox).clamp(0, dw as i64) as usize; // first i with x0 + 1 >= sw
-            if lo < hi {
-                // Slices of equal length, so the loop has no bounds checks and vectorises.
-                let x0 = (lo as i64 + ox) as usize;
-                let (left, right) = (&r[x0..x0 + hi - lo], &r[x0 + 1..x0 + 1 + hi - lo]);
-                for ((d, &a), &b) in row[lo..hi].iter_mut().zip(left).zip(right) {
-                    *d += wl * a + wr * b;
+
+/// Which cells a sweep gives a depth to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cells {
+    /// Every cell of the grid.
+    All,
+    /// Only the cells within one cell (on every axis) of material, extinction above zero; the
+    /// others are left at zero. That is every cell a renderer reads when it samples the field
+    /// trilinearly at blocks that hold material, at the field's level or a finer one.
+    NearMaterial,
+}
+
+/// Slices gathered (and written back) at a time: one cache line of `f32` along the fastest
+/// axis, so that a sweep along it reads and writes each line once, not once per slice.
+const BATCH: usize = 16;
+const _: () = assert!(MAX_NEAR_SLICES <= BATCH, "the near field reaches back one batch at most");
+
+/// `dst[i] += wl * src[i + ox] + wr * src[i + ox + 1]` for `i` in `lo..hi`, `src` zero outside.
+#[inline]
+fn add_row(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i64, wl: f32, wr: f32) {
+    let sw = src.len() as i64;
+    // Interior: both source columns inside.
+    let ilo = ((-ox).max(lo as i64)).min(hi as i64).max(lo as i64) as usize;
+    let ihi = ((sw - 1 - ox).min(hi as i64)).max(ilo as i64) as usize;
+    if ilo < ihi {
+        let x0 = (ilo as i64 + ox) as usize;
+        let n = ihi - ilo;
+        let (left, right) = (&src[x0..x0 + n], &src[x0 + 1..x0 + 1 + n]);
+        for ((d, &a), &b) in dst[ilo..ihi].iter_mut().zip(left).zip(right) {
+            *d += wl * a + wr * b;
+        }
+    }
+    for i in (lo..ilo).chain(ihi.max(lo)..hi) {
+        let x0 = i as i64 + ox;
+        let mut v = 0.0;
+        if x0 >= 0 && x0 < sw {
+            v += wl * src[x0 as usize];
+        }
+        if x0 + 1 >= 0 && x0 + 1 < sw {
+            v += wr * src[(x0 + 1) as usize];
+        }
+        dst[i] += v;
+    }
+}
+
+/// The integer part and bilinear weights of a constant shift: `[(1-fx)(1-fy), fx(1-fy),
+/// (1-fx)fy, fx fy]`.
+fn shift_weights(sx: f64, sy: f64) -> (i64, i64, [f32; 4]) {
+    let (ox, oy) = (sx.floor(), sy.floor());
+    let (fx, fy) = (sx - ox, sy - oy);
+    (ox as i64, oy as i64, [((1.0 - fx) * (1.0 - fy)) as f32, (fx * (1.0 - fy)) as f32, ((1.0 - fx) * fy) as f32, (fx * fy) as f32])
+}
+
+/// Columns `i` of a destination row for which a source row with material in `span` (columns
+/// `[lo, hi)`), read at `i + ox` and `i + ox + 1`, can contribute, within `lo..hi`.
+#[inline]
+fn reach_of(span: (u32, u32), ox: i64, lo: usize, hi: usize) -> (usize, usize) {
+    if span.0 >= span.1 {
+        return (lo, lo);
+    }
+    let a = (span.0 as i64 - 1 - ox).max(lo as i64).min(hi as i64) as usize;
+    let b = (span.1 as i64 - ox).max(a as i64).min(hi as i64) as usize;
+    (a, b)
+}
+
+/// The storage layout seen by a sweep along axis `a`: slices of `a`, each with rows of `c` made
+/// of cells along `b`, where `b` is the faster storage axis of the other two (so rows are
+/// contiguous unless `a` is x).
+struct SliceAxes {
+    a: usize,
+    b: usize,
+    c: usize,
+    dims: [usize; 3],
+}
+
+impl SliceAxes {
+    fn new(a: usize, dims: [usize; 3]) -> SliceAxes {
+        let (b, c) = match a {
+            0 => (1, 2),
+            1 => (0, 2),
+            _ => (0, 1),
+        };
+        SliceAxes { a, b, c, dims }
+    }
+
+    /// Per slice and row (`ia * nc + ic`), the columns `[lo, hi)` holding material (`lo >= hi`:
+    /// none), from one parallel pass over the grid.
+    fn spans(&self, sigma: &[f32]) -> Vec<(u32, u32)> {
+        let [d0, d1, d2] = self.dims;
+        let (na, nc) = (self.dims[self.a], self.dims[self.c]);
+        // Each storage z-plane yields its spans: a = z gives one slice's rows; otherwise z is
+        // the row index c and the plane gives that row of every slice.
+        let per_plane: Vec<Vec<(u32, u32)>> = (0..d2)
+            .into_par_iter()
+            .map(|z| {
+                let plane = &sigma[d0 * d1 * z..d0 * d1 * (z + 1)];
+                match self.a {
+                    2 | 1 => {
+                        // Rows along x: one span per y.
+                        (0..d1)
+                            .map(|y| {
+                                let row = &plane[d0 * y..d0 * (y + 1)];
+                                match (row.iter().position(|&v| v > 0.0), row.iter().rposition(|&v| v > 0.0)) {
+                                    (Some(lo), Some(hi)) => (lo as u32, hi as u32 + 1),
+                                    _ => (0, 0),
+                                }
+                            })
+                            .collect()
+                    }
+                    _ => {
+                        // Slices along x, rows along y: per x, the range of y.
+                        let mut s = vec![(u32::MAX, 0u32); d0];
+                        for y in 0..d1 {
+                            for (x, &v) in plane[d0 * y..d0 * (y + 1)].iter().enumerate() {
+                                if v > 0.0 {
+                                    s[x].0 = s[x].0.min(y as u32);
+                                    s[x].1 = y as u32 + 1;
+                                }
+                            }
+                        }
+                        s.into_iter().map(|(lo, hi)| if lo >= hi { (0, 0) } else { (lo, hi) }).collect()
+                    }
                 }
-            }
-            // Edges: one of the two columns outside.
-            for i in (0..lo.min(dw)).chain(hi.max(lo)..dw) {
-                let x0 = i as i64 + ox;
-                let mut v = 0.0;
-                if x0 >= 0 && x0 < sw as i64 {
-                    v += wl * r[x0 as usize];
+            })
+            .collect();
+        let mut spans = vec![(0u32, 0u32); na * nc];
+        for (z, p) in per_plane.into_iter().enumerate() {
+            match self.a {
+                // Slice z, rows y.
+                2 => spans[z * nc..(z + 1) * nc].copy_from_slice(&p),
+                // Row z of slice y (or x).
+                _ => {
+                    for (ia, s) in p.into_iter().enumerate() {
+                        spans[ia * nc + z] = s;
+                    }
                 }
-                if x0 + 1 >= 0 && x0 + 1 < sw as i64 {
-                    v += wr * r[(x0 + 1) as usize];
-                }
-                row[i] += v;
             }
         }
-    });
+        spans
+    }
+
+    /// Copies the slices `ias` (at most [`BATCH`]) of `grid`, times `scale`, into `buf` laid
+    /// out row-major as `[c][k][b]` (row `ic` of the `k`-th slice at `(ic * BATCH + k) * nb`).
+    fn gather(&self, grid: &[f32], ias: &[usize], scale: f32, buf: &mut [f32]) {
+        let [d0, d1, _] = self.dims;
+        let nb = self.dims[self.b];
+        let a = self.a;
+        buf.par_chunks_mut(BATCH * nb).enumerate().for_each(|(ic, rows)| match a {
+            0 => {
+                // c = z, b = y: each x-run holds all the batch's slices.
+                for y in 0..nb {
+                    let base = d0 * (y + d1 * ic);
+                    for (k, &ia) in ias.iter().enumerate() {
+                        rows[k * nb + y] = grid[base + ia] * scale;
+                    }
+                }
+            }
+            1 => {
+                for (k, &ia) in ias.iter().enumerate() {
+                    let src = &grid[d0 * (ia + d1 * ic)..][..nb];
+                    rows[k * nb..(k + 1) * nb].iter_mut().zip(src).for_each(|(d, &s)| *d = s * scale);
+                }
+            }
+            _ => {
+                for (k, &ia) in ias.iter().enumerate() {
+                    let src = &grid[d0 * (ic + d1 * ia)..][..nb];
+                    rows[k * nb..(k + 1) * nb].iter_mut().zip(src).for_each(|(d, &s)| *d = s * scale);
+                }
+            }
+        });
+    }
+
+    /// Writes the slices `ias` held in `buf` (laid out as [`SliceAxes::gather`] makes) into
+    /// `grid`.
+    fn scatter(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
+        self.write_back(buf, ias, grid, |d, s| *d = s);
+    }
+
+    /// Adds the slices `ias` held in `buf` to `grid`.
+    fn scatter_add(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
+        self.write_back(buf, ias, grid, |d, s| *d += s);
+    }
+
+    fn write_back(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], put: impl Fn(&mut f32, f32) + Sync) {
+        let [d0, d1, _] = self.dims;
+        let nb = self.dims[self.b];
+        match self.a {
+            0 | 1 => {
+                // c = z: storage plane z holds row z of every slice.
+                let a = self.a;
+                grid.par_chunks_mut(d0 * d1).enumerate().for_each(|(z, plane)| {
+                    let rows = &buf[z * BATCH * nb..(z + 1) * BATCH * nb];
+                    for (k, &ia) in ias.iter().enumerate() {
+                        let row = &rows[k * nb..(k + 1) * nb];
+                        if a == 0 {
+                            for (y, &v) in row.iter().enumerate() {
+                                put(&mut plane[d0 * y + ia], v);
+                            }
+                        } else {
+                            plane[d0 * ia..d0 * (ia + 1)].iter_mut().zip(row).for_each(|(d, &v)| put(d, v));
+                        }
+                    }
+                });
+            }
+            _ => {
+                let lo = *ias.iter().min().unwrap();
+                let hi = *ias.iter().max().unwrap() + 1;
+                grid[lo * d0 * d1..hi * d0 * d1].par_chunks_mut(d0 * d1).enumerate().for_each(|(i, plane)| {
+                    let Some(k) = ias.iter().position(|&ia| ia == lo + i) else { return };
+                    for y in 0..d1 {
+                        plane[d0 * y..d0 * (y + 1)].iter_mut().zip(&buf[(y * BATCH + k) * nb..][..nb]).for_each(|(d, &v)| put(d, v));
+                    }
+                });
+            }
+        }
+    }
 }
 
-/// Appends a copy of `rays` to the last `keep` snapshots, reusing the oldest one's buffer once
-/// `keep` are held (no allocation per slice).
-fn push_snapshot(snapshots: &mut std::collections::VecDeque<Vec<f64>>, rays: &[f64], keep: usize) {
-    let mut buf = if snapshots.len() >= keep { snapshots.pop_front().unwrap() } else { Vec::with_capacity(rays.len()) };
-    buf.clear();
-    buf.extend_from_slice(rays);
-    snapshots.push_back(buf);
-}
-
-/// Optical depth along the unit index-space direction `toward` (toward the viewer) for every
-/// cell of `sigma` (x fastest; per world length), cells of size `spacing`.
-pub fn sweep_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
+/// Optical depth along the unit index-space direction `toward` (toward the viewer) for the
+/// `cells` asked of `sigma` (x fastest; per world length), cells of size `spacing`.
+///
+/// The slices are read and written in batches of [`BATCH`] (a sweep along x would otherwise
+/// touch a cache line per cell and slice), the arithmetic is in `f32` (sums of a few thousand
+/// positive terms: a relative error near 1e-4 at most), and with [`Cells::NearMaterial`] only
+/// rows near material are computed, and rays gather only planes' rows that hold material. The
+/// brute-force twin in the tests keeps the `f64`, cell-by-cell form.
+pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells) -> TauField {
     let d = toward.to_array();
     let a = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap();
-    let (b, c) = ((a + 1) % 3, (a + 2) % 3);
-    // One slice along a toward the viewer moves (sb, sc) in the slice.
+    let ax = SliceAxes::new(a, dims);
+    let (b, c) = (ax.b, ax.c);
     let s = [d[0] / d[a].abs(), d[1] / d[a].abs(), d[2] / d[a].abs()];
     let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
     let (na, nb, nc) = (dims[a], dims[b], dims[c]);
     let (sb, sc) = (s[b], s[c]);
-    let idx = |ia: usize, ib: usize, ic: usize| {
-        let mut p = [0usize; 3];
-        p[a] = ia;
-        p[b] = ib;
-        p[c] = ic;
-        p[0] + dims[0] * (p[1] + dims[1] * p[2])
-    };
-    // Slices from the viewer's side; step t is slice order[t]. A ray with start (u, w) crosses
-    // step t's slice at (u - t sb, w - t sc); the cell (ib, ic) of step t starts its own ray at
-    // (ib + t sb, ic + t sc).
+    let mut out = vec![0f32; sigma.len()];
+    if sigma.is_empty() {
+        return TauField { dims, data: out };
+    }
     let order: Vec<usize> = if s[a] > 0.0 { (0..na).rev().collect() } else { (0..na).collect() };
     let span = (na as f64 - 1.0).max(0.0);
     let (ub0, ub1) = ((span * sb).min(0.0).floor() as i64 - 1, (nb as f64 - 1.0 + (span * sb).max(0.0)).ceil() as i64 + 1);
     let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
     let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
-    let mut rays = vec![0f64; rb * rc];
-    let mut out = vec![0f32; sigma.len()];
-    // The last `near` planes of extinction times step (most recent last), and the ray
-    // depths as they were before each of the last `near` + 1 steps (oldest first).
-    let mut planes: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
-    let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
-    let mut cells = vec![0f64; nb * nc];
+    let spans = ax.spans(sigma);
+    let span_of = |ia: usize, ic: usize| spans[ia * nc + ic];
     let near = near_slices(sb.abs().max(sc.abs()));
-    for (t, &ia) in order.iter().enumerate() {
-        let tf = t as f64;
-        push_snapshot(&mut snapshots, &rays, near + 1);
-        // Far field: the lattice rays' depth before step t - near, where the cell's own
-        // ray crosses that slice; near field: its own ray over the slices in between.
-        cells.fill(0.0);
-        if t >= near {
-            add_shifted(&snapshots[0], rb, rc, &mut cells, nb, tf * sb - ub0 as f64, tf * sc - uc0 as f64);
+    // Columns of row `ic` of slice `ia` whose depth is asked for.
+    let wanted = |ia: usize, ic: usize| -> (usize, usize) {
+        if cells == Cells::All {
+            return (0, nb);
         }
-        for j in 1..=t.min(near) {
-            add_shifted(&planes[planes.len() - j], nb, nc, &mut cells, nb, j as f64 * sb, j as f64 * sc);
-        }
-        let mut plane = if planes.len() == near { planes.pop_front().unwrap() } else { vec![0f64; nb * nc] };
-        for ic in 0..nc {
-            for ib in 0..nb {
-                out[idx(ia, ib, ic)] = cells[ib + nb * ic] as f32;
-                plane[ib + nb * ic] = sigma[idx(ia, ib, ic)] as f64 * l;
+        let (mut lo, mut hi) = (u32::MAX, 0u32);
+        for ja in ia.saturating_sub(1)..(ia + 2).min(na) {
+            for jc in ic.saturating_sub(1)..(ic + 2).min(nc) {
+                let (l, h) = span_of(ja, jc);
+                if l < h {
+                    lo = lo.min(l);
+                    hi = hi.max(h);
+                }
             }
         }
-        // Every ray gathers this slice where it crosses it.
-        add_shifted(&plane, nb, nc, &mut rays, rb, ub0 as f64 - tf * sb, uc0 as f64 - tf * sc);
-        planes.push_back(plane);
+        if lo >= hi {
+            (0, 0)
+        } else {
+            (lo.saturating_sub(1) as usize, (hi as usize + 1).min(nb))
+        }
+    };
+    // Ray depths before each of the last `near` + 1 steps (oldest first), and two batches of
+    // extinction planes (the near field reaches back into the previous one) and of output.
+    let mut rays: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
+    rays.push_back(vec![0f32; rb * rc]);
+    let mut planes = [vec![0f32; nc * BATCH * nb], vec![0f32; nc * BATCH * nb]];
+    let mut outb = vec![0f32; nc * BATCH * nb];
+    let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
+    for (bi, ias) in batches.iter().enumerate() {
+        let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
+        ax.gather(sigma, ias, l as f32, cur);
+        let cur: &[f32] = cur;
+        // Row `ic` of the plane of step `t` (within this batch or the one before).
+        let t0 = bi * BATCH;
+        let plane_row = |t: usize, ic: usize| -> &[f32] {
+            let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
+            &buf[(ic * BATCH + k) * nb..][..nb]
+        };
+        for (k, &ia) in ias.iter().enumerate() {
+            let t = t0 + k;
+            let tf = t as f64;
+            // Output: far field from the rays before step t - near, near field from the planes
+            // of the steps in between.
+            let far = (t >= near).then(|| (&rays[0], shift_weights(tf * sb - ub0 as f64, tf * sc - uc0 as f64)));
+            let nears: Vec<(usize, (i64, i64, [f32; 4]))> = (1..=t.min(near)).map(|j| (t - j, shift_weights(j as f64 * sb, j as f64 * sc))).collect();
+            outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(8).for_each(|(ic, rows)| {
+                let row = &mut rows[k * nb..(k + 1) * nb];
+                row.fill(0.0);
+                let (lo, hi) = wanted(ia, ic);
+                if lo >= hi {
+                    return;
+                }
+                if let Some((r, (ox, oy, w))) = far {
+                    for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                        let y = ic as i64 + oy + dy;
+                        if y >= 0 && y < rc as i64 {
+                            add_row(row, lo, hi, &r[y as usize * rb..(y as usize + 1) * rb], ox, wl, wr);
+                        }
+                    }
+                }
+                for &(tj, (ox, oy, w)) in &nears {
+                    for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                        let y = ic as i64 + oy + dy;
+                        if y >= 0 && y < nc as i64 {
+                            let (l2, h2) = reach_of(span_of(order[tj], y as usize), ox, lo, hi);
+                            if l2 < h2 {
+                                add_row(row, l2, h2, plane_row(tj, y as usize), ox, wl, wr);
+                            }
+                        }
+                    }
+                }
+            });
+            // Every ray gathers this slice where it crosses it.
+            let mut next = if rays.len() > near { rays.pop_front().unwrap() } else { vec![0f32; rb * rc] };
+            let last = rays.back().unwrap();
+            let (ox, oy, w) = shift_weights(ub0 as f64 - tf * sb, uc0 as f64 - tf * sc);
+            next.par_chunks_mut(rb).zip(last.par_chunks(rb)).enumerate().with_min_len(8).for_each(|(j, (row, old))| {
+                row.copy_from_slice(old);
+                for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                    let y = j as i64 + oy + dy;
+                    if y >= 0 && y < nc as i64 {
+                        let (l2, h2) = reach_of(span_of(ia, y as usize), ox, 0, rb);
+                        if l2 < h2 {
+                            add_row(row, l2, h2, plane_row(t, y as usize), ox, wl, wr);
+                        }
+                    }
+                }
+            });
+            rays.push_back(next);
+        }
+        ax.scatter(&outb, ias, &mut out);
     }
     TauField { dims, data: out }
 }
 
-/// One bilinear tap along an axis of `n` cell-centred samples (zero outside).
-#[derive(Clone, Copy)]
-struct Tap {
-    i0: i64,
-    w0: f64,
-    w1: f64,
-}
-
-impl Tap {
-    /// At index-space coordinate `x` (cell `i` spans `[i, i + 1]`, its centre at `i + 0.5`).
-    #[inline]
-    fn at(x: f64) -> Tap {
-        let g = x - 0.5;
-        // floor without a libm call (the default target has no rounding instruction).
-        let t = g as i64;
-        let i0 = if (t as f64) > g { t - 1 } else { t };
-        let f = g - i0 as f64;
-        Tap { i0, w0: 1.0 - f, w1: f }
-    }
-}
-
-/// Bilinear sample of a `w x h` plane (rows of `w`), zero outside.
-#[inline]
-fn sample_plane(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap) -> f64 {
-    let mut v = 0.0;
-    for (y, wy) in [(ty.i0, ty.w0), (ty.i0 + 1, ty.w1)] {
-        if y < 0 || y >= h as i64 || wy == 0.0 {
-            continue;
-        }
-        let row = &p[y as usize * w..(y as usize + 1) * w];
-        for (x, wx) in [(tx.i0, tx.w0), (tx.i0 + 1, tx.w1)] {
-            if x >= 0 && x < w as i64 {
-                v += wx * wy * row[x as usize];
-            }
-        }
-    }
-    v
+/// Optical depth along the unit index-space direction `toward` (toward the viewer) for every
+/// cell of `sigma` (x fastest; per world length), cells of size `spacing`.
+pub fn sweep_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
+    sweep_true_direction_cells(sigma, dims, spacing, toward, Cells::All)
 }
 
 /// The pyramid of a cell seen from the eye: the axis along which its offset `d` from the eye is
@@ -197,9 +396,59 @@ fn pyramid_of(d: [f64; 3]) -> Option<(usize, bool)> {
     (d[a] != 0.0).then_some((a, d[a] > 0.0))
 }
 
-/// Optical depth from every cell of `sigma` (x fastest; per world length; cells of size
+/// One bilinear tap along an axis, branch-free: `w0 * row[i0] + w1 * row[i1]`, indices clamped
+/// into the row and weights zero where the cell-centred sample falls outside (zero padding).
+#[derive(Clone, Copy)]
+struct PadTap {
+    i0: u32,
+    i1: u32,
+    w0: f32,
+    w1: f32,
+}
+
+impl PadTap {
+    /// At index-space coordinate `x` of an axis of `n` cells (cell `i` spans `[i, i + 1]`).
+    #[inline]
+    fn at(x: f64, n: usize) -> PadTap {
+        let g = x - 0.5;
+        let t = g as i64;
+        let i0 = if (t as f64) > g { t - 1 } else { t };
+        let f = g - i0 as f64;
+        let inside = |i: i64| i >= 0 && i < n as i64;
+        let clamp = |i: i64| i.clamp(0, n as i64 - 1) as u32;
+        PadTap {
+            i0: clamp(i0),
+            i1: clamp(i0 + 1),
+            w0: if inside(i0) { (1.0 - f) as f32 } else { 0.0 },
+            w1: if inside(i0 + 1) { f as f32 } else { 0.0 },
+        }
+    }
+
+    /// The first of the two samples' rows or columns that lies inside, if either does.
+    #[inline]
+    fn rows(&self) -> [(u32, f32); 2] {
+        [(self.i0, self.w0), (self.i1, self.w1)]
+    }
+}
+
+/// Adds to `row[lo..hi]` the bilinear samples of a plane given by its rows (`None`: a row
+/// without material) at row tap `tc` and column taps `tb`.
+#[inline]
+fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) -> Option<&'s [f32]>, tc: PadTap, tb: &[PadTap]) {
+    for (y, wy) in tc.rows() {
+        if wy == 0.0 {
+            continue;
+        }
+        let Some(r) = row_at(y as usize) else { continue };
+        for (o, t) in row[lo..hi].iter_mut().zip(&tb[lo..hi]) {
+            *o += wy * (t.w0 * r[t.i0 as usize] + t.w1 * r[t.i1 as usize]);
+        }
+    }
+}
+
+/// Optical depth from the `cells` asked of `sigma` (x fastest; per world length; cells of size
 /// `spacing`) to the point `eye` (index space: cell `i` spans `[i, i + 1]`): the perspective
-/// twin of [`sweep_true_direction`], for the eye anywhere, inside the volume included.
+/// twin of [`sweep_true_direction_cells`], for the eye anywhere, inside the volume included.
 ///
 /// The cells are split into the six pyramids of directions from the eye (dominant axis and
 /// sign). Each is swept slice by slice away from the eye by a fan of rays through the eye,
@@ -208,13 +457,21 @@ fn pyramid_of(d: [f64; 3]) -> Option<(usize, bool)> {
 /// own ray exactly over the nearest slices toward the eye ([`near_slices`]) and beyond them the
 /// bilinear interpolation of the fan's rays around its own: rays through one point keep their
 /// relative position, so the weights are exact at every depth. The cell itself is excluded.
-pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
+///
+/// Slices are read and written in batches, in `f32`, with branch-free taps; rows and rays that
+/// meet no material are skipped. The brute-force twin in the tests is the cell-by-cell `f64`
+/// form.
+pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells) -> TauField {
     let e = eye.to_array();
     let mut out = vec![0f32; sigma.len()];
-    let idx = |p: [usize; 3]| p[0] + dims[0] * (p[1] + dims[1] * p[2]);
+    if sigma.is_empty() {
+        return TauField { dims, data: out };
+    }
     for a in 0..3 {
-        let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+        let ax = SliceAxes::new(a, dims);
+        let (b, c) = (ax.b, ax.c);
         let (na, nb, nc) = (dims[a], dims[b], dims[c]);
+        let mut spans: Option<Vec<(u32, u32)>> = None;
         for positive in [true, false] {
             // Slices away from the eye, with their distance from it along a, that the pyramid
             // meets: its cross-section at distance delta, |offset| <= delta on b and c, must
@@ -226,6 +483,28 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
                 .collect();
             slices.sort_by(|x, y| x.1.total_cmp(&y.1));
             let Some(&(_, far)) = slices.last() else { continue };
+            let spans = spans.get_or_insert_with(|| ax.spans(sigma));
+            let span_of = |ia: usize, ic: usize| spans[ia * nc + ic];
+            let wanted = |ia: usize, ic: usize| -> (usize, usize) {
+                if cells == Cells::All {
+                    return (0, nb);
+                }
+                let (mut lo, mut hi) = (u32::MAX, 0u32);
+                for ja in ia.saturating_sub(1)..(ia + 2).min(na) {
+                    for jc in ic.saturating_sub(1)..(ic + 2).min(nc) {
+                        let (l, h) = span_of(ja, jc);
+                        if l < h {
+                            lo = lo.min(l);
+                            hi = hi.max(h);
+                        }
+                    }
+                }
+                if lo >= hi {
+                    (0, 0)
+                } else {
+                    (lo.saturating_sub(1) as usize, (hi as usize + 1).min(nb))
+                }
+            };
             // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
             // delta it crosses the plane at e + (u - e) * delta / far. Its extent covers every
             // cell of the pyramid (|offset| <= delta on both axes, so |u - e| <= far).
@@ -241,102 +520,138 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
                 (lo, ((hi - lo).max(0.0) as usize) + 1)
             };
             let ((ub, rb), (uc, rc)) = (extent(nb, e[b]), extent(nc, e[c]));
-            let mut rays = vec![0f64; rb * rc];
             // Near-field depth from the drift of the ray toward the volume's centre (the
             // pyramid's rays drift more toward its edges, and need fewer slices there).
             let centre = dims.map(|n| n as f64 / 2.0);
             let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
             let near_max = near_slices(drift);
-            let mut planes: std::collections::VecDeque<(Vec<f64>, f64)> = std::collections::VecDeque::new();
-            let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
-            for (t, &(ia, delta)) in slices.iter().enumerate() {
-                push_snapshot(&mut snapshots, &rays, near_max + 1);
-                let k = far / delta;
-                // Cells of this slice in this pyramid: far field from the fan, near field from
-                // the planes in front, times the cell's own step length per slice. A cell's
-                // crossing of another plane moves along b with ib only and along c with ic
-                // only, so the taps are per column and per row.
-                let near = t.min(near_max);
-                let ratio = |j: usize| if j == 0 { k } else { planes[planes.len() - j].1 / delta };
-                let origin = |j: usize, ec: f64, u0: f64| if j == 0 { ec - u0 } else { ec };
-                let taps_b: Vec<Vec<Tap>> = (0..=near).map(|j| (0..nb).map(|ib| Tap::at(origin(j, e[b], ub) + (ib as f64 + 0.5 - e[b]) * ratio(j))).collect()).collect();
-                let taps_c: Vec<Vec<Tap>> = (0..=near).map(|j| (0..nc).map(|ic| Tap::at(origin(j, e[c], uc) + (ic as f64 + 0.5 - e[c]) * ratio(j))).collect()).collect();
-                let far_ok = t >= near_max;
-                let mut slice_out = vec![f32::NAN; nb * nc];
-                slice_out.par_chunks_mut(nb).enumerate().for_each(|(ic, row)| {
-                    let dc = ic as f64 + 0.5 - e[c];
-                    if dc.abs() > delta {
-                        return; // outside the pyramid
-                    }
-                    for (ib, o) in row.iter_mut().enumerate() {
-                        let db = ib as f64 + 0.5 - e[b];
-                        if db.abs() > delta {
-                            continue;
-                        }
-                        let mut d = [0.0; 3];
-                        d[a] = if positive { delta } else { -delta };
-                        d[b] = db;
-                        d[c] = dc;
-                        if pyramid_of(d) != Some((a, positive)) {
-                            continue;
-                        }
-                        let mut sum = if far_ok { sample_plane(&snapshots[0], rb, rc, taps_b[0][ib], taps_c[0][ic]) } else { 0.0 };
-                        for j in 1..=near {
-                            sum += sample_plane(&planes[planes.len() - j].0, nb, nc, taps_b[j][ib], taps_c[j][ic]);
-                        }
-                        let step = ((db / delta * spacing[b]).powi(2) + (dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)).sqrt();
-                        *o = (sum * step) as f32;
-                    }
-                });
-                let mut plane = if planes.len() == near_max { planes.pop_front().unwrap().0 } else { vec![0f64; nb * nc] };
-                for ic in 0..nc {
-                    for ib in 0..nb {
-                        let v = slice_out[ib + nb * ic];
-                        if !v.is_nan() {
-                            let mut p = [0usize; 3];
-                            p[a] = ia;
-                            p[b] = ib;
-                            p[c] = ic;
-                            out[idx(p)] = v;
-                        }
-                    }
-                }
+            let mut rays: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
+            rays.push_back(vec![0f32; rb * rc]);
+            let mut planes = [vec![0f32; nc * BATCH * nb], vec![0f32; nc * BATCH * nb]];
+            let mut outb = vec![0f32; nc * BATCH * nb];
+            let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
+            for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
+                let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
+                let t0 = bi * BATCH;
+                ax.gather(sigma, ias, 1.0, cur);
                 // Each slice stands for the slab of one cell around it; the first one also for
                 // the stretch between the eye and its slab when the eye is inside the volume's
                 // span along a (the extinction there taken as this slice's).
-                let weight = if t == 0 && e[a] > 0.0 && e[a] < na as f64 { delta + 0.5 } else { 1.0 };
-                for ic in 0..nc {
-                    for ib in 0..nb {
-                        let mut p = [0usize; 3];
-                        p[a] = ia;
-                        p[b] = ib;
-                        p[c] = ic;
-                        plane[ib + nb * ic] = sigma[idx(p)] as f64 * weight;
+                if t0 == 0 && e[a] > 0.0 && e[a] < na as f64 {
+                    let weight = (slices[0].1 + 0.5) as f32;
+                    for ic in 0..nc {
+                        cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
                     }
                 }
-                // Every ray of the fan gathers this slice where it crosses it (only those
-                // whose crossing can touch the slice).
-                let inv = 1.0 / k;
-                let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
-                    // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must lie
-                    // in [-0.5, n + 0.5].
-                    let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
-                    let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
-                    lo.min(hi)..hi
+                let cur: &[f32] = cur;
+                let plane_row = |t: usize, ic: usize| -> &[f32] {
+                    let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
+                    &buf[(ic * BATCH + k) * nb..][..nb]
                 };
-                let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
-                let taps_b: Vec<Tap> = jb.clone().map(|j| Tap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv)).collect();
-                rays.par_chunks_mut(rb).enumerate().skip(jc.start).take(jc.len()).for_each(|(j, row)| {
-                    let ty = Tap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * inv);
-                    for (i, tx) in jb.clone().zip(&taps_b) {
-                        row[i] += sample_plane(&plane, nb, nc, *tx, ty);
-                    }
-                });
-                planes.push_back((plane, delta));
+                for (kk, &ia) in ias.iter().enumerate() {
+                    let t = t0 + kk;
+                    let delta = slices[t].1;
+                    let k = far / delta;
+                    // Cells of this slice in this pyramid: far field from the fan, near field
+                    // from the planes in front, times the cell's own step length per slice. A
+                    // cell's crossing of another plane moves along b with ib only and along c
+                    // with ic only, so the taps are per column and per row.
+                    let near = t.min(near_max);
+                    let far_ok = t >= near_max;
+                    let ratio = |j: usize| if j == 0 { k } else { slices[t - j].1 / delta };
+                    let origin = |j: usize, ec: f64, u0: f64| if j == 0 { ec - u0 } else { ec };
+                    let width = |j: usize, n: usize, r: usize| if j == 0 { r } else { n };
+                    let taps_b: Vec<Vec<PadTap>> = (0..=near).map(|j| (0..nb).map(|ib| PadTap::at(origin(j, e[b], ub) + (ib as f64 + 0.5 - e[b]) * ratio(j), width(j, nb, rb))).collect()).collect();
+                    let taps_c: Vec<Vec<PadTap>> = (0..=near).map(|j| (0..nc).map(|ic| PadTap::at(origin(j, e[c], uc) + (ic as f64 + 0.5 - e[c]) * ratio(j), width(j, nc, rc))).collect()).collect();
+                    let snapshot = &rays[0];
+                    let step_b: Vec<f32> = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
+                    outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(8).for_each(|(ic, rows)| {
+                        let row = &mut rows[kk * nb..(kk + 1) * nb];
+                        row.fill(0.0);
+                        let dc = ic as f64 + 0.5 - e[c];
+                        if dc.abs() > delta {
+                            return; // outside the pyramid
+                        }
+                        let (lo, hi) = wanted(ia, ic);
+                        // The cells of the row in this pyramid: |db| <= delta, and the pyramid's
+                        // own among ties.
+                        let mine = |ib: usize| {
+                            let mut d = [0.0; 3];
+                            d[a] = if positive { delta } else { -delta };
+                            d[b] = ib as f64 + 0.5 - e[b];
+                            d[c] = dc;
+                            d[b].abs() <= delta && pyramid_of(d) == Some((a, positive))
+                        };
+                        let Some(lo) = (lo..hi).find(|&ib| mine(ib)) else { return };
+                        let hi = (lo..hi).rev().find(|&ib| mine(ib)).unwrap() + 1;
+                        if far_ok {
+                            add_taps(row, lo, hi, |y| Some(&snapshot[y * rb..(y + 1) * rb]), taps_c[0][ic], &taps_b[0]);
+                        }
+                        for j in 1..=near {
+                            // Rows of the plane without material add nothing.
+                            let tj = t - j;
+                            add_taps(row, lo, hi, |y| {
+                                let (l, h) = span_of(ia_of[tj], y);
+                                (l < h).then(|| plane_row(tj, y))
+                            }, taps_c[j][ic], &taps_b[j]);
+                        }
+                        let dc2 = ((dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)) as f32;
+                        for (ib, o) in row.iter_mut().enumerate() {
+                            if ib >= lo && ib < hi && mine(ib) {
+                                *o *= (step_b[ib] + dc2).sqrt();
+                            } else {
+                                *o = 0.0;
+                            }
+                        }
+                    });
+                    // Every ray of the fan gathers this slice where it crosses it (only those
+                    // whose crossing can touch the slice).
+                    let mut next = if rays.len() > near_max { rays.pop_front().unwrap() } else { vec![0f32; rb * rc] };
+                    let last = rays.back().unwrap();
+                    let inv = 1.0 / k;
+                    let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
+                        // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
+                        // lie in [-0.5, n + 0.5].
+                        let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
+                        let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
+                        lo.min(hi)..hi
+                    };
+                    let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
+                    let taps_b: Vec<PadTap> = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
+                    next.par_chunks_mut(rb).zip(last.par_chunks(rb)).enumerate().with_min_len(8).for_each(|(j, (row, old))| {
+                        row.copy_from_slice(old);
+                        if !jc.contains(&j) {
+                            return;
+                        }
+                        let row = &mut row[jb.clone()];
+                        let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * inv, nc);
+                        for (y, wy) in ty.rows() {
+                            if wy == 0.0 {
+                                continue;
+                            }
+                            let (l, h) = span_of(ia, y as usize);
+                            if l >= h {
+                                continue;
+                            }
+                            let r = plane_row(t, y as usize);
+                            for (o, tx) in row.iter_mut().zip(&taps_b) {
+                                *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
+                            }
+                        }
+                    });
+                    rays.push_back(next);
+                }
+                ax.scatter_add(&outb, ias, &mut out);
             }
         }
     }
     TauField { dims, data: out }
+}
+
+/// Optical depth from every cell of `sigma` to the point `eye`: [`sweep_toward_point_cells`]
+/// for all cells.
+pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
+    sweep_toward_point_cells(sigma, dims, spacing, eye, Cells::All)
 }
 
 /// Coarser levels of a field for the blocks of coarser octree levels: a block of level `L`
@@ -419,9 +734,412 @@ pub fn trilinear(data: &[f32], dims: [usize; 3], p: DVec3) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Appends a copy of `rays` to the last `keep` snapshots, reusing the oldest one's buffer once
+    /// `keep` are held (no allocation per slice).
+    fn push_snapshot(snapshots: &mut std::collections::VecDeque<Vec<f64>>, rays: &[f64], keep: usize) {
+        let mut buf = if snapshots.len() >= keep { snapshots.pop_front().unwrap() } else { Vec::with_capacity(rays.len()) };
+        buf.clear();
+        buf.extend_from_slice(rays);
+        snapshots.push_back(buf);
+    }
+
+
+    /// One bilinear tap along an axis of `n` cell-centred samples (zero outside).
+    #[derive(Clone, Copy)]
+    struct Tap {
+        i0: i64,
+        w0: f64,
+        w1: f64,
+    }
+
+    impl Tap {
+        /// At index-space coordinate `x` (cell `i` spans `[i, i + 1]`, its centre at `i + 0.5`).
+        #[inline]
+        fn at(x: f64) -> Tap {
+            let g = x - 0.5;
+            // floor without a libm call (the default target has no rounding instruction).
+            let t = g as i64;
+            let i0 = if (t as f64) > g { t - 1 } else { t };
+            let f = g - i0 as f64;
+            Tap { i0, w0: 1.0 - f, w1: f }
+        }
+    }
+
+    /// Bilinear sample of a `w x h` plane (rows of `w`), zero outside.
+    #[inline]
+    fn sample_plane(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap) -> f64 {
+        let mut v = 0.0;
+        for (y, wy) in [(ty.i0, ty.w0), (ty.i0 + 1, ty.w1)] {
+            if y < 0 || y >= h as i64 || wy == 0.0 {
+                continue;
+            }
+            let row = &p[y as usize * w..(y as usize + 1) * w];
+            for (x, wx) in [(tx.i0, tx.w0), (tx.i0 + 1, tx.w1)] {
+                if x >= 0 && x < w as i64 {
+                    v += wx * wy * row[x as usize];
+                }
+            }
+        }
+        v
+    }
+
+    /// The brute-force twin of [`sweep_toward_point_cells`] (its first form: `f64`, cell by cell).
+    /// Optical depth from every cell of `sigma` (x fastest; per world length; cells of size
+    /// `spacing`) to the point `eye` (index space: cell `i` spans `[i, i + 1]`): the perspective
+    /// twin of [`sweep_true_direction`], for the eye anywhere, inside the volume included.
+    ///
+    /// The cells are split into the six pyramids of directions from the eye (dominant axis and
+    /// sign). Each is swept slice by slice away from the eye by a fan of rays through the eye,
+    /// one per cell of the farthest slice (so rays are never sparser than cells); a ray's depth
+    /// is the sum of extinction sampled bilinearly where it crosses each slice. A cell takes its
+    /// own ray exactly over the nearest slices toward the eye ([`near_slices`]) and beyond them the
+    /// bilinear interpolation of the fan's rays around its own: rays through one point keep their
+    /// relative position, so the weights are exact at every depth. The cell itself is excluded.
+    pub fn twin_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
+        let e = eye.to_array();
+        let mut out = vec![0f32; sigma.len()];
+        let idx = |p: [usize; 3]| p[0] + dims[0] * (p[1] + dims[1] * p[2]);
+        for a in 0..3 {
+            let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+            let (na, nb, nc) = (dims[a], dims[b], dims[c]);
+            for positive in [true, false] {
+                // Slices away from the eye, with their distance from it along a, that the pyramid
+                // meets: its cross-section at distance delta, |offset| <= delta on b and c, must
+                // touch the slice (cells reach half a cell beyond their centres).
+                let meets = |delta: f64, n: usize, ec: f64| ec - delta <= n as f64 + 0.5 && ec + delta >= -0.5;
+                let mut slices: Vec<(usize, f64)> = (0..na)
+                    .map(|ia| (ia, if positive { ia as f64 + 0.5 - e[a] } else { e[a] - ia as f64 - 0.5 }))
+                    .filter(|&(_, delta)| delta > 0.0 && meets(delta, nb, e[b]) && meets(delta, nc, e[c]))
+                    .collect();
+                slices.sort_by(|x, y| x.1.total_cmp(&y.1));
+                let Some(&(_, far)) = slices.last() else { continue };
+                // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
+                // delta it crosses the plane at e + (u - e) * delta / far. Its extent covers every
+                // cell of the pyramid (|offset| <= delta on both axes, so |u - e| <= far).
+                let extent = |n: usize, ec: f64| {
+                    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+                    for &(_, delta) in &slices {
+                        let k = far / delta;
+                        lo = lo.min(ec + ((ec - delta).max(-0.5) - ec) * k);
+                        hi = hi.max(ec + ((ec + delta).min(n as f64 + 0.5) - ec) * k);
+                    }
+                    let lo = lo.max(ec - far).floor() - 1.0;
+                    let hi = hi.min(ec + far).ceil() + 1.0;
+                    (lo, ((hi - lo).max(0.0) as usize) + 1)
+                };
+                let ((ub, rb), (uc, rc)) = (extent(nb, e[b]), extent(nc, e[c]));
+                let mut rays = vec![0f64; rb * rc];
+                // Near-field depth from the drift of the ray toward the volume's centre (the
+                // pyramid's rays drift more toward its edges, and need fewer slices there).
+                let centre = dims.map(|n| n as f64 / 2.0);
+                let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
+                let near_max = near_slices(drift);
+                let mut planes: std::collections::VecDeque<(Vec<f64>, f64)> = std::collections::VecDeque::new();
+                let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
+                for (t, &(ia, delta)) in slices.iter().enumerate() {
+                    push_snapshot(&mut snapshots, &rays, near_max + 1);
+                    let k = far / delta;
+                    // Cells of this slice in this pyramid: far field from the fan, near field from
+                    // the planes in front, times the cell's own step length per slice. A cell's
+                    // crossing of another plane moves along b with ib only and along c with ic
+                    // only, so the taps are per column and per row.
+                    let near = t.min(near_max);
+                    let ratio = |j: usize| if j == 0 { k } else { planes[planes.len() - j].1 / delta };
+                    let origin = |j: usize, ec: f64, u0: f64| if j == 0 { ec - u0 } else { ec };
+                    let taps_b: Vec<Vec<Tap>> = (0..=near).map(|j| (0..nb).map(|ib| Tap::at(origin(j, e[b], ub) + (ib as f64 + 0.5 - e[b]) * ratio(j))).collect()).collect();
+                    let taps_c: Vec<Vec<Tap>> = (0..=near).map(|j| (0..nc).map(|ic| Tap::at(origin(j, e[c], uc) + (ic as f64 + 0.5 - e[c]) * ratio(j))).collect()).collect();
+                    let far_ok = t >= near_max;
+                    let mut slice_out = vec![f32::NAN; nb * nc];
+                    slice_out.par_chunks_mut(nb).enumerate().for_each(|(ic, row)| {
+                        let dc = ic as f64 + 0.5 - e[c];
+                        if dc.abs() > delta {
+                            return; // outside the pyramid
+                        }
+                        for (ib, o) in row.iter_mut().enumerate() {
+                            let db = ib as f64 + 0.5 - e[b];
+                            if db.abs() > delta {
+                                continue;
+                            }
+                            let mut d = [0.0; 3];
+                            d[a] = if positive { delta } else { -delta };
+                            d[b] = db;
+                            d[c] = dc;
+                            if pyramid_of(d) != Some((a, positive)) {
+                                continue;
+                            }
+                            let mut sum = if far_ok { sample_plane(&snapshots[0], rb, rc, taps_b[0][ib], taps_c[0][ic]) } else { 0.0 };
+                            for j in 1..=near {
+                                sum += sample_plane(&planes[planes.len() - j].0, nb, nc, taps_b[j][ib], taps_c[j][ic]);
+                            }
+                            let step = ((db / delta * spacing[b]).powi(2) + (dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)).sqrt();
+                            *o = (sum * step) as f32;
+                        }
+                    });
+                    let mut plane = if planes.len() == near_max { planes.pop_front().unwrap().0 } else { vec![0f64; nb * nc] };
+                    for ic in 0..nc {
+                        for ib in 0..nb {
+                            let v = slice_out[ib + nb * ic];
+                            if !v.is_nan() {
+                                let mut p = [0usize; 3];
+                                p[a] = ia;
+                                p[b] = ib;
+                                p[c] = ic;
+                                out[idx(p)] = v;
+                            }
+                        }
+                    }
+                    // Each slice stands for the slab of one cell around it; the first one also for
+                    // the stretch between the eye and its slab when the eye is inside the volume's
+                    // span along a (the extinction there taken as this slice's).
+                    let weight = if t == 0 && e[a] > 0.0 && e[a] < na as f64 { delta + 0.5 } else { 1.0 };
+                    for ic in 0..nc {
+                        for ib in 0..nb {
+                            let mut p = [0usize; 3];
+                            p[a] = ia;
+                            p[b] = ib;
+                            p[c] = ic;
+                            plane[ib + nb * ic] = sigma[idx(p)] as f64 * weight;
+                        }
+                    }
+                    // Every ray of the fan gathers this slice where it crosses it (only those
+                    // whose crossing can touch the slice).
+                    let inv = 1.0 / k;
+                    let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
+                        // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must lie
+                        // in [-0.5, n + 0.5].
+                        let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
+                        let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
+                        lo.min(hi)..hi
+                    };
+                    let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
+                    let taps_b: Vec<Tap> = jb.clone().map(|j| Tap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv)).collect();
+                    rays.par_chunks_mut(rb).enumerate().skip(jc.start).take(jc.len()).for_each(|(j, row)| {
+                        let ty = Tap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * inv);
+                        for (i, tx) in jb.clone().zip(&taps_b) {
+                            row[i] += sample_plane(&plane, nb, nc, *tx, ty);
+                        }
+                    });
+                    planes.push_back((plane, delta));
+                }
+            }
+        }
+        TauField { dims, data: out }
+    }
+
+
+
+    /// Adds to every cell `(i, j)` of `dst` (`dw` wide, rows of `dw`) the bilinear sample of `src`
+    /// (`sw x sh`, zero outside) at `(i + shift_x, j + shift_y)`. One shift for the whole plane, so
+    /// the weights are computed once; rows in parallel.
+    fn add_shifted_f64(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize, shift_x: f64, shift_y: f64) {
+        let (ox, oy) = (shift_x.floor(), shift_y.floor());
+        let (fx, fy) = (shift_x - ox, shift_y - oy);
+        let (ox, oy) = (ox as i64, oy as i64);
+        let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+        dst.par_chunks_mut(dw).enumerate().for_each(|(j, row)| {
+            let y0 = j as i64 + oy;
+            let rows = [y0, y0 + 1].map(|y| (y >= 0 && y < sh as i64).then(|| &src[y as usize * sw..(y as usize + 1) * sw]));
+            for (k, r) in rows.iter().enumerate() {
+                let Some(r) = r else { continue };
+                let (wl, wr) = (w[2 * k], w[2 * k + 1]);
+                // Source columns x0 = i + ox and x0 + 1; interior where both are inside.
+                let lo = (-ox).clamp(0, dw as i64) as usize; // first i with x0 >= 0
+                let hi = (sw as i64 - 1 - ox).clamp(0, dw as i64) as usize; // first i with x0 + 1 >= sw
+                if lo < hi {
+                    // Slices of equal length, so the loop has no bounds checks and vectorises.
+                    let x0 = (lo as i64 + ox) as usize;
+                    let (left, right) = (&r[x0..x0 + hi - lo], &r[x0 + 1..x0 + 1 + hi - lo]);
+                    for ((d, &a), &b) in row[lo..hi].iter_mut().zip(left).zip(right) {
+                        *d += wl * a + wr * b;
+                    }
+                }
+                // Edges: one of the two columns outside.
+                for i in (0..lo.min(dw)).chain(hi.max(lo)..dw) {
+                    let x0 = i as i64 + ox;
+                    let mut v = 0.0;
+                    if x0 >= 0 && x0 < sw as i64 {
+                        v += wl * r[x0 as usize];
+                    }
+                    if x0 + 1 >= 0 && x0 + 1 < sw as i64 {
+                        v += wr * r[(x0 + 1) as usize];
+                    }
+                    row[i] += v;
+                }
+            }
+        });
+    }
+
+    /// The brute-force twin of [`sweep_true_direction_cells`] (the form it was first written in,
+    /// `f64`, a plane at a time, every cell): optical depth along `toward` for every
+    /// cell of `sigma` (x fastest; per world length), cells of size `spacing`.
+    pub fn twin_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
+        let d = toward.to_array();
+        let a = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap();
+        let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+        // One slice along a toward the viewer moves (sb, sc) in the slice.
+        let s = [d[0] / d[a].abs(), d[1] / d[a].abs(), d[2] / d[a].abs()];
+        let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
+        let (na, nb, nc) = (dims[a], dims[b], dims[c]);
+        let (sb, sc) = (s[b], s[c]);
+        let idx = |ia: usize, ib: usize, ic: usize| {
+            let mut p = [0usize; 3];
+            p[a] = ia;
+            p[b] = ib;
+            p[c] = ic;
+            p[0] + dims[0] * (p[1] + dims[1] * p[2])
+        };
+        // Slices from the viewer's side; step t is slice order[t]. A ray with start (u, w) crosses
+        // step t's slice at (u - t sb, w - t sc); the cell (ib, ic) of step t starts its own ray at
+        // (ib + t sb, ic + t sc).
+        let order: Vec<usize> = if s[a] > 0.0 { (0..na).rev().collect() } else { (0..na).collect() };
+        let span = (na as f64 - 1.0).max(0.0);
+        let (ub0, ub1) = ((span * sb).min(0.0).floor() as i64 - 1, (nb as f64 - 1.0 + (span * sb).max(0.0)).ceil() as i64 + 1);
+        let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
+        let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
+        let mut rays = vec![0f64; rb * rc];
+        let mut out = vec![0f32; sigma.len()];
+        // The last `near` planes of extinction times step (most recent last), and the ray
+        // depths as they were before each of the last `near` + 1 steps (oldest first).
+        let mut planes: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
+        let mut snapshots: std::collections::VecDeque<Vec<f64>> = std::collections::VecDeque::new();
+        let mut cells = vec![0f64; nb * nc];
+        let near = near_slices(sb.abs().max(sc.abs()));
+        for (t, &ia) in order.iter().enumerate() {
+            let tf = t as f64;
+            push_snapshot(&mut snapshots, &rays, near + 1);
+            // Far field: the lattice rays' depth before step t - near, where the cell's own
+            // ray crosses that slice; near field: its own ray over the slices in between.
+            cells.fill(0.0);
+            if t >= near {
+                add_shifted_f64(&snapshots[0], rb, rc, &mut cells, nb, tf * sb - ub0 as f64, tf * sc - uc0 as f64);
+            }
+            for j in 1..=t.min(near) {
+                add_shifted_f64(&planes[planes.len() - j], nb, nc, &mut cells, nb, j as f64 * sb, j as f64 * sc);
+            }
+            let mut plane = if planes.len() == near { planes.pop_front().unwrap() } else { vec![0f64; nb * nc] };
+            for ic in 0..nc {
+                for ib in 0..nb {
+                    out[idx(ia, ib, ic)] = cells[ib + nb * ic] as f32;
+                    plane[ib + nb * ic] = sigma[idx(ia, ib, ic)] as f64 * l;
+                }
+            }
+            // Every ray gathers this slice where it crosses it.
+            add_shifted_f64(&plane, nb, nc, &mut rays, rb, ub0 as f64 - tf * sb, uc0 as f64 - tf * sc);
+            planes.push_back(plane);
+        }
+        TauField { dims, data: out }
+    }
+
+
     use crate::model::attenuation::tau_direct;
     use crate::model::directions::{vector, COUNT, DIRECTIONS};
     use crate::model::volume::VolumeInfo;
+
+    #[test]
+    fn the_batched_sweep_equals_its_twin_on_every_axis_both_ways() {
+        // Slices more than a batch along every axis; sparse material (blobs and empty rows),
+        // so that the skipped rows and columns are exercised; anisotropic cells.
+        let dims = [37, 29, 34];
+        let spacing = [1.0, 0.8, 1.3];
+        let n = dims[0] * dims[1] * dims[2];
+        let sigma: Vec<f32> = (0..n)
+            .map(|i| {
+                let (x, y, z) = (i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1]));
+                let blob = |c: [f64; 3], r: f64| ((x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2) + (z as f64 - c[2]).powi(2)) < r * r;
+                if blob([10.0, 8.0, 9.0], 6.0) || blob([27.0, 20.0, 25.0], 4.5) || (x == 30 && y == 3) {
+                    0.05 + ((i * 37) % 11) as f32 * 0.03
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let near_material = |v: [usize; 3]| {
+            (0..27).any(|k| {
+                let o = [k % 3, (k / 3) % 3, k / 9];
+                let q: Vec<i64> = (0..3).map(|a| v[a] as i64 + o[a] as i64 - 1).collect();
+                (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) && sigma[q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize)] > 0.0
+            })
+        };
+        let mut dirs = vec![];
+        for a in 0..3 {
+            for sign in [1.0, -1.0] {
+                // Off-axis, and near the axis (a longer near field), and 45 degrees (a tie).
+                for (u, w) in [(0.37, -0.21), (0.05, 0.02), (1.0, 0.3)] {
+                    let mut d = [u, w, w];
+                    d[(a + 1) % 3] = u;
+                    d[(a + 2) % 3] = w;
+                    d[a] = sign;
+                    dirs.push(DVec3::from_array(d).normalize());
+                }
+            }
+        }
+        for dir in dirs {
+            let want = twin_true_direction(&sigma, dims, spacing, dir);
+            let all = sweep_true_direction_cells(&sigma, dims, spacing, dir, Cells::All);
+            let sparse = sweep_true_direction_cells(&sigma, dims, spacing, dir, Cells::NearMaterial);
+            for i in 0..n {
+                let v = [i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1])];
+                let w = want.data[i];
+                let tol = 1e-5 + 1e-5 * w.abs();
+                assert!((all.data[i] - w).abs() <= tol, "{dir}: cell {v:?}: {} vs the twin's {w}", all.data[i]);
+                if near_material(v) {
+                    assert!((sparse.data[i] - w).abs() <= tol, "{dir}: cell {v:?} near material: {} vs the twin's {w}", sparse.data[i]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_batched_fan_equals_its_twin_eye_outside_and_inside() {
+        let dims = [37, 29, 34];
+        let spacing = [1.0, 0.8, 1.3];
+        let n = dims[0] * dims[1] * dims[2];
+        let sigma: Vec<f32> = (0..n)
+            .map(|i| {
+                let (x, y, z) = (i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1]));
+                let blob = |c: [f64; 3], r: f64| ((x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2) + (z as f64 - c[2]).powi(2)) < r * r;
+                if blob([10.0, 8.0, 9.0], 6.0) || blob([27.0, 20.0, 25.0], 4.5) || (x == 30 && y == 3) {
+                    0.05 + ((i * 37) % 11) as f32 * 0.03
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let near_material = |v: [usize; 3]| {
+            (0..27).any(|k| {
+                let o = [k % 3, (k / 3) % 3, k / 9];
+                let q: Vec<i64> = (0..3).map(|a| v[a] as i64 + o[a] as i64 - 1).collect();
+                (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) && sigma[q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize)] > 0.0
+            })
+        };
+        // Outside beyond each face pair, off a corner, inside, and on a cell boundary.
+        let eyes = [
+            DVec3::new(18.0, 14.0, 120.0),
+            DVec3::new(18.0, 14.0, -60.0),
+            DVec3::new(-70.0, 20.0, 10.0),
+            DVec3::new(90.0, -40.0, 17.0),
+            DVec3::new(-50.0, -45.0, -40.0),
+            DVec3::new(19.3, 13.7, 16.2),
+            DVec3::new(9.0, 8.0, 20.0),
+            // Inside material: the first slice stands for the stretch to the eye too.
+            DVec3::new(9.3, 8.2, 9.6),
+        ];
+        for eye in eyes {
+            let want = twin_toward_point(&sigma, dims, spacing, eye);
+            let all = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::All);
+            let sparse = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::NearMaterial);
+            for i in 0..n {
+                let v = [i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1])];
+                let w = want.data[i];
+                let tol = 1e-5 + 1e-5 * w.abs();
+                assert!((all.data[i] - w).abs() <= tol, "eye {eye}: cell {v:?}: {} vs the twin's {w}", all.data[i]);
+                if near_material(v) {
+                    assert!((sparse.data[i] - w).abs() <= tol, "eye {eye}: cell {v:?} near material: {} vs the twin's {w}", sparse.data[i]);
+                }
+            }
+        }
+    }
 
     #[test]
     fn along_lattice_directions_it_is_the_stored_attenuation() {
@@ -588,16 +1306,32 @@ mod timing {
     #[test]
     #[ignore]
     fn time_sweeps() {
-        let dims = [256, 256, 256];
-        let sigma: Vec<f32> = (0..256 * 256 * 256).map(|i| ((i * 31) % 17) as f32 * 0.001).collect();
-        let t = std::time::Instant::now();
-        let _ = sweep_true_direction(&sigma, dims, [1.0; 3], DVec3::new(0.38, 0.25, 0.89).normalize());
-        eprintln!("ortho {:.3}", t.elapsed().as_secs_f64());
+        // FV_TIME_DIMS=512,512,150 to time another shape; a sparse grid (a ball of material).
+        let dims: Vec<usize> = std::env::var("FV_TIME_DIMS").unwrap_or("256,256,256".into()).split(',').map(|v| v.parse().unwrap()).collect();
+        let dims = [dims[0], dims[1], dims[2]];
+        let c = dims.map(|n| n as f64 / 2.0);
+        let r = dims.iter().copied().min().unwrap() as f64 * 0.4;
+        let mut sigma = vec![0f32; dims[0] * dims[1] * dims[2]];
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                for x in 0..dims[0] {
+                    let q = DVec3::new(x as f64 - c[0], y as f64 - c[1], z as f64 - c[2]);
+                    if q.length() < r {
+                        sigma[x + dims[0] * (y + dims[1] * z)] = ((x * 31 + y * 7 + z) % 17) as f32 * 0.001;
+                    }
+                }
+            }
+        }
+        for (name, d) in [("z", DVec3::new(0.38, 0.25, 0.89)), ("y", DVec3::new(0.38, 0.89, 0.25)), ("x", DVec3::new(0.89, 0.38, 0.25))] {
+            let t = std::time::Instant::now();
+            let _ = sweep_true_direction(&sigma, dims, [1.0; 3], d.normalize());
+            eprintln!("ortho {name} {:.3}", t.elapsed().as_secs_f64());
+            let t = std::time::Instant::now();
+            let _ = sweep_true_direction_cells(&sigma, dims, [1.0; 3], d.normalize(), Cells::NearMaterial);
+            eprintln!("ortho {name} near material {:.3}", t.elapsed().as_secs_f64());
+        }
         let t = std::time::Instant::now();
         let _ = sweep_toward_point(&sigma, dims, [1.0; 3], DVec3::new(444.0, 342.0, 889.0));
         eprintln!("persp {:.3}", t.elapsed().as_secs_f64());
-        let t = std::time::Instant::now();
-        let _ = sweep_toward_point(&sigma, dims, [1.0; 3], DVec3::new(128.3, 127.6, 130.1));
-        eprintln!("inside {:.3}", t.elapsed().as_secs_f64());
     }
 }

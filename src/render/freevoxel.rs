@@ -344,14 +344,17 @@ impl<'a> FrameContext<'a> {
     /// levels for blocks larger than the cells (as many as the coarsest block rendered needs:
     /// building them costs an exponential per cell, wasted at level 0).
     pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize) {
-        use crate::model::refine::{sweep_toward_point, sweep_true_direction};
+        use crate::model::refine::{sweep_toward_point_cells, sweep_true_direction_cells, Cells};
         let spacing = self.info.spacing.map(|s| s * cell);
+        // Blocks read the field where their material is (and trilinearly around it), but with
+        // the eye plane cutting the volume the plane's points are read too, anywhere.
+        let view_cells = if self.ortho_inside { Cells::All } else { Cells::NearMaterial };
         let field = match self.fixed_view {
-            Some((dir, _)) => sweep_true_direction(grid, dims, spacing, dir),
-            None => sweep_toward_point(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell),
+            Some((dir, _)) => sweep_true_direction_cells(grid, dims, spacing, dir, view_cells),
+            None => sweep_toward_point_cells(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells),
         };
         self.refined = Some((Refined::new(field, grid, coarse_levels), cell));
-        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction(grid, dims, spacing, d), grid, coarse_levels)).collect();
+        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction_cells(grid, dims, spacing, d, Cells::NearMaterial), grid, coarse_levels)).collect();
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
