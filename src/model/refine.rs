@@ -713,6 +713,13 @@ impl TauField {
 /// (cell centres at +0.5), clamped to the edge values. The fast path's one interpolator; the
 /// reference ray caster keeps its own on purpose.
 pub fn trilinear(data: &[f32], dims: [usize; 3], p: DVec3) -> f64 {
+    // At a cell centre (every block of the field's own level) the value itself, without the
+    // floors (library calls on the baseline target) and the seven other reads.
+    let (gx, gy, gz) = (p.x - 0.5, p.y - 0.5, p.z - 0.5);
+    let (ix, iy, iz) = (gx as i64, gy as i64, gz as i64);
+    if ix as f64 == gx && iy as f64 == gy && iz as f64 == gz && gx >= 0.0 && gy >= 0.0 && gz >= 0.0 && (ix as usize) < dims[0] && (iy as usize) < dims[1] && (iz as usize) < dims[2] {
+        return data[ix as usize + dims[0] * (iy as usize + dims[1] * iz as usize)] as f64;
+    }
     let mut i0 = [0usize; 3];
     let mut i1 = [0usize; 3];
     let mut f = [0f64; 3];

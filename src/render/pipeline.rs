@@ -169,6 +169,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             .filter(|&&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
             .map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v)))
             .collect::<Result<_, _>>()?;
+        if std::env::var_os("FV_T").is_some() { eprintln!("decode {:.3}", tr.elapsed().as_secs_f64()); }
         for ([bx, by, bz], v) in decoded {
             for z in 0..b {
                 for y in 0..b {

@@ -167,25 +167,23 @@ impl FvFile {
     pub fn voxels(&self, brick: u64) -> Result<BrickVoxels, ReadError> {
         let raw = self.frame(brick, 0)?;
         let n = (self.header.brick as usize).pow(3);
-        let mut emission = vec![[0f32; 3]; n];
-        let mut sigma = vec![0f32; n];
-        let mut normal = vec![[0f32; 3]; n];
         let (f16s, normals) = (f16_table(), normal_table());
-        for i in 0..n {
-            for c in 0..4 {
-                let o = 2 * (c * n + i);
-                let v = f16s[u16::from_le_bytes([raw[o], raw[o + 1]]) as usize];
-                if !(v.is_finite() && v >= 0.0) {
-                    return Err(self.frame_err(brick, 0, format!("{} {v} at block {i}", if c < 3 { "emission" } else { "extinction" })));
-                }
-                if c < 3 {
-                    emission[i][c] = v;
-                } else {
-                    sigma[i] = v;
-                }
+        // Planes of little-endian halves: emission r, g, b, extinction; then the normals.
+        let plane = |c: usize| raw[2 * c * n..2 * (c + 1) * n].chunks_exact(2).map(|b| f16s[u16::from_le_bytes([b[0], b[1]]) as usize]);
+        let sigma: Vec<f32> = plane(3).collect();
+        let mut emission = vec![[0f32; 3]; n];
+        for c in 0..3 {
+            for (e, v) in emission.iter_mut().zip(plane(c)) {
+                e[c] = v;
             }
-            normal[i] = normals[u16::from_le_bytes([raw[8 * n + 2 * i], raw[8 * n + 2 * i + 1]]) as usize];
         }
+        // Finite and not negative, checked branch-free; the slow search only names the culprit.
+        let valid = |v: f32| v >= 0.0 && v < f32::INFINITY;
+        if !(sigma.iter().all(|&v| valid(v)) && emission.iter().all(|e| valid(e[0]) & valid(e[1]) & valid(e[2]))) {
+            let (i, c, v) = (0..n).flat_map(|i| (0..4).map(move |c| (i, c))).map(|(i, c)| (i, c, if c < 3 { emission[i][c] } else { sigma[i] })).find(|&(_, _, v)| !valid(v)).expect("an invalid value");
+            return Err(self.frame_err(brick, 0, format!("{} {v} at block {i}", if c < 3 { "emission" } else { "extinction" })));
+        }
+        let normal: Vec<[f32; 3]> = raw[8 * n..10 * n].chunks_exact(2).map(|b| normals[u16::from_le_bytes([b[0], b[1]]) as usize]).collect();
         Ok(BrickVoxels { emission, sigma, normal })
     }
 
