@@ -142,7 +142,8 @@ impl Refined {
     /// field's cells being `cell` voxels: the field itself for blocks no larger than its
     /// cells, else the level whose cells are the block.
     fn sample(&self, p: DVec3, scale: f64, cell: f64) -> f64 {
-        let k = ((scale / cell).max(1.0).log2().round() as usize).min(self.levels.len() - 1);
+        // Blocks of the field's own level (the common case) without the logarithm.
+        let k = if scale <= cell { 0 } else { ((scale / cell).log2().round() as usize).min(self.levels.len() - 1) };
         self.levels[k].sample(p / (cell * (1u64 << k) as f64))
     }
 }

@@ -65,6 +65,29 @@ pub fn to_fixed(v: f64) -> u64 {
     (v * FIXED_SCALE + 0.5) as u64
 }
 
+/// `x.floor() as i64` without the library call the baseline x86-64 target makes for `floor`
+/// (no rounding instruction before SSE4.1); the same value wherever `as i64` does not saturate.
+#[inline]
+pub fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
+/// `x.ceil() as i64`, as [`floor_i64`].
+#[inline]
+pub fn ceil_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) < x {
+        t + 1
+    } else {
+        t
+    }
+}
+
 /// A projected footprint: centre in continuous pixel coordinates and 2x2 covariance (pixels^2).
 #[derive(Clone, Copy, Debug)]
 pub struct Footprint {
@@ -82,10 +105,10 @@ impl Footprint {
         let ex = CUTOFF * self.cov[0].sqrt();
         let ey = CUTOFF * self.cov[2].sqrt();
         // Pixel i has its centre at i + 0.5.
-        let x0 = (self.cx - ex - 0.5).ceil() as i64;
-        let x1 = (self.cx + ex - 0.5).floor() as i64 + 1;
-        let y0 = (self.cy - ey - 0.5).ceil() as i64;
-        let y1 = (self.cy + ey - 0.5).floor() as i64 + 1;
+        let x0 = ceil_i64(self.cx - ex - 0.5);
+        let x1 = floor_i64(self.cx + ex - 0.5) + 1;
+        let y0 = ceil_i64(self.cy - ey - 0.5);
+        let y1 = floor_i64(self.cy + ey - 0.5) + 1;
         (x0, x1, y0, y1)
     }
 
@@ -97,8 +120,8 @@ impl Footprint {
     }
 
     fn nearest_in(&self, width: usize, height: usize) -> Option<usize> {
-        let (x, y) = (self.cx.floor(), self.cy.floor());
-        if x >= 0.0 && y >= 0.0 && (x as usize) < width && (y as usize) < height {
+        let (x, y) = (floor_i64(self.cx), floor_i64(self.cy));
+        if x >= 0 && y >= 0 && (x as usize) < width && (y as usize) < height {
             Some(x as usize + width * y as usize)
         } else {
             None
@@ -124,15 +147,31 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
         // times a ratio that itself changes by a constant factor: two multiplications a pixel
         // instead of an exp. Rows restart from an exact exp, so errors do not accumulate
         // past one row (about 1e-15 relative).
-        // Successive ratios differ by the constant factor exp(-ia).
+        // Successive ratios differ by the constant factor exp(-ia). The rows' first weights
+        // and ratios follow the same recurrences down the columns (six exps a splat, not two a
+        // row); rows restart from an exact exp every ROW_RESTART rows, so the relative error
+        // stays near 1e-14.
+        const ROW_RESTART: i64 = 4;
         let step = (-ia).exp();
+        let dx0 = x0 as f64 + 0.5 - fp.cx;
+        // Per row: w0(y + 1) / w0(y) = exp(-0.5 * (2 ib dx0 + ic (2 dy + 1))), itself changing
+        // by exp(-ic) a row; the row's ratio changes by exp(-ib) a row.
+        let (col_step, ratio_step) = ((-ic).exp(), (-ib).exp());
+        let (mut w_row, mut w_row_ratio, mut ratio_row) = (0.0, 0.0, 0.0);
         for y in y0..y1 {
             let dy = y as f64 + 0.5 - fp.cy;
-            let dx0 = x0 as f64 + 0.5 - fp.cx;
-            let q0 = ia * dx0 * dx0 + 2.0 * ib * dx0 * dy + ic * dy * dy;
-            let mut w = (-0.5 * q0).exp();
-            // w(dx + 1) / w(dx) = exp(-0.5 * (ia * (2 dx + 1) + 2 ib dy)).
-            let mut ratio = (-0.5 * (ia * (2.0 * dx0 + 1.0) + 2.0 * ib * dy)).exp();
+            if (y - y0) % ROW_RESTART == 0 {
+                let q0 = ia * dx0 * dx0 + 2.0 * ib * dx0 * dy + ic * dy * dy;
+                w_row = (-0.5 * q0).exp();
+                w_row_ratio = (-0.5 * (2.0 * ib * dx0 + ic * (2.0 * dy + 1.0))).exp();
+                // w(dx + 1) / w(dx) = exp(-0.5 * (ia * (2 dx + 1) + 2 ib dy)).
+                ratio_row = (-0.5 * (ia * (2.0 * dx0 + 1.0) + 2.0 * ib * dy)).exp();
+            }
+            let mut w = w_row;
+            let mut ratio = ratio_row;
+            w_row *= w_row_ratio;
+            w_row_ratio *= col_step;
+            ratio_row *= ratio_step;
             let mut dx = dx0;
             for _ in x0..x1 {
                 let q = ia * dx * dx + 2.0 * ib * dx * dy + ic * dy * dy;
@@ -284,6 +323,44 @@ mod tests {
         }
         let v = f.to_rgb()[3 * (10 + 20 * 10)];
         assert!((v - 1.0).abs() < 1e-7, "{v}");
+    }
+
+    #[test]
+    fn recurrent_weights_match_a_direct_exp_per_pixel() {
+        // Round, elongated and tilted footprints, small and large, at odd sub-pixel centres.
+        let mut scratch = Vec::new();
+        for (k, cov) in [[0.3, 0.0, 0.3], [1.7, 0.4, 0.9], [6.0, -5.2, 5.0], [0.05, 0.0, 0.05], [12.0, 3.0, 2.0], [2.0, 1.9, 2.0]].into_iter().enumerate() {
+            let fp = Footprint { cx: 20.37 + k as f64 * 0.11, cy: 19.81 - k as f64 * 0.07, cov };
+            let [a, b, c] = cov;
+            let det = a * c - b * b;
+            let (ia, ib, ic) = (c / det, -b / det, a / det);
+            let (x0, x1, y0, y1) = fp.extent();
+            let direct = |x: i64, y: i64| {
+                let (dx, dy) = (x as f64 + 0.5 - fp.cx, y as f64 + 0.5 - fp.cy);
+                let q = ia * dx * dx + 2.0 * ib * dx * dy + ic * dy * dy;
+                if q <= CUTOFF * CUTOFF { (-0.5 * q).exp() } else { 0.0 }
+            };
+            let total: f64 = (y0..y1).flat_map(|y| (x0..x1).map(move |x| (x, y))).map(|(x, y)| direct(x, y)).sum();
+            let mut got = std::collections::HashMap::new();
+            for_each_weight(&fp, 64, 64, &mut scratch, |i, w| {
+                got.insert(i, w);
+            });
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    let want = direct(x, y) / total;
+                    let g = got.get(&(x as usize + 64 * y as usize)).copied().unwrap_or(0.0);
+                    assert!((g - want).abs() <= 1e-12 * want.max(1e-300) + 1e-300, "{cov:?} at ({x}, {y}): {g} vs {want}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn floor_and_ceil_without_the_library_match_it() {
+        for x in [0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999999, -2.999999, 1e15 + 0.5, -1e15 - 0.5, 123.0, -7.25] {
+            assert_eq!(floor_i64(x), x.floor() as i64, "floor {x}");
+            assert_eq!(ceil_i64(x), x.ceil() as i64, "ceil {x}");
+        }
     }
 
     #[test]
