@@ -129,7 +129,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             return 0.0;
         }
         match source.voxels(i) {
-            Ok(v) => v.sigma[c[0] % b + b * (c[1] % b + b * (c[2] % b))],
+            Ok(v) => v.sigma(c[0] % b + b * (c[1] % b + b * (c[2] % b))),
             Err(e) => {
                 first_error.lock().unwrap().get_or_insert(e);
                 0.0
@@ -181,7 +181,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     for x in 0..b {
                         let gx = bx as usize * b + x;
                         if gx < d[0] {
-                            grid[gx + d[0] * (gy + d[1] * gz)] = v.sigma[x + b * (y + b * z)];
+                            grid[gx + d[0] * (gy + d[1] * gz)] = v.sigma(x + b * (y + b * z));
                         }
                     }
                 }
@@ -220,6 +220,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     };
     let (tx, rx) = crossbeam_channel::bounded::<Loaded>(2 * workers);
     let perspective = camera.is_perspective();
+    let lit = opts.splat.lighting.is_lit();
     let films: Vec<Film> = std::thread::scope(|s| {
         for _ in 0..loaders {
             let tx = tx.clone();
@@ -284,11 +285,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let scale = (1u64 << l) as f64;
                         needed.clear();
                         let mut n = 0;
-                        for i in 0..b * b * b {
-                            let e = item.voxels.emission[i];
-                            if e == [0.0; 3] {
-                                continue;
-                            }
+                        let voxels = item.voxels.clone();
+                        for &i in voxels.active() {
+                            let i = i as usize;
+                            let e = voxels.emission(i);
                             // Planes not predicted by the loader are fetched here.
                             let tau_of = |d: usize, item: &mut Loaded| -> Option<f32> {
                                 if item.tau[d].is_none() {
@@ -330,7 +330,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             if cancel.load(Ordering::Relaxed) {
                                 break;
                             }
-                            let nn = item.voxels.normal[i];
+                            let nn = if lit { voxels.normal(i) } else { [0.0; 3] };
                             let block = Block {
                                 centre,
                                 scale,

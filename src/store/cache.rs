@@ -92,7 +92,7 @@ impl BrickCache {
         match self.get((brick, 0), || {
             let read = f.entries[brick as usize].frames[0].len as u64;
             let v = f.voxels(brick)?;
-            let size = (v.emission.len() * (12 + 4 + 12)) as u64;
+            let size = v.bytes();
             Ok((Decoded::Voxels(Arc::new(v)), size, read))
         })? {
             Decoded::Voxels(v) => Ok(v),

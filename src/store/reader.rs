@@ -62,11 +62,80 @@ pub struct FvFile {
 }
 
 /// A decoded voxel frame: per block, premultiplied emission, extinction (per world length) and
-/// unit normal (zero if flat).
+/// unit normal (zero if flat). Held as the frame's own bytes (10 a block, checked when decoded)
+/// and expanded per read through tables: a third of the memory of floats, and nothing to
+/// allocate or convert beyond the decompression.
 pub struct BrickVoxels {
-    pub emission: Vec<[f32; 3]>,
-    pub sigma: Vec<f32>,
-    pub normal: Vec<[f32; 3]>,
+    /// Planes of little-endian halves (emission r, g, b, extinction), then the octahedral
+    /// normals, `n` blocks each (docs/format.md).
+    raw: Vec<u8>,
+    n: usize,
+    /// The blocks with emission (the others add nothing to an image), in index order.
+    active: Vec<u32>,
+}
+
+impl BrickVoxels {
+    /// Checks a decompressed voxel frame of `n` blocks (of the length the header implies) and
+    /// keeps it; the first value that is not finite and non-negative is returned as (plane: 0-2
+    /// emission, 3 extinction; block; value).
+    pub fn from_frame(raw: Vec<u8>, n: usize) -> Result<BrickVoxels, (usize, usize, f32)> {
+        assert_eq!(raw.len(), VOXEL_RECORD_LEN * n, "a voxel frame of {n} blocks");
+        // Emission and extinction finite and not negative (-0 allowed): an f16 with exponent
+        // bits all set is infinite or NaN, one with the sign set and anything else negative.
+        let valid = |h: u16| (h & 0x7c00) != 0x7c00 && (h & 0x8000 == 0 || h == 0x8000);
+        let halves = |c: usize| raw[2 * c * n..2 * (c + 1) * n].chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]]));
+        if !(0..4).all(|c| halves(c).fold(true, |ok, h| ok & valid(h))) {
+            let (c, i, h) = (0..4).flat_map(|c| halves(c).enumerate().map(move |(i, h)| (c, i, h))).find(|&(_, _, h)| !valid(h)).expect("an invalid half");
+            return Err((c, i, f16_table()[h as usize]));
+        }
+        let zero = |c: usize, i: usize| raw[2 * (c * n + i)] == 0 && raw[2 * (c * n + i) + 1] & 0x7f == 0;
+        let active = (0..n).filter(|&i| !(zero(0, i) && zero(1, i) && zero(2, i))).map(|i| i as u32).collect();
+        Ok(BrickVoxels { raw, n, active })
+    }
+
+    /// Blocks in the brick.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    #[inline]
+    fn half(&self, plane: usize, i: usize) -> u16 {
+        let o = 2 * (plane * self.n + i);
+        u16::from_le_bytes([self.raw[o], self.raw[o + 1]])
+    }
+
+    /// Premultiplied emission of block `i`.
+    #[inline]
+    pub fn emission(&self, i: usize) -> [f32; 3] {
+        let t = f16_table();
+        [t[self.half(0, i) as usize], t[self.half(1, i) as usize], t[self.half(2, i) as usize]]
+    }
+
+    /// Extinction of block `i`, per world length.
+    #[inline]
+    pub fn sigma(&self, i: usize) -> f32 {
+        f16_table()[self.half(3, i) as usize]
+    }
+
+    /// Unit normal of block `i` (zero if flat).
+    #[inline]
+    pub fn normal(&self, i: usize) -> [f32; 3] {
+        normal_table()[self.half(4, i) as usize]
+    }
+
+    /// The blocks with emission, in index order.
+    pub fn active(&self) -> &[u32] {
+        &self.active
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> u64 {
+        (self.raw.len() + 4 * self.active.len()) as u64
+    }
 }
 
 impl FvFile {
@@ -167,24 +236,7 @@ impl FvFile {
     pub fn voxels(&self, brick: u64) -> Result<BrickVoxels, ReadError> {
         let raw = self.frame(brick, 0)?;
         let n = (self.header.brick as usize).pow(3);
-        let (f16s, normals) = (f16_table(), normal_table());
-        // Planes of little-endian halves: emission r, g, b, extinction; then the normals.
-        let plane = |c: usize| raw[2 * c * n..2 * (c + 1) * n].chunks_exact(2).map(|b| f16s[u16::from_le_bytes([b[0], b[1]]) as usize]);
-        let sigma: Vec<f32> = plane(3).collect();
-        let mut emission = vec![[0f32; 3]; n];
-        for c in 0..3 {
-            for (e, v) in emission.iter_mut().zip(plane(c)) {
-                e[c] = v;
-            }
-        }
-        // Finite and not negative, checked branch-free; the slow search only names the culprit.
-        let valid = |v: f32| v >= 0.0 && v < f32::INFINITY;
-        if !(sigma.iter().all(|&v| valid(v)) && emission.iter().all(|e| valid(e[0]) & valid(e[1]) & valid(e[2]))) {
-            let (i, c, v) = (0..n).flat_map(|i| (0..4).map(move |c| (i, c))).map(|(i, c)| (i, c, if c < 3 { emission[i][c] } else { sigma[i] })).find(|&(_, _, v)| !valid(v)).expect("an invalid value");
-            return Err(self.frame_err(brick, 0, format!("{} {v} at block {i}", if c < 3 { "emission" } else { "extinction" })));
-        }
-        let normal: Vec<[f32; 3]> = raw[8 * n..10 * n].chunks_exact(2).map(|b| normals[u16::from_le_bytes([b[0], b[1]]) as usize]).collect();
-        Ok(BrickVoxels { emission, sigma, normal })
+        BrickVoxels::from_frame(raw, n).map_err(|(plane, i, v)| self.frame_err(brick, 0, format!("{} {v} at block {i}", if plane < 3 { "emission" } else { "extinction" })))
     }
 
     /// Attenuation toward lattice direction `d` of every block of a brick.
@@ -226,5 +278,44 @@ impl FvFile {
             self.voxels(i as u64)?;
         }
         Ok(frames)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A frame of `n` blocks with the given halves per plane (emission r, g, b, extinction),
+    /// normals zero.
+    fn frame(planes: [&[u16]; 4]) -> Vec<u8> {
+        let n = planes[0].len();
+        let mut raw: Vec<u8> = planes.iter().flat_map(|p| p.iter().flat_map(|h| h.to_le_bytes())).collect();
+        raw.extend(std::iter::repeat_n(0u8, 2 * n));
+        raw
+    }
+
+    #[test]
+    fn a_voxel_frame_is_read_back_and_its_active_blocks_listed() {
+        // Block 0 dark (+0 and -0), 1 a subnormal red, 2 one in green, 3 dark with extinction.
+        let raw = frame([&[0x0000, 0x0001, 0x0000, 0x8000], &[0x8000, 0x0000, 0x3c00, 0x0000], &[0, 0, 0, 0], &[0x3800, 0x0000, 0x4000, 0x3c00]]);
+        let v = BrickVoxels::from_frame(raw, 4).unwrap();
+        assert_eq!(v.active(), &[1, 2]);
+        assert_eq!(v.emission(2), [0.0, 1.0, 0.0]);
+        assert_eq!(v.emission(1)[0], half::f16::from_bits(1).to_f32());
+        assert_eq!([v.sigma(0), v.sigma(2), v.sigma(3)], [0.5, 2.0, 1.0]);
+        assert_eq!(v.normal(0), normal_table()[0]);
+        assert_eq!(v.bytes(), 40 + 8);
+    }
+
+    #[test]
+    fn a_voxel_frame_with_a_value_not_finite_or_negative_is_refused_by_plane_and_block() {
+        for (h, plane, block) in [(0x7e00u16, 3, 2), (0x7c00, 0, 1), (0xbc00, 2, 3), (0xfc00, 1, 0), (0x8001, 3, 1)] {
+            let mut planes = [[0u16; 4]; 4];
+            planes[plane][block] = h;
+            let raw = frame([&planes[0], &planes[1], &planes[2], &planes[3]]);
+            let Err((p, i, v)) = BrickVoxels::from_frame(raw, 4) else { panic!("{h:#x} accepted") };
+            assert_eq!((p, i), (plane, block), "{h:#x}");
+            assert!(!(v.is_finite() && v >= 0.0), "{h:#x} named as {v}");
+        }
     }
 }

@@ -91,12 +91,12 @@ fn level_zero_from_the_file_equals_the_in_memory_model_within_quantisation() {
             let vox = f.voxels(brick).unwrap();
             let sigma = fv.sigma[r] as f64;
             // Half floats: 11 significant bits, subnormal steps of 2^-24.
-            assert!((vox.sigma[local] as f64 - sigma).abs() <= sigma * 1e-3 + 3e-8, "extinction at {c:?}");
+            assert!((vox.sigma(local) as f64 - sigma).abs() <= sigma * 1e-3 + 3e-8, "extinction at {c:?}");
             for k in 0..3 {
-                assert!((vox.emission[local][k] as f64 - want_e[k]).abs() <= want_e[k] * 1e-3 + 1e-7, "emission at {c:?}");
+                assert!((vox.emission(local)[k] as f64 - want_e[k]).abs() <= want_e[k] * 1e-3 + 1e-7, "emission at {c:?}");
             }
             let n = fv.normal[r];
-            let m = vox.normal[local];
+            let m = vox.normal(local);
             if n != [0.0; 3] {
                 assert!(n[0] * m[0] + n[1] * m[1] + n[2] * m[2] > 0.995, "normal at {c:?}");
             }
@@ -135,7 +135,7 @@ fn denser_sets_store_the_march_along_each_direction() {
             let c = fv.coord(r);
             let brick = f.layout.brick_index(0, [c[0] as u64 / 8, c[1] as u64 / 8, c[2] as u64 / 8]);
             let local = c[0] % 8 + 8 * (c[1] % 8 + 8 * (c[2] % 8));
-            if f.voxels(brick).unwrap().emission[local] == [0.0; 3] {
+            if f.voxels(brick).unwrap().emission(local) == [0.0; 3] {
                 continue;
             }
             for d in (r % 5..set.count()).step_by(11) {
@@ -154,7 +154,8 @@ fn denser_sets_store_the_march_along_each_direction() {
         for d in 0..set.count() {
             assert_eq!(*cache.tau(brick, d).unwrap(), f.tau_plane(brick, d).unwrap(), "direction {d}");
         }
-        assert_eq!(cache.voxels(brick).unwrap().sigma, f.voxels(brick).unwrap().sigma);
+        let (a, b) = (cache.voxels(brick).unwrap(), f.voxels(brick).unwrap());
+        assert!((0..a.len()).all(|i| a.sigma(i) == b.sigma(i)) && a.active() == b.active());
         // The paper's directions within the denser set hold the paper's values.
         let paper = Set::PAPER;
         for d in [0, 4, 13, 25] {
@@ -220,7 +221,7 @@ fn the_hierarchy_filters_do_what_they_say() {
                 return Some(([0.0; 3], vec![0.0; COUNT]));
             }
             let local = (c[0] % 8 + 8 * (c[1] % 8 + 8 * (c[2] % 8))) as usize;
-            let e = f.voxels(i).unwrap().emission[local];
+            let e = f.voxels(i).unwrap().emission(local);
             Some((e, (0..COUNT).map(|d| f.attenuation(i, d).unwrap()[local]).collect()))
         };
         let d1 = f.layout.level_dims[1];

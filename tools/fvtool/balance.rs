@@ -42,7 +42,7 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
             if file.entries[b as usize].is_empty() {
                 return Ok(0);
             }
-            Ok(file.voxels(b)?.emission.iter().filter(|e| **e != [0.0; 3]).count() as u64)
+            Ok(file.voxels(b)?.active().len() as u64)
         })
         .collect::<Result<_, freevoxel::store::reader::ReadError>>()?;
     bar.finish_and_clear();
