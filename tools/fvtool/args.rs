@@ -458,6 +458,10 @@ pub struct RenderArgs {
     /// animated GIF when the output ends in .gif. The brick cache is kept between frames.
     #[arg(long)]
     pub orbit: Option<usize>,
+    /// .fv input: render the same view N times, keeping the brick cache, and write the last
+    /// frame (for timing warm frames: `seconds_warm_frame_median` in the statistics).
+    #[arg(long)]
+    pub repeat: Option<usize>,
     /// .fv input: loader threads.
     #[arg(long, default_value_t = 1)]
     pub loaders: usize,
@@ -522,6 +526,7 @@ pub struct RenderJob {
     pub cache_bytes: u64,
     pub loaders: usize,
     pub orbit: Option<usize>,
+    pub repeat: Option<usize>,
     pub kernel_sigma: f64,
     pub step: f64,
     pub float_out: Option<PathBuf>,
@@ -620,6 +625,14 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
             bail!("--orbit turns the orbit camera; it does not combine with --eye");
         }
     }
+    if let Some(n) = a.repeat {
+        if n == 0 || n > 3600 {
+            bail!("--repeat {n}: between 1 and 3600 frames");
+        }
+        if a.orbit.is_some() {
+            bail!("--repeat renders one view again and again; it does not combine with --orbit");
+        }
+    }
     if a.loaders == 0 || a.loaders > 64 {
         bail!("--loaders {}: must be between 1 and 64", a.loaders);
     }
@@ -656,8 +669,8 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         if !input.is_fv() {
             bail!("--part shares out the bricks of a .fv file (fvtool pack the volume first)");
         }
-        if a.orbit.is_some() {
-            bail!("--part writes the partial image of one frame; it does not combine with --orbit");
+        if a.orbit.is_some() || a.repeat.is_some() {
+            bail!("--part writes the partial image of one frame; it does not combine with --orbit or --repeat");
         }
         if a.float_out.is_some() || a.png16 {
             bail!("--part writes a partial image; give --float-out and --png16 to fvtool composite");
@@ -682,6 +695,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         cache_bytes: a.cache_mb << 20,
         loaders: a.loaders,
         orbit: a.orbit,
+        repeat: a.repeat,
         kernel_sigma: a.kernel_sigma,
         step: a.step,
         float_out: a.float_out.clone(),

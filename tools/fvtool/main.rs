@@ -85,6 +85,9 @@ fn render_cmd(a: RenderArgs) -> Result<()> {
     if job.orbit.is_some() {
         bail!("--orbit renders .fv files (fvtool pack the volume first)");
     }
+    if job.repeat.is_some() {
+        bail!("--repeat renders .fv files (fvtool pack the volume first)");
+    }
     let mut reader = job.input.open()?;
     let vol = Volume::read_all(reader.as_mut()).with_context(|| format!("reading {}", job.input.label))?;
     run_render(&vol, &job)
@@ -181,7 +184,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         (None, p) => p.unwrap_or(Part::WHOLE),
     };
     let root = cluster.is_none_or(|c| c.is_root());
-    let frames = job.orbit.unwrap_or(1);
+    let frames = job.orbit.or(job.repeat).unwrap_or(1);
     let bar = if root { progress_bar(0, "render") } else { ProgressBar::hidden() };
     let b2 = bar.clone();
     let progress = freevoxel::render::pipeline::Progress(std::sync::Arc::new(move |done, total| {
@@ -222,7 +225,9 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         }
         let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
         frame_seconds.push(t.elapsed().as_secs_f64());
-        if frames == 1 {
+        if job.repeat.is_some() && i + 1 < frames {
+            // Only the last of the repeated frames is written.
+        } else if frames == 1 || job.repeat.is_some() {
             write_image(&job.output, &img, job.png_depth)?;
             if let Some(f) = &job.float_out {
                 write_float(f, &img)?;
