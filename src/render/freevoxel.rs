@@ -12,7 +12,7 @@
 
 use super::camera::Camera;
 use super::light::Lighting;
-use super::splat::{splat, Film, Footprint, Kernel, RayKernel, CUTOFF};
+use super::splat::{splat, Film, Footprint, Kernel, RayKernel, Shape, CUTOFF};
 use crate::model::attenuation::FreeVoxels;
 use crate::model::directions::{DirectionWeights, Lookup, Set};
 use crate::model::volume::VolumeInfo;
@@ -122,6 +122,8 @@ pub struct FrameContext<'a> {
     /// Orthographic, eye inside: optical depth from the eye plane, over the image.
     near_map: Option<NearMap>,
     ortho_inside: bool,
+    /// Orthographic: the footprint shape of the blocks of each level (2^l voxels wide).
+    ortho_shapes: Vec<Shape>,
 }
 
 /// A refined field with its coarser levels (for the blocks of coarser octree levels).
@@ -207,6 +209,33 @@ pub fn voxel_centre(info: &VolumeInfo, c: [usize; 3]) -> DVec3 {
         info.origin[1] + (c[1] as f64 + 0.5) * info.spacing[1],
         info.origin[2] + (c[2] as f64 + 0.5) * info.spacing[2],
     )
+}
+
+/// The exponent `l` of `x = 2^l` (`l >= 0`), if `x` is one.
+#[inline]
+fn power_of_two(x: f64) -> Option<u32> {
+    let bits = x.to_bits();
+    (x >= 1.0 && x.is_finite() && bits & ((1u64 << 52) - 1) == 0).then(|| ((bits >> 52) - 1023) as u32)
+}
+
+/// The screen covariance (pixels^2) of a Gaussian of per-axis world variances `v` at world
+/// point `p`: the camera's Jacobian applied to it.
+#[inline]
+fn screen_cov(cam: &Camera, p: DVec3, v: [f64; 3]) -> [f64; 3] {
+    let j = cam.jacobian(p);
+    [
+        j[0].x * j[0].x * v[0] + j[0].y * j[0].y * v[1] + j[0].z * j[0].z * v[2],
+        j[0].x * j[1].x * v[0] + j[0].y * j[1].y * v[1] + j[0].z * j[1].z * v[2],
+        j[1].x * j[1].x * v[0] + j[1].y * j[1].y * v[1] + j[1].z * j[1].z * v[2],
+    ]
+}
+
+/// Per-axis world variances of the kernel of a block `scale` voxels wide.
+#[inline]
+fn kernel_variances(info: &VolumeInfo, opts: &SplatOptions, scale: f64) -> [f64; 3] {
+    let s = info.spacing;
+    let k = opts.kernel_sigma * scale;
+    [(k * s[0]).powi(2), (k * s[1]).powi(2), (k * s[2]).powi(2)]
 }
 
 /// A world direction expressed in index space (steps of one voxel per unit), normalised.
@@ -337,7 +366,9 @@ impl<'a> FrameContext<'a> {
             (Some((_, w)), Attenuation::Lattice(_)) if plane_cuts => Some(NearMap::build(info, camera, set, w, sigma_at)),
             _ => None,
         };
-        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts })
+        // The orthographic Jacobian is the same everywhere (any point will do).
+        let ortho_shapes = if camera.is_perspective() { Vec::new() } else { (0..32).map(|l| Shape::of(screen_cov(camera, camera.eye, kernel_variances(info, opts, (1u64 << l) as f64)))).collect() };
+        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts, ortho_shapes })
     }
 
     /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
@@ -398,9 +429,7 @@ impl<'a> FrameContext<'a> {
         if z <= 1e-9 * info.min_spacing() {
             return None; // behind the eye
         }
-        let s = info.spacing;
-        let k = self.opts.kernel_sigma * b.scale;
-        let v = [(k * s[0]).powi(2), (k * s[1]).powi(2), (k * s[2]).powi(2)];
+        let v = kernel_variances(info, self.opts, b.scale);
         let reach = CUTOFF * v[0].max(v[1]).max(v[2]).sqrt();
         // Near the eye (the kernel spans more than about 8 degrees) the projection is not
         // linear over the kernel: integrate along each pixel's ray instead.
@@ -408,13 +437,12 @@ impl<'a> FrameContext<'a> {
         let screen_kernel = if near {
             None
         } else {
-            let j = cam.jacobian(centre);
-            let cov = [
-                j[0].x * j[0].x * v[0] + j[0].y * j[0].y * v[1] + j[0].z * j[0].z * v[2],
-                j[0].x * j[1].x * v[0] + j[0].y * j[1].y * v[1] + j[0].z * j[1].z * v[2],
-                j[1].x * j[1].x * v[0] + j[1].y * j[1].y * v[1] + j[1].z * j[1].z * v[2],
-            ];
-            let footprint = Footprint { cx: px, cy: py, cov };
+            // Orthographic: one shape per level, computed once a frame.
+            let shape = match power_of_two(b.scale).and_then(|l| self.ortho_shapes.get(l as usize)) {
+                Some(sh) => *sh,
+                None => Shape::of(screen_cov(cam, centre, v)),
+            };
+            let footprint = Footprint { cx: px, cy: py, shape };
             if !footprint.touches(cam.width, cam.height) {
                 return None;
             }
@@ -602,4 +630,29 @@ pub fn render(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions, order: Opti
         out.merge(f);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn powers_of_two_are_recognised_and_nothing_else() {
+        assert_eq!([1.0, 2.0, 4.0, 1024.0, 2f64.powi(40)].map(power_of_two), [Some(0), Some(1), Some(2), Some(10), Some(40)]);
+        assert!([0.5, 3.0, 0.0, -2.0, 1.5, f64::INFINITY, f64::NAN].iter().all(|&x| power_of_two(x).is_none()));
+    }
+
+    #[test]
+    fn the_orthographic_footprint_is_the_same_everywhere() {
+        let info = VolumeInfo { dims: [40, 30, 20], spacing: [1.0, 0.7, 1.6], origin: [2.0, -3.0, 1.0] };
+        let cam = Camera::orbit(&info, 33.0, 21.0, 1.0, None, 96, 80);
+        let opts = SplatOptions::default();
+        for l in 0..4 {
+            let v = kernel_variances(&info, &opts, (1u64 << l) as f64);
+            let a = screen_cov(&cam, cam.eye, v);
+            for p in [DVec3::new(0.0, 0.0, 0.0), DVec3::new(50.0, -20.0, 7.0), DVec3::new(-9.0, 33.0, 60.0)] {
+                assert_eq!(screen_cov(&cam, p, v), a, "level {l} at {p}");
+            }
+        }
+    }
 }

@@ -60,9 +60,11 @@ impl Film {
 #[inline]
 pub fn to_fixed(v: f64) -> u64 {
     debug_assert!(v >= 0.0 || v.is_nan(), "negative contribution {v}");
-    // Round half up (v >= 0), without the libm call of f64::round. `as` saturates and maps
-    // NaN to 0; both are outside the model anyway.
-    (v * FIXED_SCALE + 0.5) as u64
+    // Round half up (v >= 0), without the libm call of f64::round. Through i64: x86-64 has no
+    // direct conversion to u64 (a branch and two conversions otherwise); every value below
+    // the overflow bound above fits. `as` saturates and maps NaN to 0, and negative values
+    // are held at 0; all are outside the model anyway.
+    (v * FIXED_SCALE + 0.5).max(0.0) as i64 as u64
 }
 
 /// `x.floor() as i64` without the library call the baseline x86-64 target makes for `floor`
@@ -88,22 +90,52 @@ pub fn ceil_i64(x: f64) -> i64 {
     }
 }
 
-/// A projected footprint: centre in continuous pixel coordinates and 2x2 covariance (pixels^2).
+/// What a footprint's weights need of its 2x2 covariance (pixels^2), computed once: under an
+/// orthographic camera every block of a level has the same one.
+#[derive(Clone, Copy, Debug)]
+pub struct Shape {
+    /// Covariance [xx, xy, yy].
+    pub cov: [f64; 3],
+    det: f64,
+    /// The inverse covariance [xx, xy, yy].
+    inv: [f64; 3],
+    /// Half-extents of the cutoff box (pixels).
+    ex: f64,
+    ey: f64,
+    /// exp(-inv xx), exp(-inv yy), exp(-inv xy): the weights' recurrences' constant factors.
+    step: f64,
+    col_step: f64,
+    ratio_step: f64,
+}
+
+impl Shape {
+    pub fn of(cov: [f64; 3]) -> Shape {
+        let [a, b, c] = cov;
+        let det = a * c - b * b;
+        let inv = [c / det, -b / det, a / det];
+        Shape { cov, det, inv, ex: CUTOFF * a.sqrt(), ey: CUTOFF * c.sqrt(), step: (-inv[0]).exp(), col_step: (-inv[2]).exp(), ratio_step: (-inv[1]).exp() }
+    }
+}
+
+/// A projected footprint: centre in continuous pixel coordinates and its shape.
 #[derive(Clone, Copy, Debug)]
 pub struct Footprint {
     pub cx: f64,
     pub cy: f64,
-    /// Covariance [xx, xy, yy].
-    pub cov: [f64; 3],
+    pub shape: Shape,
 }
 
 impl Footprint {
+    /// At `(cx, cy)` with covariance `cov` ([xx, xy, yy], pixels^2).
+    pub fn new(cx: f64, cy: f64, cov: [f64; 3]) -> Footprint {
+        Footprint { cx, cy, shape: Shape::of(cov) }
+    }
+
     /// Pixel rectangle `[x0, x1) x [y0, y1)` of centres within the cutoff (may lie partly
     /// outside the image).
     #[inline]
     pub fn extent(&self) -> (i64, i64, i64, i64) {
-        let ex = CUTOFF * self.cov[0].sqrt();
-        let ey = CUTOFF * self.cov[2].sqrt();
+        let (ex, ey) = (self.shape.ex, self.shape.ey);
         // Pixel i has its centre at i + 0.5.
         let x0 = ceil_i64(self.cx - ex - 0.5);
         let x1 = floor_i64(self.cx + ex - 0.5) + 1;
@@ -135,11 +167,11 @@ impl Footprint {
 /// grid gives all its weight to the pixel under its centre. `scratch` holds the weights.
 #[inline]
 pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mut Vec<f64>, mut f: impl FnMut(usize, f64)) {
-    let [a, b, c] = fp.cov;
-    let det = a * c - b * b;
+    let sh = &fp.shape;
+    let det = sh.det;
     let (x0, x1, y0, y1) = fp.extent();
     if det > 0.0 && x0 < x1 && y0 < y1 {
-        let (ia, ib, ic) = (c / det, -b / det, a / det);
+        let [ia, ib, ic] = sh.inv;
         let cut2 = CUTOFF * CUTOFF;
         scratch.clear();
         let mut total = 0.0;
@@ -152,11 +184,11 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
         // row); rows restart from an exact exp every ROW_RESTART rows, so the relative error
         // stays near 1e-14.
         const ROW_RESTART: i64 = 4;
-        let step = (-ia).exp();
+        let step = sh.step;
         let dx0 = x0 as f64 + 0.5 - fp.cx;
         // Per row: w0(y + 1) / w0(y) = exp(-0.5 * (2 ib dx0 + ic (2 dy + 1))), itself changing
         // by exp(-ic) a row; the row's ratio changes by exp(-ib) a row.
-        let (col_step, ratio_step) = ((-ic).exp(), (-ib).exp());
+        let (col_step, ratio_step) = (sh.col_step, sh.ratio_step);
         let (mut w_row, mut w_row_ratio, mut ratio_row) = (0.0, 0.0, 0.0);
         for y in y0..y1 {
             let dy = y as f64 + 0.5 - fp.cy;
@@ -304,7 +336,7 @@ mod tests {
         let mut scratch = Vec::new();
         for (cx, cy, s) in [(10.3, 11.7, 1.3), (10.5, 10.5, 0.05), (11.99, 12.01, 2.5)] {
             let mut f = Film::new(24, 24);
-            let fp = Footprint { cx, cy, cov: [s * s, 0.2 * s * s, s * s] };
+            let fp = Footprint::new(cx, cy, [s * s, 0.2 * s * s, s * s]);
             splat(&mut f, &Kernel::Screen { footprint: fp, area: 1.0 }, [0.75, 0.0, 0.0], &mut scratch);
             assert!((total(&f) - 0.75).abs() < 1e-8, "{cx} {cy} {s}: {}", total(&f));
         }
@@ -317,7 +349,7 @@ mod tests {
         let mut scratch = Vec::new();
         for y in 0..20 {
             for x in 0..20 {
-                let fp = Footprint { cx: x as f64 + 0.5, cy: y as f64 + 0.5, cov: [0.36, 0.0, 0.36] };
+                let fp = Footprint::new(x as f64 + 0.5, y as f64 + 0.5, [0.36, 0.0, 0.36]);
                 splat(&mut f, &Kernel::Screen { footprint: fp, area: 1.0 }, [1.0; 3], &mut scratch);
             }
         }
@@ -330,7 +362,7 @@ mod tests {
         // Round, elongated and tilted footprints, small and large, at odd sub-pixel centres.
         let mut scratch = Vec::new();
         for (k, cov) in [[0.3, 0.0, 0.3], [1.7, 0.4, 0.9], [6.0, -5.2, 5.0], [0.05, 0.0, 0.05], [12.0, 3.0, 2.0], [2.0, 1.9, 2.0]].into_iter().enumerate() {
-            let fp = Footprint { cx: 20.37 + k as f64 * 0.11, cy: 19.81 - k as f64 * 0.07, cov };
+            let fp = Footprint::new(20.37 + k as f64 * 0.11, 19.81 - k as f64 * 0.07, cov);
             let [a, b, c] = cov;
             let det = a * c - b * b;
             let (ia, ib, ic) = (c / det, -b / det, a / det);
