@@ -11,7 +11,8 @@ VTK as the float32 NRRD that `fvtool convert` writes, so both read the same samp
 transfer function is the one stored in the packed file (relative presets resolved). VTK's time
 is the median of `runs` calls of Render() after a first one (which builds its tables); ours is
 the median over `runs` whole `fvtool render X.fv` commands (open, select, read, decode, splat,
-write), with the render stage alone beside it."""
+write), with the render stage alone beside it, and the warm-frame median of `fvtool render
+--repeat` (the same view again, brick cache kept: what VTK's repeated calls measure)."""
 import argparse, json, math, os, statistics, subprocess, sys, time
 
 import numpy as np
@@ -151,9 +152,9 @@ def main():
     m = json.loads(sh([fv, "compare", ref, vtk_pfm, "--json"]))
     proj = "perspective" if a.perspective else "orthographic"
     print(f"`{os.path.basename(a.volume)}`, tf `{a.tf}`, {a.size}^2, {proj}, azimuth {az}, elevation {el}; VTK {vtk.vtkVersion.GetVTKVersion()}, sample distance {a.sample_distance}\n")
-    print("| renderer | PSNR dB | FLIP | bytes read | median s (render stage) | median s (whole command) | VTK / this |")
-    print("|---|---|---|---|---|---|---|")
-    print(f"| VTK fixed-point ray caster (first call {vtk_first:.2f} s) | {m['psnr']:.2f} | {m['flip']:.4f} | - | {vtk_med:.3f} | - | 1.00 |")
+    print("| renderer | PSNR dB | FLIP | bytes read | median s (render stage) | median s (whole command) | VTK / this (whole) | warm frame s | VTK / this (warm) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"| VTK fixed-point ray caster (first call {vtk_first:.2f} s) | {m['psnr']:.2f} | {m['flip']:.4f} | - | {vtk_med:.3f} | - | 1.00 | {vtk_med:.3f} | 1.00 |")
     for lp in a.lod.split(","):
         stats = os.path.join(a.out, f"lod{lp}.json")
         pfm = os.path.join(a.out, f"lod{lp}.pfm")
@@ -165,7 +166,11 @@ def main():
             stage.append(s["seconds_render"] + s["seconds_select"])
         m = json.loads(sh([fv, "compare", ref, pfm, "--json"]))
         ws, ss = statistics.median(whole), statistics.median(stage)
-        print(f"| FreeVoxel .fv, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} |")
+        # Warm frames: the same view again with the brick cache kept, as VTK's repeated
+        # Render() calls are (the first call, which builds VTK's tables, is not counted).
+        sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"lod{lp}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + view)
+        warm = json.load(open(stats))["seconds_warm_frame_median"]
+        print(f"| FreeVoxel .fv, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f} | {vtk_med / warm:.2f} |")
 
 
 if __name__ == "__main__":

@@ -658,22 +658,28 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
 /// takes the extinction-weighted mean *transmittance* of the cells it covers (its emitters are
 /// where its material is, and the mean of `exp(-tau)`, not of `tau`, is what keeps the light
 /// of a block whose front hides its back), as the energy-preserving filter does for stored
-/// attenuation. Level `k` of the result has cells `2^(k + 1)` of the field's wide; cells with
-/// no material take the plain mean. Stops at a single cell, or after `max_levels` levels.
+/// attenuation. Level `k` of the result has cells `2^(k + 1)` of the field's wide. Cells with
+/// no material get 0: no block reads them (a block with light has material, and blocks of a
+/// coarser level read their own cell's centre), so only cells with material cost an
+/// exponential. Stops at a single cell, or after `max_levels` levels.
 pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauField> {
-    // Per cell of the level being built: (sum of weight * transmittance, sum of weight, sum of
-    // transmittance, count); each level is built from the one below, planes in parallel.
-    fn halve(dims: [usize; 3], at: &(dyn Fn(usize) -> [f32; 4] + Sync)) -> ([usize; 3], Vec<[f32; 4]>) {
+    // Per cell of the level being built: (sum of weight * transmittance, sum of weight); each
+    // level from the one below, planes of the new level in parallel, children added in
+    // storage order.
+    // `at(i)` gives cell i's pair, or None without material.
+    fn halve(dims: [usize; 3], at: impl Fn(usize) -> Option<[f32; 2]> + Sync) -> ([usize; 3], Vec<[f32; 2]>) {
         let nd = dims.map(|n| n.div_ceil(2));
-        let mut next = vec![[0f32; 4]; nd[0] * nd[1] * nd[2]];
+        let mut next = vec![[0f32; 2]; nd[0] * nd[1] * nd[2]];
         next.par_chunks_mut(nd[0] * nd[1]).enumerate().for_each(|(z2, plane)| {
             for z in 2 * z2..(2 * z2 + 2).min(dims[2]) {
                 for y in 0..dims[1] {
+                    let row = dims[0] * (y + dims[1] * z);
+                    let out = &mut plane[nd[0] * (y / 2)..][..nd[0]];
                     for x in 0..dims[0] {
-                        let a = at(x + dims[0] * (y + dims[1] * z));
-                        let n = &mut plane[x / 2 + nd[0] * (y / 2)];
-                        for k in 0..4 {
-                            n[k] += a[k];
+                        if let Some(a) = at(row + x) {
+                            let n = &mut out[x / 2];
+                            n[0] += a[0];
+                            n[1] += a[1];
                         }
                     }
                 }
@@ -681,22 +687,16 @@ pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauFie
         });
         (nd, next)
     }
-    let finish = |dims: [usize; 3], acc: &[[f32; 4]]| TauField {
-        dims,
-        data: acc.iter().map(|a| -(if a[1] > 0.0 { a[0] / a[1] } else { a[2] / a[3] }).max(1e-30).ln()).collect(),
-    };
+    let finish = |dims: [usize; 3], acc: &[[f32; 2]]| TauField { dims, data: acc.par_iter().map(|a| if a[1] > 0.0 { -(a[0] / a[1]).max(1e-30).ln() } else { 0.0 }).collect() };
     let mut levels = Vec::new();
     if field.dims.iter().all(|&n| n <= 1) || max_levels == 0 {
         return levels;
     }
-    let (mut dims, mut acc) = halve(field.dims, &|i| {
-        let tr = (-field.data[i]).exp();
-        [sigma[i] * tr, sigma[i], tr, 1.0]
-    });
+    let (mut dims, mut acc) = halve(field.dims, |i| (sigma[i] > 0.0).then(|| [sigma[i] * (-field.data[i]).exp(), sigma[i]]));
     levels.push(finish(dims, &acc));
     while dims.iter().any(|&n| n > 1) && levels.len() < max_levels {
-        let prev = acc;
-        (dims, acc) = halve(dims, &|i| prev[i]);
+        let below = acc;
+        (dims, acc) = halve(dims, |i| (below[i][1] > 0.0).then_some(below[i]));
         levels.push(finish(dims, &acc));
     }
     levels
@@ -1283,12 +1283,20 @@ mod tests {
         assert!((levels[0].data[0] - 4.0).abs() < 1e-5);
         // Odd dims round up and end at one cell.
         let f = TauField { dims: [5, 3, 1], data: vec![1.0; 15] };
-        let l = coarsen(&f, &[0.0; 15], usize::MAX);
+        let mut sigma = [0.0; 15];
+        sigma[14] = 0.5;
+        let l = coarsen(&f, &sigma, usize::MAX);
         assert_eq!(l.iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1], [1, 1, 1]]);
         // As many levels as asked for, the same ones.
-        assert_eq!(coarsen(&f, &[0.0; 15], 2).iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1]]);
-        assert!(coarsen(&f, &[0.0; 15], 0).is_empty());
-        assert!(l.iter().all(|l| l.data.iter().all(|&v| (v - 1.0).abs() < 1e-6)));
+        assert_eq!(coarsen(&f, &sigma, 2).iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1]]);
+        assert!(coarsen(&f, &sigma, 0).is_empty());
+        // The cells over the material (the last one) keep its depth; the others, never read,
+        // are 0.
+        for lv in &l {
+            let last = lv.data.len() - 1;
+            assert!((lv.data[last] - 1.0).abs() < 1e-6, "{:?}", lv.data);
+            assert!(lv.data[..last].iter().all(|&v| v == 0.0), "{:?}", lv.data);
+        }
     }
 
     #[test]
