@@ -138,6 +138,11 @@ trait Filtering: Sync {
     fn stores(&self, r: &Self::Rec) -> bool;
     fn add(&self, acc: &mut Self::Acc, child: &Self::Rec);
     fn finish(&self, acc: &Self::Acc) -> Self::Rec;
+    /// Whether a record that stores nothing also counts for nothing in its parent, so that
+    /// levels can be fed only their records that store something.
+    fn sparse(&self) -> bool;
+    /// Whether an accumulator has had nothing but such records (its parent stores nothing).
+    fn blank(&self, acc: &Self::Acc) -> bool;
 }
 
 /// A pyramid of levels fed with level-0 slices in either z order; completed slabs come out
@@ -147,6 +152,7 @@ struct Pyramid<F: Filtering> {
     brick: usize,
     levels: Vec<Level<F::Acc>>,
     parent_scratch: Vec<F::Rec>,
+    idx_scratch: Vec<u32>,
 }
 
 type Emit<'a> = dyn FnMut(usize, usize, &[u8]) + 'a;
@@ -163,7 +169,7 @@ impl<F: Filtering> Pyramid<F> {
                 Level { dims, slab: None, slab_buf: Vec::new(), parent: None, acc: vec![F::Acc::default(); parent_len] }
             })
             .collect();
-        Pyramid { filter, brick: layout.brick as usize, levels, parent_scratch: Vec::new() }
+        Pyramid { filter, brick: layout.brick as usize, levels, parent_scratch: Vec::new(), idx_scratch: Vec::new() }
     }
 
     /// Feeds slice `z` of level `l`.
@@ -209,32 +215,38 @@ impl<F: Filtering> Pyramid<F> {
     /// Feeds slice `z` of level 0 given only its records at `idx` (the rest are default and
     /// neither stored nor counted by the filter: only for filters where that holds).
     fn push_sparse(&mut self, z: usize, idx: &[u32], recs: &[F::Rec], emit: &mut Emit) {
+        self.push_sparse_at(0, z, idx, recs, emit);
+    }
+
+    fn push_sparse_at(&mut self, l: usize, z: usize, idx: &[u32], recs: &[F::Rec], emit: &mut Emit) {
         let b = self.brick;
         let k = self.filter.stored_len();
-        let [nx, ny, _] = self.levels[0].dims;
+        let [nx, ny, _] = self.levels[l].dims;
         let s = z / b;
-        if self.levels[0].slab != Some(s) {
-            self.flush_slab(0, emit);
-            let lv = &mut self.levels[0];
+        if self.levels[l].slab != Some(s) {
+            self.flush_slab(l, emit);
+            let lv = &mut self.levels[l];
             lv.slab = Some(s);
             lv.slab_buf.clear();
             lv.slab_buf.resize(nx * ny * b * k, 0);
         }
         let o = (z % b) * nx * ny * k;
         let filter = &self.filter;
-        let lv = &mut self.levels[0];
+        let lv = &mut self.levels[l];
         for (&i, r) in idx.iter().zip(recs) {
-            let at = o + i as usize * k;
-            filter.store(r, &mut lv.slab_buf[at..at + k]);
-        }
-        if self.levels.len() > 1 {
-            let pz = z / 2;
-            if self.levels[0].parent != Some(pz) {
-                self.flush_parent(0, emit);
-                self.levels[0].parent = Some(pz);
+            if filter.stores(r) {
+                let at = o + i as usize * k;
+                filter.store(r, &mut lv.slab_buf[at..at + k]);
             }
-            let pnx = self.levels[1].dims[0];
-            let lv = &mut self.levels[0];
+        }
+        if l + 1 < self.levels.len() {
+            let pz = z / 2;
+            if self.levels[l].parent != Some(pz) {
+                self.flush_parent(l, emit);
+                self.levels[l].parent = Some(pz);
+            }
+            let pnx = self.levels[l + 1].dims[0];
+            let lv = &mut self.levels[l];
             for (&i, r) in idx.iter().zip(recs) {
                 let (x, y) = (i as usize % nx, i as usize / nx);
                 self.filter.add(&mut lv.acc[x / 2 + pnx * (y / 2)], r);
@@ -246,11 +258,26 @@ impl<F: Filtering> Pyramid<F> {
         let Some(pz) = self.levels[l].parent.take() else { return };
         let mut parent = std::mem::take(&mut self.parent_scratch);
         parent.clear();
-        for a in self.levels[l].acc.iter_mut() {
-            parent.push(self.filter.finish(a));
-            *a = F::Acc::default();
+        if self.filter.sparse() {
+            // Only the parents with something in them: the rest store and count nothing.
+            let mut idx = std::mem::take(&mut self.idx_scratch);
+            idx.clear();
+            for (i, a) in self.levels[l].acc.iter_mut().enumerate() {
+                if !self.filter.blank(a) {
+                    idx.push(i as u32);
+                    parent.push(self.filter.finish(a));
+                    *a = F::Acc::default();
+                }
+            }
+            self.push_sparse_at(l + 1, pz, &idx, &parent, emit);
+            self.idx_scratch = idx;
+        } else {
+            for a in self.levels[l].acc.iter_mut() {
+                parent.push(self.filter.finish(a));
+                *a = F::Acc::default();
+            }
+            self.push(l + 1, pz, &parent, emit);
         }
-        self.push(l + 1, pz, &parent, emit);
         self.parent_scratch = parent;
     }
 
@@ -318,6 +345,13 @@ impl Filtering for VoxelFilter {
         // Extinction: the mean over the block's 8 child cells (outside the volume counts as 0).
         VoxelRec { e: [(a.e[0] / 4.0) as f32, (a.e[1] / 4.0) as f32, (a.e[2] / 4.0) as f32], sigma: (a.sigma / 8.0) as f32, n }
     }
+    fn sparse(&self) -> bool {
+        // A record without extinction has no emission and adds zeros.
+        true
+    }
+    fn blank(&self, a: &VoxelAcc) -> bool {
+        a.sigma == 0.0 && a.e == [0.0; 3] && a.nw == [0.0; 3]
+    }
 }
 
 /// Attenuation record for one direction: optical depth, attenuation (computed only where the
@@ -380,6 +414,13 @@ impl Filtering for AttFilter {
             Filter::Geometric => AttRec { tau: mean_tau, a: if w > 0.0 { (-mean_tau).exp() } else { 0.0 }, w },
         }
     }
+    fn sparse(&self) -> bool {
+        // The geometric mean counts every child, emitting or not.
+        self.0 == Filter::EnergyPreserving
+    }
+    fn blank(&self, a: &AttAcc) -> bool {
+        a.w == 0.0 && a.wa == 0.0
+    }
 }
 
 /// Gathers brick `bx, by` of a slab (slice-major records of `k` bytes) into block order,
@@ -420,7 +461,8 @@ fn compress(raw: &[u8], level: i32) -> Vec<u8> {
 }
 
 fn quantise(v: f64, q: Quant) -> u16 {
-    (v.clamp(0.0, 1.0) * q.max()).round() as u16
+    // Round half up without the library call of f64::round (the value is not negative).
+    (v.clamp(0.0, 1.0) * q.max() + 0.5) as u16
 }
 
 /// Packs `reader` with `tf` (resolved) into `out`. `progress(done, total)` is called as slices
