@@ -217,9 +217,16 @@ impl SliceAxes {
         self.write_back(buf, ias, grid, |d, s| *d = s);
     }
 
-    /// Adds the slices `ias` held in `buf` to `grid`.
-    fn scatter_add(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
-        self.write_back(buf, ias, grid, |d, s| *d += s);
+    /// Writes the non-zero values of the slices `ias` held in `buf` into `grid`, leaving the
+    /// other cells as they are: for sweeps that each give their own cells (all others zero)
+    /// into a grid that starts at zero. Not reading the grid matters: a read-modify-write of
+    /// fresh zeroed pages faults twice a page.
+    fn scatter_nonzero(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
+        self.write_back(buf, ias, grid, |d, s| {
+            if s != 0.0 {
+                *d = s
+            }
+        });
     }
 
     fn write_back(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], put: impl Fn(&mut f32, f32) + Sync) {
@@ -596,12 +603,10 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
                             }, taps_c[j][ic], &taps_b[j]);
                         }
                         let dc2 = ((dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)) as f32;
-                        for (ib, o) in row.iter_mut().enumerate() {
-                            if ib >= lo && ib < hi && mine(ib) {
-                                *o *= (step_b[ib] + dc2).sqrt();
-                            } else {
-                                *o = 0.0;
-                            }
+                        // (The row's cells in the pyramid are those of lo..hi: |db| within
+                        // delta is an interval, and dc is the row's.)
+                        for (o, &sb2) in row[lo..hi].iter_mut().zip(&step_b[lo..hi]) {
+                            *o *= (sb2 + dc2).sqrt();
                         }
                     });
                     // Every ray of the fan gathers this slice where it crosses it (only those
@@ -641,7 +646,7 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
                     });
                     rays.push_back(next);
                 }
-                ax.scatter_add(&outb, ias, &mut out);
+                ax.scatter_nonzero(&outb, ias, &mut out);
             }
         }
     }
