@@ -169,24 +169,25 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             .filter(|&&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
             .map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v)))
             .collect::<Result<_, _>>()?;
-        if std::env::var_os("FV_T").is_some() { eprintln!("decode {:.3}", tr.elapsed().as_secs_f64()); }
-        for ([bx, by, bz], v) in decoded {
-            for z in 0..b {
-                for y in 0..b {
-                    let gz = bz as usize * b + z;
-                    let gy = by as usize * b + y;
-                    if gz >= d[2] || gy >= d[1] {
-                        continue;
-                    }
-                    for x in 0..b {
-                        let gx = bx as usize * b + x;
-                        if gx < d[0] {
-                            grid[gx + d[0] * (gy + d[1] * gz)] = v.sigma(x + b * (y + b * z));
-                        }
+        // Into the grid a plane at a time, in parallel: each plane from the bricks of its layer.
+        let mut layers: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); lb[2] as usize];
+        for (c, v) in &decoded {
+            layers[c[2] as usize].push((*c, v));
+        }
+        grid.par_chunks_mut(d[0] * d[1]).enumerate().for_each(|(gz, plane)| {
+            let z = gz % b;
+            for &([bx, by, _], v) in &layers[gz / b] {
+                let (x0, y0) = (bx as usize * b, by as usize * b);
+                let w = b.min(d[0] - x0);
+                for y in 0..b.min(d[1] - y0) {
+                    let row = &mut plane[x0 + d[0] * (y0 + y)..][..w];
+                    let base = b * (y + b * z);
+                    for (x, g) in row.iter_mut().enumerate() {
+                        *g = v.sigma(base + x);
                     }
                 }
             }
-        }
+        });
         seconds_refine_read = tr.elapsed().as_secs_f64();
         let ts = Instant::now();
         // Blocks of level L take field level L - l: build as many as the coarsest needs.
