@@ -32,6 +32,12 @@ pub trait BrickSource: Sync {
     fn cache_stats(&self) -> Option<CacheStats> {
         None
     }
+    /// The extinction grid of level `level` for view-refined attenuation: `build` makes it;
+    /// a source may keep it for the next frames (it depends on the file alone).
+    fn refine_grid(&self, level: usize, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
+        let _ = level;
+        build().map(Arc::new)
+    }
 }
 
 impl BrickSource for BrickCache {
@@ -46,6 +52,9 @@ impl BrickSource for BrickCache {
     }
     fn cache_stats(&self) -> Option<CacheStats> {
         Some(self.stats())
+    }
+    fn refine_grid(&self, level: usize, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
+        BrickCache::grid(self, level, build)
     }
 }
 
@@ -159,35 +168,41 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         // 23.3 with the level-1 one).
         let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= REFINE_MAX_CELLS).unwrap_or(layout.levels() - 1);
         let d = layout.level_dims[l].map(|v| v as usize);
-        let mut grid = vec![0f32; d[0] * d[1] * d[2]];
-        let lb = layout.level_bricks[l];
-        // Decoded in parallel (through the cache, so the splat stage finds them there).
-        use rayon::prelude::*;
-        let bricks: Vec<[u64; 3]> = (0..lb[2]).flat_map(|z| (0..lb[1]).flat_map(move |y| (0..lb[0]).map(move |x| [x, y, z]))).collect();
-        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks
-            .par_iter()
-            .filter(|&&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
-            .map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v)))
-            .collect::<Result<_, _>>()?;
-        // Into the grid a plane at a time, in parallel: each plane from the bricks of its layer.
-        let mut layers: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); lb[2] as usize];
-        for (c, v) in &decoded {
-            layers[c[2] as usize].push((*c, v));
-        }
-        grid.par_chunks_mut(d[0] * d[1]).enumerate().for_each(|(gz, plane)| {
-            let z = gz % b;
-            for &([bx, by, _], v) in &layers[gz / b] {
-                let (x0, y0) = (bx as usize * b, by as usize * b);
-                let w = b.min(d[0] - x0);
-                for y in 0..b.min(d[1] - y0) {
-                    let row = &mut plane[x0 + d[0] * (y0 + y)..][..w];
-                    let base = b * (y + b * z);
-                    for (x, g) in row.iter_mut().enumerate() {
-                        *g = v.sigma(base + x);
+        let build = || -> Result<Vec<f32>, ReadError> {
+            let mut grid = vec![0f32; d[0] * d[1] * d[2]];
+            let lb = layout.level_bricks[l];
+            // Decoded in parallel (through the cache, so the splat stage finds them there).
+            use rayon::prelude::*;
+            let bricks: Vec<[u64; 3]> = (0..lb[2]).flat_map(|z| (0..lb[1]).flat_map(move |y| (0..lb[0]).map(move |x| [x, y, z]))).collect();
+            let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks
+                .par_iter()
+                .filter(|&&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
+                .map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v)))
+                .collect::<Result<_, _>>()?;
+            // Into the grid a plane at a time, in parallel: each plane from the bricks of its
+            // layer.
+            let mut layers: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); lb[2] as usize];
+            for (c, v) in &decoded {
+                layers[c[2] as usize].push((*c, v));
+            }
+            grid.par_chunks_mut(d[0] * d[1]).enumerate().for_each(|(gz, plane)| {
+                let z = gz % b;
+                for &([bx, by, _], v) in &layers[gz / b] {
+                    let (x0, y0) = (bx as usize * b, by as usize * b);
+                    let w = b.min(d[0] - x0);
+                    for y in 0..b.min(d[1] - y0) {
+                        let row = &mut plane[x0 + d[0] * (y0 + y)..][..w];
+                        let base = b * (y + b * z);
+                        for (x, g) in row.iter_mut().enumerate() {
+                            *g = v.sigma(base + x);
+                        }
                     }
                 }
-            }
-        });
+            });
+            Ok(grid)
+        };
+        // The grid depends on the file alone: a source may keep it between frames.
+        let grid = source.refine_grid(l, &build)?;
         seconds_refine_read = tr.elapsed().as_secs_f64();
         let ts = Instant::now();
         // Blocks of level L take field level L - l: build as many as the coarsest needs.

@@ -45,15 +45,32 @@ pub struct BrickCache {
     file: Arc<FvFile>,
     budget: u64,
     inner: Mutex<Inner>,
+    /// The last extinction grid built for view-refined attenuation, with its level: one per
+    /// file and level, kept for the next frame (outside the byte budget, which is for bricks;
+    /// its size is bounded by the renderer's grid limit).
+    grid: Mutex<Option<(usize, Arc<Vec<f32>>)>>,
 }
 
 impl BrickCache {
     pub fn new(file: Arc<FvFile>, budget_bytes: u64) -> Self {
-        BrickCache { file, budget: budget_bytes, inner: Mutex::new(Inner { lru: lru::LruCache::unbounded(), bytes: 0, stats: CacheStats::default() }) }
+        BrickCache { file, budget: budget_bytes, inner: Mutex::new(Inner { lru: lru::LruCache::unbounded(), bytes: 0, stats: CacheStats::default() }), grid: Mutex::new(None) }
     }
 
     pub fn file(&self) -> &FvFile {
         &self.file
+    }
+
+    /// The grid of `level` kept from an earlier frame, or the one `build` makes (then kept in
+    /// its place). A failed build keeps nothing.
+    pub fn grid<E>(&self, level: usize, build: &dyn Fn() -> Result<Vec<f32>, E>) -> Result<Arc<Vec<f32>>, E> {
+        if let Some((l, g)) = self.grid.lock().expect("grid lock").as_ref() {
+            if *l == level {
+                return Ok(g.clone());
+            }
+        }
+        let g = Arc::new(build()?);
+        *self.grid.lock().expect("grid lock") = Some((level, g.clone()));
+        Ok(g)
     }
 
     pub fn stats(&self) -> CacheStats {

@@ -75,6 +75,43 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
 }
 
 #[test]
+fn frames_through_one_cache_equal_frames_through_fresh_ones() {
+    // The cache keeps the refined attenuation's extinction grid between frames (it depends on
+    // the file alone): a turntable's later frames, other views included, are the same bytes
+    // as when rendered cold.
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..lit() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, ..StreamOptions::default() };
+    let views = [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 64), Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64)];
+    let kept = BrickCache::new(f.clone(), 1 << 30);
+    for cam in &views {
+        let (warm, _) = render_stream(&kept, cam, &opts).unwrap();
+        let (cold, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, &opts).unwrap();
+        assert!(warm == cold, "a frame through a used cache differs from a cold one");
+    }
+}
+
+#[test]
+fn the_cache_builds_a_level_s_grid_once_and_keeps_no_failed_one() {
+    let (_d, f, _) = packed(24, Quant::U8, 8);
+    let cache = BrickCache::new(f, 1 << 30);
+    let builds = std::sync::atomic::AtomicUsize::new(0);
+    let build = |v: f32| {
+        let builds = &builds;
+        move || -> Result<Vec<f32>, String> {
+            builds.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            Ok(vec![v; 8])
+        }
+    };
+    assert_eq!(*cache.grid(0, &build(1.0)).unwrap(), vec![1.0; 8]);
+    assert_eq!(*cache.grid(0, &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
+    assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 1);
+    assert_eq!(*cache.grid(1, &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
+    assert!(cache.grid(2, &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
+    assert_eq!(*cache.grid(1, &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
+    assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 2);
+}
+
+#[test]
 fn the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
     // Static distribution (both deals): every brick is rendered by exactly one rank, so the fixed-point partials add up to the single-process film, bit for bit, with
     // levels of detail and occlusion culling on.
