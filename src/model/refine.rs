@@ -671,14 +671,18 @@ pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauFie
     // Per cell of the level being built: (sum of weight * transmittance, sum of weight); each
     // level from the one below, planes of the new level in parallel, children added in
     // storage order.
-    // `at(i)` gives cell i's pair, or None without material.
-    fn halve(dims: [usize; 3], at: impl Fn(usize) -> Option<[f32; 2]> + Sync) -> ([usize; 3], Vec<[f32; 2]>) {
+    // `at(i)` gives cell i's pair, or None without material; `empty_row(i)` whether the row
+    // starting at cell i has none (rows of empty space are skipped whole).
+    fn halve(dims: [usize; 3], at: impl Fn(usize) -> Option<[f32; 2]> + Sync, empty_row: impl Fn(usize) -> bool + Sync) -> ([usize; 3], Vec<[f32; 2]>) {
         let nd = dims.map(|n| n.div_ceil(2));
         let mut next = vec![[0f32; 2]; nd[0] * nd[1] * nd[2]];
         next.par_chunks_mut(nd[0] * nd[1]).enumerate().for_each(|(z2, plane)| {
             for z in 2 * z2..(2 * z2 + 2).min(dims[2]) {
                 for y in 0..dims[1] {
                     let row = dims[0] * (y + dims[1] * z);
+                    if empty_row(row) {
+                        continue;
+                    }
                     let out = &mut plane[nd[0] * (y / 2)..][..nd[0]];
                     for x in 0..dims[0] {
                         if let Some(a) = at(row + x) {
@@ -697,11 +701,13 @@ pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauFie
     if field.dims.iter().all(|&n| n <= 1) || max_levels == 0 {
         return levels;
     }
-    let (mut dims, mut acc) = halve(field.dims, |i| (sigma[i] > 0.0).then(|| [sigma[i] * (-field.data[i]).exp(), sigma[i]]));
+    let n0 = field.dims[0];
+    let (mut dims, mut acc) = halve(field.dims, |i| (sigma[i] > 0.0).then(|| [sigma[i] * (-field.data[i]).exp(), sigma[i]]), |i| sigma[i..i + n0].iter().all(|&s| s <= 0.0));
     levels.push(finish(dims, &acc));
     while dims.iter().any(|&n| n > 1) && levels.len() < max_levels {
         let below = acc;
-        (dims, acc) = halve(dims, |i| (below[i][1] > 0.0).then_some(below[i]));
+        let n = dims[0];
+        (dims, acc) = halve(dims, |i| (below[i][1] > 0.0).then_some(below[i]), |i| below[i..i + n].iter().all(|a| a[1] <= 0.0));
         levels.push(finish(dims, &acc));
     }
     levels
