@@ -389,6 +389,17 @@ impl<'a> FrameContext<'a> {
         self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction_cells(grid, dims, spacing, d, Cells::NearMaterial), grid, coarse_levels)).collect();
     }
 
+    /// The view's refined optical depth at a block (index-space centre, `scale` voxels), where
+    /// it is a bound on what lies between the block and the viewer: with refined attenuation,
+    /// and not when the eye plane cuts the volume (there the depth is reduced per block).
+    #[inline]
+    pub fn refined_view_tau(&self, centre: DVec3, scale: f64) -> Option<f64> {
+        match &self.refined {
+            Some((field, cell)) if !self.ortho_inside => Some(field.sample(centre, scale, *cell)),
+            _ => None,
+        }
+    }
+
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
     /// cannot reach the image (behind the eye, footprint off-screen).
     #[inline]

@@ -13,6 +13,16 @@
 //! bound is exact for orthographic views (one lookup for the whole brick); under perspective
 //! the directions are those looked up at the brick's corners and centre. With the eye inside
 //! the volume, occlusion culling is off (attenuation there is a ratio, not a bound).
+//!
+//! With view-refined attenuation the same threshold also culls single blocks of the rendered
+//! bricks, in the splat workers (`StreamStats::blocks_occluded`): a block whose refined
+//! transmittance toward the viewer is below it. Along a pixel's ray transmittance only falls,
+//! and the light of everything behind the point where it falls below the threshold sums to at
+//! most the threshold times the largest lit colour met there (the light of block `k` is
+//! `c_k a_k T_k`, and the `a_k T_k` telescope to at most `T`), so a pixel loses at most about
+//! `threshold * max lit colour` (kernels spread over neighbouring rays aside; measured 0.00089
+//! at the default 1/1024 on a test scene of colours up to 1). Not when the eye plane cuts the
+//! volume, where the depth is a difference, not a bound.
 
 use super::camera::Camera;
 use super::freevoxel::{eye_inside, FrameContext};

@@ -106,6 +106,9 @@ pub struct StreamStats {
     pub bricks_culled: Culled,
     pub bricks_per_level: Vec<u64>,
     pub blocks_splatted: u64,
+    /// Blocks of rendered bricks left out as occluded (refined attenuation: the light a block
+    /// sends to the viewer is below the occlusion threshold).
+    pub blocks_occluded: u64,
     pub planes_requested: u64,
     pub cache: CacheStats,
     pub seconds_select: f64,
@@ -228,6 +231,9 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let cancel = AtomicBool::new(false);
     let planes = AtomicUsize::new(0);
     let blocks = AtomicUsize::new(0);
+    let blocks_occluded = AtomicUsize::new(0);
+    // Blocks whose transmittance toward the viewer is below the occlusion threshold.
+    let occluded_tau = if opts.lod.occlusion > 0.0 { -opts.lod.occlusion.ln() } else { f64::INFINITY };
     let bricks_done = AtomicUsize::new(0);
     let total = order.len() as u64;
     let fail = |e: ReadError| {
@@ -285,7 +291,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let handles: Vec<_> = (0..workers)
             .map(|_| {
                 let rx = rx.clone();
-                let (cancel, ctx, fail, planes, blocks, bricks_done) = (&cancel, &ctx, &fail, &planes, &blocks, &bricks_done);
+                let (cancel, ctx, fail, planes, blocks, blocks_occluded, bricks_done) = (&cancel, &ctx, &fail, &planes, &blocks, &blocks_occluded, &bricks_done);
                 s.spawn(move || {
                     let mut film = Film::new(camera.width, camera.height);
                     let mut scratch = Vec::new();
@@ -301,6 +307,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let scale = (1u64 << l) as f64;
                         needed.clear();
                         let mut n = 0;
+                        let mut occluded_blocks = 0;
                         let voxels = item.voxels.clone();
                         for &i in voxels.active() {
                             let i = i as usize;
@@ -346,6 +353,14 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             if cancel.load(Ordering::Relaxed) {
                                 break;
                             }
+                            // Occluded blocks: light reaching the viewer below the occlusion
+                            // threshold (see the bound in lod.rs).
+                            if let Some(t) = ctx.refined_view_tau(centre, scale) {
+                                if t > occluded_tau {
+                                    occluded_blocks += 1;
+                                    continue;
+                                }
+                            }
                             let nn = if lit { voxels.normal(i) } else { [0.0; 3] };
                             let block = Block {
                                 centre,
@@ -364,6 +379,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             }
                         }
                         blocks.fetch_add(n, Ordering::Relaxed);
+                        blocks_occluded.fetch_add(occluded_blocks, Ordering::Relaxed);
                         let done = bricks_done.fetch_add(1, Ordering::Relaxed) as u64 + 1;
                         if let Some(p) = &opts.progress {
                             (p.0)(done, total);
@@ -391,6 +407,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         bricks_culled: selection.culled,
         bricks_per_level: selection.per_level,
         blocks_splatted: blocks.into_inner() as u64,
+        blocks_occluded: blocks_occluded.into_inner() as u64,
         planes_requested: planes.into_inner() as u64,
         cache: source.cache_stats().unwrap_or_default(),
         seconds_select,

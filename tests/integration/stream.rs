@@ -91,6 +91,36 @@ fn frames_through_one_cache_equal_frames_through_fresh_ones() {
 }
 
 #[test]
+fn refined_occlusion_culls_blocks_within_its_bound() {
+    // Blocks whose light reaches the viewer attenuated below the threshold are left out: along
+    // a pixel's ray the light of everything behind the point where transmittance falls below
+    // the threshold is at most the threshold times the largest colour met (colours here are at
+    // most 1), kernels overlapping rays aside.
+    // Dense blobs (opacity up to 0.95 a voxel), so that light from within is well hidden.
+    let vol = blobs(40);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("dense.fv");
+    pack(&mut vol.slabs(), &smooth_tf(0.95).compile(1.0).unwrap(), &path, &PackOptions { brick: 8, ..PackOptions::default() }, &|_, _| {}).unwrap();
+    let f = Arc::new(FvFile::open(&path).unwrap());
+    let cam = Camera::orbit(&vol.info, 27.0, 19.0, 1.0, None, 64, 64);
+    let splat = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
+    let render_with = |occlusion: f64| {
+        let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion }, progress: None, ..StreamOptions::default() };
+        render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &opts).unwrap()
+    };
+    let (all, st0) = render_with(0.0);
+    assert_eq!(st0.blocks_occluded, 0);
+    for threshold in [1.0 / 1024.0, 0.01] {
+        let (culled, st) = render_with(threshold);
+        assert!(st.blocks_occluded > 0, "nothing culled at {threshold}: {} splatted, {} before", st.blocks_splatted, st0.blocks_splatted);
+        // Culled blocks are no longer splatted (some would have fallen off the image anyway).
+        assert!(st.blocks_splatted < st0.blocks_splatted && st.blocks_splatted + st.blocks_occluded >= st0.blocks_splatted, "{} + {} against {}", st.blocks_splatted, st.blocks_occluded, st0.blocks_splatted);
+        let worst = all.to_rgb().iter().zip(culled.to_rgb()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst > 0.0 && (worst as f64) <= 2.0 * threshold, "threshold {threshold}: a pixel moved by {worst}");
+    }
+}
+
+#[test]
 fn the_cache_builds_a_level_s_grid_once_and_keeps_no_failed_one() {
     let (_d, f, _) = packed(24, Quant::U8, 8);
     let cache = BrickCache::new(f, 1 << 30);

@@ -258,6 +258,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         "bricks_culled": st.bricks_culled,
         "bricks_per_level": st.bricks_per_level,
         "blocks_splatted": st.blocks_splatted,
+        "blocks_occluded": st.blocks_occluded,
         "planes_requested": st.planes_requested,
         "cache_hits": cache_stats.hits,
         "cache_misses": cache_stats.misses,
