@@ -104,6 +104,45 @@ fn reach_of(span: (u32, u32), ox: i64, lo: usize, hi: usize) -> (usize, usize) {
     (a, b)
 }
 
+/// Per slice `ia` and row `ic` of a sweep's slices, the columns `[lo, hi)` holding material
+/// (`lo >= hi`: none).
+struct Spans {
+    data: Vec<(u32, u32)>,
+    na: usize,
+    nb: usize,
+    nc: usize,
+}
+
+impl Spans {
+    #[inline]
+    fn of(&self, ia: usize, ic: usize) -> (u32, u32) {
+        self.data[ia * self.nc + ic]
+    }
+
+    /// Columns of row `ic` of slice `ia` whose depth `cells` asks for: all of them, or those
+    /// within one cell (on every axis) of material.
+    fn wanted(&self, cells: Cells, ia: usize, ic: usize) -> (usize, usize) {
+        if cells == Cells::All {
+            return (0, self.nb);
+        }
+        let (mut lo, mut hi) = (u32::MAX, 0u32);
+        for ja in ia.saturating_sub(1)..(ia + 2).min(self.na) {
+            for jc in ic.saturating_sub(1)..(ic + 2).min(self.nc) {
+                let (l, h) = self.of(ja, jc);
+                if l < h {
+                    lo = lo.min(l);
+                    hi = hi.max(h);
+                }
+            }
+        }
+        if lo >= hi {
+            (0, 0)
+        } else {
+            (lo.saturating_sub(1) as usize, (hi as usize + 1).min(self.nb))
+        }
+    }
+}
+
 /// The storage layout seen by a sweep along axis `a`: slices of `a`, each with rows of `c` made
 /// of cells along `b`, where `b` is the faster storage axis of the other two (so rows are
 /// contiguous unless `a` is x).
@@ -124,9 +163,8 @@ impl SliceAxes {
         SliceAxes { a, b, c, dims }
     }
 
-    /// Per slice and row (`ia * nc + ic`), the columns `[lo, hi)` holding material (`lo >= hi`:
-    /// none), from one parallel pass over the grid.
-    fn spans(&self, sigma: &[f32]) -> Vec<(u32, u32)> {
+    /// Per slice and row, the columns holding material, from one parallel pass over the grid.
+    fn spans(&self, sigma: &[f32]) -> Spans {
         let [d0, d1, d2] = self.dims;
         let (na, nc) = (self.dims[self.a], self.dims[self.c]);
         // Each storage z-plane yields its spans: a = z gives one slice's rows; otherwise z is
@@ -165,6 +203,7 @@ impl SliceAxes {
             })
             .collect();
         let mut spans = vec![(0u32, 0u32); na * nc];
+        let nb = self.dims[self.b];
         for (z, p) in per_plane.into_iter().enumerate() {
             match self.a {
                 // Slice z, rows y.
@@ -177,7 +216,7 @@ impl SliceAxes {
                 }
             }
         }
-        spans
+        Spans { data: spans, na, nb, nc }
     }
 
     /// Copies the slices `ias` (at most [`BATCH`]) of `grid`, times `scale`, into `buf` laid
@@ -291,29 +330,9 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
     let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
     let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
     let spans = ax.spans(sigma);
-    let span_of = |ia: usize, ic: usize| spans[ia * nc + ic];
+    let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
     let near = near_slices(sb.abs().max(sc.abs()));
-    // Columns of row `ic` of slice `ia` whose depth is asked for.
-    let wanted = |ia: usize, ic: usize| -> (usize, usize) {
-        if cells == Cells::All {
-            return (0, nb);
-        }
-        let (mut lo, mut hi) = (u32::MAX, 0u32);
-        for ja in ia.saturating_sub(1)..(ia + 2).min(na) {
-            for jc in ic.saturating_sub(1)..(ic + 2).min(nc) {
-                let (l, h) = span_of(ja, jc);
-                if l < h {
-                    lo = lo.min(l);
-                    hi = hi.max(h);
-                }
-            }
-        }
-        if lo >= hi {
-            (0, 0)
-        } else {
-            (lo.saturating_sub(1) as usize, (hi as usize + 1).min(nb))
-        }
-    };
+    let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
     // Ray depths before each of the last `near` + 1 steps (oldest first), and two batches of
     // extinction planes (the near field reaches back into the previous one) and of output.
     let mut rays: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
@@ -478,7 +497,7 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
         let ax = SliceAxes::new(a, dims);
         let (b, c) = (ax.b, ax.c);
         let (na, nb, nc) = (dims[a], dims[b], dims[c]);
-        let mut spans: Option<Vec<(u32, u32)>> = None;
+        let mut spans: Option<Spans> = None;
         for positive in [true, false] {
             // Slices away from the eye, with their distance from it along a, that the pyramid
             // meets: its cross-section at distance delta, |offset| <= delta on b and c, must
@@ -491,27 +510,8 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
             slices.sort_by(|x, y| x.1.total_cmp(&y.1));
             let Some(&(_, far)) = slices.last() else { continue };
             let spans = spans.get_or_insert_with(|| ax.spans(sigma));
-            let span_of = |ia: usize, ic: usize| spans[ia * nc + ic];
-            let wanted = |ia: usize, ic: usize| -> (usize, usize) {
-                if cells == Cells::All {
-                    return (0, nb);
-                }
-                let (mut lo, mut hi) = (u32::MAX, 0u32);
-                for ja in ia.saturating_sub(1)..(ia + 2).min(na) {
-                    for jc in ic.saturating_sub(1)..(ic + 2).min(nc) {
-                        let (l, h) = span_of(ja, jc);
-                        if l < h {
-                            lo = lo.min(l);
-                            hi = hi.max(h);
-                        }
-                    }
-                }
-                if lo >= hi {
-                    (0, 0)
-                } else {
-                    (lo.saturating_sub(1) as usize, (hi as usize + 1).min(nb))
-                }
-            };
+            let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
+            let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
             // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
             // delta it crosses the plane at e + (u - e) * delta / far. Its extent covers every
             // cell of the pyramid (|offset| <= delta on both axes, so |u - e| <= far).
@@ -1054,14 +1054,10 @@ mod tests {
     use crate::model::directions::{vector, COUNT, DIRECTIONS};
     use crate::model::volume::VolumeInfo;
 
-    #[test]
-    fn the_batched_sweep_equals_its_twin_on_every_axis_both_ways() {
-        // Slices more than a batch along every axis; sparse material (blobs and empty rows),
-        // so that the skipped rows and columns are exercised; anisotropic cells.
-        let dims = [37, 29, 34];
-        let spacing = [1.0, 0.8, 1.3];
-        let n = dims[0] * dims[1] * dims[2];
-        let sigma: Vec<f32> = (0..n)
+    /// Two blobs and a line of material with empty rows around: sparse enough that the fast
+    /// sweeps skip rows and columns.
+    fn sparse_blobs(dims: [usize; 3]) -> Vec<f32> {
+        (0..dims[0] * dims[1] * dims[2])
             .map(|i| {
                 let (x, y, z) = (i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1]));
                 let blob = |c: [f64; 3], r: f64| ((x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2) + (z as f64 - c[2]).powi(2)) < r * r;
@@ -1071,7 +1067,12 @@ mod tests {
                     0.0
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    /// The fast sweep's fields (every cell, and only near material) against the twin's: the
+    /// same within 1e-5 relative, the sparse one at every cell within one cell of material.
+    fn agrees_with_twin(sigma: &[f32], dims: [usize; 3], want: &TauField, all: &TauField, sparse: &TauField, case: &str) {
         let near_material = |v: [usize; 3]| {
             (0..27).any(|k| {
                 let o = [k % 3, (k / 3) % 3, k / 9];
@@ -1079,6 +1080,24 @@ mod tests {
                 (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) && sigma[q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize)] > 0.0
             })
         };
+        for i in 0..sigma.len() {
+            let v = [i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1])];
+            let w = want.data[i];
+            let tol = 1e-5 + 1e-5 * w.abs();
+            assert!((all.data[i] - w).abs() <= tol, "{case}: cell {v:?}: {} vs the twin's {w}", all.data[i]);
+            if near_material(v) {
+                assert!((sparse.data[i] - w).abs() <= tol, "{case}: cell {v:?} near material: {} vs the twin's {w}", sparse.data[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn the_batched_sweep_equals_its_twin_on_every_axis_both_ways() {
+        // Slices more than a batch along every axis; sparse material (blobs and empty rows),
+        // so that the skipped rows and columns are exercised; anisotropic cells.
+        let dims = [37, 29, 34];
+        let spacing = [1.0, 0.8, 1.3];
+        let sigma = sparse_blobs(dims);
         let mut dirs = vec![];
         for a in 0..3 {
             for sign in [1.0, -1.0] {
@@ -1096,15 +1115,7 @@ mod tests {
             let want = twin_true_direction(&sigma, dims, spacing, dir);
             let all = sweep_true_direction_cells(&sigma, dims, spacing, dir, Cells::All);
             let sparse = sweep_true_direction_cells(&sigma, dims, spacing, dir, Cells::NearMaterial);
-            for i in 0..n {
-                let v = [i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1])];
-                let w = want.data[i];
-                let tol = 1e-5 + 1e-5 * w.abs();
-                assert!((all.data[i] - w).abs() <= tol, "{dir}: cell {v:?}: {} vs the twin's {w}", all.data[i]);
-                if near_material(v) {
-                    assert!((sparse.data[i] - w).abs() <= tol, "{dir}: cell {v:?} near material: {} vs the twin's {w}", sparse.data[i]);
-                }
-            }
+            agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("{dir}"));
         }
     }
 
@@ -1112,25 +1123,7 @@ mod tests {
     fn the_batched_fan_equals_its_twin_eye_outside_and_inside() {
         let dims = [37, 29, 34];
         let spacing = [1.0, 0.8, 1.3];
-        let n = dims[0] * dims[1] * dims[2];
-        let sigma: Vec<f32> = (0..n)
-            .map(|i| {
-                let (x, y, z) = (i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1]));
-                let blob = |c: [f64; 3], r: f64| ((x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2) + (z as f64 - c[2]).powi(2)) < r * r;
-                if blob([10.0, 8.0, 9.0], 6.0) || blob([27.0, 20.0, 25.0], 4.5) || (x == 30 && y == 3) {
-                    0.05 + ((i * 37) % 11) as f32 * 0.03
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let near_material = |v: [usize; 3]| {
-            (0..27).any(|k| {
-                let o = [k % 3, (k / 3) % 3, k / 9];
-                let q: Vec<i64> = (0..3).map(|a| v[a] as i64 + o[a] as i64 - 1).collect();
-                (0..3).all(|a| q[a] >= 0 && q[a] < dims[a] as i64) && sigma[q[0] as usize + dims[0] * (q[1] as usize + dims[1] * q[2] as usize)] > 0.0
-            })
-        };
+        let sigma = sparse_blobs(dims);
         // Outside beyond each face pair, off a corner, inside, and on a cell boundary.
         let eyes = [
             DVec3::new(18.0, 14.0, 120.0),
@@ -1147,15 +1140,7 @@ mod tests {
             let want = twin_toward_point(&sigma, dims, spacing, eye);
             let all = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::All);
             let sparse = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::NearMaterial);
-            for i in 0..n {
-                let v = [i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1])];
-                let w = want.data[i];
-                let tol = 1e-5 + 1e-5 * w.abs();
-                assert!((all.data[i] - w).abs() <= tol, "eye {eye}: cell {v:?}: {} vs the twin's {w}", all.data[i]);
-                if near_material(v) {
-                    assert!((sparse.data[i] - w).abs() <= tol, "eye {eye}: cell {v:?} near material: {} vs the twin's {w}", sparse.data[i]);
-                }
-            }
+            agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("eye {eye}"));
         }
     }
 
