@@ -204,3 +204,33 @@ fn balance_writes_the_figure_8_table_csv_and_chart() {
     assert!(image::open(p("fig/balance.png")).is_ok());
     assert!(std::fs::read_to_string(p("fig/balance.md")).unwrap().contains("| 8 |"));
 }
+
+#[test]
+fn repeat_renders_one_view_warm_and_writes_the_last_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let o = fvtool(&["pack", "--synthetic", "shells:24", "-o", &p("s.fv"), "--tf", "ramp", "--brick", "8"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let view = ["--size", "48", "--azimuth", "31", "--elevation", "17"];
+    let fv = p("s.fv");
+    let run = |extra: &[&str]| {
+        let mut a = vec!["render", fv.as_str()];
+        a.extend(view.iter().chain(extra));
+        let o = fvtool(&a);
+        assert!(o.status.success(), "{a:?}: {}", stderr(&o));
+    };
+    run(&["-o", &p("once.png")]);
+    run(&["-o", &p("again.png"), "--repeat", "3", "--stats-json", &p("st.json")]);
+    // The warm frames are the same image, and only the last is written.
+    assert_eq!(std::fs::read(p("once.png")).unwrap(), std::fs::read(p("again.png")).unwrap());
+    let st: serde_json::Value = serde_json::from_slice(&std::fs::read(p("st.json")).unwrap()).unwrap();
+    assert_eq!(st["frames"], 3);
+    assert!(st["seconds_warm_frame_median"].as_f64().unwrap() > 0.0);
+    let entries = std::fs::read_dir(dir.path()).unwrap().count();
+    assert_eq!(entries, 4, "s.fv, once.png, again.png, st.json and nothing else");
+    let out = p("bad.png");
+    fails_with(&["render", &p("s.fv"), "-o", &out, "--repeat", "0"], "--repeat 0", Path::new(&out));
+    fails_with(&["render", &p("s.fv"), "-o", &out, "--repeat", "2", "--orbit", "3"], "does not combine with --orbit", Path::new(&out));
+    let input = data_file("neghip_64x64x64_uint8.raw");
+    fails_with(&["render", input.to_str().unwrap(), "--dims", "64x64x64", "--dtype", "u8", "--tf", "ramp", "-o", &out, "--repeat", "2"], "--repeat renders .fv files", Path::new(&out));
+}
