@@ -400,6 +400,33 @@ impl<'a> FrameContext<'a> {
         }
     }
 
+    /// [`FrameContext::refined_view_tau`] for every block of a brick at once: its `b^3` blocks,
+    /// `scale` voxels wide, the first at block index `origin` of its level, into `out` (x
+    /// fastest), read a row at a time (the field is x-fastest over the whole volume: block by
+    /// block, each read was a cache miss). Only when the blocks sit on the cells of one of the
+    /// field's levels (else false, `out` untouched); blocks past the field's end get 0.
+    pub fn refined_brick_taus(&self, scale: f64, origin: [usize; 3], b: usize, out: &mut Vec<f32>) -> bool {
+        let Some((field, cell)) = self.refined.as_ref().filter(|_| !self.ortho_inside) else { return false };
+        let Some(k) = power_of_two(scale / cell).map(|k| k as usize).filter(|&k| k < field.levels.len() && scale == cell * (1u64 << k) as f64) else { return false };
+        let level = &field.levels[k];
+        let d = level.dims;
+        out.clear();
+        out.resize(b * b * b, 0.0);
+        for z in 0..b {
+            let gz = origin[2] + z;
+            for y in 0..b {
+                let gy = origin[1] + y;
+                if gz >= d[2] || gy >= d[1] || origin[0] >= d[0] {
+                    continue;
+                }
+                let w = b.min(d[0] - origin[0]);
+                let src = &level.data[origin[0] + d[0] * (gy + d[1] * gz)..][..w];
+                out[b * (y + b * z)..][..w].copy_from_slice(src);
+            }
+        }
+        true
+    }
+
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
     /// cannot reach the image (behind the eye, footprint off-screen).
     #[inline]
@@ -413,6 +440,7 @@ impl<'a> FrameContext<'a> {
             colour: [col[0] as f64, col[1] as f64, col[2] as f64],
             alpha: -(-(fv.sigma[r] as f64) * self.edge).exp_m1(),
             normal: DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64),
+            view_tau: None,
         };
         let grid = &fv.sigma_grid;
         let info = self.info;
@@ -476,7 +504,7 @@ impl<'a> FrameContext<'a> {
         };
         let tau_view = match (oracle, &self.refined) {
             (None, Some((field, cell))) => {
-                let t = field.sample(b.centre, b.scale, *cell);
+                let t = b.view_tau.unwrap_or_else(|| field.sample(b.centre, b.scale, *cell));
                 if self.ortho_inside {
                     // Subtract what lies beyond the eye plane, if the plane point is inside.
                     let q = to_index_pos(info, centre - cam.forward * z);
@@ -593,6 +621,9 @@ pub struct Block {
     pub colour: [f64; 3],
     pub alpha: f64,
     pub normal: DVec3,
+    /// The refined optical depth toward the viewer, when the caller already has it (the value
+    /// [`FrameContext::refined_view_tau`] gives).
+    pub view_tau: Option<f64>,
 }
 
 /// One voxel's terms for one frame.

@@ -299,6 +299,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     // Optical depth of the current block per direction: only the needed
                     // directions' entries are written, and only they are read.
                     let mut taus = vec![0f32; file.header.directions.count()];
+                    // The refined depths of the current brick's blocks.
+                    let mut local_taus = Vec::new();
                     for mut item in rx.iter() {
                         if cancel.load(Ordering::SeqCst) {
                             continue; // drain, so that no loader waits on a full channel
@@ -309,6 +311,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let mut n = 0;
                         let mut occluded_blocks = 0;
                         let voxels = item.voxels.clone();
+                        let brick_taus = ctx.refined_brick_taus(scale, c.map(|v| v as usize * b), b, &mut local_taus);
                         for &i in voxels.active() {
                             let i = i as usize;
                             let e = voxels.emission(i);
@@ -355,11 +358,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             }
                             // Occluded blocks: light reaching the viewer below the occlusion
                             // threshold (see the bound in lod.rs).
-                            if let Some(t) = ctx.refined_view_tau(centre, scale) {
-                                if t > occluded_tau {
-                                    occluded_blocks += 1;
-                                    continue;
-                                }
+                            let view_tau = if brick_taus { Some(local_taus[i] as f64) } else { ctx.refined_view_tau(centre, scale) };
+                            if view_tau.is_some_and(|t| t > occluded_tau) {
+                                occluded_blocks += 1;
+                                continue;
                             }
                             let nn = if lit { voxels.normal(i) } else { [0.0; 3] };
                             let block = Block {
@@ -368,6 +370,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 colour: [e[0] as f64, e[1] as f64, e[2] as f64],
                                 alpha: 1.0,
                                 normal: DVec3::new(nn[0] as f64, nn[1] as f64, nn[2] as f64),
+                                view_tau,
                             };
                             if let Some(v) = ctx.prepare_block(&block, &|d| taus[d] as f64, None) {
                                 let k = (-v.tau_view).exp();
