@@ -685,6 +685,43 @@ mod tests {
     }
 
     #[test]
+    fn a_brick_s_refined_depths_read_at_once_are_the_blocks_own() {
+        // Levels 0 and 1 of the field, a brick inside and one over the far edge, orthographic
+        // and perspective; with the eye plane cutting the volume nothing is read at once.
+        let info = VolumeInfo { dims: [20, 17, 13], spacing: [1.0, 0.8, 1.2], origin: [0.0; 3] };
+        let grid: Vec<f32> = (0..20 * 17 * 13).map(|i| ((i * 29) % 7) as f32 * 0.03).collect();
+        let opts = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
+        for perspective in [None, Some(40.0)] {
+            let cam = Camera::orbit(&info, 33.0, 21.0, 1.0, perspective, 64, 64);
+            let mut ctx = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+            ctx.refine(&grid, info.dims, 1.0, 2);
+            let b = 8;
+            let mut local = Vec::new();
+            for (scale, origin) in [(1.0, [8usize, 0, 8]), (1.0, [16, 16, 8]), (2.0, [0, 8, 0])] {
+                assert!(ctx.refined_brick_taus(scale, origin, b, &mut local));
+                for i in 0..b * b * b {
+                    let g = [origin[0] + i % b, origin[1] + (i / b) % b, origin[2] + i / (b * b)];
+                    let level_dims = info.dims.map(|n| (n as f64 / scale).ceil() as usize);
+                    if (0..3).any(|a| g[a] >= level_dims[a]) {
+                        assert_eq!(local[i], 0.0);
+                        continue;
+                    }
+                    let centre = DVec3::new(g[0] as f64 + 0.5, g[1] as f64 + 0.5, g[2] as f64 + 0.5) * scale;
+                    assert_eq!(Some(local[i] as f64), ctx.refined_view_tau(centre, scale), "scale {scale} block {g:?}");
+                }
+            }
+            // Blocks between two levels' cells: no.
+            assert!(!ctx.refined_brick_taus(1.5, [0, 0, 0], b, &mut local));
+        }
+        // An orthographic eye inside the volume: its plane cuts it.
+        let cam = Camera::look_at(DVec3::new(10.0, 7.0, 6.0), DVec3::new(10.0, 7.0, 20.0), DVec3::Y, crate::render::camera::Projection::Orthographic { half_height: 12.0 }, 64, 64).unwrap();
+        let mut ctx = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+        ctx.refine(&grid, info.dims, 1.0, 0);
+        assert!(ctx.ortho_inside);
+        assert!(!ctx.refined_brick_taus(1.0, [0, 0, 0], 8, &mut Vec::new()), "the eye plane cuts the volume: read per block");
+    }
+
+    #[test]
     fn the_orthographic_footprint_is_the_same_everywhere() {
         let info = VolumeInfo { dims: [40, 30, 20], spacing: [1.0, 0.7, 1.6], origin: [2.0, -3.0, 1.0] };
         let cam = Camera::orbit(&info, 33.0, 21.0, 1.0, None, 96, 80);
