@@ -333,10 +333,12 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
     let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
     let near = near_slices(sb.abs().max(sc.abs()));
     let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
-    // Ray depths before each of the last `near` + 1 steps (oldest first), and two batches of
-    // extinction planes (the near field reaches back into the previous one) and of output.
-    let mut rays: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
-    rays.push_back(vec![0f32; rb * rc]);
+    // The ray depths, updated in place as the sweep goes; for the slices `near` steps ahead,
+    // the far field their cells take from the rays as they are before step t - near, computed
+    // at that step (so no copy of the rays is kept); two batches of extinction planes (the
+    // near field reaches back into the previous one) and of output.
+    let mut rays = vec![0f32; rb * rc];
+    let mut pending: Vec<Vec<f32>> = (0..=near).map(|_| vec![0f32; nb * nc]).collect();
     let mut planes = [vec![0f32; nc * BATCH * nb], vec![0f32; nc * BATCH * nb]];
     let mut outb = vec![0f32; nc * BATCH * nb];
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
@@ -353,24 +355,34 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
         for (k, &ia) in ias.iter().enumerate() {
             let t = t0 + k;
             let tf = t as f64;
-            // Output: far field from the rays before step t - near, near field from the planes
-            // of the steps in between.
-            let far = (t >= near).then(|| (&rays[0], shift_weights(tf * sb - ub0 as f64, tf * sc - uc0 as f64)));
+            // The far field of slice t + near, from the rays before step t; the output of slice
+            // t: its far field (computed at step t - near) and the near field from the planes of
+            // the steps in between.
+            let tn = t + near;
+            let far_ahead = (tn < na).then(|| (order[tn], shift_weights(tn as f64 * sb - ub0 as f64, tn as f64 * sc - uc0 as f64)));
             let nears: Vec<(usize, (i64, i64, [f32; 4]))> = (1..=t.min(near)).map(|j| (t - j, shift_weights(j as f64 * sb, j as f64 * sc))).collect();
-            outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(8).for_each(|(ic, rows)| {
+            let (ahead_slot, own_slot) = (tn % (near + 1), t % (near + 1));
+            let [ahead, own] = pending.get_disjoint_mut([ahead_slot, own_slot]).expect("near >= 1: two slots");
+            let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
+            ahead.par_chunks_mut(nb).zip(outb.par_chunks_mut(BATCH * nb)).enumerate().with_min_len(8).for_each(|(ic, (far_row, rows))| {
+                if let Some((ia_n, (ox, oy, w))) = far_ahead {
+                    far_row.fill(0.0);
+                    let (lo, hi) = wanted(ia_n, ic);
+                    for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                        let y = ic as i64 + oy + dy;
+                        if y >= 0 && y < rc as i64 && lo < hi {
+                            add_row(far_row, lo, hi, &rays_now[y as usize * rb..(y as usize + 1) * rb], ox, wl, wr);
+                        }
+                    }
+                }
                 let row = &mut rows[k * nb..(k + 1) * nb];
                 row.fill(0.0);
                 let (lo, hi) = wanted(ia, ic);
                 if lo >= hi {
                     return;
                 }
-                if let Some((r, (ox, oy, w))) = far {
-                    for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                        let y = ic as i64 + oy + dy;
-                        if y >= 0 && y < rc as i64 {
-                            add_row(row, lo, hi, &r[y as usize * rb..(y as usize + 1) * rb], ox, wl, wr);
-                        }
-                    }
+                if t >= near {
+                    row[lo..hi].copy_from_slice(&own[ic * nb + lo..ic * nb + hi]);
                 }
                 for &(tj, (ox, oy, w)) in &nears {
                     for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
@@ -385,11 +397,8 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
                 }
             });
             // Every ray gathers this slice where it crosses it.
-            let mut next = if rays.len() > near { rays.pop_front().unwrap() } else { vec![0f32; rb * rc] };
-            let last = rays.back().unwrap();
             let (ox, oy, w) = shift_weights(ub0 as f64 - tf * sb, uc0 as f64 - tf * sc);
-            next.par_chunks_mut(rb).zip(last.par_chunks(rb)).enumerate().with_min_len(8).for_each(|(j, (row, old))| {
-                row.copy_from_slice(old);
+            rays.par_chunks_mut(rb).enumerate().with_min_len(8).for_each(|(j, row)| {
                 for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
                     let y = j as i64 + oy + dy;
                     if y >= 0 && y < nc as i64 {
@@ -400,7 +409,6 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
                     }
                 }
             });
-            rays.push_back(next);
         }
         ax.scatter(&outb, ias, &mut out);
     }
