@@ -540,11 +540,34 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
             let centre = dims.map(|n| n as f64 / 2.0);
             let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
             let near_max = near_slices(drift);
-            let mut rays: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
-            rays.push_back(vec![0f32; rb * rc]);
+            // The fan's depths, updated in place; for the slices near_max steps ahead, their
+            // far field (taken from the rays as they are then), and the batches as in the
+            // orthographic sweep.
+            let mut rays = vec![0f32; rb * rc];
+            let mut pending: Vec<Vec<f32>> = (0..=near_max).map(|_| vec![0f32; nb * nc]).collect();
             let mut planes = [vec![0f32; nc * BATCH * nb], vec![0f32; nc * BATCH * nb]];
             let mut outb = vec![0f32; nc * BATCH * nb];
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
+            // The cells of row `ic` of step `t`'s slice in this pyramid and asked for: |db| <=
+            // delta (an interval), the pyramid's own among ties, none if |dc| > delta.
+            let pyramid_row = |t: usize, ic: usize| -> Option<(usize, usize)> {
+                let (ia, delta) = slices[t];
+                let dc = ic as f64 + 0.5 - e[c];
+                if dc.abs() > delta {
+                    return None;
+                }
+                let (lo, hi) = wanted(ia, ic);
+                let mine = |ib: usize| {
+                    let mut d = [0.0; 3];
+                    d[a] = if positive { delta } else { -delta };
+                    d[b] = ib as f64 + 0.5 - e[b];
+                    d[c] = dc;
+                    d[b].abs() <= delta && pyramid_of(d) == Some((a, positive))
+                };
+                let lo = (lo..hi).find(|&ib| mine(ib))?;
+                let hi = (lo..hi).rev().find(|&ib| mine(ib)).unwrap() + 1;
+                Some((lo, hi))
+            };
             for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
                 let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
                 let t0 = bi * BATCH;
@@ -567,40 +590,39 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
                     let t = t0 + kk;
                     let delta = slices[t].1;
                     let k = far / delta;
-                    // Cells of this slice in this pyramid: far field from the fan, near field
-                    // from the planes in front, times the cell's own step length per slice. A
-                    // cell's crossing of another plane moves along b with ib only and along c
-                    // with ic only, so the taps are per column and per row.
+                    // Cells of this slice in this pyramid: far field from the fan (computed
+                    // near_max steps early, from the rays as they were before step
+                    // t - near_max), near field from the planes in front, times the cell's own
+                    // step length per slice. A cell's crossing of another plane moves along b
+                    // with ib only and along c with ic only, so the taps are per column and per
+                    // row.
                     let near = t.min(near_max);
-                    let far_ok = t >= near_max;
-                    let ratio = |j: usize| if j == 0 { k } else { slices[t - j].1 / delta };
-                    let origin = |j: usize, ec: f64, u0: f64| if j == 0 { ec - u0 } else { ec };
-                    let width = |j: usize, n: usize, r: usize| if j == 0 { r } else { n };
-                    let taps_b: Vec<Vec<PadTap>> = (0..=near).map(|j| (0..nb).map(|ib| PadTap::at(origin(j, e[b], ub) + (ib as f64 + 0.5 - e[b]) * ratio(j), width(j, nb, rb))).collect()).collect();
-                    let taps_c: Vec<Vec<PadTap>> = (0..=near).map(|j| (0..nc).map(|ic| PadTap::at(origin(j, e[c], uc) + (ic as f64 + 0.5 - e[c]) * ratio(j), width(j, nc, rc))).collect()).collect();
-                    let snapshot = &rays[0];
+                    let ratio = |j: usize| slices[t - j].1 / delta;
+                    let taps_b: Vec<Vec<PadTap>> = (1..=near).map(|j| (0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect()).collect();
+                    let taps_c: Vec<Vec<PadTap>> = (1..=near).map(|j| (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect()).collect();
+                    // The fan's taps for the far field of slice t + near_max.
+                    let tn = t + near_max;
+                    let far_taps = (tn < slices.len()).then(|| {
+                        let kn = far / slices[tn].1;
+                        let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
+                        let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
+                        (tb, tc)
+                    });
                     let step_b: Vec<f32> = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
-                    outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(8).for_each(|(ic, rows)| {
+                    let [ahead, own] = pending.get_disjoint_mut([tn % (near_max + 1), t % (near_max + 1)]).expect("near_max >= 1: two slots");
+                    let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
+                    ahead.par_chunks_mut(nb).zip(outb.par_chunks_mut(BATCH * nb)).enumerate().with_min_len(8).for_each(|(ic, (far_row, rows))| {
+                        if let Some((tb, tc)) = &far_taps {
+                            far_row.fill(0.0);
+                            if let Some((lo, hi)) = pyramid_row(tn, ic) {
+                                add_taps(far_row, lo, hi, |y| Some(&rays_now[y * rb..(y + 1) * rb]), tc[ic], tb);
+                            }
+                        }
                         let row = &mut rows[kk * nb..(kk + 1) * nb];
                         row.fill(0.0);
-                        let dc = ic as f64 + 0.5 - e[c];
-                        if dc.abs() > delta {
-                            return; // outside the pyramid
-                        }
-                        let (lo, hi) = wanted(ia, ic);
-                        // The cells of the row in this pyramid: |db| <= delta, and the pyramid's
-                        // own among ties.
-                        let mine = |ib: usize| {
-                            let mut d = [0.0; 3];
-                            d[a] = if positive { delta } else { -delta };
-                            d[b] = ib as f64 + 0.5 - e[b];
-                            d[c] = dc;
-                            d[b].abs() <= delta && pyramid_of(d) == Some((a, positive))
-                        };
-                        let Some(lo) = (lo..hi).find(|&ib| mine(ib)) else { return };
-                        let hi = (lo..hi).rev().find(|&ib| mine(ib)).unwrap() + 1;
-                        if far_ok {
-                            add_taps(row, lo, hi, |y| Some(&snapshot[y * rb..(y + 1) * rb]), taps_c[0][ic], &taps_b[0]);
+                        let Some((lo, hi)) = pyramid_row(t, ic) else { return };
+                        if t >= near_max {
+                            row[lo..hi].copy_from_slice(&own[ic * nb + lo..ic * nb + hi]);
                         }
                         for j in 1..=near {
                             // Rows of the plane without material add nothing.
@@ -608,19 +630,16 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
                             add_taps(row, lo, hi, |y| {
                                 let (l, h) = span_of(ia_of[tj], y);
                                 (l < h).then(|| plane_row(tj, y))
-                            }, taps_c[j][ic], &taps_b[j]);
+                            }, taps_c[j - 1][ic], &taps_b[j - 1]);
                         }
+                        let dc = ic as f64 + 0.5 - e[c];
                         let dc2 = ((dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)) as f32;
-                        // (The row's cells in the pyramid are those of lo..hi: |db| within
-                        // delta is an interval, and dc is the row's.)
                         for (o, &sb2) in row[lo..hi].iter_mut().zip(&step_b[lo..hi]) {
                             *o *= (sb2 + dc2).sqrt();
                         }
                     });
                     // Every ray of the fan gathers this slice where it crosses it (only those
-                    // whose crossing can touch the slice).
-                    let mut next = if rays.len() > near_max { rays.pop_front().unwrap() } else { vec![0f32; rb * rc] };
-                    let last = rays.back().unwrap();
+                    // whose crossing can touch the slice), in place.
                     let inv = 1.0 / k;
                     let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
                         // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
@@ -630,9 +649,8 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
                         lo.min(hi)..hi
                     };
                     let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
-                    let taps_b: Vec<PadTap> = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
-                    next.par_chunks_mut(rb).zip(last.par_chunks(rb)).enumerate().with_min_len(8).for_each(|(j, (row, old))| {
-                        row.copy_from_slice(old);
+                    let ray_taps: Vec<PadTap> = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
+                    rays.par_chunks_mut(rb).enumerate().with_min_len(8).for_each(|(j, row)| {
                         if !jc.contains(&j) {
                             return;
                         }
@@ -647,12 +665,11 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
                                 continue;
                             }
                             let r = plane_row(t, y as usize);
-                            for (o, tx) in row.iter_mut().zip(&taps_b) {
+                            for (o, tx) in row.iter_mut().zip(&ray_taps) {
                                 *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
                             }
                         }
                     });
-                    rays.push_back(next);
                 }
                 ax.scatter_nonzero(&outb, ias, &mut out);
             }
