@@ -14,8 +14,10 @@
 //! the directions are those looked up at the brick's corners and centre. With the eye inside
 //! the volume, occlusion culling is off (attenuation there is a ratio, not a bound).
 //!
-//! With view-refined attenuation the same threshold also culls single blocks of the rendered
-//! bricks, in the splat workers (`StreamStats::blocks_occluded`): a block whose refined
+//! With view-refined attenuation bricks are not culled so (the stored attenuation bounds the
+//! stored lookup's image, not the true depth off the lattice: a thin wall the lattice
+//! directions cross can miss the true ray); instead the threshold culls single blocks of the
+//! rendered bricks, in the splat workers (`StreamStats::blocks_occluded`): a block whose refined
 //! transmittance toward the viewer is below it. Along a pixel's ray transmittance only falls,
 //! and the light of everything behind the point where it falls below the threshold sums to at
 //! most the threshold times the largest lit colour met there (the light of block `k` is
@@ -25,7 +27,7 @@
 //! volume, where the depth is a difference, not a bound.
 
 use super::camera::Camera;
-use super::freevoxel::{eye_inside, FrameContext};
+use super::freevoxel::{eye_inside, Attenuation, FrameContext};
 use crate::store::format::Layout;
 use crate::store::reader::FvFile;
 use glam::DVec3;
@@ -121,7 +123,10 @@ impl Walk<'_> {
                 return;
             }
         }
-        if self.opts.occlusion > 0.0 && !self.inside {
+        // From the stored attenuation: a bound on what the stored lookup renders, not on the
+        // true depth off the lattice, so not with refined attenuation (which culls its own
+        // blocks exactly, in the splat workers).
+        if self.opts.occlusion > 0.0 && !self.inside && self.ctx.opts.attenuation != Attenuation::Refined {
             let mut view_dirs = Vec::new();
             let centre = corners.iter().fold(DVec3::ZERO, |a, &p| a + p) / 8.0;
             self.ctx.view_directions_at(centre, &mut view_dirs);

@@ -113,11 +113,22 @@ fn refined_occlusion_culls_blocks_within_its_bound() {
     for threshold in [1.0 / 1024.0, 0.01] {
         let (culled, st) = render_with(threshold);
         assert!(st.blocks_occluded > 0, "nothing culled at {threshold}: {} splatted, {} before", st.blocks_splatted, st0.blocks_splatted);
+        assert_eq!(st.bricks_culled.occluded, 0, "bricks are not culled from the stored attenuation under refined attenuation");
         // Culled blocks are no longer splatted (some would have fallen off the image anyway).
         assert!(st.blocks_splatted < st0.blocks_splatted && st.blocks_splatted + st.blocks_occluded >= st0.blocks_splatted, "{} + {} against {}", st.blocks_splatted, st.blocks_occluded, st0.blocks_splatted);
         let worst = all.to_rgb().iter().zip(culled.to_rgb()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(worst > 0.0 && (worst as f64) <= 2.0 * threshold, "threshold {threshold}: a pixel moved by {worst}");
     }
+    // The stored lookup does cull whole bricks here, from the stored attenuation (a bound on
+    // what it renders); refined attenuation does not use that bound.
+    let lattice = SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), ..SplatOptions::default() };
+    let on_axis = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64);
+    let bricks_occluded = |splat: &SplatOptions| {
+        let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.01 }, progress: None, ..StreamOptions::default() };
+        render_stream(&BrickCache::new(f.clone(), 1 << 30), &on_axis, &opts).unwrap().1.bricks_culled.occluded
+    };
+    assert!(bricks_occluded(&lattice) > 0);
+    assert_eq!(bricks_occluded(&splat), 0);
 }
 
 #[test]
