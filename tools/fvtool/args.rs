@@ -451,8 +451,8 @@ pub struct RenderArgs {
     /// .fv input: brick cache budget in MiB.
     #[arg(long, default_value_t = 1024)]
     pub cache_mb: u64,
-    /// .fv input: attenuation below which a brick (and, with refined attenuation, a block)
-    /// counts as occluded and is skipped (0: no occlusion culling).
+    /// .fv input: attenuation toward the viewer below which a brick (stored lookup) or a
+    /// block (refined attenuation) counts as occluded and is skipped (0: no occlusion culling).
     #[arg(long, default_value_t = 1.0 / 1024.0)]
     pub occlusion: f64,
     /// Render a turntable of N frames (azimuth stepping by 360/N): numbered PNGs, or an
