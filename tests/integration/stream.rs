@@ -119,6 +119,17 @@ fn refined_occlusion_culls_blocks_within_its_bound() {
         let worst = all.to_rgb().iter().zip(culled.to_rgb()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(worst > 0.0 && (worst as f64) <= 2.0 * threshold, "threshold {threshold}: a pixel moved by {worst}");
     }
+    // With culling on, still the same bytes for any workers, loaders, cache budget and order.
+    let mut reference = None;
+    for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 0, Some(5)), (2, 3, 100_000, Some(11))] {
+        let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 1.0 / 1024.0 }, loaders, workers, shuffle, progress: None, ..StreamOptions::default() };
+        let (film, st) = render_stream(&BrickCache::new(f.clone(), budget), &cam, &opts).unwrap();
+        assert!(st.blocks_occluded > 0);
+        match &reference {
+            None => reference = Some(film),
+            Some(r) => assert!(*r == film, "workers {workers} loaders {loaders} budget {budget} order {shuffle:?} changed the culled image"),
+        }
+    }
     // The stored lookup does cull whole bricks here, from the stored attenuation (a bound on
     // what it renders); refined attenuation does not use that bound.
     let lattice = SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), ..SplatOptions::default() };
