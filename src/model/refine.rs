@@ -84,9 +84,12 @@ fn add_row(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i64, wl: f32,
     }
 }
 
+/// A constant shift of a plane: its integer parts and bilinear weights.
+type Shift = (i64, i64, [f32; 4]);
+
 /// The integer part and bilinear weights of a constant shift: `[(1-fx)(1-fy), fx(1-fy),
 /// (1-fx)fy, fx fy]`.
-fn shift_weights(sx: f64, sy: f64) -> (i64, i64, [f32; 4]) {
+fn shift_weights(sx: f64, sy: f64) -> Shift {
     let (ox, oy) = (sx.floor(), sy.floor());
     let (fx, fy) = (sx - ox, sy - oy);
     (ox as i64, oy as i64, [((1.0 - fx) * (1.0 - fy)) as f32, (fx * (1.0 - fy)) as f32, ((1.0 - fx) * fy) as f32, (fx * fy) as f32])
@@ -360,7 +363,7 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
             // the steps in between.
             let tn = t + near;
             let far_ahead = (tn < na).then(|| (order[tn], shift_weights(tn as f64 * sb - ub0 as f64, tn as f64 * sc - uc0 as f64)));
-            let nears: Vec<(usize, (i64, i64, [f32; 4]))> = (1..=t.min(near)).map(|j| (t - j, shift_weights(j as f64 * sb, j as f64 * sc))).collect();
+            let nears: Vec<(usize, Shift)> = (1..=t.min(near)).map(|j| (t - j, shift_weights(j as f64 * sb, j as f64 * sc))).collect();
             let (ahead_slot, own_slot) = (tn % (near + 1), t % (near + 1));
             let [ahead, own] = pending.get_disjoint_mut([ahead_slot, own_slot]).expect("near >= 1: two slots");
             let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
