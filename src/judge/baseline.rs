@@ -26,7 +26,7 @@ pub fn render_blend(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Re
     voxels.sort_by(|a, b| b.depth.total_cmp(&a.depth));
     let (w, h) = (camera.width, camera.height);
     let mut img = vec![0f64; w * h * 3];
-    let mut scratch = Vec::new();
+    let mut scratch = crate::render::splat::Scratch::default();
     for v in &voxels {
         for_each_coverage(&v.kernel, w, h, &mut scratch, |i, k| {
             let a = (v.alpha * k).min(1.0);
@@ -48,7 +48,7 @@ pub fn render_wboit(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Re
     let (w, h) = (camera.width, camera.height);
     let mut accum = vec![0f64; w * h * 4];
     let mut reveal = vec![1f64; w * h];
-    let mut scratch = Vec::new();
+    let mut scratch = crate::render::splat::Scratch::default();
     for v in &voxels {
         // Depth in [1, 2] stands in for view-space z in the weight, nearer weighs more.
         let z = 1.0 + (v.depth - zmin) / span;

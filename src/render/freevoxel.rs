@@ -593,7 +593,7 @@ impl<'a> FrameContext<'a> {
 
     /// Splats active voxel `r` of `fv` into `film`: `c * alpha * A * area`, footprint-spread.
     #[inline]
-    pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut Vec<f64>) {
+    pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut crate::render::splat::Scratch) {
         if let Some(v) = self.prepare(fv, r) {
             let e = v.alpha * (-v.tau_view).exp();
             let c = [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e];
@@ -649,7 +649,7 @@ pub fn render(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions, order: Opti
     let threads = if opts.threads == 0 { rayon::current_num_threads() } else { opts.threads };
     let next = AtomicUsize::new(0);
     let work = |film: &mut Film| {
-        let mut scratch = Vec::new();
+        let mut scratch = crate::render::splat::Scratch::default();
         loop {
             let start = next.fetch_add(CHUNK, Ordering::Relaxed);
             if start >= n {

@@ -294,7 +294,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                 let (cancel, ctx, fail, planes, blocks, blocks_occluded, bricks_done) = (&cancel, &ctx, &fail, &planes, &blocks, &blocks_occluded, &bricks_done);
                 s.spawn(move || {
                     let mut film = Film::new(camera.width, camera.height);
-                    let mut scratch = Vec::new();
+                    let mut scratch = crate::render::splat::Scratch::default();
                     let mut needed = Vec::with_capacity(8);
                     // Optical depth of the current block per direction: only the needed
                     // directions' entries are written, and only they are read.

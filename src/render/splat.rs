@@ -14,7 +14,9 @@ use glam::{DMat3, DVec3};
 /// 2^32 plus at most half a count of rounding per contribution. A u64 holds 1.8e19 counts, so a
 /// pixel may reach an intensity of 2^31 (2.1e9) with 2^31 contributions before wrapping; an
 /// emission-absorption pixel is at most `max colour * (1 + sum of light intensities)`, which is
-/// of order 1. Wrapping addition keeps the sum associative even past that bound.
+/// of order 1. Wrapping addition keeps the sum associative even past that bound. A splat's
+/// per-pixel contributions are rounded by [`round_counts`], exact below 2^52 counts (an
+/// intensity of 2^20 in one contribution).
 pub const FIXED_SCALE: f64 = 4294967296.0;
 
 /// Mahalanobis radius beyond which a footprint is cut off (3 standard deviations).
@@ -65,6 +67,20 @@ pub fn to_fixed(v: f64) -> u64 {
     // the overflow bound above fits. `as` saturates and maps NaN to 0, and negative values
     // are held at 0; all are outside the model anyway.
     (v * FIXED_SCALE + 0.5).max(0.0) as i64 as u64
+}
+
+/// 2^52: adding it to a value in [0, 2^52) leaves the value rounded to an integer (half to
+/// even) in the low mantissa bits.
+const ROUNDING_BIAS: f64 = 4503599627370496.0;
+
+/// `x` (counts, `0 <= x < 2^52`) rounded to the nearest integer, ties to even, by one addition
+/// and one integer subtraction: no conversion instruction, no saturation test (three
+/// compare-and-moves a value with `as`). Outside that range (an intensity above 2^20 in one
+/// contribution, far past the model; or NaN) the result is meaningless but still the same
+/// bits every time, so sums stay order-independent.
+#[inline(always)]
+pub fn round_counts(x: f64) -> u64 {
+    (x + ROUNDING_BIAS).to_bits().wrapping_sub(ROUNDING_BIAS.to_bits())
 }
 
 /// `x.floor() as i64` without the library call the baseline x86-64 target makes for `floor`
@@ -161,77 +177,126 @@ impl Footprint {
     }
 }
 
+/// A footprint's weights as [`weights`] leaves them: over its cutoff box row by row, zero
+/// outside the cutoff ellipse. Reused from splat to splat (no allocation once grown).
+#[derive(Clone, Debug, Default)]
+pub struct Scratch {
+    weights: Vec<f64>,
+}
+
+/// Fills `s` with `fp`'s unnormalised weights over its whole cutoff box `extent()` (in and
+/// out of the image), zero where the quadratic form exceeds `CUTOFF^2`, and returns their sum;
+/// 0 when there is no stencil (degenerate, or no pixel centre within the cutoff).
+///
+/// Along a row the exponent is a quadratic in x, so each weight is the previous one times a
+/// ratio that itself changes by the constant factor exp(-ia): two multiplications a pixel
+/// instead of an exp; the quadratic form for the cutoff test follows by two additions. The
+/// rows' first weights and ratios follow the same recurrences down the columns (six exps a
+/// splat, not two a row); rows restart from an exact exp every ROW_RESTART rows, so the
+/// relative error stays near 1e-14.
+#[inline]
+fn weights(fp: &Footprint, s: &mut Scratch) -> f64 {
+    let sh = &fp.shape;
+    let (x0, x1, y0, y1) = fp.extent();
+    if !(sh.det > 0.0 && x0 < x1 && y0 < y1) {
+        return 0.0;
+    }
+    let cols = (x1 - x0) as usize;
+    s.weights.clear();
+    s.weights.resize(cols * (y1 - y0) as usize, 0.0);
+    let [ia, ib, ic] = sh.inv;
+    let cut2 = CUTOFF * CUTOFF;
+    const ROW_RESTART: i64 = 4;
+    let step = sh.step;
+    let dx0 = x0 as f64 + 0.5 - fp.cx;
+    // Per row: w0(y + 1) / w0(y) = exp(-0.5 * (2 ib dx0 + ic (2 dy + 1))), itself changing by
+    // exp(-ic) a row; the row's ratio changes by exp(-ib) a row.
+    let (col_step, ratio_step) = (sh.col_step, sh.ratio_step);
+    let (mut w_row, mut w_row_ratio, mut ratio_row) = (0.0, 0.0, 0.0);
+    let mut total = 0.0;
+    for (row, y) in s.weights.chunks_exact_mut(cols).zip(y0..y1) {
+        let dy = y as f64 + 0.5 - fp.cy;
+        let q0 = ia * dx0 * dx0 + 2.0 * ib * dx0 * dy + ic * dy * dy;
+        if (y - y0) % ROW_RESTART == 0 {
+            w_row = (-0.5 * q0).exp();
+            w_row_ratio = (-0.5 * (2.0 * ib * dx0 + ic * (2.0 * dy + 1.0))).exp();
+            // w(dx + 1) / w(dx) = exp(-0.5 * (ia * (2 dx + 1) + 2 ib dy)).
+            ratio_row = (-0.5 * (ia * (2.0 * dx0 + 1.0) + 2.0 * ib * dy)).exp();
+        }
+        let (mut w, mut ratio) = (w_row, ratio_row);
+        w_row *= w_row_ratio;
+        w_row_ratio *= col_step;
+        ratio_row *= ratio_step;
+        // q(dx + 1) - q(dx) = ia (2 dx + 1) + 2 ib dy, itself growing by 2 ia a pixel.
+        let (mut q, mut dq) = (q0, ia * (2.0 * dx0 + 1.0) + 2.0 * ib * dy);
+        for out in row.iter_mut() {
+            let wt = if q <= cut2 { w } else { 0.0 };
+            total += wt;
+            *out = wt;
+            w *= ratio;
+            ratio *= step;
+            q += dq;
+            dq += 2.0 * ia;
+        }
+    }
+    total
+}
+
 /// Calls `f(pixel, weight)` for every in-image pixel of `fp`'s stencil, with weights
 /// normalised to sum to one over the footprint's full stencil; the part falling outside the
 /// image is lost, as it would be for rays. A footprint too small or degenerate for the pixel
-/// grid gives all its weight to the pixel under its centre. `scratch` holds the weights.
+/// grid gives all its weight to the pixel under its centre.
 #[inline]
-pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mut Vec<f64>, mut f: impl FnMut(usize, f64)) {
-    let sh = &fp.shape;
-    let det = sh.det;
-    let (x0, x1, y0, y1) = fp.extent();
-    if det > 0.0 && x0 < x1 && y0 < y1 {
-        let [ia, ib, ic] = sh.inv;
-        let cut2 = CUTOFF * CUTOFF;
-        scratch.clear();
-        let mut total = 0.0;
-        // Along a row the exponent is a quadratic in x, so each weight is the previous one
-        // times a ratio that itself changes by a constant factor: two multiplications a pixel
-        // instead of an exp. Rows restart from an exact exp, so errors do not accumulate
-        // past one row (about 1e-15 relative).
-        // Successive ratios differ by the constant factor exp(-ia). The rows' first weights
-        // and ratios follow the same recurrences down the columns (six exps a splat, not two a
-        // row); rows restart from an exact exp every ROW_RESTART rows, so the relative error
-        // stays near 1e-14.
-        const ROW_RESTART: i64 = 4;
-        let step = sh.step;
-        let dx0 = x0 as f64 + 0.5 - fp.cx;
-        // Per row: w0(y + 1) / w0(y) = exp(-0.5 * (2 ib dx0 + ic (2 dy + 1))), itself changing
-        // by exp(-ic) a row; the row's ratio changes by exp(-ib) a row.
-        let (col_step, ratio_step) = (sh.col_step, sh.ratio_step);
-        let (mut w_row, mut w_row_ratio, mut ratio_row) = (0.0, 0.0, 0.0);
-        for y in y0..y1 {
-            let dy = y as f64 + 0.5 - fp.cy;
-            if (y - y0) % ROW_RESTART == 0 {
-                let q0 = ia * dx0 * dx0 + 2.0 * ib * dx0 * dy + ic * dy * dy;
-                w_row = (-0.5 * q0).exp();
-                w_row_ratio = (-0.5 * (2.0 * ib * dx0 + ic * (2.0 * dy + 1.0))).exp();
-                // w(dx + 1) / w(dx) = exp(-0.5 * (ia * (2 dx + 1) + 2 ib dy)).
-                ratio_row = (-0.5 * (ia * (2.0 * dx0 + 1.0) + 2.0 * ib * dy)).exp();
-            }
-            let mut w = w_row;
-            let mut ratio = ratio_row;
-            w_row *= w_row_ratio;
-            w_row_ratio *= col_step;
-            ratio_row *= ratio_step;
-            let mut dx = dx0;
-            for _ in x0..x1 {
-                let q = ia * dx * dx + 2.0 * ib * dx * dy + ic * dy * dy;
-                let wt = if q <= cut2 { w } else { 0.0 };
-                total += wt;
-                scratch.push(wt);
-                w *= ratio;
-                ratio *= step;
-                dx += 1.0;
-            }
-        }
-        if total > 0.0 {
-            let inv = 1.0 / total;
-            let cols = (x1 - x0) as usize;
-            for y in y0.max(0)..y1.min(height as i64) {
-                let row = (y - y0) as usize * cols;
-                for x in x0.max(0)..x1.min(width as i64) {
-                    let wt = scratch[row + (x - x0) as usize];
-                    if wt > 0.0 {
-                        f(x as usize + width * y as usize, wt * inv);
-                    }
+pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mut Scratch, mut f: impl FnMut(usize, f64)) {
+    let total = weights(fp, scratch);
+    if total > 0.0 {
+        let inv = 1.0 / total;
+        let (x0, x1, y0, y1) = fp.extent();
+        let cols = (x1 - x0) as usize;
+        for y in y0.max(0)..y1.min(height as i64) {
+            let row = &scratch.weights[(y - y0) as usize * cols..][..cols];
+            for x in x0.max(0)..x1.min(width as i64) {
+                let wt = row[(x - x0) as usize];
+                if wt > 0.0 {
+                    f(x as usize + width * y as usize, wt * inv);
                 }
             }
+        }
+    } else if let Some(i) = fp.nearest_in(width, height) {
+        f(i, 1.0);
+    }
+}
+
+/// Adds `energy * area` (per channel) to `film`, spread over `fp`'s pixels by its normalised
+/// weights: [`for_each_weight`] with the normalisation, the area and the fixed-point scale
+/// folded into one factor a channel, so that a pixel costs a multiply-add and a conversion a
+/// channel (a weight of zero adds zero counts).
+#[inline]
+fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64; 3], scratch: &mut Scratch) {
+    let (width, height) = (film.width, film.height);
+    let total = weights(fp, scratch);
+    if total > 0.0 {
+        let k = area / total * FIXED_SCALE;
+        let e = [energy[0] * k, energy[1] * k, energy[2] * k];
+        debug_assert!(e.iter().all(|&v| v >= 0.0 || v.is_nan()), "negative contribution {e:?}");
+        let (x0, x1, y0, y1) = fp.extent();
+        let cols = (x1 - x0) as usize;
+        let (lo, hi) = (x0.max(0), x1.min(width as i64));
+        if lo >= hi {
             return;
         }
-    }
-    if let Some(i) = fp.nearest_in(width, height) {
-        f(i, 1.0);
+        for y in y0.max(0)..y1.min(height as i64) {
+            let row = &scratch.weights[(y - y0) as usize * cols..][(lo - x0) as usize..(hi - x0) as usize];
+            let base = 3 * (width * y as usize + lo as usize);
+            let px = &mut film.counts[base..base + 3 * row.len()];
+            for (c, &w) in px.chunks_exact_mut(3).zip(row) {
+                c[0] = c[0].wrapping_add(round_counts(w * e[0]));
+                c[1] = c[1].wrapping_add(round_counts(w * e[1]));
+                c[2] = c[2].wrapping_add(round_counts(w * e[2]));
+            }
+        }
+    } else if let Some(i) = fp.nearest_in(width, height) {
+        film.add(i, [energy[0] * area, energy[1] * area, energy[2] * area]);
     }
 }
 
@@ -309,7 +374,7 @@ impl RayKernel {
 /// Calls `f(pixel, coverage)` for every pixel the kernel touches; coverage is the share of the
 /// pixel's ray that passes through the voxel (a layer of voxels sums to about one).
 #[inline]
-pub fn for_each_coverage(kernel: &Kernel, width: usize, height: usize, scratch: &mut Vec<f64>, mut f: impl FnMut(usize, f64)) {
+pub fn for_each_coverage(kernel: &Kernel, width: usize, height: usize, scratch: &mut Scratch, mut f: impl FnMut(usize, f64)) {
     match kernel {
         Kernel::Screen { footprint, area } => for_each_weight(footprint, width, height, scratch, |i, w| f(i, area * w)),
         Kernel::Ray(k) => k.for_each(f),
@@ -318,9 +383,11 @@ pub fn for_each_coverage(kernel: &Kernel, width: usize, height: usize, scratch: 
 
 /// Adds `energy * coverage` (per channel) to `film` over `kernel`'s pixels.
 #[inline]
-pub fn splat(film: &mut Film, kernel: &Kernel, energy: [f64; 3], scratch: &mut Vec<f64>) {
-    let (w, h) = (film.width, film.height);
-    for_each_coverage(kernel, w, h, scratch, |i, k| film.add(i, [energy[0] * k, energy[1] * k, energy[2] * k]));
+pub fn splat(film: &mut Film, kernel: &Kernel, energy: [f64; 3], scratch: &mut Scratch) {
+    match kernel {
+        Kernel::Screen { footprint, area } => splat_footprint(film, footprint, *area, energy, scratch),
+        Kernel::Ray(k) => k.for_each(|i, c| film.add(i, [energy[0] * c, energy[1] * c, energy[2] * c])),
+    }
 }
 
 #[cfg(test)]
@@ -333,7 +400,7 @@ mod tests {
 
     #[test]
     fn a_splat_deposits_exactly_its_energy() {
-        let mut scratch = Vec::new();
+        let mut scratch = Scratch::default();
         for (cx, cy, s) in [(10.3, 11.7, 1.3), (10.5, 10.5, 0.05), (11.99, 12.01, 2.5)] {
             let mut f = Film::new(24, 24);
             let fp = Footprint::new(cx, cy, [s * s, 0.2 * s * s, s * s]);
@@ -346,7 +413,7 @@ mod tests {
     fn splats_of_a_pixel_aligned_layer_sum_to_one() {
         // Voxel centres on pixel centres: every pixel receives the whole normalised stencil.
         let mut f = Film::new(20, 20);
-        let mut scratch = Vec::new();
+        let mut scratch = Scratch::default();
         for y in 0..20 {
             for x in 0..20 {
                 let fp = Footprint::new(x as f64 + 0.5, y as f64 + 0.5, [0.36, 0.0, 0.36]);
@@ -360,7 +427,7 @@ mod tests {
     #[test]
     fn recurrent_weights_match_a_direct_exp_per_pixel() {
         // Round, elongated and tilted footprints, small and large, at odd sub-pixel centres.
-        let mut scratch = Vec::new();
+        let mut scratch = Scratch::default();
         for (k, cov) in [[0.3, 0.0, 0.3], [1.7, 0.4, 0.9], [6.0, -5.2, 5.0], [0.05, 0.0, 0.05], [12.0, 3.0, 2.0], [2.0, 1.9, 2.0]].into_iter().enumerate() {
             let fp = Footprint::new(20.37 + k as f64 * 0.11, 19.81 - k as f64 * 0.07, cov);
             let [a, b, c] = cov;
@@ -384,6 +451,36 @@ mod tests {
                     assert!((g - want).abs() <= 1e-12 * want.max(1e-300) + 1e-300, "{cov:?} at ({x}, {y}): {g} vs {want}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn rounding_counts_by_the_bias_is_rounding_half_to_even() {
+        for x in [0.0, 0.49, 0.5, 1.5, 2.5, 1e-9, 3.7, 123456.5, 4294967296.3, 1.5e15, 4503599627370495.0] {
+            assert_eq!(round_counts(x), x.round_ties_even() as u64, "{x}");
+        }
+        // Past the stated range: meaningless, but the same bits every time.
+        assert_eq!(round_counts(f64::NAN), round_counts(f64::NAN));
+        assert_eq!(round_counts(1e300), round_counts(1e300));
+    }
+
+    #[test]
+    fn a_direct_splat_equals_its_weights_added_pixel_by_pixel() {
+        // The brute-force twin: each normalised weight times the energy, through Film::add.
+        // Both round each channel of each pixel once, so counts agree within one.
+        let mut scratch = Scratch::default();
+        let cases = [(5.3, 7.9, [0.4, 0.1, 0.5]), (0.2, 0.1, [2.0, -1.0, 3.0]), (15.9, 3.1, [9.0, 2.0, 1.0]), (8.0, 8.0, [0.01, 0.0, 0.01]), (-1.2, 4.0, [3.0, 0.0, 3.0])];
+        for (cx, cy, cov) in cases {
+            let fp = Footprint::new(cx, cy, cov);
+            let (energy, area) = ([0.7, 0.25, 1e-6], 1.3);
+            let mut direct = Film::new(16, 12);
+            splat(&mut direct, &Kernel::Screen { footprint: fp, area }, energy, &mut scratch);
+            let mut twin = Film::new(16, 12);
+            for_each_weight(&fp, 16, 12, &mut scratch, |i, w| twin.add(i, [energy[0] * area * w, energy[1] * area * w, energy[2] * area * w]));
+            for (k, (a, b)) in direct.counts.iter().zip(&twin.counts).enumerate() {
+                assert!(a.abs_diff(*b) <= 1, "{cov:?} at ({cx}, {cy}), count {k}: {a} vs {b}");
+            }
+            assert!(direct.counts.iter().any(|&c| c > 0), "{cov:?}: nothing deposited");
         }
     }
 
