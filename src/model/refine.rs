@@ -315,6 +315,24 @@ impl SliceAxes {
 /// rows near material are computed, and rays gather only planes' rows that hold material. The
 /// brute-force twin in the tests keeps the `f64`, cell-by-cell form.
 pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells) -> TauField {
+    sweep_true_direction_into(sigma, dims, spacing, toward, cells, Vec::new())
+}
+
+/// A buffer of `n` zeros made from `v` (any contents; reused when large enough, zeroed in
+/// parallel), else freshly allocated.
+fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
+    if v.capacity() < n {
+        return vec![0f32; n];
+    }
+    v.truncate(n);
+    v.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
+    v.resize(n, 0.0);
+    v
+}
+
+/// [`sweep_true_direction_cells`] into `out`'s memory (its contents do not matter): a frame
+/// reusing the last frame's buffer is spared a page fault every 4 KiB.
+pub fn sweep_true_direction_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>) -> TauField {
     let d = toward.to_array();
     let a = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap();
     let ax = SliceAxes::new(a, dims);
@@ -323,7 +341,7 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
     let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
     let (na, nb, nc) = (dims[a], dims[b], dims[c]);
     let (sb, sc) = (s[b], s[c]);
-    let mut out = vec![0f32; sigma.len()];
+    let mut out = zeroed(out, sigma.len());
     if sigma.is_empty() {
         return TauField { dims, data: out };
     }
@@ -499,8 +517,13 @@ fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) ->
 /// meet no material are skipped. The brute-force twin in the tests is the cell-by-cell `f64`
 /// form.
 pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells) -> TauField {
+    sweep_toward_point_into(sigma, dims, spacing, eye, cells, Vec::new())
+}
+
+/// [`sweep_toward_point_cells`] into `out`'s memory (its contents do not matter).
+pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>) -> TauField {
     let e = eye.to_array();
-    let mut out = vec![0f32; sigma.len()];
+    let mut out = zeroed(out, sigma.len());
     if sigma.is_empty() {
         return TauField { dims, data: out };
     }

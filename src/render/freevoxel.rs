@@ -150,6 +150,28 @@ impl Refined {
     }
 }
 
+/// A level of the view's refined field whose cells are the blocks of one level: a block's
+/// depth is its cell's (what [`FrameContext::refined_view_tau`] samples there), read without
+/// interpolation or copy.
+pub struct BlockField<'a> {
+    data: &'a [f32],
+    dims: [usize; 3],
+}
+
+impl BlockField<'_> {
+    /// The depth of the block at `g` (block coordinates of its level); 0 past the field's end
+    /// (padding blocks of a brick over the volume's edge).
+    #[inline]
+    pub fn at(&self, g: [usize; 3]) -> f32 {
+        let d = self.dims;
+        if g[0] < d[0] && g[1] < d[1] && g[2] < d[2] {
+            self.data[g[0] + d[0] * (g[1] + d[1] * g[2])]
+        } else {
+            0.0
+        }
+    }
+}
+
 /// Optical depth toward each looked-up lattice direction from the points of the eye plane of an
 /// orthographic camera, on a coarse grid over the image (at most 33 x 33 nodes), bilinear
 /// between nodes; zero where the plane lies outside the volume.
@@ -376,17 +398,30 @@ impl<'a> FrameContext<'a> {
     /// levels for blocks larger than the cells (as many as the coarsest block rendered needs:
     /// building them costs an exponential per cell, wasted at level 0).
     pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize) {
-        use crate::model::refine::{sweep_toward_point_cells, sweep_true_direction_cells, Cells};
+        self.refine_reusing(grid, dims, cell, coarse_levels, &mut Vec::new());
+    }
+
+    /// [`FrameContext::refine`] writing the fields into buffers of `spare` where it has them
+    /// (an earlier frame's, from [`FrameContext::into_fields`]).
+    pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<Vec<f32>>) {
+        use crate::model::refine::{sweep_toward_point_into, sweep_true_direction_into, Cells};
+        let mut buffer = || spare.pop().unwrap_or_default();
         let spacing = self.info.spacing.map(|s| s * cell);
         // Blocks read the field where their material is (and trilinearly around it), but with
         // the eye plane cutting the volume the plane's points are read too, anywhere.
         let view_cells = if self.ortho_inside { Cells::All } else { Cells::NearMaterial };
         let field = match self.fixed_view {
-            Some((dir, _)) => sweep_true_direction_cells(grid, dims, spacing, dir, view_cells),
-            None => sweep_toward_point_cells(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells),
+            Some((dir, _)) => sweep_true_direction_into(grid, dims, spacing, dir, view_cells, buffer()),
+            None => sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buffer()),
         };
         self.refined = Some((Refined::new(field, grid, coarse_levels), cell));
-        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction_cells(grid, dims, spacing, d, Cells::NearMaterial), grid, coarse_levels)).collect();
+        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction_into(grid, dims, spacing, d, Cells::NearMaterial, buffer()), grid, coarse_levels)).collect();
+    }
+
+    /// The finest level of each refined field (view, then lights), for a later frame's
+    /// [`FrameContext::refine_reusing`].
+    pub fn into_fields(self) -> Vec<Vec<f32>> {
+        self.refined.into_iter().map(|(r, _)| r).chain(self.refined_lights).filter_map(|r| r.levels.into_iter().next()).map(|f| f.data).collect()
     }
 
     /// The view's refined optical depth at a block (index-space centre, `scale` voxels), where
@@ -400,31 +435,14 @@ impl<'a> FrameContext<'a> {
         }
     }
 
-    /// [`FrameContext::refined_view_tau`] for every block of a brick at once: its `b^3` blocks,
-    /// `scale` voxels wide, the first at block index `origin` of its level, into `out` (x
-    /// fastest), read a row at a time (the field is x-fastest over the whole volume: block by
-    /// block, each read was a cache miss). Only when the blocks sit on the cells of one of the
-    /// field's levels (else false, `out` untouched); blocks past the field's end get 0.
-    pub fn refined_brick_taus(&self, scale: f64, origin: [usize; 3], b: usize, out: &mut Vec<f32>) -> bool {
-        let Some((field, cell)) = self.refined.as_ref().filter(|_| !self.ortho_inside) else { return false };
-        let Some(k) = power_of_two(scale / cell).map(|k| k as usize).filter(|&k| k < field.levels.len() && scale == cell * (1u64 << k) as f64) else { return false };
+    /// [`FrameContext::refined_view_tau`] for the blocks of `scale` voxels read straight from
+    /// the field's cells, when those blocks sit on the cells of one of its levels (else None;
+    /// and None with the eye plane cutting the volume, where the depth is reduced per block).
+    pub fn refined_block_field(&self, scale: f64) -> Option<BlockField<'_>> {
+        let (field, cell) = self.refined.as_ref().filter(|_| !self.ortho_inside)?;
+        let k = power_of_two(scale / cell).map(|k| k as usize).filter(|&k| k < field.levels.len() && scale == cell * (1u64 << k) as f64)?;
         let level = &field.levels[k];
-        let d = level.dims;
-        out.clear();
-        out.resize(b * b * b, 0.0);
-        for z in 0..b {
-            let gz = origin[2] + z;
-            for y in 0..b {
-                let gy = origin[1] + y;
-                if gz >= d[2] || gy >= d[1] || origin[0] >= d[0] {
-                    continue;
-                }
-                let w = b.min(d[0] - origin[0]);
-                let src = &level.data[origin[0] + d[0] * (gy + d[1] * gz)..][..w];
-                out[b * (y + b * z)..][..w].copy_from_slice(src);
-            }
-        }
-        true
+        Some(BlockField { data: &level.data, dims: level.dims })
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
@@ -685,7 +703,7 @@ mod tests {
     }
 
     #[test]
-    fn a_brick_s_refined_depths_read_at_once_are_the_blocks_own() {
+    fn blocks_read_their_refined_depths_from_the_field_s_cells_as_sampled() {
         // Levels 0 and 1 of the field, a brick inside and one over the far edge, orthographic
         // and perspective; with the eye plane cutting the volume nothing is read at once.
         let info = VolumeInfo { dims: [20, 17, 13], spacing: [1.0, 0.8, 1.2], origin: [0.0; 3] };
@@ -696,29 +714,29 @@ mod tests {
             let mut ctx = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
             ctx.refine(&grid, info.dims, 1.0, 2);
             let b = 8;
-            let mut local = Vec::new();
             for (scale, origin) in [(1.0, [8usize, 0, 8]), (1.0, [16, 16, 8]), (2.0, [0, 8, 0])] {
-                assert!(ctx.refined_brick_taus(scale, origin, b, &mut local));
+                let field = ctx.refined_block_field(scale).expect("blocks on the field's cells");
                 for i in 0..b * b * b {
                     let g = [origin[0] + i % b, origin[1] + (i / b) % b, origin[2] + i / (b * b)];
                     let level_dims = info.dims.map(|n| (n as f64 / scale).ceil() as usize);
                     if (0..3).any(|a| g[a] >= level_dims[a]) {
-                        assert_eq!(local[i], 0.0);
+                        assert_eq!(field.at(g), 0.0);
                         continue;
                     }
                     let centre = DVec3::new(g[0] as f64 + 0.5, g[1] as f64 + 0.5, g[2] as f64 + 0.5) * scale;
-                    assert_eq!(Some(local[i] as f64), ctx.refined_view_tau(centre, scale), "scale {scale} block {g:?}");
+                    assert_eq!(Some(field.at(g) as f64), ctx.refined_view_tau(centre, scale), "scale {scale} block {g:?}");
                 }
             }
-            // Blocks between two levels' cells: no.
-            assert!(!ctx.refined_brick_taus(1.5, [0, 0, 0], b, &mut local));
+            // Blocks between two levels' cells, or coarser than the field's levels: no.
+            assert!(ctx.refined_block_field(1.5).is_none());
+            assert!(ctx.refined_block_field(8.0).is_none());
         }
         // An orthographic eye inside the volume: its plane cuts it.
         let cam = Camera::look_at(DVec3::new(10.0, 7.0, 6.0), DVec3::new(10.0, 7.0, 20.0), DVec3::Y, crate::render::camera::Projection::Orthographic { half_height: 12.0 }, 64, 64).unwrap();
         let mut ctx = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
         ctx.refine(&grid, info.dims, 1.0, 0);
         assert!(ctx.ortho_inside);
-        assert!(!ctx.refined_brick_taus(1.0, [0, 0, 0], 8, &mut Vec::new()), "the eye plane cuts the volume: read per block");
+        assert!(ctx.refined_block_field(1.0).is_none(), "the eye plane cuts the volume: read per block");
     }
 
     #[test]

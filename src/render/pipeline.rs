@@ -13,7 +13,7 @@ use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTR
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, Film};
-use crate::store::cache::{BrickCache, CacheStats};
+use crate::store::cache::{BrickCache, Buffers, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
 use glam::DVec3;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -38,6 +38,14 @@ pub trait BrickSource: Sync {
         let _ = level;
         build().map(Arc::new)
     }
+    /// Buffers a finished frame hands back; a source may keep them for the next frame.
+    fn keep_buffers(&self, buffers: Buffers) {
+        let _ = buffers;
+    }
+    /// What the last frame handed back (nothing, unless the source keeps them).
+    fn take_buffers(&self) -> Buffers {
+        Buffers::default()
+    }
 }
 
 impl BrickSource for BrickCache {
@@ -55,6 +63,12 @@ impl BrickSource for BrickCache {
     }
     fn refine_grid(&self, level: usize, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
         BrickCache::grid(self, level, build)
+    }
+    fn keep_buffers(&self, buffers: Buffers) {
+        BrickCache::keep_buffers(self, buffers)
+    }
+    fn take_buffers(&self) -> Buffers {
+        BrickCache::take_buffers(self)
     }
 }
 
@@ -163,6 +177,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         }
     }
     let (mut seconds_refine_read, mut seconds_refine_sweep) = (0.0, 0.0);
+    let mut spare = source.take_buffers();
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
         let tr = Instant::now();
         // The finest level whose grid fits the budget, read whole (extinction only) and swept
@@ -210,7 +225,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let ts = Instant::now();
         // Blocks of level L take field level L - l: build as many as the coarsest needs.
         let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
-        ctx.refine(&grid, d, (1u64 << l) as f64, top.saturating_sub(l));
+        ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), &mut spare.fields);
         seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
     let seconds_select = t0.elapsed().as_secs_f64();
@@ -243,6 +258,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let (tx, rx) = crossbeam_channel::bounded::<Loaded>(2 * workers);
     let perspective = camera.is_perspective();
     let lit = opts.splat.lighting.is_lit();
+    let spare_films = Mutex::new(std::mem::take(&mut spare.films));
     let films: Vec<Film> = std::thread::scope(|s| {
         for _ in 0..loaders {
             let tx = tx.clone();
@@ -291,16 +307,18 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let handles: Vec<_> = (0..workers)
             .map(|_| {
                 let rx = rx.clone();
-                let (cancel, ctx, fail, planes, blocks, blocks_occluded, bricks_done) = (&cancel, &ctx, &fail, &planes, &blocks, &blocks_occluded, &bricks_done);
+                let (cancel, ctx, fail, planes, blocks, blocks_occluded, bricks_done, spare_films) = (&cancel, &ctx, &fail, &planes, &blocks, &blocks_occluded, &bricks_done, &spare_films);
                 s.spawn(move || {
-                    let mut film = Film::new(camera.width, camera.height);
+                    let reused = spare_films.lock().expect("film lock").pop();
+                    let mut film = match reused {
+                        Some(counts) => Film::reusing(camera.width, camera.height, counts),
+                        None => Film::new(camera.width, camera.height),
+                    };
                     let mut scratch = crate::render::splat::Scratch::default();
                     let mut needed = Vec::with_capacity(8);
                     // Optical depth of the current block per direction: only the needed
                     // directions' entries are written, and only they are read.
                     let mut taus = vec![0f32; file.header.directions.count()];
-                    // The refined depths of the current brick's blocks.
-                    let mut local_taus = Vec::new();
                     for mut item in rx.iter() {
                         if cancel.load(Ordering::SeqCst) {
                             continue; // drain, so that no loader waits on a full channel
@@ -311,7 +329,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let mut n = 0;
                         let mut occluded_blocks = 0;
                         let voxels = item.voxels.clone();
-                        let brick_taus = ctx.refined_brick_taus(scale, c.map(|v| v as usize * b), b, &mut local_taus);
+                        // The refined depths of this level's blocks, read from the field's cells.
+                        let block_field = ctx.refined_block_field(scale);
                         for &i in voxels.active() {
                             let i = i as usize;
                             let e = voxels.emission(i);
@@ -358,7 +377,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             }
                             // Occluded blocks: light reaching the viewer below the occlusion
                             // threshold (see the bound in lod.rs).
-                            let view_tau = if brick_taus { Some(local_taus[i] as f64) } else { ctx.refined_view_tau(centre, scale) };
+                            let view_tau = match &block_field {
+                                Some(f) => Some(f.at([c[0] as usize * b + bx, c[1] as usize * b + by, c[2] as usize * b + bz]) as f64),
+                                None => ctx.refined_view_tau(centre, scale),
+                            };
                             if view_tau.is_some_and(|t| t > occluded_tau) {
                                 occluded_blocks += 1;
                                 continue;
@@ -401,8 +423,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     // 6.4 GB).
     let mut films = films.into_iter();
     let mut film = films.next().unwrap_or_else(|| Film::new(camera.width, camera.height));
+    let mut kept = Buffers::default();
     for f in films {
         film.merge(&f);
+        kept.films.push(f.counts);
     }
     let stats = StreamStats {
         bricks_considered: selection.considered,
@@ -418,5 +442,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         seconds_refine_sweep,
         seconds_render: t1.elapsed().as_secs_f64(),
     };
+    kept.fields = ctx.into_fields();
+    source.keep_buffers(kept);
     Ok((film, stats))
 }

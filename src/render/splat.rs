@@ -36,6 +36,18 @@ impl Film {
         Film { width, height, counts: vec![0; width * height * 3] }
     }
 
+    /// A zeroed film in `counts`' memory (its contents do not matter; reused when large
+    /// enough).
+    pub fn reusing(width: usize, height: usize, mut counts: Vec<u64>) -> Self {
+        let n = width * height * 3;
+        if counts.capacity() < n {
+            return Film::new(width, height);
+        }
+        counts.clear();
+        counts.resize(n, 0);
+        Film { width, height, counts }
+    }
+
     /// Adds `value` (>= 0, per channel) to pixel `i`.
     #[inline]
     pub fn add(&mut self, i: usize, value: [f64; 3]) {

@@ -49,15 +49,37 @@ pub struct BrickCache {
     /// file and level, kept for the next frame (outside the byte budget, which is for bricks;
     /// its size is bounded by the renderer's grid limit).
     grid: Mutex<Option<(usize, Arc<Vec<f32>>)>>,
+    /// Large per-frame buffers a finished frame handed back, for the next one to reuse.
+    spare: Mutex<Buffers>,
+}
+
+/// A frame's large scratch buffers (refined depth fields, films), handed from one frame to
+/// the next: fresh pages fault in one at a time, and at 256^3 a field's 16 384 faults cost
+/// several times what zeroing the reused buffer does. Their contents mean nothing.
+#[derive(Debug, Default)]
+pub struct Buffers {
+    pub fields: Vec<Vec<f32>>,
+    pub films: Vec<Vec<u64>>,
 }
 
 impl BrickCache {
     pub fn new(file: Arc<FvFile>, budget_bytes: u64) -> Self {
-        BrickCache { file, budget: budget_bytes, inner: Mutex::new(Inner { lru: lru::LruCache::unbounded(), bytes: 0, stats: CacheStats::default() }), grid: Mutex::new(None) }
+        BrickCache { file, budget: budget_bytes, inner: Mutex::new(Inner { lru: lru::LruCache::unbounded(), bytes: 0, stats: CacheStats::default() }), grid: Mutex::new(None), spare: Mutex::new(Buffers::default()) }
     }
 
     pub fn file(&self) -> &FvFile {
         &self.file
+    }
+
+    /// Keeps a finished frame's buffers for the next frame (replacing any kept before: one
+    /// frame's worth at most).
+    pub fn keep_buffers(&self, buffers: Buffers) {
+        *self.spare.lock().expect("buffer lock") = buffers;
+    }
+
+    /// The buffers the last frame left, if any (taken: a frame owns them while it runs).
+    pub fn take_buffers(&self) -> Buffers {
+        std::mem::take(&mut *self.spare.lock().expect("buffer lock"))
     }
 
     /// The grid of `level` kept from an earlier frame, or the one `build` makes (then kept in

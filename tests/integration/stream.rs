@@ -77,15 +77,22 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
 #[test]
 fn frames_through_one_cache_equal_frames_through_fresh_ones() {
     // The cache keeps the refined attenuation's extinction grid between frames (it depends on
-    // the file alone): a turntable's later frames, other views included, are the same bytes
-    // as when rendered cold.
+    // the file alone), and the last frame's depth fields and films for the next to reuse: a
+    // turntable's later frames, other views, image sizes, LOD and lighting between them, are
+    // the same bytes as when rendered cold.
     let (_d, f, vol) = packed(40, Quant::U8, 8);
-    let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..lit() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, ..StreamOptions::default() };
-    let views = [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 64), Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64)];
+    let lit_opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..lit() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, ..StreamOptions::default() };
+    let unlit = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 3.0, occlusion: 0.0 }, progress: None, ..StreamOptions::default() };
+    let views = [
+        (Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), &lit_opts),
+        (Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 96, 80), &unlit),
+        (Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 48, 40), &lit_opts),
+        (Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), &lit_opts),
+    ];
     let kept = BrickCache::new(f.clone(), 1 << 30);
-    for cam in &views {
-        let (warm, _) = render_stream(&kept, cam, &opts).unwrap();
-        let (cold, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, &opts).unwrap();
+    for (cam, opts) in &views {
+        let (warm, _) = render_stream(&kept, cam, opts).unwrap();
+        let (cold, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, opts).unwrap();
         assert!(warm == cold, "a frame through a used cache differs from a cold one");
     }
 }
