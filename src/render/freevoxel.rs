@@ -150,6 +150,14 @@ impl Refined {
     }
 }
 
+/// See [`FrameContext::ortho_level`].
+#[derive(Clone, Copy, Debug)]
+pub struct OrthoLevel {
+    shape: Shape,
+    /// The footprint's weights sum to this (pixels^2).
+    pub area: f64,
+}
+
 /// A level of the view's refined field whose cells are the blocks of one level: a block's
 /// depth is its cell's (what [`FrameContext::refined_view_tau`] samples there), read without
 /// interpolation or copy.
@@ -443,6 +451,34 @@ impl<'a> FrameContext<'a> {
         let k = power_of_two(scale / cell).map(|k| k as usize).filter(|&k| k < field.levels.len() && scale == cell * (1u64 << k) as f64)?;
         let level = &field.levels[k];
         Some(BlockField { data: &level.data, dims: level.dims })
+    }
+
+    /// What every block of `scale` voxels shares on the orthographic fast path: orthographic
+    /// camera, refined attenuation with the eye plane outside the volume, no lights (else
+    /// None). There [`FrameContext::prepare_block`] reduces to a projection and this level's
+    /// footprint shape and area; [`FrameContext::ortho_footprint`] is that projection.
+    pub fn ortho_level(&self, scale: f64) -> Option<OrthoLevel> {
+        if self.camera.is_perspective() || self.opts.lighting.is_lit() || self.refined.is_none() || self.ortho_inside {
+            return None;
+        }
+        let shape = *power_of_two(scale).and_then(|l| self.ortho_shapes.get(l as usize))?;
+        // As prepare_block: the block's cross-section in pixels^2 (the same at any depth).
+        let edge = self.edge * scale;
+        let cross = edge * edge;
+        let k = self.camera.scale_at(1.0);
+        Some(OrthoLevel { shape, area: cross * k * k })
+    }
+
+    /// The footprint of a block of `level`'s at world point `centre`, or None where
+    /// [`FrameContext::prepare_block`] would give None (behind the eye plane, off the image).
+    #[inline]
+    pub fn ortho_footprint(&self, level: &OrthoLevel, centre: DVec3) -> Option<Footprint> {
+        let (px, py, z) = self.camera.project(centre);
+        if z <= 1e-9 * self.info.min_spacing() {
+            return None;
+        }
+        let footprint = Footprint { cx: px, cy: py, shape: level.shape };
+        footprint.touches(self.camera.width, self.camera.height).then_some(footprint)
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it

@@ -12,7 +12,7 @@ use super::camera::Camera;
 use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
-use super::splat::{splat, Film};
+use super::splat::{splat, splat_footprint, Film};
 use crate::store::cache::{BrickCache, Buffers, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
 use glam::DVec3;
@@ -97,11 +97,14 @@ pub struct StreamOptions {
     /// dealt to ranks.
     pub part: Part,
     pub distribution: Distribution,
+    /// Every block through the general per-block path, also where the orthographic fast path
+    /// applies (its brute-force twin, for tests: the two give the same bytes).
+    pub general_path: bool,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default() }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), general_path: false }
     }
 }
 
@@ -331,7 +334,36 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let voxels = item.voxels.clone();
                         // The refined depths of this level's blocks, read from the field's cells.
                         let block_field = ctx.refined_block_field(scale);
-                        for &i in voxels.active() {
+                        let fast = if opts.general_path { None } else { ctx.ortho_level(scale).zip(block_field.as_ref()) };
+                        if let Some((level, field)) = fast {
+                            // The orthographic fast path: what prepare_block does there, in the
+                            // same arithmetic (the general loop below is its twin in the tests).
+                            for &i in voxels.active() {
+                                let i = i as usize;
+                                let (bx, by, bz) = (i % b, (i / b) % b, i / (b * b));
+                                let g = [c[0] as usize * b + bx, c[1] as usize * b + by, c[2] as usize * b + bz];
+                                let tau = field.at(g) as f64;
+                                if tau > occluded_tau {
+                                    occluded_blocks += 1;
+                                    continue;
+                                }
+                                let centre = DVec3::new((g[0] as f64 + 0.5) * scale, (g[1] as f64 + 0.5) * scale, (g[2] as f64 + 0.5) * scale);
+                                let world = DVec3::new(
+                                    info.origin[0] + centre.x * info.spacing[0],
+                                    info.origin[1] + centre.y * info.spacing[1],
+                                    info.origin[2] + centre.z * info.spacing[2],
+                                );
+                                let Some(footprint) = ctx.ortho_footprint(&level, world) else { continue };
+                                let e = voxels.emission(i);
+                                let k = (-tau).exp();
+                                let c = [e[0] as f64 * k, e[1] as f64 * k, e[2] as f64 * k];
+                                if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
+                                    splat_footprint(&mut film, &footprint, level.area, c, &mut scratch);
+                                    n += 1;
+                                }
+                            }
+                        }
+                        for &i in voxels.active().iter().filter(|_| fast.is_none()) {
                             let i = i as usize;
                             let e = voxels.emission(i);
                             // Planes not predicted by the loader are fetched here.
@@ -424,8 +456,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let mut films = films.into_iter();
     let mut film = films.next().unwrap_or_else(|| Film::new(camera.width, camera.height));
     let mut kept = Buffers::default();
-    for f in films {
-        film.merge(&f);
+    for mut f in films {
+        film.merge_clearing(&mut f);
         kept.films.push(f.counts);
     }
     let stats = StreamStats {

@@ -36,14 +36,17 @@ impl Film {
         Film { width, height, counts: vec![0; width * height * 3] }
     }
 
-    /// A zeroed film in `counts`' memory (its contents do not matter; reused when large
-    /// enough).
+    /// A zeroed film in the memory of `counts`, zeros left by [`Film::merge_clearing`]
+    /// (any other contents are cleared here, which costs a pass; reused when large enough).
     pub fn reusing(width: usize, height: usize, mut counts: Vec<u64>) -> Self {
         let n = width * height * 3;
         if counts.capacity() < n {
             return Film::new(width, height);
         }
-        counts.clear();
+        counts.truncate(n);
+        if counts.iter().any(|&c| c != 0) {
+            counts.fill(0);
+        }
         counts.resize(n, 0);
         Film { width, height, counts }
     }
@@ -62,6 +65,14 @@ impl Film {
         debug_assert_eq!((self.width, self.height), (other.width, other.height));
         for (a, b) in self.counts.iter_mut().zip(&other.counts) {
             *a = a.wrapping_add(*b);
+        }
+    }
+
+    /// [`Film::merge`], leaving `other` zeroed for reuse (in the same pass over it).
+    pub fn merge_clearing(&mut self, other: &mut Film) {
+        debug_assert_eq!((self.width, self.height), (other.width, other.height));
+        for (a, b) in self.counts.iter_mut().zip(other.counts.iter_mut()) {
+            *a = a.wrapping_add(std::mem::take(b));
         }
     }
 
@@ -284,7 +295,7 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
 /// folded into one factor a channel, so that a pixel costs a multiply-add and a conversion a
 /// channel (a weight of zero adds zero counts).
 #[inline]
-fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64; 3], scratch: &mut Scratch) {
+pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64; 3], scratch: &mut Scratch) {
     let (width, height) = (film.width, film.height);
     let total = weights(fp, scratch);
     if total > 0.0 {

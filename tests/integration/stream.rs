@@ -75,6 +75,29 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
 }
 
 #[test]
+fn the_orthographic_fast_path_gives_the_general_path_s_bytes() {
+    // Orthographic, refined, unlit: each block is splatted by the fast path; its twin is the
+    // general per-block path. At level 0 and coarser, with and without occlusion culling, a
+    // view from inside the bounding box's corner region and a zoomed one with blocks off the
+    // image, several workers: the same films and counts.
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    let views = [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 72, 64), Camera::orbit(&vol.info, -130.0, -35.0, 2.5, None, 64, 64), Camera::orbit(&vol.info, 90.0, 0.0, 1.0, None, 48, 48)];
+    let mut fast_blocks = 0;
+    for cam in &views {
+        for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01)] {
+            let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };
+            let cache = BrickCache::new(f.clone(), 1 << 30);
+            let (fast, fs) = render_stream(&cache, cam, &opts).unwrap();
+            let (general, gs) = render_stream(&cache, cam, &StreamOptions { general_path: true, ..opts.clone() }).unwrap();
+            assert!(fast == general, "lod {lod_pixels} occlusion {occlusion}: the fast path changed the image");
+            assert_eq!((fs.blocks_splatted, fs.blocks_occluded), (gs.blocks_splatted, gs.blocks_occluded));
+            fast_blocks += fs.blocks_splatted;
+        }
+    }
+    assert!(fast_blocks > 1000, "{fast_blocks}");
+}
+
+#[test]
 fn frames_through_one_cache_equal_frames_through_fresh_ones() {
     // The cache keeps the refined attenuation's extinction grid between frames (it depends on
     // the file alone), and the last frame's depth fields and films for the next to reuse: a
