@@ -338,9 +338,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         if let Some((level, field)) = fast {
                             // The orthographic fast path: what prepare_block does there, in the
                             // same arithmetic (the general loop below is its twin in the tests).
+                            // Bricks are a power of two blocks wide: shifts, not divisions.
+                            let (shift, mask) = (b.trailing_zeros(), b - 1);
+                            debug_assert!(b.is_power_of_two());
                             for &i in voxels.active() {
                                 let i = i as usize;
-                                let (bx, by, bz) = (i % b, (i / b) % b, i / (b * b));
+                                let (bx, by, bz) = (i & mask, (i >> shift) & mask, i >> (2 * shift));
                                 let g = [c[0] as usize * b + bx, c[1] as usize * b + by, c[2] as usize * b + bz];
                                 let tau = field.at(g) as f64;
                                 if tau > occluded_tau {
