@@ -150,12 +150,25 @@ impl Refined {
     }
 }
 
-/// See [`FrameContext::ortho_level`].
+/// See [`FrameContext::fast_level`].
 #[derive(Clone, Copy, Debug)]
-pub struct OrthoLevel {
-    shape: Shape,
-    /// The footprint's weights sum to this (pixels^2).
-    pub area: f64,
+pub struct FastLevel {
+    v: [f64; 3],
+    reach: f64,
+    cross: f64,
+    /// The footprint shape when it is the same for every block (orthographic).
+    shape: Option<Shape>,
+}
+
+/// What the fast path does with a block.
+#[derive(Clone, Copy, Debug)]
+pub enum FastSplat {
+    /// Nothing reaches the image (behind the eye, off the image).
+    Off,
+    /// This footprint, its weights summing to this area (pixels^2).
+    Screen(Footprint, f64),
+    /// Near the eye: the ray-space kernel of the general path.
+    General,
 }
 
 /// A level of the view's refined field whose cells are the blocks of one level: a block's
@@ -453,32 +466,45 @@ impl<'a> FrameContext<'a> {
         Some(BlockField { data: &level.data, dims: level.dims })
     }
 
-    /// What every block of `scale` voxels shares on the orthographic fast path: orthographic
-    /// camera, refined attenuation with the eye plane outside the volume, no lights (else
-    /// None). There [`FrameContext::prepare_block`] reduces to a projection and this level's
-    /// footprint shape and area; [`FrameContext::ortho_footprint`] is that projection.
-    pub fn ortho_level(&self, scale: f64) -> Option<OrthoLevel> {
-        if self.camera.is_perspective() || self.opts.lighting.is_lit() || self.refined.is_none() || self.ortho_inside {
+    /// What every block of `scale` voxels shares on the fast path: refined attenuation with
+    /// the eye plane outside the volume, no lights (else None). There
+    /// [`FrameContext::prepare_block`] reduces to a projection and a footprint, which
+    /// [`FrameContext::fast_splat`] computes in the same arithmetic.
+    pub fn fast_level(&self, scale: f64) -> Option<FastLevel> {
+        if self.opts.lighting.is_lit() || self.refined.is_none() || self.ortho_inside {
             return None;
         }
-        let shape = *power_of_two(scale).and_then(|l| self.ortho_shapes.get(l as usize))?;
-        // As prepare_block: the block's cross-section in pixels^2 (the same at any depth).
+        let v = kernel_variances(self.info, self.opts, scale);
         let edge = self.edge * scale;
-        let cross = edge * edge;
-        let k = self.camera.scale_at(1.0);
-        Some(OrthoLevel { shape, area: cross * k * k })
+        let shape = power_of_two(scale).and_then(|l| self.ortho_shapes.get(l as usize)).copied();
+        if shape.is_none() && !self.camera.is_perspective() {
+            return None;
+        }
+        Some(FastLevel { v, reach: CUTOFF * v[0].max(v[1]).max(v[2]).sqrt(), cross: edge * edge, shape })
     }
 
-    /// The footprint of a block of `level`'s at world point `centre`, or None where
-    /// [`FrameContext::prepare_block`] would give None (behind the eye plane, off the image).
+    /// A block of `level`'s at world point `centre`, as [`FrameContext::prepare_block`] would
+    /// splat it.
     #[inline]
-    pub fn ortho_footprint(&self, level: &OrthoLevel, centre: DVec3) -> Option<Footprint> {
-        let (px, py, z) = self.camera.project(centre);
+    pub fn fast_splat(&self, level: &FastLevel, centre: DVec3) -> FastSplat {
+        let cam = self.camera;
+        let (px, py, z) = cam.project(centre);
         if z <= 1e-9 * self.info.min_spacing() {
-            return None;
+            return FastSplat::Off;
         }
-        let footprint = Footprint { cx: px, cy: py, shape: level.shape };
-        footprint.touches(self.camera.width, self.camera.height).then_some(footprint)
+        if cam.is_perspective() && z < NEAR_REACHES * level.reach {
+            return FastSplat::General;
+        }
+        let shape = match level.shape {
+            Some(sh) => sh,
+            None => Shape::of(screen_cov(cam, centre, level.v)),
+        };
+        let footprint = Footprint { cx: px, cy: py, shape };
+        if !footprint.touches(cam.width, cam.height) {
+            return FastSplat::Off;
+        }
+        let k = cam.scale_at(z);
+        FastSplat::Screen(footprint, level.cross * k * k)
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it

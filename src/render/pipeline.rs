@@ -9,7 +9,7 @@
 //! brick.
 
 use super::camera::Camera;
-use super::freevoxel::{Block, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
+use super::freevoxel::{Block, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, splat_footprint, Film};
@@ -334,10 +334,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let voxels = item.voxels.clone();
                         // The refined depths of this level's blocks, read from the field's cells.
                         let block_field = ctx.refined_block_field(scale);
-                        let fast = if opts.general_path { None } else { ctx.ortho_level(scale).zip(block_field.as_ref()) };
+                        let fast = if opts.general_path { None } else { ctx.fast_level(scale).zip(block_field.as_ref()) };
                         if let Some((level, field)) = fast {
-                            // The orthographic fast path: what prepare_block does there, in the
-                            // same arithmetic (the general loop below is its twin in the tests).
+                            // The fast path: what prepare_block does there, in the same
+                            // arithmetic (the general loop below is its twin in the tests).
                             // Bricks are a power of two blocks wide: shifts, not divisions.
                             let (shift, mask) = (b.trailing_zeros(), b - 1);
                             debug_assert!(b.is_power_of_two());
@@ -356,14 +356,28 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                     info.origin[1] + centre.y * info.spacing[1],
                                     info.origin[2] + centre.z * info.spacing[2],
                                 );
-                                let Some(footprint) = ctx.ortho_footprint(&level, world) else { continue };
                                 let e = voxels.emission(i);
+                                let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
+                                let (kernel, area) = match ctx.fast_splat(&level, world) {
+                                    FastSplat::Off => continue,
+                                    FastSplat::Screen(footprint, area) => (Some(footprint), area),
+                                    FastSplat::General => (None, 0.0),
+                                };
                                 let k = (-tau).exp();
-                                let c = [e[0] as f64 * k, e[1] as f64 * k, e[2] as f64 * k];
-                                if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
-                                    splat_footprint(&mut film, &footprint, level.area, c, &mut scratch);
-                                    n += 1;
+                                let c = [colour[0] * k, colour[1] * k, colour[2] * k];
+                                if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
+                                    continue;
                                 }
+                                match kernel {
+                                    Some(footprint) => splat_footprint(&mut film, &footprint, area, c, &mut scratch),
+                                    None => {
+                                        // Refined and unlit: no stored direction is looked up.
+                                        let block = Block { centre, scale, colour, alpha: 1.0, normal: DVec3::ZERO, view_tau: Some(tau) };
+                                        let Some(v) = ctx.prepare_block(&block, &|_| 0.0, None) else { continue };
+                                        splat(&mut film, &v.kernel, c, &mut scratch);
+                                    }
+                                }
+                                n += 1;
                             }
                         }
                         for &i in voxels.active().iter().filter(|_| fast.is_none()) {

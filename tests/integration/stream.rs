@@ -75,13 +75,22 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
 }
 
 #[test]
-fn the_orthographic_fast_path_gives_the_general_path_s_bytes() {
-    // Orthographic, refined, unlit: each block is splatted by the fast path; its twin is the
-    // general per-block path. At level 0 and coarser, with and without occlusion culling, a
-    // view from inside the bounding box's corner region and a zoomed one with blocks off the
-    // image, several workers: the same films and counts.
+fn the_fast_path_gives_the_general_path_s_bytes() {
+    // Refined, unlit: each block is splatted by the fast path; its twin is the general
+    // per-block path. Orthographic (one footprint shape a level), zoomed with blocks off the
+    // image, perspective from outside and with the eye inside the volume (blocks near it take
+    // the ray-space kernel, some lie behind it); level 0 and coarser, with and without
+    // occlusion culling, several workers: the same films and counts.
+    use freevoxel::render::camera::Projection;
     let (_d, f, vol) = packed(40, Quant::U8, 8);
-    let views = [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 72, 64), Camera::orbit(&vol.info, -130.0, -35.0, 2.5, None, 64, 64), Camera::orbit(&vol.info, 90.0, 0.0, 1.0, None, 48, 48)];
+    let inside = Camera::look_at(glam::DVec3::new(20.0, 21.0, 18.0), glam::DVec3::new(5.0, 10.0, 2.0), glam::DVec3::Y, Projection::Perspective { fov_y: 70f64.to_radians() }, 64, 56).unwrap();
+    let views = [
+        Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 72, 64),
+        Camera::orbit(&vol.info, -130.0, -35.0, 2.5, None, 64, 64),
+        Camera::orbit(&vol.info, 90.0, 0.0, 1.0, None, 48, 48),
+        Camera::orbit(&vol.info, 40.0, 15.0, 1.3, Some(45.0), 64, 64),
+        inside,
+    ];
     let mut fast_blocks = 0;
     for cam in &views {
         for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01)] {
