@@ -23,6 +23,16 @@ pub struct Camera {
     pub projection: Projection,
     pub width: usize,
     pub height: usize,
+    /// [`Camera::focal`], computed once (a tangent a projection otherwise): the constructors
+    /// set it, so change a camera by making a new one.
+    focal: f64,
+}
+
+fn focal_of(projection: Projection, height: usize) -> f64 {
+    match projection {
+        Projection::Perspective { fov_y } => height as f64 * 0.5 / (fov_y * 0.5).tan(),
+        Projection::Orthographic { .. } => f64::INFINITY,
+    }
 }
 
 /// Default perspective field of view (degrees), as VTK's.
@@ -64,7 +74,7 @@ impl Camera {
             None => (fit, Projection::Orthographic { half_height: radius / zoom }),
         };
         let forward = -toward_eye;
-        Camera { eye: centre + toward_eye * distance, forward, right: forward.cross(up).normalize(), up, projection, width, height }
+        Camera { eye: centre + toward_eye * distance, forward, right: forward.cross(up).normalize(), up, projection, width, height, focal: focal_of(projection, height) }
     }
 
     /// An explicit camera. For orthographic projection, `half_height` is taken from the
@@ -87,7 +97,7 @@ impl Camera {
         }
         let right = right.normalize();
         let up = right.cross(forward);
-        Ok(Camera { eye, forward, right, up, projection, width, height })
+        Ok(Camera { eye, forward, right, up, projection, width, height, focal: focal_of(projection, height) })
     }
 
     /// Pixels per world unit at depth `z` (distance along `forward`).
@@ -102,10 +112,7 @@ impl Camera {
     /// Focal length in pixels (perspective).
     #[inline]
     pub fn focal(&self) -> f64 {
-        match self.projection {
-            Projection::Perspective { fov_y } => self.height as f64 * 0.5 / (fov_y * 0.5).tan(),
-            Projection::Orthographic { .. } => f64::INFINITY,
-        }
+        self.focal
     }
 
     pub fn is_perspective(&self) -> bool {
