@@ -225,13 +225,22 @@ impl SliceAxes {
     /// Copies the slices `ias` (at most [`BATCH`]) of `grid`, times `scale`, into `buf` laid
     /// out row-major as `[c][k][b]` (row `ic` of the `k`-th slice at `(ic * BATCH + k) * nb`).
     fn gather(&self, grid: &[f32], ias: &[usize], scale: f32, buf: &mut [f32]) {
+        let nb = self.dims[self.b];
+        self.gather_cols(grid, ias, scale, buf, &|_, _| (0, nb));
+    }
+
+    /// [`SliceAxes::gather`] of the columns `cols(ia, ic)` of each row only (the rest of `buf`
+    /// is left as it was); with the x-slices' transposed layout, of the union of the batch's
+    /// columns in each row.
+    fn gather_cols(&self, grid: &[f32], ias: &[usize], scale: f32, buf: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync)) {
         let [d0, d1, _] = self.dims;
         let nb = self.dims[self.b];
         let a = self.a;
         buf.par_chunks_mut(BATCH * nb).enumerate().for_each(|(ic, rows)| match a {
             0 => {
                 // c = z, b = y: each x-run holds all the batch's slices.
-                for y in 0..nb {
+                let (lo, hi) = ias.iter().map(|&ia| cols(ia, ic)).filter(|(l, h)| l < h).fold((nb, 0), |(l, h), (l2, h2)| (l.min(l2), h.max(h2)));
+                for y in lo..hi {
                     let base = d0 * (y + d1 * ic);
                     for (k, &ia) in ias.iter().enumerate() {
                         rows[k * nb + y] = grid[base + ia] * scale;
@@ -240,23 +249,30 @@ impl SliceAxes {
             }
             1 => {
                 for (k, &ia) in ias.iter().enumerate() {
-                    let src = &grid[d0 * (ia + d1 * ic)..][..nb];
-                    rows[k * nb..(k + 1) * nb].iter_mut().zip(src).for_each(|(d, &s)| *d = s * scale);
+                    let (lo, hi) = cols(ia, ic);
+                    if lo < hi {
+                        let src = &grid[d0 * (ia + d1 * ic)..][lo..hi];
+                        rows[k * nb + lo..k * nb + hi].iter_mut().zip(src).for_each(|(d, &s)| *d = s * scale);
+                    }
                 }
             }
             _ => {
                 for (k, &ia) in ias.iter().enumerate() {
-                    let src = &grid[d0 * (ic + d1 * ia)..][..nb];
-                    rows[k * nb..(k + 1) * nb].iter_mut().zip(src).for_each(|(d, &s)| *d = s * scale);
+                    let (lo, hi) = cols(ia, ic);
+                    if lo < hi {
+                        let src = &grid[d0 * (ic + d1 * ia)..][lo..hi];
+                        rows[k * nb + lo..k * nb + hi].iter_mut().zip(src).for_each(|(d, &s)| *d = s * scale);
+                    }
                 }
             }
         });
     }
 
-    /// Writes the slices `ias` held in `buf` (laid out as [`SliceAxes::gather`] makes) into
-    /// `grid`.
-    fn scatter(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
-        self.write_back(buf, ias, grid, |d, s| *d = s);
+    /// Writes the columns `cols(ia, ic)` of each row of the slices `ias` held in `buf` (laid
+    /// out as [`SliceAxes::gather`] makes) into `grid`: into a grid that starts at zero, from
+    /// rows that are zero elsewhere.
+    fn scatter_cols(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync)) {
+        self.write_back(buf, ias, grid, cols, |d, s| *d = s);
     }
 
     /// Writes the non-zero values of the slices `ias` held in `buf` into `grid`, leaving the
@@ -264,14 +280,15 @@ impl SliceAxes {
     /// into a grid that starts at zero. Not reading the grid matters: a read-modify-write of
     /// fresh zeroed pages faults twice a page.
     fn scatter_nonzero(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
-        self.write_back(buf, ias, grid, |d, s| {
+        let nb = self.dims[self.b];
+        self.write_back(buf, ias, grid, &|_, _| (0, nb), |d, s| {
             if s != 0.0 {
                 *d = s
             }
         });
     }
 
-    fn write_back(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], put: impl Fn(&mut f32, f32) + Sync) {
+    fn write_back(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync), put: impl Fn(&mut f32, f32) + Sync) {
         let [d0, d1, _] = self.dims;
         let nb = self.dims[self.b];
         match self.a {
@@ -281,13 +298,17 @@ impl SliceAxes {
                 grid.par_chunks_mut(d0 * d1).enumerate().for_each(|(z, plane)| {
                     let rows = &buf[z * BATCH * nb..(z + 1) * BATCH * nb];
                     for (k, &ia) in ias.iter().enumerate() {
+                        let (lo, hi) = cols(ia, z);
+                        if lo >= hi {
+                            continue;
+                        }
                         let row = &rows[k * nb..(k + 1) * nb];
                         if a == 0 {
-                            for (y, &v) in row.iter().enumerate() {
+                            for (y, &v) in row.iter().enumerate().take(hi).skip(lo) {
                                 put(&mut plane[d0 * y + ia], v);
                             }
                         } else {
-                            plane[d0 * ia..d0 * (ia + 1)].iter_mut().zip(row).for_each(|(d, &v)| put(d, v));
+                            plane[d0 * ia + lo..d0 * ia + hi].iter_mut().zip(&row[lo..hi]).for_each(|(d, &v)| put(d, v));
                         }
                     }
                 });
@@ -298,7 +319,10 @@ impl SliceAxes {
                 grid[lo * d0 * d1..hi * d0 * d1].par_chunks_mut(d0 * d1).enumerate().for_each(|(i, plane)| {
                     let Some(k) = ias.iter().position(|&ia| ia == lo + i) else { return };
                     for y in 0..d1 {
-                        plane[d0 * y..d0 * (y + 1)].iter_mut().zip(&buf[(y * BATCH + k) * nb..][..nb]).for_each(|(d, &v)| put(d, v));
+                        let (c0, c1) = cols(lo + i, y);
+                        if c0 < c1 {
+                            plane[d0 * y + c0..d0 * y + c1].iter_mut().zip(&buf[(y * BATCH + k) * nb + c0..][..c1 - c0]).for_each(|(d, &v)| put(d, v));
+                        }
                     }
                 });
             }
@@ -365,7 +389,16 @@ pub fn sweep_true_direction_into(sigma: &[f32], dims: [usize; 3], spacing: [f64;
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
     for (bi, ias) in batches.iter().enumerate() {
         let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
-        ax.gather(sigma, ias, l as f32, cur);
+        // Only the columns a sweep step reads: a row's material and one cell either side
+        // (`reach_of`); the rest of the buffer is stale and never read.
+        ax.gather_cols(sigma, ias, l as f32, cur, &|ia, ic| {
+            let (lo, hi) = span_of(ia, ic);
+            if lo >= hi {
+                (0, 0)
+            } else {
+                ((lo as usize).saturating_sub(1), (hi as usize + 1).min(nb))
+            }
+        });
         let cur: &[f32] = cur;
         // Row `ic` of the plane of step `t` (within this batch or the one before).
         let t0 = bi * BATCH;
@@ -431,7 +464,8 @@ pub fn sweep_true_direction_into(sigma: &[f32], dims: [usize; 3], spacing: [f64;
                 }
             });
         }
-        ax.scatter(&outb, ias, &mut out);
+        // Rows are zero outside the cells asked for, and so is `out`.
+        ax.scatter_cols(&outb, ias, &mut out, &wanted);
     }
     TauField { dims, data: out }
 }
@@ -1138,6 +1172,33 @@ mod tests {
             assert!((all.data[i] - w).abs() <= tol, "{case}: cell {v:?}: {} vs the twin's {w}", all.data[i]);
             if near_material(v) {
                 assert!((sparse.data[i] - w).abs() <= tol, "{case}: cell {v:?} near material: {} vs the twin's {w}", sparse.data[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn the_batched_sweep_reads_no_stale_columns_where_material_narrows() {
+        // An octahedron of material: along every axis its rows' spans widen, then narrow, over
+        // four batches, so a narrow row lands in a batch buffer that held a wider one two
+        // batches before. A step reads its rows' material and a cell either side: copying
+        // less leaves stale material there.
+        let dims = [50, 50, 50];
+        let sigma: Vec<f32> = (0..50 * 50 * 50)
+            .map(|i| {
+                let v = [i % 50, (i / 50) % 50, i / 2500];
+                let r: i64 = v.iter().map(|&c| (c as i64 - 25).abs()).sum();
+                if r < 24 { 0.02 + ((i * 13) % 7) as f32 * 0.01 } else { 0.0 }
+            })
+            .collect();
+        for a in 0..3 {
+            for sign in [1.0, -1.0] {
+                let mut d = [0.31, -0.17, 0.23];
+                d[a] = sign;
+                let dir = DVec3::from_array(d).normalize();
+                let want = twin_true_direction(&sigma, dims, [1.0; 3], dir);
+                let all = sweep_true_direction_cells(&sigma, dims, [1.0; 3], dir, Cells::All);
+                let sparse = sweep_true_direction_cells(&sigma, dims, [1.0; 3], dir, Cells::NearMaterial);
+                agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("{dir}"));
             }
         }
     }

@@ -97,8 +97,9 @@ pub struct StreamOptions {
     /// dealt to ranks.
     pub part: Part,
     pub distribution: Distribution,
-    /// Every block through the general per-block path, also where the orthographic fast path
-    /// applies (its brute-force twin, for tests: the two give the same bytes).
+    /// Every block through the general per-block path, also where the fast path applies
+    /// (refined attenuation, unlit: `FrameContext::fast_level`); the fast path's brute-force
+    /// twin, for tests: the two give the same bytes.
     pub general_path: bool,
 }
 
