@@ -182,9 +182,10 @@ impl SliceAxes {
                         (0..d1)
                             .map(|y| {
                                 let row = &plane[d0 * y..d0 * (y + 1)];
-                                match (row.iter().position(|&v| v > 0.0), row.iter().rposition(|&v| v > 0.0)) {
-                                    (Some(lo), Some(hi)) => (lo as u32, hi as u32 + 1),
-                                    _ => (0, 0),
+                                // An empty row is scanned once.
+                                match row.iter().position(|&v| v > 0.0) {
+                                    Some(lo) => (lo as u32, row.iter().rposition(|&v| v > 0.0).unwrap_or(lo) as u32 + 1),
+                                    None => (0, 0),
                                 }
                             })
                             .collect()
