@@ -527,6 +527,7 @@ pub fn pack(
     let total_work = (1 + groups.len()) as u64 * nz as u64;
 
     // ---- Pass 1: voxels.
+    let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
     let mut empty = vec![true; entries.len()];
     let mut pass_seconds = Vec::new();
     let t_pass = std::time::Instant::now();
@@ -546,6 +547,7 @@ pub fn pack(
     let recv = || -> Result<Vec<f32>, PackError> {
         Ok(rx.recv().map_err(|_| PackError::Options("the input reader stopped".into()))??)
     };
+    let mut next = recv()?;
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
     let mut pending: Vec<Frame> = Vec::new();
     let mut scratch_row = vec![0u8; slice * 8];
@@ -597,10 +599,16 @@ pub fn pack(
         Ok(())
     };
     let mut scratch_dirty = 0usize;
-    // A slice's records (emission, extinction, normal; its extinction and emission weight)
-    // from it and its neighbours along z.
-    let records = |below: &[f32], cur: &[f32], above: &[f32], dz_span: f64| -> Vec<(VoxelRec, f32, f32)> {
-        (0..slice)
+    for z in 0..nz {
+        window.rotate_left(1);
+        window[1] = std::mem::take(&mut next);
+        if z + 1 < nz {
+            next = recv()?;
+        }
+        let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
+        let above = if z + 1 < nz { &next } else { &window[1] };
+        let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
+        let recs: Vec<(VoxelRec, f32, f32)> = (0..slice)
             .into_par_iter()
             .map(|i| {
                 let s = cur[i] as f64;
@@ -622,67 +630,30 @@ pub fn pack(
                 let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
                 (VoxelRec { e, sigma, n }, sigma, e[0] + e[1] + e[2])
             })
-            .collect()
-    };
-    // Input slices `base..base + ring.len()`: from z - 1 (the records' lower neighbour) to
-    // z + 2 (the next slice's upper one).
-    let mut ring: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
-    let mut base = 0usize;
-    let records_of = |z: usize, ring: &std::collections::VecDeque<Vec<f32>>, base: usize| {
-        let at = |k: usize| &ring[k - base][..];
-        let cur = at(z);
-        let below = if z > 0 { at(z - 1) } else { cur };
-        let above = if z + 1 < nz { at(z + 1) } else { cur };
-        let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
-        records(below, cur, above, dz_span)
-    };
-    while ring.len() < 2.min(nz) {
-        ring.push_back(recv()?);
-    }
-    let mut recs = records_of(0, &ring, base);
-    for z in 0..nz {
-        while base + ring.len() < (z + 3).min(nz) {
-            ring.push_back(recv()?);
+            .collect();
+        for (i, (_, sigma, w)) in recs.iter().enumerate() {
+            scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
+            scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
         }
-        while base + 1 < z {
-            ring.pop_front();
-            base += 1;
+        scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
+        // Write back what the page cache holds, so that dirty pages never pile up past a
+        // memory limit (cgroup v1 counts them and throttles writers poorly).
+        scratch_dirty += scratch_row.len();
+        if scratch_dirty >= WRITEBACK_BYTES {
+            scratch.sync_data().map_err(io(&scratch_path))?;
+            scratch_dirty = 0;
         }
-        // The next slice's records are computed while this one's are written and filtered
-        // (which is mostly one thread): the same bytes, in the same order.
-        let (next_recs, done) = rayon::join(
-            || (z + 1 < nz).then(|| records_of(z + 1, &ring, base)),
-            || -> Result<(), PackError> {
-                for (i, (_, sigma, w)) in recs.iter().enumerate() {
-                    scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
-                    scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
-                }
-                scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
-                // Write back what the page cache holds, so that dirty pages never pile up past a
-                // memory limit (cgroup v1 counts them and throttles writers poorly).
-                scratch_dirty += scratch_row.len();
-                if scratch_dirty >= WRITEBACK_BYTES {
-                    scratch.sync_data().map_err(io(&scratch_path))?;
-                    scratch_dirty = 0;
-                }
-                // Only voxels with material store anything or weigh in their parents.
-                let (idx, material): (Vec<u32>, Vec<VoxelRec>) =
-                    recs.iter().enumerate().filter(|(_, r)| r.1 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
-                voxels.push_sparse(z, &idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
-                if z + 1 == nz {
-                    voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
-                }
-                write_voxel_frames(&mut pending, &mut output, &mut entries)?;
-                Ok(())
-            },
-        );
-        done?;
-        if let Some(r) = next_recs {
-            recs = r;
+        // Only voxels with material store anything or weigh in their parents.
+        let (idx, material): (Vec<u32>, Vec<VoxelRec>) =
+            recs.iter().enumerate().filter(|(_, r)| r.1 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
+        voxels.push_sparse(z, &idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+        if z + 1 == nz {
+            voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
         }
+        write_voxel_frames(&mut pending, &mut output, &mut entries)?;
         progress(z as u64 + 1, total_work);
     }
-    drop(ring);
+    drop(window);
     drop(write_voxel_frames);
     Ok(())
     })?;
