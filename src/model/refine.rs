@@ -358,15 +358,31 @@ fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
 /// [`sweep_true_direction_cells`] into `out`'s memory (its contents do not matter): a frame
 /// reusing the last frame's buffer is spared a page fault every 4 KiB.
 pub fn sweep_true_direction_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>) -> TauField {
+    sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, out, false)
+}
+
+/// The slice axis of an orthographic sweep toward `toward` (its largest component, ties to the
+/// lower axis).
+pub fn slice_axis(toward: DVec3) -> usize {
     let d = toward.to_array();
-    let a = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap();
+    (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap()
+}
+
+/// [`sweep_true_direction_into`]; with `clean`, `out` is what an earlier orthographic sweep of
+/// the same `sigma` along the same [`slice_axis`] for the same `cells` left, and is not zeroed
+/// first: such a sweep writes every cell it asks for (zeros included) and nothing else, so the
+/// cells it does not ask for are still the zeros the first of them started from.
+#[allow(clippy::too_many_arguments)]
+pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool) -> TauField {
+    let d = toward.to_array();
+    let a = slice_axis(toward);
     let ax = SliceAxes::new(a, dims);
     let (b, c) = (ax.b, ax.c);
     let s = [d[0] / d[a].abs(), d[1] / d[a].abs(), d[2] / d[a].abs()];
     let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
     let (na, nb, nc) = (dims[a], dims[b], dims[c]);
     let (sb, sc) = (s[b], s[c]);
-    let mut out = zeroed(out, sigma.len());
+    let mut out = if clean && out.len() == sigma.len() { out } else { zeroed(out, sigma.len()) };
     if sigma.is_empty() {
         return TauField { dims, data: out };
     }

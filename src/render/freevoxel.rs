@@ -119,6 +119,9 @@ pub struct FrameContext<'a> {
     refined: Option<(Refined, f64)>,
     /// Per light, the refined optical depth toward it (same cells).
     refined_lights: Vec<Refined>,
+    /// How each refined field (view, then lights) was swept: the slice axis and cells of an
+    /// orthographic sweep, None for the perspective fan.
+    field_tags: Vec<Option<(usize, crate::model::refine::Cells)>>,
     /// Orthographic, eye inside: optical depth from the eye plane, over the image.
     near_map: Option<NearMap>,
     ortho_inside: bool,
@@ -149,6 +152,10 @@ impl Refined {
         self.levels[k].sample(p / (cell * (1u64 << k) as f64))
     }
 }
+
+/// A refined depth field's buffer kept from an earlier frame, with the slice axis and cells
+/// of the orthographic sweep that last wrote it (None: written otherwise, or unknown).
+pub type SpareField = (Vec<f32>, Option<(usize, crate::model::refine::Cells)>);
 
 /// See [`FrameContext::fast_level`].
 #[derive(Clone, Copy, Debug)]
@@ -411,7 +418,7 @@ impl<'a> FrameContext<'a> {
         };
         // The orthographic Jacobian is the same everywhere (any point will do).
         let ortho_shapes = if camera.is_perspective() { Vec::new() } else { (0..32).map(|l| Shape::of(screen_cov(camera, camera.eye, kernel_variances(info, opts, (1u64 << l) as f64)))).collect() };
-        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), near_map, ortho_inside: plane_cuts, ortho_shapes })
+        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), field_tags: Vec::new(), near_map, ortho_inside: plane_cuts, ortho_shapes })
     }
 
     /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
@@ -422,27 +429,45 @@ impl<'a> FrameContext<'a> {
         self.refine_reusing(grid, dims, cell, coarse_levels, &mut Vec::new());
     }
 
-    /// [`FrameContext::refine`] writing the fields into buffers of `spare` where it has them
-    /// (an earlier frame's, from [`FrameContext::into_fields`]).
-    pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<Vec<f32>>) {
-        use crate::model::refine::{sweep_toward_point_into, sweep_true_direction_into, Cells};
-        let mut buffer = || spare.pop().unwrap_or_default();
+    /// [`FrameContext::refine`] writing the fields into buffers of `spare` where it has them:
+    /// an earlier frame's, from [`FrameContext::into_fields`], swept from this same `grid`
+    /// (the caller's to ensure; else strip the tags). A buffer tagged with the slice axis and
+    /// cells an orthographic sweep here asks for is used without zeroing.
+    pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<SpareField>) {
+        use crate::model::refine::{slice_axis, sweep_toward_point_into, sweep_true_direction_reusing, Cells};
         let spacing = self.info.spacing.map(|s| s * cell);
+        // An orthographic sweep takes a buffer it left clean, if there is one.
+        let ortho = |dir: DVec3, cells: Cells, tags: &mut Vec<Option<(usize, Cells)>>, spare: &mut Vec<SpareField>| {
+            let tag = (slice_axis(dir), cells);
+            let (buf, clean) = match spare.iter().position(|f| f.1 == Some(tag)) {
+                Some(k) => (spare.swap_remove(k).0, true),
+                None => (spare.pop().map(|f| f.0).unwrap_or_default(), false),
+            };
+            tags.push(Some(tag));
+            sweep_true_direction_reusing(grid, dims, spacing, dir, cells, buf, clean)
+        };
+        let mut tags = Vec::new();
         // Blocks read the field where their material is (and trilinearly around it), but with
         // the eye plane cutting the volume the plane's points are read too, anywhere.
         let view_cells = if self.ortho_inside { Cells::All } else { Cells::NearMaterial };
         let field = match self.fixed_view {
-            Some((dir, _)) => sweep_true_direction_into(grid, dims, spacing, dir, view_cells, buffer()),
-            None => sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buffer()),
+            Some((dir, _)) => ortho(dir, view_cells, &mut tags, spare),
+            None => {
+                tags.push(None);
+                let buf = spare.pop().map(|f| f.0).unwrap_or_default();
+                sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buf)
+            }
         };
         self.refined = Some((Refined::new(field, grid, coarse_levels), cell));
-        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(sweep_true_direction_into(grid, dims, spacing, d, Cells::NearMaterial, buffer()), grid, coarse_levels)).collect();
+        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(ortho(d, Cells::NearMaterial, &mut tags, spare), grid, coarse_levels)).collect();
+        self.field_tags = tags;
     }
 
-    /// The finest level of each refined field (view, then lights), for a later frame's
-    /// [`FrameContext::refine_reusing`].
-    pub fn into_fields(self) -> Vec<Vec<f32>> {
-        self.refined.into_iter().map(|(r, _)| r).chain(self.refined_lights).filter_map(|r| r.levels.into_iter().next()).map(|f| f.data).collect()
+    /// The finest level of each refined field (view, then lights) with how it was swept, for a
+    /// later frame's [`FrameContext::refine_reusing`] from the same grid.
+    pub fn into_fields(self) -> Vec<SpareField> {
+        let fields = self.refined.into_iter().map(|(r, _)| r).chain(self.refined_lights).filter_map(|r| r.levels.into_iter().next()).map(|f| f.data);
+        fields.zip(self.field_tags).collect()
     }
 
     /// The view's refined optical depth at a block (index-space centre, `scale` voxels), where
@@ -762,6 +787,47 @@ mod tests {
     fn powers_of_two_are_recognised_and_nothing_else() {
         assert_eq!([1.0, 2.0, 4.0, 1024.0, 2f64.powi(40)].map(power_of_two), [Some(0), Some(1), Some(2), Some(10), Some(40)]);
         assert!([0.5, 3.0, 0.0, -2.0, 1.5, f64::INFINITY, f64::NAN].iter().all(|&x| power_of_two(x).is_none()));
+    }
+
+    #[test]
+    fn a_reused_field_equals_one_swept_into_fresh_memory_cell_for_cell() {
+        // Each frame sweeps into the buffers the frame before left: orthographic along one
+        // slice axis, the same axis from another direction (reused unzeroed), another axis, a
+        // perspective fan, the first axis again. Sparse material, so that most cells are not
+        // asked for: every cell must still be what a sweep into zeroed memory gives (reusing
+        // the first field unzeroed for the third view leaves values in the gap).
+        let info = VolumeInfo { dims: [30, 26, 22], spacing: [1.0, 0.9, 1.1], origin: [0.0; 3] };
+        let grid: Vec<f32> = (0..30 * 26 * 22)
+            .map(|i| {
+                let v = [i % 30, (i / 30) % 26, i / 780];
+                let r2 = |c: [f64; 3], r: f64| (0..3).map(|a| (v[a] as f64 - c[a]).powi(2)).sum::<f64>() < r * r;
+                // Two blobs on the same x rows: a sweep whose rows run along x asks for the gap
+                // between them, one whose rows run along y does not.
+                if r2([7.0, 12.0, 11.0], 4.0) || r2([22.0, 12.0, 11.0], 4.0) { 0.05 + (i % 7) as f32 * 0.02 } else { 0.0 }
+            })
+            .collect();
+        let opts = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
+        let views = [(20.0, 30.0, None), (28.0, 24.0, None), (85.0, 10.0, None), (40.0, 15.0, Some(40.0)), (15.0, 35.0, None)];
+        let mut spare: Vec<SpareField> = Vec::new();
+        let mut reused_clean = 0;
+        for (az, el, persp) in views {
+            let cam = Camera::orbit(&info, az, el, 1.0, persp, 48, 48);
+            if persp.is_none() {
+                let mut probe = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+                probe.refine(&grid, info.dims, 1.0, 0);
+                let tag = probe.field_tags[0];
+                reused_clean += spare.iter().filter(|f| f.1 == tag).count().min(1);
+            }
+            let mut ctx = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+            ctx.refine_reusing(&grid, info.dims, 1.0, 0, &mut spare);
+            let mut fresh = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+            fresh.refine(&grid, info.dims, 1.0, 0);
+            let (a, b) = (&ctx.refined.as_ref().unwrap().0.levels[0].data, &fresh.refined.as_ref().unwrap().0.levels[0].data);
+            assert!(a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits()), "view {az},{el}: a reused field differs from a fresh one");
+            spare = ctx.into_fields();
+            assert_eq!(spare.len(), 1);
+        }
+        assert_eq!(reused_clean, 1, "the second view (the first one's axis) reuses its field unzeroed, and no other");
     }
 
     #[test]

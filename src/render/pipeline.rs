@@ -182,6 +182,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     }
     let (mut seconds_refine_read, mut seconds_refine_sweep) = (0.0, 0.0);
     let mut spare = source.take_buffers();
+    let mut swept_from = None;
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
         let tr = Instant::now();
         // The finest level whose grid fits the budget, read whole (extinction only) and swept
@@ -227,9 +228,14 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let grid = source.refine_grid(l, &build)?;
         seconds_refine_read = tr.elapsed().as_secs_f64();
         let ts = Instant::now();
+        // Kept fields say how they were swept only from the grid they were swept from.
+        if !spare.fields_grid.as_ref().is_some_and(|g| Arc::ptr_eq(g, &grid)) {
+            spare.fields.iter_mut().for_each(|f| f.1 = None);
+        }
         // Blocks of level L take field level L - l: build as many as the coarsest needs.
         let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
         ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), &mut spare.fields);
+        swept_from = Some(grid);
         seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
     let seconds_select = t0.elapsed().as_secs_f64();
@@ -493,6 +499,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         seconds_render: t1.elapsed().as_secs_f64(),
     };
     kept.fields = ctx.into_fields();
+    kept.fields_grid = swept_from;
     source.keep_buffers(kept);
     Ok((film, stats))
 }

@@ -58,7 +58,11 @@ pub struct BrickCache {
 /// several times what zeroing the reused buffer does. Their contents mean nothing.
 #[derive(Debug, Default)]
 pub struct Buffers {
-    pub fields: Vec<Vec<f32>>,
+    /// Depth fields, each with how it was swept, and the grid they were swept from (held, so
+    /// that no other grid can take its place in memory while the tags refer to it).
+    pub fields: Vec<crate::render::freevoxel::SpareField>,
+    pub fields_grid: Option<Arc<Vec<f32>>>,
+    /// Films, zeroed.
     pub films: Vec<Vec<u64>>,
 }
 

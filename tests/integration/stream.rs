@@ -120,6 +120,12 @@ fn frames_through_one_cache_equal_frames_through_fresh_ones() {
         (Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 96, 80), &unlit),
         (Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 48, 40), &lit_opts),
         (Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), &lit_opts),
+        // Orthographic sweeps along the same slice axis reuse their fields unzeroed; another
+        // axis in between, and back.
+        (Camera::orbit(&vol.info, 25.0, 28.0, 1.0, None, 64, 64), &unlit),
+        (Camera::orbit(&vol.info, 80.0, 5.0, 1.2, None, 64, 64), &unlit),
+        (Camera::orbit(&vol.info, 22.0, 31.0, 1.0, None, 64, 64), &lit_opts),
+        (Camera::orbit(&vol.info, 18.0, 33.0, 1.0, None, 64, 64), &lit_opts),
     ];
     let kept = BrickCache::new(f.clone(), 1 << 30);
     for (cam, opts) in &views {
