@@ -340,7 +340,7 @@ impl SliceAxes {
 /// rows near material are computed, and rays gather only planes' rows that hold material. The
 /// brute-force twin in the tests keeps the `f64`, cell-by-cell form.
 pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells) -> TauField {
-    sweep_true_direction_into(sigma, dims, spacing, toward, cells, Vec::new())
+    sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, Vec::new(), false)
 }
 
 /// A buffer of `n` zeros made from `v` (any contents; reused when large enough, zeroed in
@@ -355,12 +355,6 @@ fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
     v
 }
 
-/// [`sweep_true_direction_cells`] into `out`'s memory (its contents do not matter): a frame
-/// reusing the last frame's buffer is spared a page fault every 4 KiB.
-pub fn sweep_true_direction_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>) -> TauField {
-    sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, out, false)
-}
-
 /// The slice axis of an orthographic sweep toward `toward` (its largest component, ties to the
 /// lower axis).
 pub fn slice_axis(toward: DVec3) -> usize {
@@ -368,9 +362,10 @@ pub fn slice_axis(toward: DVec3) -> usize {
     (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap()
 }
 
-/// [`sweep_true_direction_into`]; with `clean`, `out` is what an earlier orthographic sweep of
-/// the same `sigma` along the same [`slice_axis`] for the same `cells` left, and is not zeroed
-/// first: such a sweep writes every cell it asks for (zeros included) and nothing else, so the
+/// [`sweep_true_direction_cells`] into `out`'s memory (its contents do not matter: a frame
+/// reusing the last frame's buffer is spared a page fault every 4 KiB). With `clean`, `out` is
+/// what an earlier orthographic sweep of the same `sigma` along the same [`slice_axis`] for the
+/// same `cells` left, and is not zeroed first: such a sweep writes every cell it asks for (zeros included) and nothing else, so the
 /// cells it does not ask for are still the zeros the first of them started from.
 #[allow(clippy::too_many_arguments)]
 pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool) -> TauField {

@@ -341,35 +341,40 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         let voxels = item.voxels.clone();
                         // The refined depths of this level's blocks, read from the field's cells.
                         let block_field = ctx.refined_block_field(scale);
+                        // Block `i` of the brick: its block coordinates in the level, its
+                        // index-space centre and its world point. Bricks are a power of two
+                        // blocks wide: shifts, not divisions.
+                        let (shift, mask) = (b.trailing_zeros(), b - 1);
+                        debug_assert!(b.is_power_of_two());
+                        let place = |i: usize| {
+                            let g = [c[0] as usize * b + (i & mask), c[1] as usize * b + ((i >> shift) & mask), c[2] as usize * b + (i >> (2 * shift))];
+                            let centre = DVec3::new((g[0] as f64 + 0.5) * scale, (g[1] as f64 + 0.5) * scale, (g[2] as f64 + 0.5) * scale);
+                            let world = DVec3::new(
+                                info.origin[0] + centre.x * info.spacing[0],
+                                info.origin[1] + centre.y * info.spacing[1],
+                                info.origin[2] + centre.z * info.spacing[2],
+                            );
+                            (g, centre, world)
+                        };
                         let fast = if opts.general_path { None } else { ctx.fast_level(scale).zip(block_field.as_ref()) };
                         if let Some((level, field)) = fast {
                             // The fast path: what prepare_block does there, in the same
                             // arithmetic (the general loop below is its twin in the tests).
-                            // Bricks are a power of two blocks wide: shifts, not divisions.
-                            let (shift, mask) = (b.trailing_zeros(), b - 1);
-                            debug_assert!(b.is_power_of_two());
                             for &i in voxels.active() {
                                 let i = i as usize;
-                                let (bx, by, bz) = (i & mask, (i >> shift) & mask, i >> (2 * shift));
-                                let g = [c[0] as usize * b + bx, c[1] as usize * b + by, c[2] as usize * b + bz];
+                                let (g, centre, world) = place(i);
                                 let tau = field.at(g) as f64;
                                 if tau > occluded_tau {
                                     occluded_blocks += 1;
                                     continue;
                                 }
-                                let centre = DVec3::new((g[0] as f64 + 0.5) * scale, (g[1] as f64 + 0.5) * scale, (g[2] as f64 + 0.5) * scale);
-                                let world = DVec3::new(
-                                    info.origin[0] + centre.x * info.spacing[0],
-                                    info.origin[1] + centre.y * info.spacing[1],
-                                    info.origin[2] + centre.z * info.spacing[2],
-                                );
-                                let e = voxels.emission(i);
-                                let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
                                 let (kernel, area) = match ctx.fast_splat(&level, world) {
                                     FastSplat::Off => continue,
                                     FastSplat::Screen(footprint, area) => (Some(footprint), area),
                                     FastSplat::General => (None, 0.0),
                                 };
+                                let e = voxels.emission(i);
+                                let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
                                 let k = (-tau).exp();
                                 let c = [colour[0] * k, colour[1] * k, colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
@@ -387,7 +392,9 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 n += 1;
                             }
                         }
-                        for &i in voxels.active().iter().filter(|_| fast.is_none()) {
+                        // The general path: every other case, block by block.
+                        let general: &[u32] = if fast.is_some() { &[] } else { voxels.active() };
+                        for &i in general {
                             let i = i as usize;
                             let e = voxels.emission(i);
                             // Planes not predicted by the loader are fetched here.
@@ -406,17 +413,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 }
                                 Some(item.tau[d].as_ref().unwrap()[i])
                             };
-                            let (bx, by, bz) = (i % b, (i / b) % b, i / (b * b));
-                            let centre = DVec3::new(
-                                ((c[0] as usize * b + bx) as f64 + 0.5) * scale,
-                                ((c[1] as usize * b + by) as f64 + 0.5) * scale,
-                                ((c[2] as usize * b + bz) as f64 + 0.5) * scale,
-                            );
-                            let world = DVec3::new(
-                                info.origin[0] + centre.x * info.spacing[0],
-                                info.origin[1] + centre.y * info.spacing[1],
-                                info.origin[2] + centre.z * info.spacing[2],
-                            );
+                            let (g, centre, world) = place(i);
                             // Orthographic: every block looks up the same directions.
                             if perspective || needed.is_empty() {
                                 needed.clear();
@@ -434,7 +431,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             // Occluded blocks: light reaching the viewer below the occlusion
                             // threshold (see the bound in lod.rs).
                             let view_tau = match &block_field {
-                                Some(f) => Some(f.at([c[0] as usize * b + bx, c[1] as usize * b + by, c[2] as usize * b + bz]) as f64),
+                                Some(f) => Some(f.at(g) as f64),
                                 None => ctx.refined_view_tau(centre, scale),
                             };
                             if view_tau.is_some_and(|t| t > occluded_tau) {
