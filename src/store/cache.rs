@@ -55,7 +55,8 @@ pub struct BrickCache {
 
 /// A frame's large scratch buffers (refined depth fields, films), handed from one frame to
 /// the next: fresh pages fault in one at a time, and at 256^3 a field's 16 384 faults cost
-/// several times what zeroing the reused buffer does. Their contents mean nothing.
+/// several times what zeroing the reused buffer does. The films are zeroed; a field's contents
+/// count only as far as its tag says (how an orthographic sweep of `fields_grid` left it).
 #[derive(Debug, Default)]
 pub struct Buffers {
     /// Depth fields, each with how it was swept, and the grid they were swept from (held, so
