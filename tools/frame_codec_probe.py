@@ -4,23 +4,42 @@ issue 3's size target, not part of the format.
 
 usage: python tools/frame_codec_probe.py FILE.fv [--level 3]
 
-Decodes every frame of every non-empty brick (26-direction files) and recompresses it with
-zstd at the given level as stored and after lossless filters: the halves split into high and
-low byte planes (a shuffle), the normals' two bytes planar, a delta along x, and for direction
-frames a delta against the neighbour toward the direction where both emit ("masked"). Also
-two lossy ones: the halves rounded to fewer mantissa bits, the normals to fewer bits. Needs
-the PyPI packages numpy and zstandard."""
+Decodes every frame of every non-empty brick (26-direction files, format version 2: the
+palette and the delta along x undone, docs/format.md) and recompresses the decoded frames with
+zstd at the given level: as the blocks are (what version 1 stored), after the filters that
+version 2 stores (a palette for voxel frames, a delta along x between non-zero neighbours for
+direction frames), and after others: the halves split into byte planes, a delta toward the
+direction, and two lossy ones (halves and normals with fewer bits). "as stored" is the file's
+own compressed frames. Needs the PyPI packages numpy and zstandard."""
 import argparse, struct
 
 import numpy as np
 import zstandard as zstd
 
 
+def undo_palette(stored, n):
+    k = struct.unpack_from("<I", stored, 0)[0]
+    w = 1 if k <= 256 else 2
+    pal = np.frombuffer(stored, dtype="<u2", count=4 * k, offset=4).reshape(4, k)
+    idx = np.frombuffer(stored, dtype=np.uint8 if w == 1 else "<u2", count=n, offset=4 + 8 * k)
+    return pal[:, idx].astype("<u2").tobytes() + stored[4 + 8 * k + w * n:]
+
+
+def undo_delta(stored, b):
+    a = np.frombuffer(stored, dtype=np.uint8).reshape(-1, b).astype(np.int32)
+    for x in range(1, b):
+        v, p = a[:, x], a[:, x - 1]
+        a[:, x] = np.where((v != 0) & (p != 0), (v + p - 2) % 255 + 1, v)
+    return a.astype(np.uint8).tobytes()
+
+
 def frames(path):
+    """Per non-empty brick: (brick side, decoded frames, stored compressed lengths)."""
     b = open(path, "rb").read()
-    brick, order = struct.unpack_from("<II", b, 32)
-    if order != 1:
-        raise SystemExit("26-direction files only")
+    version = struct.unpack_from("<I", b, 8)[0]
+    brick, order, quant = struct.unpack_from("<III", b, 32)
+    if order != 1 or quant != 1 or version != 2:
+        raise SystemExit("26-direction u8 files of format version 2 only")
     idx_off, _, count = struct.unpack_from("<QQQ", b, 120)
     n_dirs = 26
     entry = 40 + 22 * n_dirs
@@ -30,11 +49,13 @@ def frames(path):
         if b[e + 1] & 1:
             continue
         base = e + 20 + 2 * n_dirs
-        out = []
+        out, lens = [], []
         for f in range(n_dirs + 1):
             off, ln, _ = struct.unpack_from("<QIQ", b, base + 20 * f)
-            out.append(d.decompress(b[off:off + ln]))
-        yield brick, out
+            raw = d.decompress(b[off:off + ln])
+            out.append(undo_palette(raw, brick ** 3) if f == 0 else undo_delta(raw, brick))
+            lens.append(ln)
+        yield brick, out, lens
 
 
 def main():
@@ -47,12 +68,13 @@ def main():
     tot = {}
     add = lambda k, v: tot.__setitem__(k, tot.get(k, 0) + v)
     dirs = [(x, y, z) for z in (-1, 0, 1) for y in (-1, 0, 1) for x in (-1, 0, 1) if (x, y, z) != (0, 0, 0)]
-    for B, fr in frames(a.fv):
+    for B, fr, lens in frames(a.fv):
         n = B ** 3
         h = np.frombuffer(fr[0][:8 * n], dtype="<u2").reshape(4, B, B, B)
         nrm = np.frombuffer(fr[0][8 * n:], dtype=np.uint8).reshape(B, B, B, 2)
         hi, lo = (h >> 8).astype(np.uint8), (h & 0xFF).astype(np.uint8)
-        add("voxel frames, as stored", size(fr[0]))
+        add("voxel frames, as stored", lens[0])
+        add("voxel frames, unfiltered (version 1)", size(fr[0]))
         add("voxel frames, halves shuffled, normals planar", size(np.concatenate([hi.ravel(), lo.ravel(), nrm[..., 0].ravel(), nrm[..., 1].ravel()])))
         for drop in (2, 4):
             r = ((h.astype(np.uint32) + (1 << (drop - 1))) & (0xFFFF << drop)).astype(np.uint16)
@@ -60,7 +82,8 @@ def main():
         add("voxel frames, lossy: normals 6 bits a byte", size(np.concatenate([h.ravel().view(np.uint8), (nrm >> 2).ravel()])))
         for di, (x, y, z) in enumerate(dirs):
             att = np.frombuffer(fr[1 + di], dtype=np.uint8).reshape(B, B, B)
-            add("direction frames, as stored", size(att))
+            add("direction frames, as stored", lens[1 + di])
+            add("direction frames, unfiltered (version 1)", size(att))
             prev = np.zeros_like(att)
             prev[:, :, 1:] = att[:, :, :-1]
             add("direction frames, delta along x where both emit", size(np.where((att != 0) & (prev != 0), att - prev, att)))

@@ -14,7 +14,9 @@
 use crate::model::directions::Set;
 
 pub const MAGIC: [u8; 8] = *b"FVOXEL\r\n";
-pub const VERSION: u32 = 1;
+/// 2: voxel frames palette-coded, direction frames delta-coded ([`super::codec`]); version 1
+/// files (the frames as the blocks) are refused by name and must be packed again.
+pub const VERSION: u32 = 2;
 pub const HEADER_LEN: usize = 256;
 /// Frames per brick with the paper's 26 directions: one voxel frame (emission, normal), then
 /// one per direction ([`frames_per_brick`] for any set).
@@ -246,7 +248,7 @@ impl Header {
         frames_per_brick(self.directions.count())
     }
 
-    /// Decompressed length of frame `f` of a brick: the voxel frame holds 3 f16 emission
+    /// Decoded length of frame `f` of a brick: the voxel frame holds 3 f16 emission
     /// planes, an f16 extinction plane and an octahedral normal (2 bytes) per block; a direction frame one quantised
     /// attenuation per block.
     pub fn frame_len(&self, f: usize) -> usize {
@@ -255,6 +257,16 @@ impl Header {
             blocks * VOXEL_RECORD_LEN
         } else {
             blocks * self.quant.bytes()
+        }
+    }
+
+    /// Largest decompressed length of frame `f` as stored: a direction frame is its decoded
+    /// length, a palette-coded voxel frame at most [`super::codec::voxel_frame_capacity`].
+    pub fn stored_frame_capacity(&self, f: usize) -> usize {
+        if f == 0 {
+            super::codec::voxel_frame_capacity((self.brick as usize).pow(3))
+        } else {
+            self.frame_len(f)
         }
     }
 
@@ -302,7 +314,11 @@ impl Header {
         }
         let version = u32_at(b, at::VERSION);
         if version != VERSION {
-            return Err(FormatError::Unsupported { what: "version", detail: format!("{version} (this reader knows {VERSION})") });
+            return Err(FormatError::Unsupported { what: "version", detail: if version == 1 {
+                format!("1 (this reader knows {VERSION}: pack the volume again)")
+            } else {
+                format!("{version} (this reader knows {VERSION})")
+            } });
         }
         let stored = u64_at(b, at::HEADER_HASH);
         if xxhash_rust::xxh3::xxh3_64(&b[..at::HEADER_HASH]) != stored {
@@ -541,6 +557,17 @@ mod tests {
         let h = header();
         let file_len = h.index_offset + h.index_len;
         assert_eq!(Header::decode(&h.encode(), file_len).unwrap(), h);
+    }
+
+    #[test]
+    fn a_version_1_file_is_refused_with_what_to_do() {
+        let h = header();
+        let mut b = h.encode();
+        b[at::VERSION..at::VERSION + 4].copy_from_slice(&1u32.to_le_bytes());
+        let sum = xxhash_rust::xxh3::xxh3_64(&b[..at::HEADER_HASH]);
+        b[at::HEADER_HASH..].copy_from_slice(&sum.to_le_bytes());
+        let e = Header::decode(&b, h.index_offset + h.index_len).unwrap_err().to_string();
+        assert!(e.contains("version: 1") && e.contains("pack the volume again"), "{e}");
     }
 
     #[test]

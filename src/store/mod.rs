@@ -4,6 +4,7 @@
 
 pub mod cache;
 pub mod chart;
+pub mod codec;
 pub mod format;
 pub mod image;
 pub mod pack;

@@ -582,7 +582,7 @@ pub fn pack(
                     return None;
                 }
                 let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
-                let bytes = compress(&raw, opts.zstd_level);
+                let bytes = compress(&super::codec::palette_encode(&raw, n), opts.zstd_level);
                 Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax) })
             })
             .collect()
@@ -725,6 +725,7 @@ pub fn pack(
                         };
                         // An upper bound of the true attenuation: half a quantisation step up.
                         let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
+                        super::codec::delta_encode(&mut raw, b, q);
                         let bytes = compress(&raw, opts.zstd_level);
                         frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
                     }

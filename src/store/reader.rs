@@ -220,16 +220,23 @@ impl FvFile {
         Ok(bytes)
     }
 
-    /// A decompressed frame, exactly the size the header implies.
+    /// A frame decompressed and decoded ([`super::codec`]), exactly the size the header
+    /// implies.
     pub fn frame(&self, brick: u64, frame: usize) -> Result<Vec<u8>, ReadError> {
         let raw = self.raw_frame(brick, frame)?;
-        let want = self.header.frame_len(frame);
-        let out = DECOMPRESSOR
-            .with(|d| d.borrow_mut().decompress(raw, want))
+        let cap = self.header.stored_frame_capacity(frame);
+        let mut out = DECOMPRESSOR
+            .with(|d| d.borrow_mut().decompress(raw, cap))
             .map_err(|e| self.frame_err(brick, frame, format!("zstd: {e}")))?;
+        let b = self.header.brick as usize;
+        if frame == 0 {
+            return super::codec::palette_decode(&out, b * b * b).map_err(|e| self.frame_err(brick, frame, e));
+        }
+        let want = self.header.frame_len(frame);
         if out.len() != want {
             return Err(self.frame_err(brick, frame, format!("decompresses to {} bytes, expected {want}", out.len())));
         }
+        super::codec::delta_decode(&mut out, b, self.header.quant);
         Ok(out)
     }
 

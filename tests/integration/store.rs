@@ -407,6 +407,33 @@ fn a_consistent_lie_in_the_index_is_caught() {
     forge(&mut b, &f, brick, &entry);
     let e = check(b).unwrap_err();
     assert!(e.contains("decompresses to 10 bytes"), "{e}");
+    // Voxel frames that lie about their palette, correctly compressed and checksummed.
+    let n = (f.header.brick as usize).pow(3);
+    let stored = zstd::bulk::decompress(f.raw_frame(brick as u64, 0).unwrap(), 12 * n + 4).unwrap();
+    let k = u32::from_le_bytes(stored[..4].try_into().unwrap()) as usize;
+    assert!((1..=256).contains(&k), "the test wants one-byte indices: {k} entries");
+    let lies: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>)> = vec![
+        ("palette of 0 entries", Box::new(|s: &mut Vec<u8>| s[..4].copy_from_slice(&0u32.to_le_bytes()))),
+        ("needs", Box::new(|s: &mut Vec<u8>| s.truncate(s.len() - 1))),
+        ("indexes palette entry", Box::new(move |s: &mut Vec<u8>| s[4 + 8 * k + 5] = k as u8)),
+        // An infinite red emission in the palette: refused once expanded, by block.
+        ("emission inf", Box::new(|s: &mut Vec<u8>| s[4..6].copy_from_slice(&0x7c00u16.to_le_bytes()))),
+    ];
+    for (what, lie) in lies {
+        let mut s = stored.clone();
+        lie(&mut s);
+        // Written over the true frame, which it must fit.
+        let bytes = zstd::bulk::compress(&s, 19).unwrap();
+        let r = f.entries[brick].frames[0];
+        assert!(bytes.len() <= r.len as usize, "{what}: {} bytes forged over {}", bytes.len(), r.len);
+        let mut b = good.clone();
+        b[r.offset as usize..r.offset as usize + bytes.len()].copy_from_slice(&bytes);
+        let mut entry = f.entries[brick].clone();
+        entry.frames[0] = FrameRef { offset: r.offset, len: bytes.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(&bytes) };
+        forge(&mut b, &f, brick, &entry);
+        let e = check(b).unwrap_err();
+        assert!(e.contains(what) && e.contains(&format!("brick {brick}")) && e.contains("frame 0"), "{what}: {e}");
+    }
 }
 
 #[test]
