@@ -509,124 +509,24 @@ pub fn pack(
     let b = opts.brick as usize;
     let edge = (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt();
 
-    // Directions with d_z = -1 and 0 sweep up the volume, d_z = +1 down. The first group of
-    // upward directions sweeps in pass 1, slice by slice as the input arrives, the voxel
-    // pyramid of one slice beside the sweeps of the slice before; any further upward group
-    // sweeps up the scratch file, the downward ones down it. A direction in flight holds two
-    // f64 state slices, a slice of records and accumulators, and one slab of stored
-    // attenuation per level (a third more for the levels above 0): as many share a pass as the
-    // budget allows. Denser sets keep up to `order` state slices and the shared extinction
-    // window.
+    // Directions with d_z = -1 and 0 sweep up the scratch file, d_z = +1 down. A direction
+    // in flight holds two f64 state slices, a slice of records and accumulators, and one slab
+    // of stored attenuation per level (a third more for the levels above 0): as many share a
+    // pass as the budget allows.
+    // Denser sets keep up to `order` state slices and the shared extinction window.
     let per_direction = slice as u64 * (8 * (1 + opts.directions.order() as u64) + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
-    let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, 17);
+    let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, 9);
     let set = opts.directions;
     let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
-    for descending in [false, true] {
-        // Upward: d_z = -1, then 0 (both in index order).
-        let dirs: Vec<usize> = [-1, 0, 1].iter().filter(|&&dz| (dz == 1) == descending).flat_map(|&dz| (0..set.count()).filter(move |&d| set.vector(d)[2].signum() == dz)).collect();
+    for dz in [-1, 0, 1] {
+        let dirs: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2].signum() == dz).collect();
         for chunk in dirs.chunks(group) {
-            groups.push((chunk.to_vec(), descending));
+            groups.push((chunk.to_vec(), dz == 1));
         }
     }
-    // Pass 1 sweeps as many upward directions as the budget leaves beside its voxel pyramid
-    // (one slab of records per level, a third more above level 0, and a slice of records in
-    // flight): all 17 of the 26 for a 256^3 volume at the default budget, fewer for larger slices.
-    let voxel_bytes = (slice * b * VOXEL_RECORD_LEN) as u64 * 4 / 3 + slice as u64 * 64;
-    let fused_count = ((opts.memory_budget.saturating_sub(voxel_bytes) / per_direction.max(1)) as usize).min(group).min(groups[0].0.len());
-    let fused: Vec<usize> = groups[0].0.drain(..fused_count).collect();
-    groups.retain(|g| !g.0.is_empty());
     let total_work = (1 + groups.len()) as u64 * nz as u64;
 
-    // ---- One slice of a group of sweeps, shared by every pass.
-    let q = opts.quant;
-    struct Dir {
-        d: usize,
-        sweep: DirectionSweep,
-        pyramid: Pyramid<AttFilter>,
-        frames: Vec<Frame>,
-        recs: Vec<AttRec>,
-    }
-    let directions = |dirs: &[usize]| -> Vec<Dir> {
-        dirs.iter()
-            .map(|&d| Dir { d, sweep: DirectionSweep::rational(set.vector(d), set.order(), &info), pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() })
-            .collect()
-    };
-    // Sweeps slice `z` (the `k`-th of `count` in the group's order): `window[0]` its
-    // extinction, then the slices ahead along d_z; `w` its emission weights. `empty` must be
-    // known for every brick whose slab this slice can finish.
-    let sweep_slice = |work: &mut [Dir], window: &[&[f32]], w: &[f32], z: usize, k: usize, count: usize, empty: &[bool]| {
-        // Emitting voxels of this slice: with the energy-preserving filter the only ones a
-        // direction must store or filter.
-        let sparse: Option<Vec<u32>> = (opts.filter == Filter::EnergyPreserving).then(|| w.iter().enumerate().filter(|(_, &v)| v > 0.0).map(|(i, _)| i as u32).collect());
-        let sparse = &sparse;
-        work.par_iter_mut().for_each(|dw| {
-            let tau = dw.sweep.step(&window[..(dw.sweep.reach() + 1).min(window.len())]);
-            dw.recs.clear();
-            match sparse {
-                Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
-                    let t = tau[i as usize];
-                    AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
-                })),
-                None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
-            }
-            let d = dw.d;
-            let frames = &mut dw.frames;
-            let mut emit = |l: usize, s: usize, buf: &[u8]| {
-                let dims = layout.level_dims[l].map(|x| x as usize);
-                let bricks = layout.level_bricks[l];
-                let mut raw = Vec::new();
-                for k in 0..(bricks[0] * bricks[1]) as usize {
-                    let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
-                    let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
-                    if empty[brick as usize] {
-                        continue;
-                    }
-                    gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
-                    let amax_q = match q {
-                        Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
-                        Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
-                    };
-                    // An upper bound of the true attenuation: half a quantisation step up.
-                    let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
-                    super::codec::delta_encode(&mut raw, b, q);
-                    let bytes = compress(&raw, opts.zstd_level);
-                    frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
-                }
-            };
-            let recs = std::mem::take(&mut dw.recs);
-            match sparse {
-                Some(idx) => dw.pyramid.push_sparse(z, idx, &recs, &mut emit),
-                None => dw.pyramid.push(0, z, &recs, &mut emit),
-            }
-            if k + 1 == count {
-                dw.pyramid.finish(&mut emit);
-            }
-            dw.recs = recs;
-        });
-    };
-    // Writes whatever the group finished, in direction order, then brick order.
-    let write_directions = |work: &mut [Dir], output: &mut Output, entries: &mut [IndexEntry]| -> Result<(), PackError> {
-        for dw in work.iter_mut() {
-            for f in dw.frames.drain(..) {
-                let r = output.write(&f.bytes)?;
-                let e = &mut entries[f.brick as usize];
-                e.frames[f.slot] = r;
-                e.amax[f.slot - 1] = f.amax.unwrap_or(0);
-            }
-        }
-        Ok(())
-    };
-    // The slices a group's sweeps read ahead along d_z, as far as they reach, nearest last.
-    let remember = |recent: &mut std::collections::VecDeque<Vec<f32>>, reach: usize, sigma: Vec<f32>| {
-        if reach > 0 {
-            recent.push_back(sigma);
-            if recent.len() > reach {
-                recent.pop_front();
-            }
-        }
-    };
-
-    // ---- Pass 1: voxels, and the first upward group of sweeps.
+    // ---- Pass 1: voxels.
     let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
     let mut empty = vec![true; entries.len()];
     let mut pass_seconds = Vec::new();
@@ -650,6 +550,7 @@ pub fn pack(
     let mut next = recv()?;
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
     let mut pending: Vec<Frame> = Vec::new();
+    let mut scratch_row = vec![0u8; slice * 8];
     // Voxel frames of a finished slab, compressed in parallel, in brick order.
     let voxel_frames = |l: usize, s: usize, buf: &[u8]| -> Vec<Frame> {
         let dims = layout.level_dims[l].map(|d| d as usize);
@@ -686,7 +587,7 @@ pub fn pack(
             })
             .collect()
     };
-    let write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry], empty: &mut [bool]| -> Result<(), PackError> {
+    let mut write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry]| -> Result<(), PackError> {
         for f in pending.drain(..) {
             let r = output.write(&f.bytes)?;
             let e = &mut entries[f.brick as usize];
@@ -697,30 +598,7 @@ pub fn pack(
         }
         Ok(())
     };
-    let mut work = directions(&fused);
-    let reach = work.iter().map(|dw| dw.sweep.reach()).max().unwrap_or(0);
-    let mut recent: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
-    // The previous slice's extinction and weights, swept beside this slice's voxels (the
-    // sweeps of a slice may finish a slab, whose empty bricks are known once its voxel frames
-    // are written).
-    let mut behind: Option<(Vec<f32>, Vec<f32>)> = None;
-    // The scratch file is written on its own thread.
-    let (to_scratch, rows) = std::sync::mpsc::sync_channel::<(usize, Vec<u8>)>(4);
-    let scratch_ref = &scratch;
-    let writer = scope.spawn(move || -> std::io::Result<()> {
-        let mut dirty = 0usize;
-        for (z, row) in rows {
-            scratch_ref.write_all_at(&row, (z * slice * 8) as u64)?;
-            // Write back what the page cache holds, so that dirty pages never pile up past
-            // a memory limit (cgroup v1 counts them and throttles writers poorly).
-            dirty += row.len();
-            if dirty >= WRITEBACK_BYTES {
-                scratch_ref.sync_data()?;
-                dirty = 0;
-            }
-        }
-        Ok(())
-    });
+    let mut scratch_dirty = 0usize;
     for z in 0..nz {
         window.rotate_left(1);
         window[1] = std::mem::take(&mut next);
@@ -753,58 +631,48 @@ pub fn pack(
                 (VoxelRec { e, sigma, n }, sigma, e[0] + e[1] + e[2])
             })
             .collect();
-        let mut row = vec![0u8; slice * 8];
-        row.par_chunks_mut(8 << 12).zip(recs.par_chunks(1 << 12)).for_each(|(o, r)| {
-            for (o, (_, sigma, w)) in o.chunks_exact_mut(8).zip(r) {
-                o[..4].copy_from_slice(&sigma.to_le_bytes());
-                o[4..].copy_from_slice(&w.to_le_bytes());
-            }
-        });
-        if to_scratch.send((z, row)).is_err() {
-            return Err(writer.join().expect("the scratch writer does not panic").map_err(io(&scratch_path)).err().unwrap_or_else(|| PackError::Options("the scratch writer stopped".into())));
+        for (i, (_, sigma, w)) in recs.iter().enumerate() {
+            scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
+            scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
         }
-        let sigma: Vec<f32> = recs.par_iter().map(|r| r.1).collect();
-        let w: Vec<f32> = recs.par_iter().map(|r| r.2).collect();
-        rayon::join(
-            || {
-                // Only voxels with material store anything or weigh in their parents.
-                let (idx, material): (Vec<u32>, Vec<VoxelRec>) = recs.iter().enumerate().filter(|(_, r)| r.1 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
-                voxels.push_sparse(z, &idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
-                if z + 1 == nz {
-                    voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
-                }
-            },
-            || {
-                if let Some((sb, wb)) = &behind {
-                    let win: Vec<&[f32]> = std::iter::once(&sb[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
-                    sweep_slice(&mut work, &win, wb, z - 1, z - 1, nz, &empty);
-                }
-            },
-        );
-        write_voxel_frames(&mut pending, &mut output, &mut entries, &mut empty)?;
-        write_directions(&mut work, &mut output, &mut entries)?;
-        if let Some((sb, _)) = behind.take() {
-            remember(&mut recent, reach, sb);
+        scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
+        // Write back what the page cache holds, so that dirty pages never pile up past a
+        // memory limit (cgroup v1 counts them and throttles writers poorly).
+        scratch_dirty += scratch_row.len();
+        if scratch_dirty >= WRITEBACK_BYTES {
+            scratch.sync_data().map_err(io(&scratch_path))?;
+            scratch_dirty = 0;
         }
-        behind = Some((sigma, w));
+        // Only voxels with material store anything or weigh in their parents.
+        let (idx, material): (Vec<u32>, Vec<VoxelRec>) =
+            recs.iter().enumerate().filter(|(_, r)| r.1 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
+        voxels.push_sparse(z, &idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+        if z + 1 == nz {
+            voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+        }
+        write_voxel_frames(&mut pending, &mut output, &mut entries)?;
         progress(z as u64 + 1, total_work);
     }
-    drop(to_scratch);
-    writer.join().expect("the scratch writer does not panic").map_err(io(&scratch_path))?;
-    // The last slice's sweeps, once its voxel frames are written.
-    if let Some((sb, wb)) = behind.take() {
-        let win: Vec<&[f32]> = std::iter::once(&sb[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
-        sweep_slice(&mut work, &win, &wb, nz - 1, nz - 1, nz, &empty);
-        write_directions(&mut work, &mut output, &mut entries)?;
-    }
     drop(window);
+    drop(write_voxel_frames);
     Ok(())
     })?;
     pass_seconds.push(t_pass.elapsed().as_secs_f64());
 
-    // ---- Further passes: the other groups, over the scratch file.
+    // ---- Passes 2-4: attenuation, one group of directions per pass.
+    let q = opts.quant;
     for (pass, (dirs, descending)) in groups.iter().enumerate() {
-        let mut work = directions(dirs);
+        struct Dir {
+            d: usize,
+            sweep: DirectionSweep,
+            pyramid: Pyramid<AttFilter>,
+            frames: Vec<Frame>,
+            recs: Vec<AttRec>,
+        }
+        let mut work: Vec<Dir> = dirs
+            .iter()
+            .map(|&d| Dir { d, sweep: DirectionSweep::rational(set.vector(d), set.order(), &info), pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() })
+            .collect();
         let zs: Vec<usize> = if *descending { (0..nz).rev().collect() } else { (0..nz).collect() };
         let read_slice = |z: usize| -> Result<(Vec<f32>, Vec<f32>), PackError> {
             let mut raw = vec![0u8; slice * 8];
@@ -813,15 +681,80 @@ pub fn pack(
             let w = raw.chunks_exact(8).map(|c| f32::from_le_bytes(c[4..8].try_into().unwrap())).collect();
             Ok((sigma, w))
         };
-        // The slices ahead of z along d_z (z - 1, z - 2... ascending, z + 1... descending).
+        // The slices ahead of z along d_z (z - 1, z - 2... ascending, z + 1... descending), as
+        // far as the group's directions reach.
         let reach = work.iter().map(|dw| dw.sweep.reach()).max().unwrap_or(0);
         let mut recent: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
         for (k, &z) in zs.iter().enumerate() {
             let (sigma, w) = read_slice(z)?;
-            let win: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
-            sweep_slice(&mut work, &win, &w, z, k, nz, &empty);
-            write_directions(&mut work, &mut output, &mut entries)?;
-            remember(&mut recent, reach, sigma);
+            let window: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
+            let window = &window;
+            let empty_ref = &empty;
+            let layout_ref = &layout;
+            // Emitting voxels of this slice: with the energy-preserving filter the only ones
+            // a direction must store or filter.
+            let sparse: Option<Vec<u32>> = (opts.filter == Filter::EnergyPreserving)
+                .then(|| w.iter().enumerate().filter(|(_, &v)| v > 0.0).map(|(i, _)| i as u32).collect());
+            let sparse = &sparse;
+            work.par_iter_mut().for_each(|dw| {
+                let tau = dw.sweep.step(&window[..(dw.sweep.reach() + 1).min(window.len())]);
+                dw.recs.clear();
+                match sparse {
+                    Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
+                        let t = tau[i as usize];
+                        AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
+                    })),
+                    None => dw.recs.extend(tau.iter().zip(&w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+                }
+                let d = dw.d;
+                let frames = &mut dw.frames;
+                let mut emit = |l: usize, s: usize, buf: &[u8]| {
+                    let dims = layout_ref.level_dims[l].map(|x| x as usize);
+                    let bricks = layout_ref.level_bricks[l];
+                    let mut raw = Vec::new();
+                    for k in 0..(bricks[0] * bricks[1]) as usize {
+                        let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
+                        let brick = layout_ref.brick_index(l, [bx as u64, by as u64, s as u64]);
+                        if empty_ref[brick as usize] {
+                            continue;
+                        }
+                        gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
+                        let amax_q = match q {
+                            Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
+                            Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
+                        };
+                        // An upper bound of the true attenuation: half a quantisation step up.
+                        let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
+                        super::codec::delta_encode(&mut raw, b, q);
+                        let bytes = compress(&raw, opts.zstd_level);
+                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
+                    }
+                };
+                let recs = std::mem::take(&mut dw.recs);
+                match sparse {
+                    Some(idx) => dw.pyramid.push_sparse(z, idx, &recs, &mut emit),
+                    None => dw.pyramid.push(0, z, &recs, &mut emit),
+                }
+                if k + 1 == nz {
+                    dw.pyramid.finish(&mut emit);
+                }
+                dw.recs = recs;
+            });
+            if reach > 0 {
+                recent.push_back(sigma);
+                if recent.len() > reach {
+                    recent.pop_front();
+                }
+            }
+            // Write whatever finished, in direction order, then brick order.
+            for dw in work.iter_mut() {
+                for f in dw.frames.drain(..) {
+                    let r = output.write(&f.bytes)?;
+                    let e = &mut entries[f.brick as usize];
+                    e.frames[f.slot] = r;
+                    e.amax[f.slot - 1] = f.amax.unwrap_or(0);
+                }
+            }
             progress(((pass + 1) * nz + k + 1) as u64, total_work);
         }
         pass_seconds.push(t_pass.elapsed().as_secs_f64() - pass_seconds.iter().sum::<f64>());
