@@ -283,6 +283,38 @@ fn packing_is_deterministic_across_thread_counts() {
 }
 
 #[test]
+fn the_memory_budget_changes_the_passes_not_the_content() {
+    let vol = scene();
+    let (_, ctf) = build(&vol, &smooth_tf(0.4));
+    let dir = tempfile::tempdir().unwrap();
+    let slice = vol.info.slice_len() as u64;
+    // The default: pass 1 (voxels), then d_z = -1, 0 and +1 in a pass each. About 8
+    // directions' worth (src/store/pack.rs: 48 + 8 * 4 / 3 bytes a slice cell a direction):
+    // groups of 8. One byte: one direction a pass.
+    let budgets = [512 << 20, slice * 8 * 59, 1];
+    let mut files = Vec::new();
+    for (k, budget) in budgets.into_iter().enumerate() {
+        let path = tmp(&dir, &format!("b{k}.fv"));
+        let mut r = MemReader { vol: vol.clone(), z: 0, fail_at: None };
+        let report = pack(&mut r, &ctf, &path, &PackOptions { brick: 8, memory_budget: budget, ..PackOptions::default() }, &|_, _| {}).unwrap();
+        files.push((report.pass_seconds.len(), FvFile::open(&path).unwrap()));
+    }
+    let passes: Vec<usize> = files.iter().map(|f| f.0).collect();
+    assert_eq!(passes, [4, 6, 27]);
+    let a = &files[0].1;
+    for (_, f) in &files[1..] {
+        for (i, (ea, eb)) in a.entries.iter().zip(&f.entries).enumerate() {
+            assert_eq!((ea.flags, ea.emax, &ea.amax), (eb.flags, eb.emax, &eb.amax), "brick {i}");
+            if !ea.is_empty() {
+                for slot in 0..a.header.frames_per_brick() {
+                    assert_eq!(a.frame(i as u64, slot).unwrap(), f.frame(i as u64, slot).unwrap(), "brick {i} frame {slot}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn a_failed_pack_leaves_nothing_behind() {
     let vol = scene();
     let (_, ctf) = build(&vol, &smooth_tf(0.4));
