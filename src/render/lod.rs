@@ -76,6 +76,44 @@ pub fn brick_box(layout: &Layout, l: usize, c: [u64; 3]) -> ([f64; 3], [f64; 3])
     (lo, hi)
 }
 
+/// World corners of brick `c` of level `l`, its box grown by `reach` blocks of that level.
+pub fn grown_corners(file: &FvFile, l: usize, c: [u64; 3], reach: f64) -> [DVec3; 8] {
+    let h = &file.header;
+    let (lo, hi) = brick_box(&file.layout, l, c);
+    let reach = reach * (1u64 << l) as f64;
+    let mut corners = [DVec3::ZERO; 8];
+    for (k, corner) in corners.iter_mut().enumerate() {
+        let mut p = DVec3::ZERO;
+        for a in 0..3 {
+            let v = if k >> a & 1 == 0 { lo[a] - reach } else { hi[a] + reach };
+            p[a] = h.origin[a] + v * h.spacing[a];
+        }
+        *corner = p;
+    }
+    corners
+}
+
+/// Why a box with these corners, projected by `cam`, cannot reach the image: all behind the
+/// eye, or (in front) all off one side of it. None when it may.
+pub fn off_view(cam: &Camera, corners: &[DVec3; 8]) -> Option<OffView> {
+    let projected = corners.map(|p| cam.project(p));
+    if projected.iter().all(|p| p.2 <= 0.0) {
+        return Some(OffView::BehindEye);
+    }
+    if projected.iter().any(|p| p.2 <= 0.0) {
+        return None;
+    }
+    let (x0, x1) = projected.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = projected.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    (x1 < 0.0 || y1 < 0.0 || x0 > cam.width as f64 || y0 > cam.height as f64).then_some(OffView::Outside)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OffView {
+    BehindEye,
+    Outside,
+}
+
 struct Walk<'a> {
     file: &'a FvFile,
     cam: &'a Camera,
@@ -96,33 +134,21 @@ impl Walk<'_> {
             self.out.culled.empty += 1;
             return;
         }
-        let h = &self.file.header;
-        let (lo, hi) = brick_box(layout, l, c);
         // World box grown by the kernel's reach at this level.
-        let reach = 3.0 * self.ctx.opts.kernel_sigma * (1u64 << l) as f64;
-        let mut corners = [DVec3::ZERO; 8];
-        for (k, corner) in corners.iter_mut().enumerate() {
-            let mut p = DVec3::ZERO;
-            for a in 0..3 {
-                let v = if k >> a & 1 == 0 { lo[a] - reach } else { hi[a] + reach };
-                p[a] = h.origin[a] + v * h.spacing[a];
+        let corners = grown_corners(self.file, l, c, 3.0 * self.ctx.opts.kernel_sigma);
+        match off_view(self.cam, &corners) {
+            Some(OffView::BehindEye) => {
+                self.out.culled.behind_eye += 1;
+                return;
             }
-            *corner = p;
-        }
-        let projected: Vec<(f64, f64, f64)> = corners.iter().map(|&p| self.cam.project(p)).collect();
-        if projected.iter().all(|p| p.2 <= 0.0) {
-            self.out.culled.behind_eye += 1;
-            return;
-        }
-        let straddles = projected.iter().any(|p| p.2 <= 0.0);
-        if !straddles {
-            let (x0, x1) = projected.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
-            let (y0, y1) = projected.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
-            if x1 < 0.0 || y1 < 0.0 || x0 > self.cam.width as f64 || y0 > self.cam.height as f64 {
+            Some(OffView::Outside) => {
                 self.out.culled.frustum += 1;
                 return;
             }
+            None => {}
         }
+        let projected = corners.map(|p| self.cam.project(p));
+        let straddles = projected.iter().any(|p| p.2 <= 0.0);
         // From the stored attenuation: a bound on what the stored lookup renders, not on the
         // true depth off the lattice, so not with refined attenuation (which culls its own
         // blocks exactly, in the splat workers).

@@ -32,10 +32,11 @@ pub trait BrickSource: Sync {
     fn cache_stats(&self) -> Option<CacheStats> {
         None
     }
-    /// The extinction grid of level `level` for view-refined attenuation: `build` makes it;
-    /// a source may keep it for the next frames (it depends on the file alone).
-    fn refine_grid(&self, level: usize, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
-        let _ = level;
+    /// The extinction grid of level `level` for view-refined attenuation, from the bricks
+    /// that `key` names (0: every brick with material): `build` makes it; a source may keep
+    /// it for the next frames (it depends on the file and the key alone).
+    fn refine_grid(&self, level: usize, key: u64, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
+        let _ = (level, key);
         build().map(Arc::new)
     }
     /// Buffers a finished frame hands back; a source may keep them for the next frame.
@@ -61,8 +62,8 @@ impl BrickSource for BrickCache {
     fn cache_stats(&self) -> Option<CacheStats> {
         Some(self.stats())
     }
-    fn refine_grid(&self, level: usize, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
-        BrickCache::grid(self, level, build)
+    fn refine_grid(&self, level: usize, key: u64, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
+        BrickCache::grid(self, (level, key), build)
     }
     fn keep_buffers(&self, buffers: Buffers) {
         BrickCache::keep_buffers(self, buffers)
@@ -101,11 +102,14 @@ pub struct StreamOptions {
     /// (refined attenuation, unlit: `FrameContext::fast_level`); the fast path's brute-force
     /// twin, for tests: the two give the same bytes.
     pub general_path: bool,
+    /// The refined grid from every brick with material, also those whose material no
+    /// rendered block's ray to the eye can meet (the partial grid's twin, for tests).
+    pub full_grid: bool,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), general_path: false }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), general_path: false, full_grid: false }
     }
 }
 
@@ -129,6 +133,10 @@ pub struct StreamStats {
     pub blocks_occluded: u64,
     pub planes_requested: u64,
     pub cache: CacheStats,
+    /// Refined attenuation: bricks with material read into the extinction grid, and those
+    /// left out because no rendered block's ray to the eye can meet them.
+    pub grid_bricks: u64,
+    pub grid_bricks_left_out: u64,
     pub seconds_select: f64,
     /// Of which: reading the grid and sweeping the refined fields (view and lights).
     pub seconds_refine_read: f64,
@@ -181,6 +189,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         }
     }
     let (mut seconds_refine_read, mut seconds_refine_sweep) = (0.0, 0.0);
+    let (mut grid_bricks, mut grid_bricks_left_out) = (0, 0);
     let mut spare = source.take_buffers();
     let mut swept_from = None;
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
@@ -191,17 +200,36 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         // 23.3 with the level-1 one).
         let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= REFINE_MAX_CELLS).unwrap_or(layout.levels() - 1);
         let d = layout.level_dims[l].map(|v| v as usize);
+        let lb = layout.level_bricks[l];
+        let material: Vec<[u64; 3]> = (0..lb[2])
+            .flat_map(|z| (0..lb[1]).flat_map(move |y| (0..lb[0]).map(move |x| [x, y, z])))
+            .filter(|&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
+            .collect();
+        // Every point of a rendered block's ray to the eye projects where the block does: a
+        // brick whose box lies off the image or behind the eye holds nothing such a ray meets.
+        // Its box is grown by a brick besides the kernel's reach, because the sweep's
+        // interpolation spreads a shadow sideways (by about sqrt(steps) / 2 cells). Lights
+        // see everything. The set depends on the view alone: every rank of a job reads the
+        // same grid.
+        let lit = !opts.splat.lighting.lights.is_empty();
+        let margin = b as f64 + 3.0 * opts.splat.kernel_sigma;
+        let wanted: Vec<[u64; 3]> = if opts.full_grid || lit {
+            material.clone()
+        } else {
+            material.iter().copied().filter(|&c| crate::render::lod::off_view(camera, &crate::render::lod::grown_corners(file, l, c, margin)).is_none()).collect()
+        };
+        (grid_bricks, grid_bricks_left_out) = (wanted.len() as u64, (material.len() - wanted.len()) as u64);
+        let key = if wanted.len() == material.len() {
+            0
+        } else {
+            let ids: Vec<u8> = wanted.iter().flat_map(|&c| layout.brick_index(l, c).to_le_bytes()).collect();
+            xxhash_rust::xxh3::xxh3_64(&ids) | 1
+        };
         let build = || -> Result<Vec<f32>, ReadError> {
             let mut grid = vec![0f32; d[0] * d[1] * d[2]];
-            let lb = layout.level_bricks[l];
             // Decoded in parallel (through the cache, so the splat stage finds them there).
             use rayon::prelude::*;
-            let bricks: Vec<[u64; 3]> = (0..lb[2]).flat_map(|z| (0..lb[1]).flat_map(move |y| (0..lb[0]).map(move |x| [x, y, z]))).collect();
-            let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks
-                .par_iter()
-                .filter(|&&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
-                .map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v)))
-                .collect::<Result<_, _>>()?;
+            let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = wanted.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
             // Into the grid a plane at a time, in parallel: each plane from the bricks of its
             // layer.
             let mut layers: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); lb[2] as usize];
@@ -225,7 +253,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             Ok(grid)
         };
         // The grid depends on the file alone: a source may keep it between frames.
-        let grid = source.refine_grid(l, &build)?;
+        let grid = source.refine_grid(l, key, &build)?;
         seconds_refine_read = tr.elapsed().as_secs_f64();
         let ts = Instant::now();
         // Kept fields say how they were swept only from the grid they were swept from.
@@ -490,6 +518,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         blocks_occluded: blocks_occluded.into_inner() as u64,
         planes_requested: planes.into_inner() as u64,
         cache: source.cache_stats().unwrap_or_default(),
+        grid_bricks,
+        grid_bricks_left_out,
         seconds_select,
         seconds_refine_read,
         seconds_refine_sweep,

@@ -107,6 +107,36 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
 }
 
 #[test]
+fn the_refined_grid_leaves_out_bricks_no_visible_ray_meets_and_the_image_is_the_same() {
+    // Zoomed views: bricks whose box (grown by a brick) projects off the image are not read
+    // for the refined grid; the twin reads every brick with material. Same films; fewer bytes
+    // read unless lit (a light sees everything).
+    let (_d, f, vol) = packed(48, Quant::U8, 4);
+    let unlit = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, workers: 2, ..StreamOptions::default() };
+    let lit_opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..lit() }, ..unlit.clone() };
+    let views = [Camera::orbit(&vol.info, 20.0, 30.0, 8.0, None, 64, 64), Camera::orbit(&vol.info, -60.0, 10.0, 8.0, Some(40.0), 64, 48), Camera::orbit(&vol.info, 0.0, 0.0, 6.0, None, 48, 48)];
+    for (k, cam) in views.iter().enumerate() {
+        for (opts, lights) in [(&unlit, false), (&lit_opts, true)] {
+            let render = |full_grid: bool| render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, &StreamOptions { full_grid, ..opts.clone() }).unwrap();
+            let ((part, ps), (full, fs)) = (render(false), render(true));
+            assert!(part == full, "view {k}, lights {lights}: the partial grid changed the image");
+            assert!(ps.blocks_splatted > 100, "view {k}: {}", ps.blocks_splatted);
+            assert_eq!(ps.grid_bricks + ps.grid_bricks_left_out, fs.grid_bricks);
+            assert_eq!(fs.grid_bricks_left_out, 0);
+            if lights {
+                assert_eq!((ps.grid_bricks_left_out, ps.cache.bytes_read), (0, fs.cache.bytes_read), "view {k}: lit frames read every brick");
+            } else {
+                // Orthographic at 8x leaves out over a third; perspective, whose frustum widens
+                // behind the focus, fewer.
+                let share = if k == 0 { 3 } else { 20 };
+                assert!(ps.grid_bricks_left_out * share > fs.grid_bricks, "view {k}: {} of {} left out", ps.grid_bricks_left_out, fs.grid_bricks);
+                assert!(ps.cache.bytes_read < fs.cache.bytes_read, "view {k}: {} of {} bytes read", ps.cache.bytes_read, fs.cache.bytes_read);
+            }
+        }
+    }
+}
+
+#[test]
 fn frames_through_one_cache_equal_frames_through_fresh_ones() {
     // The cache keeps the refined attenuation's extinction grid between frames (it depends on
     // the file alone), and the last frame's depth fields and films for the next to reuse: a
@@ -199,13 +229,15 @@ fn the_cache_builds_a_level_s_grid_once_and_keeps_no_failed_one() {
             Ok(vec![v; 8])
         }
     };
-    assert_eq!(*cache.grid(0, &build(1.0)).unwrap(), vec![1.0; 8]);
-    assert_eq!(*cache.grid(0, &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
+    assert_eq!(*cache.grid((0, 0), &build(1.0)).unwrap(), vec![1.0; 8]);
+    assert_eq!(*cache.grid((0, 0), &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 1);
-    assert_eq!(*cache.grid(1, &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
-    assert!(cache.grid(2, &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
-    assert_eq!(*cache.grid(1, &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
+    assert_eq!(*cache.grid((1, 0), &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
+    assert!(cache.grid((2, 0), &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
+    assert_eq!(*cache.grid((1, 0), &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 2);
+    assert_eq!(*cache.grid((1, 7), &build(5.0)).unwrap(), vec![5.0; 8], "another set of bricks replaces it");
+    assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 3);
 }
 
 #[test]

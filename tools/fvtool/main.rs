@@ -191,7 +191,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         b2.set_length(total);
         b2.set_position(done);
     }));
-    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part, distribution: job.distribution, general_path: false };
+    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part, distribution: job.distribution, general_path: false, full_grid: false };
     let mut images = Vec::new();
     let mut frame_seconds = Vec::new();
     let mut last = None;
@@ -266,6 +266,8 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         "cache_peak_bytes": cache_stats.peak_bytes,
         "bytes_read": cache_stats.bytes_read,
         "bytes_decoded": cache_stats.bytes_decoded,
+        "grid_bricks": st.grid_bricks,
+        "grid_bricks_left_out": st.grid_bricks_left_out,
         "seconds_select": st.seconds_select,
         "seconds_refine_read": st.seconds_refine_read,
         "seconds_refine_sweep": st.seconds_refine_sweep,
