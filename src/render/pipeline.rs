@@ -33,10 +33,10 @@ pub trait BrickSource: Sync {
         None
     }
     /// The extinction grid of level `level` for view-refined attenuation, from the bricks
-    /// that `key` names (0: every brick with material): `build` makes it; a source may keep
-    /// it for the next frames (it depends on the file and the key alone).
-    fn refine_grid(&self, level: usize, key: u64, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
-        let _ = (level, key);
+    /// that `bricks` lists (None: every brick with material): `build` makes it; a source may
+    /// keep it for the next frames (it depends on the file and the bricks alone).
+    fn refine_grid(&self, level: usize, bricks: Option<&[u64]>, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
+        let _ = (level, bricks);
         build().map(Arc::new)
     }
     /// Buffers a finished frame hands back; a source may keep them for the next frame.
@@ -62,8 +62,8 @@ impl BrickSource for BrickCache {
     fn cache_stats(&self) -> Option<CacheStats> {
         Some(self.stats())
     }
-    fn refine_grid(&self, level: usize, key: u64, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
-        BrickCache::grid(self, (level, key), build)
+    fn refine_grid(&self, level: usize, bricks: Option<&[u64]>, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
+        BrickCache::grid(self, (level, bricks.map(|b| b.to_vec())), build)
     }
     fn keep_buffers(&self, buffers: Buffers) {
         BrickCache::keep_buffers(self, buffers)
@@ -219,12 +219,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             material.iter().copied().filter(|&c| crate::render::lod::off_view(camera, &crate::render::lod::grown_corners(file, l, c, margin)).is_none()).collect()
         };
         (grid_bricks, grid_bricks_left_out) = (wanted.len() as u64, (material.len() - wanted.len()) as u64);
-        let key = if wanted.len() == material.len() {
-            0
-        } else {
-            let ids: Vec<u8> = wanted.iter().flat_map(|&c| layout.brick_index(l, c).to_le_bytes()).collect();
-            xxhash_rust::xxh3::xxh3_64(&ids) | 1
-        };
+        let ids: Vec<u64> = wanted.iter().map(|&c| layout.brick_index(l, c)).collect();
+        let key = (wanted.len() < material.len()).then_some(&ids[..]);
         let build = || -> Result<Vec<f32>, ReadError> {
             let mut grid = vec![0f32; d[0] * d[1] * d[2]];
             // Decoded in parallel (through the cache, so the splat stage finds them there).

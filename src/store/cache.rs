@@ -48,7 +48,7 @@ pub struct BrickCache {
     /// The last extinction grid built for view-refined attenuation, with its level: one per
     /// file and level, kept for the next frame (outside the byte budget, which is for bricks;
     /// its size is bounded by the renderer's grid limit).
-    grid: Mutex<Option<((usize, u64), Arc<Vec<f32>>)>>,
+    grid: Mutex<Option<((usize, Option<Vec<u64>>), Arc<Vec<f32>>)>>,
     /// Large per-frame buffers a finished frame handed back, for the next one to reuse.
     spare: Mutex<Buffers>,
 }
@@ -87,10 +87,10 @@ impl BrickCache {
         std::mem::take(&mut *self.spare.lock().expect("buffer lock"))
     }
 
-    /// The grid of `level` (a level and a key saying what it was built from) kept from an
-    /// earlier frame, or the one `build` makes (then kept in its place). A failed build keeps
-    /// nothing.
-    pub fn grid<E>(&self, level: (usize, u64), build: &dyn Fn() -> Result<Vec<f32>, E>) -> Result<Arc<Vec<f32>>, E> {
+    /// The grid of `level` (a level, and the bricks it was built from; None for all) kept
+    /// from an earlier frame, or the one `build` makes (then kept in its place). A failed
+    /// build keeps nothing.
+    pub fn grid<E>(&self, level: (usize, Option<Vec<u64>>), build: &dyn Fn() -> Result<Vec<f32>, E>) -> Result<Arc<Vec<f32>>, E> {
         if let Some((l, g)) = self.grid.lock().expect("grid lock").as_ref() {
             if *l == level {
                 return Ok(g.clone());

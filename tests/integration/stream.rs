@@ -229,14 +229,14 @@ fn the_cache_builds_a_level_s_grid_once_and_keeps_no_failed_one() {
             Ok(vec![v; 8])
         }
     };
-    assert_eq!(*cache.grid((0, 0), &build(1.0)).unwrap(), vec![1.0; 8]);
-    assert_eq!(*cache.grid((0, 0), &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
+    assert_eq!(*cache.grid((0, None), &build(1.0)).unwrap(), vec![1.0; 8]);
+    assert_eq!(*cache.grid((0, None), &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 1);
-    assert_eq!(*cache.grid((1, 0), &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
-    assert!(cache.grid((2, 0), &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
-    assert_eq!(*cache.grid((1, 0), &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
+    assert_eq!(*cache.grid((1, None), &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
+    assert!(cache.grid((2, None), &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
+    assert_eq!(*cache.grid((1, None), &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 2);
-    assert_eq!(*cache.grid((1, 7), &build(5.0)).unwrap(), vec![5.0; 8], "another set of bricks replaces it");
+    assert_eq!(*cache.grid((1, Some(vec![7])), &build(5.0)).unwrap(), vec![5.0; 8], "another set of bricks replaces it");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 3);
 }
 
