@@ -343,6 +343,35 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
     sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, Vec::new(), false)
 }
 
+/// Scratch buffers of the sweeps, kept between calls (at most [`POOL_BYTES`]): each frame's
+/// sweeps would otherwise map fresh zero pages, a page fault each with a TLB shootdown on every
+/// core (about 3000 a warm bonsai frame at 512^2). Their contents never matter: [`scratch`]
+/// zeroes what it hands out.
+static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+const POOL_BYTES: usize = 64 << 20;
+
+/// `n` zeros in the smallest pooled buffer that holds them, else a fresh one.
+fn scratch(n: usize) -> Vec<f32> {
+    let v = {
+        let mut pool = POOL.lock().expect("pool lock");
+        let best = pool.iter().enumerate().filter(|(_, v)| v.capacity() >= n).min_by_key(|(_, v)| v.capacity()).map(|(i, _)| i);
+        best.map(|i| pool.swap_remove(i)).unwrap_or_default()
+    };
+    zeroed(v, n)
+}
+
+/// Hands scratch buffers back to the pool, keeping the largest that fit its budget.
+fn recycle(bufs: impl IntoIterator<Item = Vec<f32>>) {
+    let mut pool = POOL.lock().expect("pool lock");
+    pool.extend(bufs);
+    pool.sort_unstable_by_key(|v| std::cmp::Reverse(v.capacity()));
+    let mut total = 0;
+    pool.retain(|v| {
+        total += 4 * v.capacity();
+        total <= POOL_BYTES
+    });
+}
+
 /// A buffer of `n` zeros made from `v` (any contents; reused when large enough, zeroed in
 /// parallel), else freshly allocated.
 fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
@@ -394,10 +423,10 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
     // the far field their cells take from the rays as they are before step t - near, computed
     // at that step (so no copy of the rays is kept); two batches of extinction planes (the
     // near field reaches back into the previous one) and of output.
-    let mut rays = vec![0f32; rb * rc];
-    let mut pending: Vec<Vec<f32>> = (0..=near).map(|_| vec![0f32; nb * nc]).collect();
-    let mut planes = [vec![0f32; nc * BATCH * nb], vec![0f32; nc * BATCH * nb]];
-    let mut outb = vec![0f32; nc * BATCH * nb];
+    let mut rays = scratch(rb * rc);
+    let mut pending: Vec<Vec<f32>> = (0..=near).map(|_| scratch(nb * nc)).collect();
+    let mut planes = [scratch(nc * BATCH * nb), scratch(nc * BATCH * nb)];
+    let mut outb = scratch(nc * BATCH * nb);
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
     for (bi, ias) in batches.iter().enumerate() {
         let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
@@ -479,6 +508,8 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
         // Rows are zero outside the cells asked for, and so is `out`.
         ax.scatter_cols(&outb, ias, &mut out, &wanted);
     }
+    let [p0, p1] = planes;
+    recycle(pending.into_iter().chain([rays, p0, p1, outb]));
     TauField { dims, data: out }
 }
 
@@ -615,10 +646,10 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
             // The fan's depths, updated in place; for the slices near_max steps ahead, their
             // far field (taken from the rays as they are then), and the batches as in the
             // orthographic sweep.
-            let mut rays = vec![0f32; rb * rc];
-            let mut pending: Vec<Vec<f32>> = (0..=near_max).map(|_| vec![0f32; nb * nc]).collect();
-            let mut planes = [vec![0f32; nc * BATCH * nb], vec![0f32; nc * BATCH * nb]];
-            let mut outb = vec![0f32; nc * BATCH * nb];
+            let mut rays = scratch(rb * rc);
+            let mut pending: Vec<Vec<f32>> = (0..=near_max).map(|_| scratch(nb * nc)).collect();
+            let mut planes = [scratch(nc * BATCH * nb), scratch(nc * BATCH * nb)];
+            let mut outb = scratch(nc * BATCH * nb);
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
             // The cells of row `ic` of step `t`'s slice in this pyramid and asked for: |db| <=
             // delta (an interval), the pyramid's own among ties, none if |dc| > delta.
@@ -745,6 +776,8 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                 }
                 ax.scatter_nonzero(&outb, ias, &mut out);
             }
+            let [p0, p1] = planes;
+            recycle(pending.into_iter().chain([rays, p0, p1, outb]));
         }
     }
     TauField { dims, data: out }

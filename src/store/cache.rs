@@ -82,6 +82,16 @@ impl BrickCache {
         *self.spare.lock().expect("buffer lock") = buffers;
     }
 
+    /// Takes back a finished frame's film (its counts; zeroed here) for the next frame to
+    /// splat into, as the frame's other films are. At most 16 are kept.
+    pub fn keep_film(&self, mut counts: Vec<u64>) {
+        counts.fill(0);
+        let mut spare = self.spare.lock().expect("buffer lock");
+        if spare.films.len() < 16 {
+            spare.films.push(counts);
+        }
+    }
+
     /// The buffers the last frame left, if any (taken: a frame owns them while it runs).
     pub fn take_buffers(&self) -> Buffers {
         std::mem::take(&mut *self.spare.lock().expect("buffer lock"))

@@ -224,6 +224,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
             continue;
         }
         let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
+        cache.keep_film(film.counts);
         frame_seconds.push(t.elapsed().as_secs_f64());
         if job.repeat.is_some() && i + 1 < frames {
             // Only the last of the repeated frames is written.
