@@ -564,18 +564,30 @@ impl PadTap {
 }
 
 /// Adds to `row[lo..hi]` the bilinear samples of a plane given by its rows (`None`: a row
-/// without material) at row tap `tc` and column taps `tb`.
+/// without material; else the row and the columns `[l, h)` outside which it is zero) at row tap
+/// `tc` and column taps `tb`.
 #[inline]
-fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) -> Option<&'s [f32]>, tc: PadTap, tb: &[PadTap]) {
+fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) -> Option<(&'s [f32], u32, u32)>, tc: PadTap, tb: &[PadTap]) {
     for (y, wy) in tc.rows() {
         if wy == 0.0 {
             continue;
         }
-        let Some(r) = row_at(y as usize) else { continue };
+        let Some((r, l, h)) = row_at(y as usize) else { continue };
+        // Only the cells whose taps reach the row's material (they add zeros elsewhere).
+        let (lo, hi) = tap_range(&tb[..hi], lo, l, h);
         for (o, t) in row[lo..hi].iter_mut().zip(&tb[lo..hi]) {
             *o += wy * (t.w0 * r[t.i0 as usize] + t.w1 * r[t.i1 as usize]);
         }
     }
+}
+
+/// Of the taps `taps[from..]` (their indices rise along the slice), the range whose two
+/// samples can touch columns `[l, h)`: the others sample only columns outside it.
+#[inline]
+fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize, usize) {
+    let a = taps.partition_point(|t| t.i1 < l).max(from);
+    let b = taps.partition_point(|t| t.i0 < h).max(a);
+    (a, b)
 }
 
 /// Optical depth from the `cells` asked of `sigma` (x fastest; per world length; cells of size
@@ -718,7 +730,7 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                         if let Some((tb, tc)) = &far_taps {
                             far_row.fill(0.0);
                             if let Some((lo, hi)) = pyramid_row(tn, ic) {
-                                add_taps(far_row, lo, hi, |y| Some(&rays_now[y * rb..(y + 1) * rb]), tc[ic], tb);
+                                add_taps(far_row, lo, hi, |y| Some((&rays_now[y * rb..(y + 1) * rb], 0, rb as u32)), tc[ic], tb);
                             }
                         }
                         let row = &mut rows[kk * nb..(kk + 1) * nb];
@@ -732,7 +744,7 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                             let tj = t - j;
                             add_taps(row, lo, hi, |y| {
                                 let (l, h) = span_of(ia_of[tj], y);
-                                (l < h).then(|| plane_row(tj, y))
+                                (l < h).then(|| (plane_row(tj, y), l, h))
                             }, taps_c[j - 1][ic], &taps_b[j - 1]);
                         }
                         let dc = ic as f64 + 0.5 - e[c];
@@ -768,7 +780,8 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                                 continue;
                             }
                             let r = plane_row(t, y as usize);
-                            for (o, tx) in row.iter_mut().zip(&ray_taps) {
+                            let (a, b) = tap_range(&ray_taps, 0, l as u32, h as u32);
+                            for (o, tx) in row[a..b].iter_mut().zip(&ray_taps[a..b]) {
                                 *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
                             }
                         }
