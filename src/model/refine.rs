@@ -780,7 +780,7 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                                 continue;
                             }
                             let r = plane_row(t, y as usize);
-                            let (a, b) = tap_range(&ray_taps, 0, l as u32, h as u32);
+                            let (a, b) = tap_range(&ray_taps, 0, l, h);
                             for (o, tx) in row[a..b].iter_mut().zip(&ray_taps[a..b]) {
                                 *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
                             }

@@ -213,14 +213,15 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         // same grid.
         let lit = !opts.splat.lighting.lights.is_empty();
         let margin = b as f64 + 3.0 * opts.splat.kernel_sigma;
+        let with_material = material.len();
         let wanted: Vec<[u64; 3]> = if opts.full_grid || lit {
-            material.clone()
+            material
         } else {
-            material.iter().copied().filter(|&c| crate::render::lod::off_view(camera, &crate::render::lod::grown_corners(file, l, c, margin)).is_none()).collect()
+            material.into_iter().filter(|&c| crate::render::lod::off_view(camera, &crate::render::lod::grown_corners(file, l, c, margin)).is_none()).collect()
         };
-        (grid_bricks, grid_bricks_left_out) = (wanted.len() as u64, (material.len() - wanted.len()) as u64);
+        (grid_bricks, grid_bricks_left_out) = (wanted.len() as u64, (with_material - wanted.len()) as u64);
         let ids: Vec<u64> = wanted.iter().map(|&c| layout.brick_index(l, c)).collect();
-        let key = (wanted.len() < material.len()).then_some(&ids[..]);
+        let key = (wanted.len() < with_material).then_some(&ids[..]);
         let build = || -> Result<Vec<f32>, ReadError> {
             let mut grid = vec![0f32; d[0] * d[1] * d[2]];
             // Decoded in parallel (through the cache, so the splat stage finds them there).

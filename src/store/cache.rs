@@ -55,7 +55,7 @@ pub struct BrickCache {
 
 /// A frame's large scratch buffers (refined depth fields, films), handed from one frame to
 /// the next: fresh pages fault in one at a time, and at 256^3 a field's 16 384 faults cost
-/// several times what zeroing the reused buffer does. The films are zeroed; a field's contents
+/// several times what zeroing the reused buffer does. A film is zeroed before reuse; a field's contents
 /// count only as far as its tag says (how an orthographic sweep of `fields_grid` left it).
 #[derive(Debug, Default)]
 pub struct Buffers {
@@ -63,7 +63,8 @@ pub struct Buffers {
     /// that no other grid can take its place in memory while the tags refer to it).
     pub fields: Vec<crate::render::freevoxel::SpareField>,
     pub fields_grid: Option<Arc<Vec<f32>>>,
-    /// Films, zeroed.
+    /// Films: the workers' zeroed by the merge, the result handed back as it was
+    /// (`Film::reusing` zeroes what is not).
     pub films: Vec<Vec<u64>>,
 }
 
@@ -82,10 +83,10 @@ impl BrickCache {
         *self.spare.lock().expect("buffer lock") = buffers;
     }
 
-    /// Takes back a finished frame's film (its counts; zeroed here) for the next frame to
-    /// splat into, as the frame's other films are. At most 16 are kept.
-    pub fn keep_film(&self, mut counts: Vec<u64>) {
-        counts.fill(0);
+    /// Takes back a finished frame's film (its counts, as they are: `Film::reusing` zeroes
+    /// them) for the next frame to splat into, as the frame's other films are. At most 16
+    /// are kept.
+    pub fn keep_film(&self, counts: Vec<u64>) {
         let mut spare = self.spare.lock().expect("buffer lock");
         if spare.films.len() < 16 {
             spare.films.push(counts);

@@ -162,6 +162,8 @@ fn frames_through_one_cache_equal_frames_through_fresh_ones() {
         let (warm, _) = render_stream(&kept, cam, opts).unwrap();
         let (cold, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, opts).unwrap();
         assert!(warm == cold, "a frame through a used cache differs from a cold one");
+        // As fvtool does: the finished film, counts and all, back for the next frame.
+        kept.keep_film(warm.counts);
     }
 }
 
