@@ -234,6 +234,153 @@ fn stencil_step(out: &mut [f64], d: [i32; 3], dims: [usize; 3], l: f64, st: &[(i
     }
 }
 
+/// A sparse twin of [`DirectionSweep`] for the unit lattice steps (the paper's 26, and any
+/// direction of a denser set that reduces to one): the optical depth is kept per ray, not per
+/// voxel, so a slice costs only its voxels with material.
+///
+/// Every voxel of a slice lies on its own ray of direction `d`, and the ray through `v` meets
+/// the next slice in sweep order at `v - d`. Indexing the state by ray, sheared with the
+/// slice (`slot(v) = (x - d_x d_s s) mod n_x, ...`, where `s` is the coordinate the sweep
+/// advances along and `d_s = +-1` its step), makes the shift between slices free: the slot of
+/// `v` holds `tau(v)` when `v` is reached, and adding `sigma(v) l` to it gives `tau(v - d)`.
+/// The sums are the dense sweep's, term for term in the same order (a voxel without material
+/// adds nothing there, `0 * l + tau = tau` exactly), so the optical depths are the same bits.
+/// Rays entering the volume reuse the slots of rays that left it, which are reset first.
+pub struct ShearedSweep {
+    d: [i32; 3],
+    dims: [usize; 3],
+    l: f64,
+    /// One slot per ray crossing a slice (or a row, for directions within a slice).
+    state: Vec<f64>,
+    started: bool,
+}
+
+impl ShearedSweep {
+    /// Direction `d` of order `m`, if it reduces to a unit lattice step (`None` otherwise: the
+    /// dense [`DirectionSweep`] interpolates those).
+    pub fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Option<Self> {
+        let (d, n) = reduce(d, m);
+        if n != 1 || d.iter().any(|c| c.abs() > 1) || d == [0; 3] {
+            return None;
+        }
+        let l = rational_step_length(d, n, info.spacing);
+        let [nx, ny, _] = info.dims;
+        let slots = if d[2] != 0 { nx * ny } else { nx };
+        Some(ShearedSweep { d, dims: info.dims, l, state: vec![0.0; slots], started: false })
+    }
+
+    /// The z-slices in the order this direction must visit them (the far end of `d` first).
+    pub fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
+        let nz = self.dims[2];
+        if self.d[2] > 0 {
+            Box::new((0..nz).rev())
+        } else {
+            Box::new(0..nz)
+        }
+    }
+
+    /// Slice `z` (the next in [`z_order`](Self::z_order)) given its voxels with material:
+    /// their coordinates `xs`, `ys` and extinctions, in increasing index order (y, then x).
+    /// Writes the optical depth of each into `tau` (same order).
+    pub fn step(&mut self, z: usize, xs: &[u32], ys: &[u32], sigma: &[f32], tau: &mut Vec<f64>) {
+        let [nx, ny, _] = self.dims;
+        let [dx, dy, dz] = self.d;
+        let l = self.l;
+        tau.clear();
+        tau.resize(sigma.len(), 0.0);
+        let st = &mut self.state;
+        if dz != 0 {
+            if !self.started {
+                self.started = true;
+            } else {
+                // Rays entering through the side faces take the slots of the rays that left.
+                if dx != 0 {
+                    let xe = if dx > 0 { nx - 1 } else { 0 };
+                    let sx = shear(xe, dx * dz, z, nx);
+                    for y in 0..ny {
+                        st[sx + nx * y] = 0.0;
+                    }
+                }
+                if dy != 0 {
+                    let ye = if dy > 0 { ny - 1 } else { 0 };
+                    let sy = shear(ye, dy * dz, z, ny);
+                    st[nx * sy..nx * sy + nx].fill(0.0);
+                }
+            }
+            let ox = shear(0, dx * dz, z, nx);
+            let oy = shear(0, dy * dz, z, ny);
+            for j in 0..sigma.len() {
+                let mut sx = xs[j] as usize + ox;
+                if sx >= nx {
+                    sx -= nx;
+                }
+                let mut sy = ys[j] as usize + oy;
+                if sy >= ny {
+                    sy -= ny;
+                }
+                let s = &mut st[sx + nx * sy];
+                let t = *s;
+                tau[j] = t;
+                *s = sigma[j] as f64 * l + t;
+            }
+        } else if dy != 0 {
+            // Rows of the slice in order, far row first; the slots are sheared along y.
+            st.fill(0.0);
+            let xe = if dx > 0 { nx - 1 } else { 0 };
+            let mut visit = |j: usize, last_row: &mut Option<u32>| {
+                let y = ys[j];
+                if dx != 0 && *last_row != Some(y) {
+                    // Every row between holds no material: the entering slots of all of them.
+                    let from = match *last_row {
+                        None => y as i64,
+                        Some(r) => r as i64 - dy as i64,
+                    };
+                    let mut r = from;
+                    loop {
+                        st[shear(xe, dx * dy, r as usize, nx)] = 0.0;
+                        if r == y as i64 {
+                            break;
+                        }
+                        r -= dy as i64;
+                    }
+                }
+                *last_row = Some(y);
+                let s = &mut st[shear(xs[j] as usize, dx * dy, y as usize, nx)];
+                let t = *s;
+                tau[j] = t;
+                *s = sigma[j] as f64 * l + t;
+            };
+            let mut last_row = None;
+            if dy > 0 {
+                (0..sigma.len()).rev().for_each(|j| visit(j, &mut last_row));
+            } else {
+                (0..sigma.len()).for_each(|j| visit(j, &mut last_row));
+            }
+        } else {
+            // Along each row, far end first.
+            let mut visit = |j: usize, row: &mut (Option<u32>, f64)| {
+                if row.0 != Some(ys[j]) {
+                    *row = (Some(ys[j]), 0.0);
+                }
+                tau[j] = row.1;
+                row.1 = sigma[j] as f64 * l + row.1;
+            };
+            let mut row = (None, 0.0);
+            if dx > 0 {
+                (0..sigma.len()).rev().for_each(|j| visit(j, &mut row));
+            } else {
+                (0..sigma.len()).for_each(|j| visit(j, &mut row));
+            }
+        }
+    }
+}
+
+/// The slot of coordinate `c` at sweep position `s` for a shear of `k = d_c d_s`:
+/// `(c - k s) mod n`.
+fn shear(c: usize, k: i32, s: usize, n: usize) -> usize {
+    (c as i64 - k as i64 * s as i64).rem_euclid(n as i64) as usize
+}
+
 /// Sweeps direction `d` over the dense extinction grid `sigma` (x fastest), calling
 /// `sink(z, tau)` with each finished slice of optical depths, in the sweep's z order (far end
 /// of `d` first). Accumulates in f64.
@@ -457,6 +604,47 @@ mod tests {
                 }
             });
         }
+    }
+
+    /// The sheared sweep gives the dense sweep's optical depths bit for bit, at every voxel
+    /// with material, for every unit direction of every set and grids thin in any axis.
+    #[test]
+    fn the_sheared_sweep_gives_the_dense_sweep_s_bits() {
+        use crate::model::directions::Set;
+        let mut checked = 0;
+        for dims in [[7, 5, 6], [1, 4, 3], [5, 1, 4], [6, 3, 1], [2, 9, 5]] {
+            // Sparse material: about a third of the voxels, some whole rows and slices empty.
+            let (sigma, info) = grid(dims, |x, y, z| {
+                let h = (x * 31 + y * 17 + z * 7 + x * y * 3) % 13;
+                if h < 5 && y != 1 && z != 2 { 0.05 + h as f32 * 0.11 } else { 0.0 }
+            });
+            let [nx, ny, nz] = dims;
+            let slice = nx * ny;
+            for m in 1..=crate::model::directions::MAX_ORDER {
+                for &d in Set::of_order(m).unwrap().vectors() {
+                    let Some(mut sheared) = ShearedSweep::rational(d, m, &info) else { continue };
+                    let mut dense = vec![0.0; slice * nz];
+                    sweep_rational(&sigma, &info, d, m, |z, t| dense[z * slice..(z + 1) * slice].copy_from_slice(t));
+                    let mut tau = Vec::new();
+                    for z in sheared.z_order() {
+                        let idx: Vec<usize> = (0..slice).filter(|&i| sigma[z * slice + i] > 0.0).collect();
+                        let xs: Vec<u32> = idx.iter().map(|&i| (i % nx) as u32).collect();
+                        let ys: Vec<u32> = idx.iter().map(|&i| (i / nx) as u32).collect();
+                        let s: Vec<f32> = idx.iter().map(|&i| sigma[z * slice + i]).collect();
+                        sheared.step(z, &xs, &ys, &s, &mut tau);
+                        for (j, &i) in idx.iter().enumerate() {
+                            assert_eq!(tau[j].to_bits(), dense[z * slice + i].to_bits(), "d {d:?} m {m} dims {dims:?} voxel {i} slice {z}");
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked > 1000);
+        // Only unit steps are sheared: the paper's 26 all are.
+        let info = grid([2, 2, 2], |_, _, _| 0.0).1;
+        assert!(directions::DIRECTIONS.iter().all(|&d| ShearedSweep::rational(d, 1, &info).is_some()));
+        assert!(ShearedSweep::rational([2, 1, 0], 2, &info).is_none());
     }
 
     #[test]

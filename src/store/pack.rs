@@ -14,7 +14,7 @@
 //! renamed when complete.
 
 use super::format::*;
-use crate::model::attenuation::DirectionSweep;
+use crate::model::attenuation::{DirectionSweep, ShearedSweep};
 use crate::model::directions::Set;
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{SlabReader, VolumeError, VolumeInfo};
@@ -73,6 +73,20 @@ struct Output {
     file: BufWriter<File>,
     pos: u64,
     dirty: usize,
+}
+
+/// Bytes of one scratch record: a voxel with material's index in its slice (u32), extinction
+/// and emission weight (f32).
+const SCRATCH_RECORD: usize = 12;
+
+/// The voxels with material of one slice, read back from the scratch file.
+#[derive(Default)]
+struct Material {
+    idx: Vec<u32>,
+    xs: Vec<u32>,
+    ys: Vec<u32>,
+    sigma: Vec<f32>,
+    w: Vec<f32>,
 }
 
 /// Bytes written to a file between forced writebacks.
@@ -529,6 +543,8 @@ pub fn pack(
     // ---- Pass 1: voxels.
     let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
     let mut empty = vec![true; entries.len()];
+    // Where each slice's records went in the scratch file, and how many.
+    let mut scratch_slices: Vec<(u64, usize)> = Vec::with_capacity(nz);
     let mut pass_seconds = Vec::new();
     let t_pass = std::time::Instant::now();
     // The input is read (and decompressed) on its own thread, a few slices ahead.
@@ -550,7 +566,7 @@ pub fn pack(
     let mut next = recv()?;
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
     let mut pending: Vec<Frame> = Vec::new();
-    let mut scratch_row = vec![0u8; slice * 8];
+    let mut scratch_row: Vec<u8> = Vec::new();
     // Voxel frames of a finished slab, compressed in parallel, in brick order.
     let voxel_frames = |l: usize, s: usize, buf: &[u8]| -> Vec<Frame> {
         let dims = layout.level_dims[l].map(|d| d as usize);
@@ -599,6 +615,7 @@ pub fn pack(
         Ok(())
     };
     let mut scratch_dirty = 0usize;
+    let mut scratch_pos = 0u64;
     for z in 0..nz {
         window.rotate_left(1);
         window[1] = std::mem::take(&mut next);
@@ -631,11 +648,18 @@ pub fn pack(
                 (VoxelRec { e, sigma, n }, sigma, e[0] + e[1] + e[2])
             })
             .collect();
+        // The scratch file keeps the voxels with material only: (index, extinction, weight).
+        scratch_row.clear();
         for (i, (_, sigma, w)) in recs.iter().enumerate() {
-            scratch_row[8 * i..8 * i + 4].copy_from_slice(&sigma.to_le_bytes());
-            scratch_row[8 * i + 4..8 * i + 8].copy_from_slice(&w.to_le_bytes());
+            if *sigma > 0.0 {
+                scratch_row.extend_from_slice(&(i as u32).to_le_bytes());
+                scratch_row.extend_from_slice(&sigma.to_le_bytes());
+                scratch_row.extend_from_slice(&w.to_le_bytes());
+            }
         }
-        scratch.write_all_at(&scratch_row, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
+        scratch.write_all_at(&scratch_row, scratch_pos).map_err(io(&scratch_path))?;
+        scratch_slices.push((scratch_pos, scratch_row.len() / SCRATCH_RECORD));
+        scratch_pos += scratch_row.len() as u64;
         // Write back what the page cache holds, so that dirty pages never pile up past a
         // memory limit (cgroup v1 counts them and throttles writers poorly).
         scratch_dirty += scratch_row.len();
@@ -661,50 +685,96 @@ pub fn pack(
 
     // ---- Passes 2-4: attenuation, one group of directions per pass.
     let q = opts.quant;
+    let sparse_filter = opts.filter == Filter::EnergyPreserving;
     for (pass, (dirs, descending)) in groups.iter().enumerate() {
+        enum Sweep {
+            /// Every voxel of every slice: denser sets' interpolating steps, and the
+            /// geometric filter (which counts every child, with material or not).
+            Dense(DirectionSweep),
+            /// The voxels with material only.
+            Sheared(ShearedSweep, Vec<f64>),
+        }
         struct Dir {
             d: usize,
-            sweep: DirectionSweep,
+            sweep: Sweep,
             pyramid: Pyramid<AttFilter>,
             frames: Vec<Frame>,
             recs: Vec<AttRec>,
         }
         let mut work: Vec<Dir> = dirs
             .iter()
-            .map(|&d| Dir { d, sweep: DirectionSweep::rational(set.vector(d), set.order(), &info), pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() })
+            .map(|&d| {
+                let v = set.vector(d);
+                let sweep = match ShearedSweep::rational(v, set.order(), &info).filter(|_| sparse_filter) {
+                    Some(s) => Sweep::Sheared(s, Vec::new()),
+                    None => Sweep::Dense(DirectionSweep::rational(v, set.order(), &info)),
+                };
+                Dir { d, sweep, pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() }
+            })
             .collect();
+        let dense = work.iter().any(|dw| matches!(dw.sweep, Sweep::Dense(_)));
         let zs: Vec<usize> = if *descending { (0..nz).rev().collect() } else { (0..nz).collect() };
-        let read_slice = |z: usize| -> Result<(Vec<f32>, Vec<f32>), PackError> {
-            let mut raw = vec![0u8; slice * 8];
-            scratch.read_exact_at(&mut raw, (z * slice * 8) as u64).map_err(io(&scratch_path))?;
-            let sigma = raw.chunks_exact(8).map(|c| f32::from_le_bytes(c[0..4].try_into().unwrap())).collect();
-            let w = raw.chunks_exact(8).map(|c| f32::from_le_bytes(c[4..8].try_into().unwrap())).collect();
-            Ok((sigma, w))
+        // A slice's voxels with material: index, x, y, extinction, weight.
+        let read_slice = |z: usize| -> Result<Material, PackError> {
+            let (at, n) = scratch_slices[z];
+            let mut raw = vec![0u8; n * SCRATCH_RECORD];
+            scratch.read_exact_at(&mut raw, at).map_err(io(&scratch_path))?;
+            let mut m = Material::default();
+            for c in raw.chunks_exact(SCRATCH_RECORD) {
+                let i = u32::from_le_bytes(c[0..4].try_into().unwrap());
+                m.idx.push(i);
+                m.xs.push(i % nx as u32);
+                m.ys.push(i / nx as u32);
+                m.sigma.push(f32::from_le_bytes(c[4..8].try_into().unwrap()));
+                m.w.push(f32::from_le_bytes(c[8..12].try_into().unwrap()));
+            }
+            Ok(m)
         };
-        // The slices ahead of z along d_z (z - 1, z - 2... ascending, z + 1... descending), as
-        // far as the group's directions reach.
-        let reach = work.iter().map(|dw| dw.sweep.reach()).max().unwrap_or(0);
+        // The dense slices ahead of z along d_z (z - 1, z - 2... ascending, z + 1...
+        // descending), as far as the group's dense directions reach.
+        let reach = work.iter().filter_map(|dw| if let Sweep::Dense(s) = &dw.sweep { Some(s.reach()) } else { None }).max().unwrap_or(0);
         let mut recent: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
         for (k, &z) in zs.iter().enumerate() {
-            let (sigma, w) = read_slice(z)?;
+            let m = read_slice(z)?;
+            let (sigma, w) = if dense {
+                let (mut sigma, mut w) = (vec![0f32; slice], vec![0f32; slice]);
+                for (j, &i) in m.idx.iter().enumerate() {
+                    sigma[i as usize] = m.sigma[j];
+                    w[i as usize] = m.w[j];
+                }
+                (sigma, w)
+            } else {
+                (Vec::new(), Vec::new())
+            };
             let window: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
             let window = &window;
             let empty_ref = &empty;
             let layout_ref = &layout;
             // Emitting voxels of this slice: with the energy-preserving filter the only ones
-            // a direction must store or filter.
-            let sparse: Option<Vec<u32>> = (opts.filter == Filter::EnergyPreserving)
-                .then(|| w.iter().enumerate().filter(|(_, &v)| v > 0.0).map(|(i, _)| i as u32).collect());
-            let sparse = &sparse;
+            // a direction must store or filter (their positions in the slice's material).
+            let emitting: Vec<u32> = (0..m.idx.len() as u32).filter(|&j| m.w[j as usize] > 0.0).collect();
+            let sparse: Option<Vec<u32>> = sparse_filter.then(|| emitting.iter().map(|&j| m.idx[j as usize]).collect());
+            let (sparse, emitting, m, w) = (&sparse, &emitting, &m, &w);
             work.par_iter_mut().for_each(|dw| {
-                let tau = dw.sweep.step(&window[..(dw.sweep.reach() + 1).min(window.len())]);
                 dw.recs.clear();
-                match sparse {
-                    Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
-                        let t = tau[i as usize];
-                        AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
-                    })),
-                    None => dw.recs.extend(tau.iter().zip(&w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+                match &mut dw.sweep {
+                    Sweep::Sheared(sweep, tau) => {
+                        sweep.step(z, &m.xs, &m.ys, &m.sigma, tau);
+                        dw.recs.extend(emitting.iter().map(|&j| {
+                            let t = tau[j as usize];
+                            AttRec { tau: t, a: (-t).exp(), w: m.w[j as usize] as f64 }
+                        }));
+                    }
+                    Sweep::Dense(sweep) => {
+                        let tau = sweep.step(&window[..(sweep.reach() + 1).min(window.len())]);
+                        match sparse {
+                            Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
+                                let t = tau[i as usize];
+                                AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
+                            })),
+                            None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+                        }
+                    }
                 }
                 let d = dw.d;
                 let frames = &mut dw.frames;
