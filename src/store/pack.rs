@@ -23,6 +23,7 @@ use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 #[derive(Clone, Debug)]
 pub struct PackOptions {
@@ -87,6 +88,16 @@ struct Material {
     ys: Vec<u32>,
     sigma: Vec<f32>,
     w: Vec<f32>,
+}
+
+impl Material {
+    fn push(&mut self, i: u32, nx: usize, sigma: f32, w: f32) {
+        self.idx.push(i);
+        self.xs.push(i % nx as u32);
+        self.ys.push(i / nx as u32);
+        self.sigma.push(sigma);
+        self.w.push(w);
+    }
 }
 
 /// Bytes written to a file between forced writebacks.
@@ -421,8 +432,8 @@ impl Filtering for AttFilter {
         let mean_tau = if a.count > 0.0 { a.tau_sum / a.count } else { 0.0 };
         match self.0 {
             Filter::EnergyPreserving if a.w > 0.0 => {
-                let att = a.wa / a.w;
-                AttRec { tau: -att.max(1e-300).ln(), a: att, w }
+                // The optical depth is only counted by the geometric mean: not computed here.
+                AttRec { tau: 0.0, a: a.wa / a.w, w }
             }
             Filter::EnergyPreserving => AttRec::default(),
             Filter::Geometric => AttRec { tau: mean_tau, a: if w > 0.0 { (-mean_tau).exp() } else { 0.0 }, w },
@@ -479,6 +490,238 @@ fn quantise(v: f64, q: Quant) -> u16 {
     (v.clamp(0.0, 1.0) * q.max() + 0.5) as u16
 }
 
+/// How one direction is swept.
+enum Sweep {
+    /// Every voxel of every slice: denser sets' interpolating steps, and the geometric filter
+    /// (which counts every child, with material or not).
+    Dense(DirectionSweep),
+    /// The voxels with material only.
+    Sheared(ShearedSweep, Vec<f64>),
+}
+
+/// One direction in flight: its sweep, its pyramid of attenuation records, the frames it has
+/// finished and not yet written.
+struct Dir {
+    d: usize,
+    sweep: Sweep,
+    pyramid: Pyramid<AttFilter>,
+    frames: Vec<Frame>,
+    recs: Vec<AttRec>,
+}
+
+/// What every stream of directions shares.
+struct StreamCtx<'a> {
+    layout: &'a Layout,
+    info: &'a VolumeInfo,
+    set: Set,
+    opts: &'a PackOptions,
+    /// Whether each brick is empty, final for a slab once pass 1 has pushed the slice after
+    /// it (or finished): a direction emits a slab at that same slice, never earlier.
+    empty: &'a [AtomicBool],
+    done: &'a AtomicU64,
+    total: u64,
+    progress: &'a (dyn Fn(u64, u64) + Sync),
+}
+
+/// A group of directions swept together, in one z order, writing its frames to a file of its
+/// own (appended to the output at the end, group after group: the bytes do not depend on
+/// which group ran when).
+struct Stream<'a> {
+    ctx: &'a StreamCtx<'a>,
+    work: Vec<Dir>,
+    dense: bool,
+    /// How many dense slices back the dense directions reach, and those slices.
+    reach: usize,
+    recent: std::collections::VecDeque<Vec<f32>>,
+    slices: usize,
+    part: Output,
+    _part_guard: TempPath,
+    /// Where each frame went in `part`: brick, slot, frame, attenuation bound.
+    placed: Vec<(u64, usize, FrameRef, u16)>,
+}
+
+impl<'a> Stream<'a> {
+    fn new(ctx: &'a StreamCtx<'a>, dirs: &[usize], part_path: PathBuf) -> Result<Self, PackError> {
+        let sparse_filter = ctx.opts.filter == Filter::EnergyPreserving;
+        let work: Vec<Dir> = dirs
+            .iter()
+            .map(|&d| {
+                let v = ctx.set.vector(d);
+                let sweep = match ShearedSweep::rational(v, ctx.set.order(), ctx.info).filter(|_| sparse_filter) {
+                    Some(s) => Sweep::Sheared(s, Vec::new()),
+                    None => Sweep::Dense(DirectionSweep::rational(v, ctx.set.order(), ctx.info)),
+                };
+                Dir { d, sweep, pyramid: Pyramid::new(AttFilter(ctx.opts.filter, ctx.opts.quant), ctx.layout), frames: Vec::new(), recs: Vec::new() }
+            })
+            .collect();
+        let dense = work.iter().any(|dw| matches!(dw.sweep, Sweep::Dense(_)));
+        let reach = work.iter().filter_map(|dw| if let Sweep::Dense(s) = &dw.sweep { Some(s.reach()) } else { None }).max().unwrap_or(0);
+        let guard = TempPath(part_path.clone(), false);
+        let file = File::create(&part_path).map_err(|e| PackError::Io { file: part_path.clone(), source: e })?;
+        let part = Output { path: part_path, file: BufWriter::with_capacity(1 << 20, file), pos: 0, dirty: 0 };
+        Ok(Stream { ctx, work, dense, reach, recent: Default::default(), slices: 0, part, _part_guard: guard, placed: Vec::new() })
+    }
+
+    /// Sweeps the next slice, `z`, of this stream's z order, given its voxels with material.
+    fn slice(&mut self, z: usize, m: &Material) -> Result<(), PackError> {
+        let ctx = self.ctx;
+        let layout = ctx.layout;
+        let [nx, ny, nz] = ctx.info.dims;
+        let slice = nx * ny;
+        let (b, q, zstd_level) = (ctx.opts.brick as usize, ctx.opts.quant, ctx.opts.zstd_level);
+        let sparse_filter = ctx.opts.filter == Filter::EnergyPreserving;
+        self.slices += 1;
+        let last = self.slices == nz;
+        let (sigma, w) = if self.dense {
+            let (mut sigma, mut w) = (vec![0f32; slice], vec![0f32; slice]);
+            for (j, &i) in m.idx.iter().enumerate() {
+                sigma[i as usize] = m.sigma[j];
+                w[i as usize] = m.w[j];
+            }
+            (sigma, w)
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        let window: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(self.recent.iter().rev().map(|v| &v[..])).collect();
+        let window = &window;
+        // Emitting voxels of this slice: with the energy-preserving filter the only ones a
+        // direction must store or filter (their positions in the slice's material).
+        let emitting: Vec<u32> = (0..m.idx.len() as u32).filter(|&j| m.w[j as usize] > 0.0).collect();
+        let sparse: Option<Vec<u32>> = sparse_filter.then(|| emitting.iter().map(|&j| m.idx[j as usize]).collect());
+        let (sparse, emitting, w) = (&sparse, &emitting, &w);
+        self.work.par_iter_mut().for_each(|dw| {
+            dw.recs.clear();
+            match &mut dw.sweep {
+                Sweep::Sheared(sweep, tau) => {
+                    sweep.step(z, &m.xs, &m.ys, &m.sigma, tau);
+                    dw.recs.extend(emitting.iter().map(|&j| {
+                        let t = tau[j as usize];
+                        AttRec { tau: t, a: (-t).exp(), w: m.w[j as usize] as f64 }
+                    }));
+                }
+                Sweep::Dense(sweep) => {
+                    let tau = sweep.step(&window[..(sweep.reach() + 1).min(window.len())]);
+                    match sparse {
+                        Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
+                            let t = tau[i as usize];
+                            AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
+                        })),
+                        None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+                    }
+                }
+            }
+            let d = dw.d;
+            let frames = &mut dw.frames;
+            let mut emit = |l: usize, s: usize, buf: &[u8]| {
+                let dims = layout.level_dims[l].map(|x| x as usize);
+                let bricks = layout.level_bricks[l];
+                let mut raw = Vec::new();
+                for k in 0..(bricks[0] * bricks[1]) as usize {
+                    let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
+                    let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
+                    if ctx.empty[brick as usize].load(Ordering::Relaxed) {
+                        continue;
+                    }
+                    gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
+                    let amax_q = match q {
+                        Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
+                        Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
+                    };
+                    // An upper bound of the true attenuation: half a quantisation step up.
+                    let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
+                    super::codec::delta_encode(&mut raw, b, q);
+                    let bytes = compress(&raw, zstd_level);
+                    frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
+                }
+            };
+            let recs = std::mem::take(&mut dw.recs);
+            match sparse {
+                Some(idx) => dw.pyramid.push_sparse(z, idx, &recs, &mut emit),
+                None => dw.pyramid.push(0, z, &recs, &mut emit),
+            }
+            if last {
+                dw.pyramid.finish(&mut emit);
+            }
+            dw.recs = recs;
+        });
+        if self.reach > 0 {
+            self.recent.push_back(sigma);
+            if self.recent.len() > self.reach {
+                self.recent.pop_front();
+            }
+        }
+        // Whatever finished, in direction order, then brick order.
+        for dw in self.work.iter_mut() {
+            for f in dw.frames.drain(..) {
+                let r = self.part.write(&f.bytes)?;
+                self.placed.push((f.brick, f.slot, r, f.amax.unwrap_or(0)));
+            }
+        }
+        let done = ctx.done.fetch_add(1, Ordering::Relaxed) + 1;
+        (ctx.progress)(done, ctx.total);
+        Ok(())
+    }
+
+    /// Appends this stream's frames to `output` and records them in the index.
+    fn append_to(mut self, output: &mut Output, entries: &mut [IndexEntry]) -> Result<(), PackError> {
+        let part_err = |p: &Path| {
+            let p = p.to_path_buf();
+            move |e| PackError::Io { file: p.clone(), source: e }
+        };
+        self.part.file.flush().map_err(part_err(&self.part.path))?;
+        let mut f = File::open(&self.part.path).map_err(part_err(&self.part.path))?;
+        let base = output.pos;
+        let mut buf = vec![0u8; 1 << 20];
+        loop {
+            let n = std::io::Read::read(&mut f, &mut buf).map_err(part_err(&self.part.path))?;
+            if n == 0 {
+                break;
+            }
+            output.write(&buf[..n])?;
+        }
+        for (brick, slot, mut r, amax) in self.placed.drain(..) {
+            r.offset += base;
+            let e = &mut entries[brick as usize];
+            e.frames[slot] = r;
+            e.amax[slot - 1] = amax;
+        }
+        Ok(())
+    }
+}
+
+/// Reads slice `z`'s voxels with material back from the scratch file.
+fn read_material(scratch: &File, path: &Path, at: u64, n: usize, nx: usize) -> Result<Material, PackError> {
+    let mut raw = vec![0u8; n * SCRATCH_RECORD];
+    scratch.read_exact_at(&mut raw, at).map_err(|e| PackError::Io { file: path.to_path_buf(), source: e })?;
+    let mut m = Material::default();
+    for c in raw.chunks_exact(SCRATCH_RECORD) {
+        let i = u32::from_le_bytes(c[0..4].try_into().unwrap());
+        m.push(i, nx, f32::from_le_bytes(c[4..8].try_into().unwrap()), f32::from_le_bytes(c[8..12].try_into().unwrap()));
+    }
+    Ok(m)
+}
+
+/// The classification of every integer scalar from `LO` to `LO + LEN - 1` (the range of 8-
+/// and 16-bit inputs, signed or not), computed once: the same function, so the same bits.
+struct ScalarTable(Vec<(f32, [f32; 3])>);
+
+impl ScalarTable {
+    const LO: i32 = -32768;
+    const LEN: usize = 98304;
+
+    fn new(classify: &(dyn Fn(f32) -> (f32, [f32; 3]) + Sync)) -> Self {
+        ScalarTable((0..Self::LEN).into_par_iter().map(|k| classify((k as i32 + Self::LO) as f32)).collect())
+    }
+
+    fn get(&self, v: f32) -> Option<(f32, [f32; 3])> {
+        let k = v as i32;
+        if k as f32 != v {
+            return None;
+        }
+        self.0.get(k.wrapping_sub(Self::LO) as u32 as usize).copied()
+    }
+}
+
 /// Packs `reader` with `tf` (resolved) into `out`. `progress(done, total)` is called as slices
 /// complete.
 pub fn pack(
@@ -523,30 +766,45 @@ pub fn pack(
     let b = opts.brick as usize;
     let edge = (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt();
 
-    // Directions with d_z = -1 and 0 sweep up the scratch file, d_z = +1 down. A direction
+    // Directions with d_z <= 0 sweep in ascending z, d_z = +1 in descending z. A direction
     // in flight holds two f64 state slices, a slice of records and accumulators, and one slab
     // of stored attenuation per level (a third more for the levels above 0): as many share a
-    // pass as the budget allows.
-    // Denser sets keep up to `order` state slices and the shared extinction window.
-    let per_direction = slice as u64 * (8 * (1 + opts.directions.order() as u64) + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
-    let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, 9);
+    // group as the budget allows. Denser sets keep up to `order` state slices and the shared
+    // extinction window.
     let set = opts.directions;
+    let per_direction = slice as u64 * (8 * (1 + set.order() as u64) + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
+    let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, set.count());
+    // Pass 1 holds a slab of voxel records per level besides: the ascending directions that
+    // still fit beside it are swept in pass 1, from the slices as they are read.
+    let voxel_bytes = (slice * b * VOXEL_RECORD_LEN) as u64 * 4 / 3;
+    let in_pass1 = if std::env::var_os("FV_NOFUSE").is_some() { 0 } else { (opts.memory_budget.saturating_sub(voxel_bytes) / per_direction.max(1)) as usize };
+    let ascending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] <= 0).collect();
+    let descending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] > 0).collect();
+    let first_group: Vec<usize> = ascending[..in_pass1.min(group).min(ascending.len())].to_vec();
     let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
-    for dz in [-1, 0, 1] {
-        let dirs: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2].signum() == dz).collect();
-        for chunk in dirs.chunks(group) {
-            groups.push((chunk.to_vec(), dz == 1));
-        }
+    for chunk in ascending[first_group.len()..].chunks(group) {
+        groups.push((chunk.to_vec(), false));
     }
+    for chunk in descending.chunks(group) {
+        groups.push((chunk.to_vec(), true));
+    }
+    // Groups after pass 1 run side by side, as many at once as the budget holds.
+    let wave = ((opts.memory_budget / (per_direction * group as u64).max(1)) as usize).max(1);
+    let done = AtomicU64::new(0);
     let total_work = (1 + groups.len()) as u64 * nz as u64;
+    let empty: Vec<AtomicBool> = (0..entries.len()).map(|_| AtomicBool::new(true)).collect();
+    let ctx = StreamCtx { layout: &layout, info: &info, set, opts, empty: &empty, done: &done, total: total_work, progress };
+    let part_path = |g: usize| dir.join(format!(".{name}.part{g}-{}", std::process::id()));
+    let mut streams: Vec<Stream> = Vec::new();
 
-    // ---- Pass 1: voxels.
+    // ---- Pass 1: voxels, and the first group of directions one slice behind.
     let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
-    let mut empty = vec![true; entries.len()];
     // Where each slice's records went in the scratch file, and how many.
     let mut scratch_slices: Vec<(u64, usize)> = Vec::with_capacity(nz);
+    let need_scratch = !groups.is_empty();
     let mut pass_seconds = Vec::new();
     let t_pass = std::time::Instant::now();
+    let mut first = if first_group.is_empty() { None } else { Some(Stream::new(&ctx, &first_group, part_path(0))?) };
     // The input is read (and decompressed) on its own thread, a few slices ahead.
     let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<f32>, VolumeError>>(4);
     std::thread::scope(|scope| -> Result<(), PackError> {
@@ -565,8 +823,22 @@ pub fn pack(
     };
     let mut next = recv()?;
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
+    // Extinction and premultiplied emission of a scalar; integer scalars (most volumes) are
+    // looked up, classified once each.
+    let classify = |v: f32| -> (f32, [f32; 3]) {
+        let s = v as f64;
+        let sigma = tf.sigma(s) as f32;
+        if sigma <= 0.0 {
+            return (0.0, [0.0; 3]);
+        }
+        let c = tf.colour(s);
+        let alpha = -(-(sigma as f64) * edge).exp_m1();
+        (sigma, [(c[0] * alpha) as f32, (c[1] * alpha) as f32, (c[2] * alpha) as f32])
+    };
+    let lut = ScalarTable::new(&classify);
     let mut pending: Vec<Frame> = Vec::new();
     let mut scratch_row: Vec<u8> = Vec::new();
+    let mut bands: Vec<Vec<([u32; 2], VoxelRec, f32)>> = Vec::new();
     // Voxel frames of a finished slab, compressed in parallel, in brick order.
     let voxel_frames = |l: usize, s: usize, buf: &[u8]| -> Vec<Frame> {
         let dims = layout.level_dims[l].map(|d| d as usize);
@@ -575,261 +847,183 @@ pub fn pack(
             .into_par_iter()
             .filter_map(|k| {
                 let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
-                let mut recs = Vec::new();
-                gather(buf, dims, b, VOXEL_RECORD_LEN, bx, by, &mut recs);
-                let n = recs.len() / VOXEL_RECORD_LEN;
-                // Planar: the three emission planes, extinction, then the normals.
-                let mut raw = vec![0u8; recs.len()];
-                let mut emax = 0f32;
-                let mut material = false;
-                for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
-                    for c in 0..4 {
-                        raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
-                        let v = half::f16::from_bits(u16::from_le_bytes([r[2 * c], r[2 * c + 1]])).to_f32();
-                        if c < 3 {
-                            emax = emax.max(v);
-                        } else {
-                            material |= v > 0.0;
-                        }
-                    }
-                    raw[8 * n + 2 * i..8 * n + 2 * i + 2].copy_from_slice(&r[8..10]);
-                }
+                // A brick without extinction stores nothing (stored halves are never negative,
+                // so a half is positive exactly when its bits are not all zero).
+                let [nx, ny, _] = dims;
+                let (x0, y0) = (bx * b, by * b);
+                let (w, h) = (b.min(nx - x0), b.min(ny - y0));
+                let material = (0..b).any(|z| {
+                    (y0..y0 + h).any(|y| {
+                        let row = &buf[(x0 + nx * (y + ny * z)) * VOXEL_RECORD_LEN..][..w * VOXEL_RECORD_LEN];
+                        row.chunks_exact(VOXEL_RECORD_LEN).any(|r| r[6] | r[7] != 0)
+                    })
+                });
                 if !material {
                     return None;
                 }
+                let mut recs = Vec::new();
+                gather(buf, dims, b, VOXEL_RECORD_LEN, bx, by, &mut recs);
+                let n = recs.len() / VOXEL_RECORD_LEN;
+                // Planar: the three emission planes, extinction, then the normals. Emission
+                // halves are not negative: the largest is the one with the largest bits.
+                let mut raw = vec![0u8; recs.len()];
+                let mut emax_bits = 0u16;
+                for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
+                    for c in 0..4 {
+                        raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
+                    }
+                    for c in 0..3 {
+                        emax_bits = emax_bits.max(u16::from_le_bytes([r[2 * c], r[2 * c + 1]]));
+                    }
+                    raw[8 * n + 2 * i..8 * n + 2 * i + 2].copy_from_slice(&r[8..10]);
+                }
+                let emax = half::f16::from_bits(emax_bits).to_f32();
                 let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
                 let bytes = compress(&super::codec::palette_encode(&raw, n), opts.zstd_level);
                 Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax) })
             })
             .collect()
     };
-    let mut write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry]| -> Result<(), PackError> {
+    let write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry]| -> Result<(), PackError> {
         for f in pending.drain(..) {
             let r = output.write(&f.bytes)?;
             let e = &mut entries[f.brick as usize];
             e.frames[0] = r;
             e.emax = f.emax.unwrap_or(0.0);
             e.flags = 0;
-            empty[f.brick as usize] = false;
+            empty[f.brick as usize].store(false, Ordering::Relaxed);
         }
         Ok(())
     };
     let mut scratch_dirty = 0usize;
     let mut scratch_pos = 0u64;
+    // The voxels with material of the slice before, for the first group.
+    let mut behind: Option<(usize, Material)> = None;
     for z in 0..nz {
         window.rotate_left(1);
         window[1] = std::mem::take(&mut next);
         if z + 1 < nz {
             next = recv()?;
         }
-        let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
-        let above = if z + 1 < nz { &next } else { &window[1] };
-        let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
-        let recs: Vec<(VoxelRec, f32, f32)> = (0..slice)
-            .into_par_iter()
-            .map(|i| {
-                let s = cur[i] as f64;
-                let sigma = tf.sigma(s) as f32;
-                if sigma <= 0.0 {
-                    return (VoxelRec::default(), 0.0, 0.0);
-                }
-                let c = tf.colour(s);
-                let alpha = -(-(sigma as f64) * edge).exp_m1();
-                let e = [(c[0] * alpha) as f32, (c[1] * alpha) as f32, (c[2] * alpha) as f32];
-                let (x, y) = (i % nx, i / nx);
-                let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
-                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
-                let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
-                let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
-                let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
-                let gz = g(below[i], above[i], dz_span);
-                let len = (gx * gx + gy * gy + gz * gz).sqrt();
-                let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
-                (VoxelRec { e, sigma, n }, sigma, e[0] + e[1] + e[2])
-            })
-            .collect();
-        // The scratch file keeps the voxels with material only: (index, extinction, weight).
-        scratch_row.clear();
-        for (i, (_, sigma, w)) in recs.iter().enumerate() {
-            if *sigma > 0.0 {
-                scratch_row.extend_from_slice(&(i as u32).to_le_bytes());
-                scratch_row.extend_from_slice(&sigma.to_le_bytes());
-                scratch_row.extend_from_slice(&w.to_le_bytes());
+        let mut voxel_side = || -> Result<Material, PackError> {
+            let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
+            let above = if z + 1 < nz { &next } else { &window[1] };
+            let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
+            // Classified a band of rows at a time, keeping the voxels with material only:
+            // only they store anything or weigh in their parents.
+            const BAND: usize = 8;
+            (0..ny.div_ceil(BAND))
+                .into_par_iter()
+                .map(|band| {
+                    let mut out = Vec::new();
+                    for y in band * BAND..(band * BAND + BAND).min(ny) {
+                        for x in 0..nx {
+                            let i = x + nx * y;
+                            let (sigma, e) = lut.get(cur[i]).unwrap_or_else(|| classify(cur[i]));
+                            if sigma <= 0.0 {
+                                continue;
+                            }
+                            let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
+                            let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
+                            let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
+                            let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
+                            let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
+                            let gz = g(below[i], above[i], dz_span);
+                            let len = (gx * gx + gy * gy + gz * gz).sqrt();
+                            let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
+                            out.push(([x as u32, y as u32], VoxelRec { e, sigma, n }, e[0] + e[1] + e[2]));
+                        }
+                    }
+                    out
+                })
+                .collect_into_vec(&mut bands);
+            let mut m = Material::default();
+            let mut material = Vec::new();
+            for ([x, y], r, w) in bands.iter().flatten() {
+                m.idx.push(x + nx as u32 * y);
+                m.xs.push(*x);
+                m.ys.push(*y);
+                m.sigma.push(r.sigma);
+                m.w.push(*w);
+                material.push(*r);
             }
-        }
-        scratch.write_all_at(&scratch_row, scratch_pos).map_err(io(&scratch_path))?;
-        scratch_slices.push((scratch_pos, scratch_row.len() / SCRATCH_RECORD));
-        scratch_pos += scratch_row.len() as u64;
-        // Write back what the page cache holds, so that dirty pages never pile up past a
-        // memory limit (cgroup v1 counts them and throttles writers poorly).
-        scratch_dirty += scratch_row.len();
-        if scratch_dirty >= WRITEBACK_BYTES {
-            scratch.sync_data().map_err(io(&scratch_path))?;
-            scratch_dirty = 0;
-        }
-        // Only voxels with material store anything or weigh in their parents.
-        let (idx, material): (Vec<u32>, Vec<VoxelRec>) =
-            recs.iter().enumerate().filter(|(_, r)| r.1 > 0.0).map(|(i, r)| (i as u32, r.0)).unzip();
-        voxels.push_sparse(z, &idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
-        if z + 1 == nz {
-            voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
-        }
-        write_voxel_frames(&mut pending, &mut output, &mut entries)?;
-        progress(z as u64 + 1, total_work);
+            if need_scratch {
+                // The scratch file keeps the voxels with material only: (index, extinction,
+                // weight).
+                scratch_row.clear();
+                for j in 0..m.idx.len() {
+                    scratch_row.extend_from_slice(&m.idx[j].to_le_bytes());
+                    scratch_row.extend_from_slice(&m.sigma[j].to_le_bytes());
+                    scratch_row.extend_from_slice(&m.w[j].to_le_bytes());
+                }
+                scratch.write_all_at(&scratch_row, scratch_pos).map_err(io(&scratch_path))?;
+                scratch_slices.push((scratch_pos, m.idx.len()));
+                scratch_pos += scratch_row.len() as u64;
+                // Write back what the page cache holds, so that dirty pages never pile up past
+                // a memory limit (cgroup v1 counts them and throttles writers poorly).
+                scratch_dirty += scratch_row.len();
+                if scratch_dirty >= WRITEBACK_BYTES {
+                    scratch.sync_data().map_err(io(&scratch_path))?;
+                    scratch_dirty = 0;
+                }
+            }
+            voxels.push_sparse(z, &m.idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+            if z + 1 == nz {
+                voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+            }
+            write_voxel_frames(&mut pending, &mut output, &mut entries)?;
+            Ok(m)
+        };
+        // The first group sweeps the slice before while this one is classified: a direction
+        // emits a slab only when it is given the slice after it, by which time the voxel
+        // pass has emitted (and so marked) the same slab.
+        let (m, swept) = match (&mut first, behind.take()) {
+            (Some(stream), Some((zb, mb))) => rayon::join(voxel_side, || stream.slice(zb, &mb)),
+            _ => (voxel_side(), Ok(())),
+        };
+        swept?;
+        behind = Some((z, m?));
+        let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+        progress(d, total_work);
+    }
+    if let (Some(stream), Some((zb, mb))) = (&mut first, behind.take()) {
+        stream.slice(zb, &mb)?;
     }
     drop(window);
-    drop(write_voxel_frames);
     Ok(())
     })?;
     pass_seconds.push(t_pass.elapsed().as_secs_f64());
+    streams.extend(first);
 
-    // ---- Passes 2-4: attenuation, one group of directions per pass.
-    let q = opts.quant;
-    let sparse_filter = opts.filter == Filter::EnergyPreserving;
-    for (pass, (dirs, descending)) in groups.iter().enumerate() {
-        enum Sweep {
-            /// Every voxel of every slice: denser sets' interpolating steps, and the
-            /// geometric filter (which counts every child, with material or not).
-            Dense(DirectionSweep),
-            /// The voxels with material only.
-            Sheared(ShearedSweep, Vec<f64>),
+    // ---- Then the other groups over the scratch file, a wave of them at a time.
+    for (w, chunk) in groups.chunks(wave).enumerate() {
+        let t_wave = std::time::Instant::now();
+        let mut wave_streams: Vec<(Stream, bool)> = Vec::new();
+        for (i, (dirs, descending)) in chunk.iter().enumerate() {
+            wave_streams.push((Stream::new(&ctx, dirs, part_path(1 + w * wave + i))?, *descending));
         }
-        struct Dir {
-            d: usize,
-            sweep: Sweep,
-            pyramid: Pyramid<AttFilter>,
-            frames: Vec<Frame>,
-            recs: Vec<AttRec>,
-        }
-        let mut work: Vec<Dir> = dirs
-            .iter()
-            .map(|&d| {
-                let v = set.vector(d);
-                let sweep = match ShearedSweep::rational(v, set.order(), &info).filter(|_| sparse_filter) {
-                    Some(s) => Sweep::Sheared(s, Vec::new()),
-                    None => Sweep::Dense(DirectionSweep::rational(v, set.order(), &info)),
-                };
-                Dir { d, sweep, pyramid: Pyramid::new(AttFilter(opts.filter, opts.quant), &layout), frames: Vec::new(), recs: Vec::new() }
+        let results: Vec<Result<Stream, PackError>> = wave_streams
+            .into_par_iter()
+            .map(|(mut stream, descending)| {
+                let zs: Box<dyn Iterator<Item = usize>> = if descending { Box::new((0..nz).rev()) } else { Box::new(0..nz) };
+                for z in zs {
+                    let (at, n) = scratch_slices[z];
+                    let m = read_material(&scratch, &scratch_path, at, n, nx)?;
+                    stream.slice(z, &m)?;
+                }
+                Ok(stream)
             })
             .collect();
-        let dense = work.iter().any(|dw| matches!(dw.sweep, Sweep::Dense(_)));
-        let zs: Vec<usize> = if *descending { (0..nz).rev().collect() } else { (0..nz).collect() };
-        // A slice's voxels with material: index, x, y, extinction, weight.
-        let read_slice = |z: usize| -> Result<Material, PackError> {
-            let (at, n) = scratch_slices[z];
-            let mut raw = vec![0u8; n * SCRATCH_RECORD];
-            scratch.read_exact_at(&mut raw, at).map_err(io(&scratch_path))?;
-            let mut m = Material::default();
-            for c in raw.chunks_exact(SCRATCH_RECORD) {
-                let i = u32::from_le_bytes(c[0..4].try_into().unwrap());
-                m.idx.push(i);
-                m.xs.push(i % nx as u32);
-                m.ys.push(i / nx as u32);
-                m.sigma.push(f32::from_le_bytes(c[4..8].try_into().unwrap()));
-                m.w.push(f32::from_le_bytes(c[8..12].try_into().unwrap()));
-            }
-            Ok(m)
-        };
-        // The dense slices ahead of z along d_z (z - 1, z - 2... ascending, z + 1...
-        // descending), as far as the group's dense directions reach.
-        let reach = work.iter().filter_map(|dw| if let Sweep::Dense(s) = &dw.sweep { Some(s.reach()) } else { None }).max().unwrap_or(0);
-        let mut recent: std::collections::VecDeque<Vec<f32>> = std::collections::VecDeque::new();
-        for (k, &z) in zs.iter().enumerate() {
-            let m = read_slice(z)?;
-            let (sigma, w) = if dense {
-                let (mut sigma, mut w) = (vec![0f32; slice], vec![0f32; slice]);
-                for (j, &i) in m.idx.iter().enumerate() {
-                    sigma[i as usize] = m.sigma[j];
-                    w[i as usize] = m.w[j];
-                }
-                (sigma, w)
-            } else {
-                (Vec::new(), Vec::new())
-            };
-            let window: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(recent.iter().rev().map(|v| &v[..])).collect();
-            let window = &window;
-            let empty_ref = &empty;
-            let layout_ref = &layout;
-            // Emitting voxels of this slice: with the energy-preserving filter the only ones
-            // a direction must store or filter (their positions in the slice's material).
-            let emitting: Vec<u32> = (0..m.idx.len() as u32).filter(|&j| m.w[j as usize] > 0.0).collect();
-            let sparse: Option<Vec<u32>> = sparse_filter.then(|| emitting.iter().map(|&j| m.idx[j as usize]).collect());
-            let (sparse, emitting, m, w) = (&sparse, &emitting, &m, &w);
-            work.par_iter_mut().for_each(|dw| {
-                dw.recs.clear();
-                match &mut dw.sweep {
-                    Sweep::Sheared(sweep, tau) => {
-                        sweep.step(z, &m.xs, &m.ys, &m.sigma, tau);
-                        dw.recs.extend(emitting.iter().map(|&j| {
-                            let t = tau[j as usize];
-                            AttRec { tau: t, a: (-t).exp(), w: m.w[j as usize] as f64 }
-                        }));
-                    }
-                    Sweep::Dense(sweep) => {
-                        let tau = sweep.step(&window[..(sweep.reach() + 1).min(window.len())]);
-                        match sparse {
-                            Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
-                                let t = tau[i as usize];
-                                AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
-                            })),
-                            None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
-                        }
-                    }
-                }
-                let d = dw.d;
-                let frames = &mut dw.frames;
-                let mut emit = |l: usize, s: usize, buf: &[u8]| {
-                    let dims = layout_ref.level_dims[l].map(|x| x as usize);
-                    let bricks = layout_ref.level_bricks[l];
-                    let mut raw = Vec::new();
-                    for k in 0..(bricks[0] * bricks[1]) as usize {
-                        let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
-                        let brick = layout_ref.brick_index(l, [bx as u64, by as u64, s as u64]);
-                        if empty_ref[brick as usize] {
-                            continue;
-                        }
-                        gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
-                        let amax_q = match q {
-                            Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
-                            Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
-                        };
-                        // An upper bound of the true attenuation: half a quantisation step up.
-                        let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
-                        super::codec::delta_encode(&mut raw, b, q);
-                        let bytes = compress(&raw, opts.zstd_level);
-                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
-                    }
-                };
-                let recs = std::mem::take(&mut dw.recs);
-                match sparse {
-                    Some(idx) => dw.pyramid.push_sparse(z, idx, &recs, &mut emit),
-                    None => dw.pyramid.push(0, z, &recs, &mut emit),
-                }
-                if k + 1 == nz {
-                    dw.pyramid.finish(&mut emit);
-                }
-                dw.recs = recs;
-            });
-            if reach > 0 {
-                recent.push_back(sigma);
-                if recent.len() > reach {
-                    recent.pop_front();
-                }
-            }
-            // Write whatever finished, in direction order, then brick order.
-            for dw in work.iter_mut() {
-                for f in dw.frames.drain(..) {
-                    let r = output.write(&f.bytes)?;
-                    let e = &mut entries[f.brick as usize];
-                    e.frames[f.slot] = r;
-                    e.amax[f.slot - 1] = f.amax.unwrap_or(0);
-                }
-            }
-            progress(((pass + 1) * nz + k + 1) as u64, total_work);
+        for r in results {
+            streams.push(r?);
         }
-        pass_seconds.push(t_pass.elapsed().as_secs_f64() - pass_seconds.iter().sum::<f64>());
+        pass_seconds.push(t_wave.elapsed().as_secs_f64());
     }
     drop(scratch);
+    // Direction frames, group after group.
+    for stream in streams {
+        stream.append_to(&mut output, &mut entries)?;
+    }
 
     // ---- Transfer function, index, header.
     let tf_json = serde_json::to_vec(tf.source()).expect("a transfer function serialises");
@@ -846,7 +1040,7 @@ pub fn pack(
         levels: layout.levels() as u32,
         brick: opts.brick,
         directions: set,
-        quant: q,
+        quant: opts.quant,
         codec: Codec::Zstd,
         filter: opts.filter,
         spacing: info.spacing,
