@@ -86,19 +86,27 @@ struct Material {
     idx: Vec<u32>,
     xs: Vec<u32>,
     ys: Vec<u32>,
+    /// The index of each one's parent block in level 1's slice.
+    parent: Vec<u32>,
     sigma: Vec<f32>,
     w: Vec<f32>,
 }
 
 impl Material {
-    fn push(&mut self, i: u32, nx: usize, sigma: f32, w: f32) {
-        self.idx.push(i);
-        self.xs.push(i % nx as u32);
-        self.ys.push(i / nx as u32);
+    /// Voxel `(x, y)` of a slice `nx` wide, whose level 1 is `pnx` blocks wide.
+    fn push(&mut self, x: u32, y: u32, nx: usize, pnx: usize, sigma: f32, w: f32) {
+        self.idx.push(x + nx as u32 * y);
+        self.xs.push(x);
+        self.ys.push(y);
+        self.parent.push(x / 2 + pnx as u32 * (y / 2));
         self.sigma.push(sigma);
         self.w.push(w);
     }
 }
+
+/// Slices a direction sweeps in a row before the next direction takes them: its state stays
+/// in cache. (Frames are written batch by batch, so this is part of the byte layout.)
+const SWEEP_BATCH: usize = 8;
 
 /// Bytes written to a file between forced writebacks.
 const WRITEBACK_BYTES: usize = 64 << 20;
@@ -149,6 +157,8 @@ struct Level<A: Copy + Default> {
     /// Parent slice index being accumulated, and its accumulators.
     parent: Option<usize>,
     acc: Vec<A>,
+    /// The rows of `acc` added to since the last flush (sparse feeding only).
+    rows: Option<(usize, usize)>,
 }
 
 /// Combines child records into parents (the hierarchy filter) and encodes records for
@@ -178,6 +188,7 @@ struct Pyramid<F: Filtering> {
     levels: Vec<Level<F::Acc>>,
     parent_scratch: Vec<F::Rec>,
     idx_scratch: Vec<u32>,
+    grand_scratch: Vec<u32>,
 }
 
 type Emit<'a> = dyn FnMut(usize, usize, &[u8]) + 'a;
@@ -191,10 +202,10 @@ impl<F: Filtering> Pyramid<F> {
             .map(|(l, d)| {
                 let dims = [d[0] as usize, d[1] as usize, d[2] as usize];
                 let parent_len = layout.level_dims.get(l + 1).map_or(0, |p| (p[0] * p[1]) as usize);
-                Level { dims, slab: None, slab_buf: Vec::new(), parent: None, acc: vec![F::Acc::default(); parent_len] }
+                Level { dims, slab: None, slab_buf: Vec::new(), parent: None, acc: vec![F::Acc::default(); parent_len], rows: None }
             })
             .collect();
-        Pyramid { filter, brick: layout.brick as usize, levels, parent_scratch: Vec::new(), idx_scratch: Vec::new() }
+        Pyramid { filter, brick: layout.brick as usize, levels, parent_scratch: Vec::new(), idx_scratch: Vec::new(), grand_scratch: Vec::new() }
     }
 
     /// Feeds slice `z` of level `l`.
@@ -238,12 +249,14 @@ impl<F: Filtering> Pyramid<F> {
     }
 
     /// Feeds slice `z` of level 0 given only its records at `idx` (the rest are default and
-    /// neither stored nor counted by the filter: only for filters where that holds).
-    fn push_sparse(&mut self, z: usize, idx: &[u32], recs: &[F::Rec], emit: &mut Emit) {
-        self.push_sparse_at(0, z, idx, recs, emit);
+    /// neither stored nor counted by the filter: only for filters where that holds), in
+    /// increasing index order; `parent[j]` is the index of record j's parent in level 1's
+    /// slice (`x / 2 + nx_1 * (y / 2)`).
+    fn push_sparse(&mut self, z: usize, idx: &[u32], parent: &[u32], recs: &[F::Rec], emit: &mut Emit) {
+        self.push_sparse_at(0, z, idx, parent, recs, emit);
     }
 
-    fn push_sparse_at(&mut self, l: usize, z: usize, idx: &[u32], recs: &[F::Rec], emit: &mut Emit) {
+    fn push_sparse_at(&mut self, l: usize, z: usize, idx: &[u32], parent: &[u32], recs: &[F::Rec], emit: &mut Emit) {
         let b = self.brick;
         let k = self.filter.stored_len();
         let [nx, ny, _] = self.levels[l].dims;
@@ -270,32 +283,51 @@ impl<F: Filtering> Pyramid<F> {
                 self.flush_parent(l, emit);
                 self.levels[l].parent = Some(pz);
             }
-            let pnx = self.levels[l + 1].dims[0];
             let lv = &mut self.levels[l];
-            for (&i, r) in idx.iter().zip(recs) {
-                let (x, y) = (i as usize % nx, i as usize / nx);
-                self.filter.add(&mut lv.acc[x / 2 + pnx * (y / 2)], r);
+            for (&p, r) in parent.iter().zip(recs) {
+                self.filter.add(&mut lv.acc[p as usize], r);
+            }
+            // Records come in increasing index order: the first and the last bound the rows
+            // of parents touched.
+            if let (Some(&first), Some(&last)) = (parent.first(), parent.last()) {
+                let pnx = self.levels[l + 1].dims[0] as u32;
+                let (r0, r1) = ((first / pnx) as usize, (last / pnx) as usize);
+                let lv = &mut self.levels[l];
+                lv.rows = Some(lv.rows.map_or((r0, r1), |(a, b)| (a.min(r0), b.max(r1))));
             }
         }
     }
 
     fn flush_parent(&mut self, l: usize, emit: &mut Emit) {
         let Some(pz) = self.levels[l].parent.take() else { return };
+        let rows = self.levels[l].rows.take();
         let mut parent = std::mem::take(&mut self.parent_scratch);
         parent.clear();
         if self.filter.sparse() {
             // Only the parents with something in them: the rest store and count nothing.
             let mut idx = std::mem::take(&mut self.idx_scratch);
+            let mut grand = std::mem::take(&mut self.grand_scratch);
             idx.clear();
-            for (i, a) in self.levels[l].acc.iter_mut().enumerate() {
-                if !self.filter.blank(a) {
-                    idx.push(i as u32);
-                    parent.push(self.filter.finish(a));
-                    *a = F::Acc::default();
+            grand.clear();
+            let pnx = self.levels[l + 1].dims[0];
+            let gnx = self.levels.get(l + 2).map_or(0, |g| g.dims[0]);
+            if let Some((r0, r1)) = rows {
+                for y in r0..=r1 {
+                    for x in 0..pnx {
+                        let i = x + pnx * y;
+                        let a = &mut self.levels[l].acc[i];
+                        if !self.filter.blank(a) {
+                            idx.push(i as u32);
+                            grand.push((x / 2 + gnx * (y / 2)) as u32);
+                            parent.push(self.filter.finish(a));
+                            *a = F::Acc::default();
+                        }
+                    }
                 }
             }
-            self.push_sparse_at(l + 1, pz, &idx, &parent, emit);
+            self.push_sparse_at(l + 1, pz, &idx, &grand, &parent, emit);
             self.idx_scratch = idx;
+            self.grand_scratch = grand;
         } else {
             for a in self.levels[l].acc.iter_mut() {
                 parent.push(self.filter.finish(a));
@@ -562,92 +594,115 @@ impl<'a> Stream<'a> {
         Ok(Stream { ctx, work, dense, reach, recent: Default::default(), slices: 0, part, _part_guard: guard, placed: Vec::new() })
     }
 
-    /// Sweeps the next slice, `z`, of this stream's z order, given its voxels with material.
-    fn slice(&mut self, z: usize, m: &Material) -> Result<(), PackError> {
+    /// Sweeps the next slices of this stream's z order, given each one's voxels with
+    /// material: each direction takes the whole batch in turn (its state stays in cache).
+    fn slices(&mut self, batch: &[(usize, Material)]) -> Result<(), PackError> {
         let ctx = self.ctx;
         let layout = ctx.layout;
         let [nx, ny, nz] = ctx.info.dims;
         let slice = nx * ny;
         let (b, q, zstd_level) = (ctx.opts.brick as usize, ctx.opts.quant, ctx.opts.zstd_level);
         let sparse_filter = ctx.opts.filter == Filter::EnergyPreserving;
-        self.slices += 1;
-        let last = self.slices == nz;
-        let (sigma, w) = if self.dense {
-            let (mut sigma, mut w) = (vec![0f32; slice], vec![0f32; slice]);
-            for (j, &i) in m.idx.iter().enumerate() {
-                sigma[i as usize] = m.sigma[j];
-                w[i as usize] = m.w[j];
+        let first = self.slices;
+        self.slices += batch.len();
+        // Dense slices (for dense directions): the ones kept from before, then the batch's.
+        let mut dense: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
+        if self.dense {
+            for (_, m) in batch {
+                let (mut sigma, mut w) = (vec![0f32; slice], vec![0f32; slice]);
+                for (j, &i) in m.idx.iter().enumerate() {
+                    sigma[i as usize] = m.sigma[j];
+                    w[i as usize] = m.w[j];
+                }
+                dense.push((sigma, w));
             }
-            (sigma, w)
-        } else {
-            (Vec::new(), Vec::new())
-        };
-        let window: Vec<&[f32]> = std::iter::once(&sigma[..]).chain(self.recent.iter().rev().map(|v| &v[..])).collect();
-        let window = &window;
-        // Emitting voxels of this slice: with the energy-preserving filter the only ones a
-        // direction must store or filter (their positions in the slice's material).
-        let emitting: Vec<u32> = (0..m.idx.len() as u32).filter(|&j| m.w[j as usize] > 0.0).collect();
-        let sparse: Option<Vec<u32>> = sparse_filter.then(|| emitting.iter().map(|&j| m.idx[j as usize]).collect());
-        let (sparse, emitting, w) = (&sparse, &emitting, &w);
+        }
+        // Per slice: the emitting voxels (with the energy-preserving filter the only ones a
+        // direction must store or filter: their positions in the slice's material, indices
+        // and parents).
+        struct Prepared {
+            emitting: Vec<u32>,
+            sparse: Option<(Vec<u32>, Vec<u32>)>,
+        }
+        let prepared: Vec<Prepared> = batch
+            .iter()
+            .map(|(_, m)| {
+                let emitting: Vec<u32> = (0..m.idx.len() as u32).filter(|&j| m.w[j as usize] > 0.0).collect();
+                let sparse = sparse_filter.then(|| emitting.iter().map(|&j| (m.idx[j as usize], m.parent[j as usize])).unzip());
+                Prepared { emitting, sparse }
+            })
+            .collect();
+        let recent = &self.recent;
+        let (dense_ref, prepared) = (&dense, &prepared);
         self.work.par_iter_mut().for_each(|dw| {
-            dw.recs.clear();
-            match &mut dw.sweep {
-                Sweep::Sheared(sweep, tau) => {
-                    sweep.step(z, &m.xs, &m.ys, &m.sigma, tau);
-                    dw.recs.extend(emitting.iter().map(|&j| {
-                        let t = tau[j as usize];
-                        AttRec { tau: t, a: (-t).exp(), w: m.w[j as usize] as f64 }
-                    }));
-                }
-                Sweep::Dense(sweep) => {
-                    let tau = sweep.step(&window[..(sweep.reach() + 1).min(window.len())]);
-                    match sparse {
-                        Some(idx) => dw.recs.extend(idx.iter().map(|&i| {
-                            let t = tau[i as usize];
-                            AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
-                        })),
-                        None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+            let dense = dense_ref;
+            for (t, (z, m)) in batch.iter().enumerate() {
+                let (z, Prepared { emitting, sparse }) = (*z, &prepared[t]);
+                let last = first + t + 1 == nz;
+                dw.recs.clear();
+                match &mut dw.sweep {
+                    Sweep::Sheared(sweep, tau) => {
+                        sweep.step(z, &m.xs, &m.ys, &m.sigma, tau);
+                        dw.recs.extend(emitting.iter().map(|&j| {
+                            let t = tau[j as usize];
+                            AttRec { tau: t, a: (-t).exp(), w: m.w[j as usize] as f64 }
+                        }));
+                    }
+                    Sweep::Dense(sweep) => {
+                        // This slice, then the ones before it in sweep order.
+                        let window: Vec<&[f32]> = (0..=t).rev().map(|u| &dense[u].0[..]).chain(recent.iter().rev().map(|v| &v[..])).take(sweep.reach() + 1).collect();
+                        let w = &dense[t].1;
+                        let tau = sweep.step(&window);
+                        match sparse {
+                            Some((idx, _)) => dw.recs.extend(idx.iter().map(|&i| {
+                                let t = tau[i as usize];
+                                AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
+                            })),
+                            None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
+                        }
                     }
                 }
-            }
-            let d = dw.d;
-            let frames = &mut dw.frames;
-            let mut emit = |l: usize, s: usize, buf: &[u8]| {
-                let dims = layout.level_dims[l].map(|x| x as usize);
-                let bricks = layout.level_bricks[l];
-                let mut raw = Vec::new();
-                for k in 0..(bricks[0] * bricks[1]) as usize {
-                    let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
-                    let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
-                    if ctx.empty[brick as usize].load(Ordering::Relaxed) {
-                        continue;
+                let d = dw.d;
+                let frames = &mut dw.frames;
+                let mut emit = |l: usize, s: usize, buf: &[u8]| {
+                    let dims = layout.level_dims[l].map(|x| x as usize);
+                    let bricks = layout.level_bricks[l];
+                    let mut raw = Vec::new();
+                    for k in 0..(bricks[0] * bricks[1]) as usize {
+                        let (bx, by) = (k % bricks[0] as usize, k / bricks[0] as usize);
+                        let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
+                        if ctx.empty[brick as usize].load(Ordering::Relaxed) {
+                            continue;
+                        }
+                        gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
+                        let amax_q = match q {
+                            Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
+                            Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
+                        };
+                        // An upper bound of the true attenuation: half a quantisation step up.
+                        let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
+                        super::codec::delta_encode(&mut raw, b, q);
+                        let bytes = compress(&raw, zstd_level);
+                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
                     }
-                    gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
-                    let amax_q = match q {
-                        Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
-                        Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
-                    };
-                    // An upper bound of the true attenuation: half a quantisation step up.
-                    let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
-                    super::codec::delta_encode(&mut raw, b, q);
-                    let bytes = compress(&raw, zstd_level);
-                    frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
+                };
+                let recs = std::mem::take(&mut dw.recs);
+                match sparse {
+                    Some((idx, parent)) => dw.pyramid.push_sparse(z, idx, parent, &recs, &mut emit),
+                    None => dw.pyramid.push(0, z, &recs, &mut emit),
                 }
-            };
-            let recs = std::mem::take(&mut dw.recs);
-            match sparse {
-                Some(idx) => dw.pyramid.push_sparse(z, idx, &recs, &mut emit),
-                None => dw.pyramid.push(0, z, &recs, &mut emit),
+                if last {
+                    dw.pyramid.finish(&mut emit);
+                }
+                dw.recs = recs;
             }
-            if last {
-                dw.pyramid.finish(&mut emit);
-            }
-            dw.recs = recs;
         });
-        if self.reach > 0 {
-            self.recent.push_back(sigma);
-            if self.recent.len() > self.reach {
-                self.recent.pop_front();
+        for (sigma, _) in dense {
+            if self.reach > 0 {
+                self.recent.push_back(sigma);
+                if self.recent.len() > self.reach {
+                    self.recent.pop_front();
+                }
             }
         }
         // Whatever finished, in direction order, then brick order.
@@ -657,7 +712,7 @@ impl<'a> Stream<'a> {
                 self.placed.push((f.brick, f.slot, r, f.amax.unwrap_or(0)));
             }
         }
-        let done = ctx.done.fetch_add(1, Ordering::Relaxed) + 1;
+        let done = ctx.done.fetch_add(batch.len() as u64, Ordering::Relaxed) + batch.len() as u64;
         (ctx.progress)(done, ctx.total);
         Ok(())
     }
@@ -690,13 +745,13 @@ impl<'a> Stream<'a> {
 }
 
 /// Reads slice `z`'s voxels with material back from the scratch file.
-fn read_material(scratch: &File, path: &Path, at: u64, n: usize, nx: usize) -> Result<Material, PackError> {
+fn read_material(scratch: &File, path: &Path, at: u64, n: usize, nx: usize, pnx: usize) -> Result<Material, PackError> {
     let mut raw = vec![0u8; n * SCRATCH_RECORD];
     scratch.read_exact_at(&mut raw, at).map_err(|e| PackError::Io { file: path.to_path_buf(), source: e })?;
     let mut m = Material::default();
     for c in raw.chunks_exact(SCRATCH_RECORD) {
         let i = u32::from_le_bytes(c[0..4].try_into().unwrap());
-        m.push(i, nx, f32::from_le_bytes(c[4..8].try_into().unwrap()), f32::from_le_bytes(c[8..12].try_into().unwrap()));
+        m.push(i % nx as u32, i / nx as u32, nx, pnx, f32::from_le_bytes(c[4..8].try_into().unwrap()), f32::from_le_bytes(c[8..12].try_into().unwrap()));
     }
     Ok(m)
 }
@@ -740,6 +795,8 @@ pub fn pack(
         return Err(PackError::Options(format!("zstd level {} (1 to 22)", opts.zstd_level)));
     }
     let layout = Layout::new(info.dims.map(|d| d as u64), opts.brick as u64)?;
+    // Level 1's width, where level-0 records find their parents (0 with a single level).
+    let pnx = layout.level_dims.get(1).map_or(0, |d| d[0] as usize);
     let io = |p: &Path| {
         let p = p.to_path_buf();
         move |e| PackError::Io { file: p.clone(), source: e }
@@ -757,6 +814,9 @@ pub fn pack(
 
     let [nx, ny, nz] = info.dims;
     let slice = nx * ny;
+    if slice > u32::MAX as usize {
+        return Err(PackError::Options(format!("slices of {nx}x{ny} voxels: at most 2^32 a slice")));
+    }
     let mut entries: Vec<IndexEntry> = (0..layout.brick_count())
         .map(|i| {
             let (l, c) = layout.brick_at(i);
@@ -806,7 +866,7 @@ pub fn pack(
     let t_pass = std::time::Instant::now();
     let mut first = if first_group.is_empty() { None } else { Some(Stream::new(&ctx, &first_group, part_path(0))?) };
     // The input is read (and decompressed) on its own thread, a few slices ahead.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<f32>, VolumeError>>(4);
+    let (tx, rx) = crossbeam_channel::bounded::<Result<Vec<f32>, VolumeError>>(4);
     std::thread::scope(|scope| -> Result<(), PackError> {
     scope.spawn(move || {
         for _ in 0..nz {
@@ -897,15 +957,17 @@ pub fn pack(
     };
     let mut scratch_dirty = 0usize;
     let mut scratch_pos = 0u64;
-    // The voxels with material of the slice before, for the first group.
-    let mut behind: Option<(usize, Material)> = None;
-    for z in 0..nz {
-        window.rotate_left(1);
-        window[1] = std::mem::take(&mut next);
-        if z + 1 < nz {
-            next = recv()?;
-        }
-        let mut voxel_side = || -> Result<Material, PackError> {
+    // The voxels with material of the slices not yet swept by the first group.
+    let mut behind: Vec<(usize, Material)> = Vec::new();
+    for z0 in (0..nz).step_by(SWEEP_BATCH) {
+      let mut voxel_side = || -> Result<Vec<(usize, Material)>, PackError> {
+        let mut out = Vec::new();
+        for z in z0..(z0 + SWEEP_BATCH).min(nz) {
+            window.rotate_left(1);
+            window[1] = std::mem::take(&mut next);
+            if z + 1 < nz {
+                next = recv()?;
+            }
             let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
             let above = if z + 1 < nz { &next } else { &window[1] };
             let dz_span = (if z > 0 { 1 } else { 0 } + if z + 1 < nz { 1 } else { 0 }) as f64 * info.spacing[2];
@@ -939,13 +1001,9 @@ pub fn pack(
                 .collect_into_vec(&mut bands);
             let mut m = Material::default();
             let mut material = Vec::new();
-            for ([x, y], r, w) in bands.iter().flatten() {
-                m.idx.push(x + nx as u32 * y);
-                m.xs.push(*x);
-                m.ys.push(*y);
-                m.sigma.push(r.sigma);
-                m.w.push(*w);
-                material.push(*r);
+            for &([x, y], r, w) in bands.iter().flatten() {
+                m.push(x, y, nx, pnx, r.sigma, w);
+                material.push(r);
             }
             if need_scratch {
                 // The scratch file keeps the voxels with material only: (index, extinction,
@@ -967,27 +1025,29 @@ pub fn pack(
                     scratch_dirty = 0;
                 }
             }
-            voxels.push_sparse(z, &m.idx, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
+            voxels.push_sparse(z, &m.idx, &m.parent, &material, &mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
             if z + 1 == nz {
                 voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
             }
             write_voxel_frames(&mut pending, &mut output, &mut entries)?;
-            Ok(m)
-        };
-        // The first group sweeps the slice before while this one is classified: a direction
-        // emits a slab only when it is given the slice after it, by which time the voxel
-        // pass has emitted (and so marked) the same slab.
-        let (m, swept) = match (&mut first, behind.take()) {
-            (Some(stream), Some((zb, mb))) => rayon::join(voxel_side, || stream.slice(zb, &mb)),
+            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+            progress(d, total_work);
+            out.push((z, m));
+        }
+        Ok(out)
+      };
+        // The first group sweeps the batch of slices before while this one is classified: a
+        // direction emits a slab only when it is given the slice after it, by which time the
+        // voxel pass has emitted (and so marked) the same slab.
+        let (classified, swept) = match &mut first {
+            Some(stream) if !behind.is_empty() => rayon::join(voxel_side, || stream.slices(&behind)),
             _ => (voxel_side(), Ok(())),
         };
         swept?;
-        behind = Some((z, m?));
-        let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-        progress(d, total_work);
+        behind = if first.is_some() { classified? } else { classified.map(|_| Vec::new())? };
     }
-    if let (Some(stream), Some((zb, mb))) = (&mut first, behind.take()) {
-        stream.slice(zb, &mb)?;
+    if let Some(stream) = &mut first {
+        stream.slices(&behind)?;
     }
     drop(window);
     Ok(())
@@ -1006,10 +1066,16 @@ pub fn pack(
             .into_par_iter()
             .map(|(mut stream, descending)| {
                 let zs: Box<dyn Iterator<Item = usize>> = if descending { Box::new((0..nz).rev()) } else { Box::new(0..nz) };
-                for z in zs {
-                    let (at, n) = scratch_slices[z];
-                    let m = read_material(&scratch, &scratch_path, at, n, nx)?;
-                    stream.slice(z, &m)?;
+                let zs: Vec<usize> = zs.collect();
+                for chunk in zs.chunks(SWEEP_BATCH) {
+                    let batch: Vec<(usize, Material)> = chunk
+                        .iter()
+                        .map(|&z| {
+                            let (at, n) = scratch_slices[z];
+                            Ok((z, read_material(&scratch, &scratch_path, at, n, nx, pnx)?))
+                        })
+                        .collect::<Result<_, PackError>>()?;
+                    stream.slices(&batch)?;
                 }
                 Ok(stream)
             })

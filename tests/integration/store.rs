@@ -288,9 +288,11 @@ fn the_memory_budget_changes_the_passes_not_the_content() {
     let (_, ctf) = build(&vol, &smooth_tf(0.4));
     let dir = tempfile::tempdir().unwrap();
     let slice = vol.info.slice_len() as u64;
-    // The default: pass 1 (voxels), then d_z = -1, 0 and +1 in a pass each. About 8
-    // directions' worth (src/store/pack.rs: 48 + 8 * 4 / 3 bytes a slice cell a direction):
-    // groups of 8. One byte: one direction a pass.
+    // The default: pass 1 (voxels and the 17 directions with d_z <= 0), then the 9 with
+    // d_z = +1 in a pass over the scratch file. About 8 directions' worth (src/store/pack.rs:
+    // 48 + 8 * 4 / 3 bytes a slice cell a direction, pass 1's voxels 80 * 4 / 3): 6 in pass
+    // 1, then groups of 8, one at a time (11 ascending: 8 + 3; 9 descending: 8 + 1). One
+    // byte: one direction a pass, none in pass 1.
     let budgets = [512 << 20, slice * 8 * 59, 1];
     let mut files = Vec::new();
     for (k, budget) in budgets.into_iter().enumerate() {
@@ -300,7 +302,7 @@ fn the_memory_budget_changes_the_passes_not_the_content() {
         files.push((report.pass_seconds.len(), FvFile::open(&path).unwrap()));
     }
     let passes: Vec<usize> = files.iter().map(|f| f.0).collect();
-    assert_eq!(passes, [4, 6, 27]);
+    assert_eq!(passes, [2, 5, 27]);
     let a = &files[0].1;
     for (_, f) in &files[1..] {
         for (i, (ea, eb)) in a.entries.iter().zip(&f.entries).enumerate() {
