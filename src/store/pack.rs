@@ -2,16 +2,21 @@
 //! (DESIGN 4).
 //!
 //! Pass 1 streams the input once, slice by slice, with a window of three slices for the
-//! normals: it writes extinction and emission weight to a scratch file beside the output and
-//! builds the voxel frames (emission, normal) of every level. Passes 2 to 4 sweep the scratch
-//! file for the directions with d_z = -1, 0 (ascending z) and d_z = +1 (descending z), one
-//! slice of f64 state per direction, and build the attenuation frames of every level with the
-//! hierarchy filter as the slices go by. Memory is a few slices per direction plus one slab of
-//! bricks per level, whatever the depth of the volume.
+//! normals: it builds the voxel frames (emission, normal) of every level and, beside them, one
+//! slice behind, sweeps as many of the directions with d_z <= 0 (ascending z) as the memory
+//! budget leaves room for. The voxels with material (extinction and emission weight) go to a
+//! scratch file beside the output, which later passes sweep for the other directions: those
+//! with d_z = +1 descending, any ascending ones left over ascending, as many groups side by
+//! side as the budget holds. The paper's 26 directions are swept per ray
+//! ([`ShearedSweep`]): a slice costs its voxels with material only. Each direction builds its
+//! attenuation frames of every level with the hierarchy filter as the slices go by. Memory is
+//! a few slices per direction plus one slab of bricks per level, whatever the depth of the
+//! volume.
 //!
-//! Frames are written in a fixed order (pass, level, slab, direction, brick), so the same job
-//! gives the same bytes at any thread count. The output is written under a temporary name and
-//! renamed when complete.
+//! Frames are written in a fixed order: voxel frames (level, slab, brick) as pass 1 finishes
+//! them, then each group's direction frames (batch of slices, direction, level, slab, brick),
+//! group after group from files of their own. The same job gives the same bytes at any thread
+//! count. The output is written under a temporary name and renamed when complete.
 
 use super::format::*;
 use crate::model::attenuation::{DirectionSweep, ShearedSweep};
@@ -837,7 +842,7 @@ pub fn pack(
     // Pass 1 holds a slab of voxel records per level besides: the ascending directions that
     // still fit beside it are swept in pass 1, from the slices as they are read.
     let voxel_bytes = (slice * b * VOXEL_RECORD_LEN) as u64 * 4 / 3;
-    let in_pass1 = if std::env::var_os("FV_NOFUSE").is_some() { 0 } else { (opts.memory_budget.saturating_sub(voxel_bytes) / per_direction.max(1)) as usize };
+    let in_pass1 = (opts.memory_budget.saturating_sub(voxel_bytes) / per_direction.max(1)) as usize;
     let ascending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] <= 0).collect();
     let descending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] > 0).collect();
     let first_group: Vec<usize> = ascending[..in_pass1.min(group).min(ascending.len())].to_vec();
