@@ -109,9 +109,15 @@ impl Material {
     }
 }
 
-/// Slices a direction sweeps in a row before the next direction takes them: its state stays
-/// in cache. (Frames are written batch by batch, so this is part of the byte layout.)
+/// Slices a direction sweeps in a row before the next direction takes them (its state stays
+/// in cache), at most; fewer when the voxels with material of that many slices would take more
+/// than an eighth of the memory budget. Frames are written batch by batch, so the batch is part
+/// of the byte layout (it depends on the job alone).
 const SWEEP_BATCH: usize = 8;
+
+/// Bytes a batch of slices may hold per slice cell: its voxels with material (index,
+/// coordinates, parent, extinction, weight) and their emitting subset's lists.
+const BATCH_BYTES_PER_CELL: u64 = 40;
 
 /// Bytes written to a file between forced writebacks.
 const WRITEBACK_BYTES: usize = 64 << 20;
@@ -722,7 +728,21 @@ impl<'a> Stream<'a> {
         Ok(())
     }
 
-    /// Appends this stream's frames to `output` and records them in the index.
+    /// The stream's frames once every slice is swept; the directions' state is freed.
+    fn done(self) -> Swept {
+        Swept { part: self.part, _part_guard: self._part_guard, placed: self.placed }
+    }
+}
+
+/// The frames of a stream that has swept every slice, waiting in its part file.
+struct Swept {
+    part: Output,
+    _part_guard: TempPath,
+    placed: Vec<(u64, usize, FrameRef, u16)>,
+}
+
+impl Swept {
+    /// Appends the frames to `output` and records them in the index.
     fn append_to(mut self, output: &mut Output, entries: &mut [IndexEntry]) -> Result<(), PackError> {
         let part_err = |p: &Path| {
             let p = p.to_path_buf();
@@ -839,9 +859,13 @@ pub fn pack(
     let set = opts.directions;
     let per_direction = slice as u64 * (8 * (1 + set.order() as u64) + 24 + 8) + (slice * b * opts.quant.bytes()) as u64 * 4 / 3;
     let group = ((opts.memory_budget / per_direction.max(1)) as usize).clamp(1, set.count());
-    // Pass 1 holds a slab of voxel records per level besides: the ascending directions that
-    // still fit beside it are swept in pass 1, from the slices as they are read.
-    let voxel_bytes = (slice * b * VOXEL_RECORD_LEN) as u64 * 4 / 3;
+    // A group in flight holds a batch of slices besides.
+    let batch = ((opts.memory_budget / 8) / (slice as u64 * BATCH_BYTES_PER_CELL).max(1)).clamp(1, SWEEP_BATCH as u64) as usize;
+    let batch_bytes = batch as u64 * slice as u64 * BATCH_BYTES_PER_CELL;
+    // Pass 1 holds a slab of voxel records per level and two batches (one classified, one
+    // being swept): the ascending directions that still fit beside them are swept in pass 1,
+    // from the slices as they are read.
+    let voxel_bytes = (slice * b * VOXEL_RECORD_LEN) as u64 * 4 / 3 + 2 * batch_bytes;
     let in_pass1 = (opts.memory_budget.saturating_sub(voxel_bytes) / per_direction.max(1)) as usize;
     let ascending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] <= 0).collect();
     let descending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] > 0).collect();
@@ -854,13 +878,13 @@ pub fn pack(
         groups.push((chunk.to_vec(), true));
     }
     // Groups after pass 1 run side by side, as many at once as the budget holds.
-    let wave = ((opts.memory_budget / (per_direction * group as u64).max(1)) as usize).max(1);
+    let wave = ((opts.memory_budget / (per_direction * group as u64 + batch_bytes).max(1)) as usize).max(1);
     let done = AtomicU64::new(0);
-    let total_work = (1 + groups.len()) as u64 * nz as u64;
+    let total_work = (1 + usize::from(!first_group.is_empty()) + groups.len()) as u64 * nz as u64;
     let empty: Vec<AtomicBool> = (0..entries.len()).map(|_| AtomicBool::new(true)).collect();
     let ctx = StreamCtx { layout: &layout, info: &info, set, opts, empty: &empty, done: &done, total: total_work, progress };
     let part_path = |g: usize| dir.join(format!(".{name}.part{g}-{}", std::process::id()));
-    let mut streams: Vec<Stream> = Vec::new();
+    let mut swept: Vec<Swept> = Vec::new();
 
     // ---- Pass 1: voxels, and the first group of directions one slice behind.
     let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
@@ -964,10 +988,10 @@ pub fn pack(
     let mut scratch_pos = 0u64;
     // The voxels with material of the slices not yet swept by the first group.
     let mut behind: Vec<(usize, Material)> = Vec::new();
-    for z0 in (0..nz).step_by(SWEEP_BATCH) {
+    for z0 in (0..nz).step_by(batch) {
       let mut voxel_side = || -> Result<Vec<(usize, Material)>, PackError> {
         let mut out = Vec::new();
-        for z in z0..(z0 + SWEEP_BATCH).min(nz) {
+        for z in z0..(z0 + batch).min(nz) {
             window.rotate_left(1);
             window[1] = std::mem::take(&mut next);
             if z + 1 < nz {
@@ -1058,7 +1082,7 @@ pub fn pack(
     Ok(())
     })?;
     pass_seconds.push(t_pass.elapsed().as_secs_f64());
-    streams.extend(first);
+    swept.extend(first.map(Stream::done));
 
     // ---- Then the other groups over the scratch file, a wave of them at a time.
     for (w, chunk) in groups.chunks(wave).enumerate() {
@@ -1067,12 +1091,12 @@ pub fn pack(
         for (i, (dirs, descending)) in chunk.iter().enumerate() {
             wave_streams.push((Stream::new(&ctx, dirs, part_path(1 + w * wave + i))?, *descending));
         }
-        let results: Vec<Result<Stream, PackError>> = wave_streams
+        let results: Vec<Result<Swept, PackError>> = wave_streams
             .into_par_iter()
             .map(|(mut stream, descending)| {
                 let zs: Box<dyn Iterator<Item = usize>> = if descending { Box::new((0..nz).rev()) } else { Box::new(0..nz) };
                 let zs: Vec<usize> = zs.collect();
-                for chunk in zs.chunks(SWEEP_BATCH) {
+                for chunk in zs.chunks(batch) {
                     let batch: Vec<(usize, Material)> = chunk
                         .iter()
                         .map(|&z| {
@@ -1082,17 +1106,17 @@ pub fn pack(
                         .collect::<Result<_, PackError>>()?;
                     stream.slices(&batch)?;
                 }
-                Ok(stream)
+                Ok(stream.done())
             })
             .collect();
         for r in results {
-            streams.push(r?);
+            swept.push(r?);
         }
         pass_seconds.push(t_wave.elapsed().as_secs_f64());
     }
     drop(scratch);
     // Direction frames, group after group.
-    for stream in streams {
+    for stream in swept {
         stream.append_to(&mut output, &mut entries)?;
     }
 

@@ -290,9 +290,9 @@ fn the_memory_budget_changes_the_passes_not_the_content() {
     let slice = vol.info.slice_len() as u64;
     // The default: pass 1 (voxels and the 17 directions with d_z <= 0), then the 9 with
     // d_z = +1 in a pass over the scratch file. About 8 directions' worth (src/store/pack.rs:
-    // 48 + 8 * 4 / 3 bytes a slice cell a direction, pass 1's voxels 80 * 4 / 3): 6 in pass
-    // 1, then groups of 8, one at a time (11 ascending: 8 + 3; 9 descending: 8 + 1). One
-    // byte: one direction a pass, none in pass 1.
+    // 48 + 8 * 4 / 3 bytes a slice cell a direction; pass 1's voxels 80 * 4 / 3 and two
+    // one-slice batches of 40): 4 in pass 1, then groups of 8, one at a time (13 ascending:
+    // 8 + 5; 9 descending: 8 + 1). One byte: one direction a pass, none in pass 1.
     let budgets = [512 << 20, slice * 8 * 59, 1];
     let mut files = Vec::new();
     for (k, budget) in budgets.into_iter().enumerate() {
