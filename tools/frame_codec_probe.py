@@ -4,13 +4,14 @@ issue 3's size target, not part of the format.
 
 usage: python tools/frame_codec_probe.py FILE.fv [--level 3]
 
-Decodes every frame of every non-empty brick (26-direction files, format version 2: the
-palette and the delta along x undone, docs/format.md) and recompresses the decoded frames with
-zstd at the given level: as the blocks are (what version 1 stored), after the filters that
-version 2 stores (a palette for voxel frames, a delta along x between non-zero neighbours for
-direction frames), and after others: the halves split into byte planes, a delta toward the
-direction, and two lossy ones (halves and normals with fewer bits). "as stored" is the file's
-own compressed frames. Needs the PyPI packages numpy and zstandard."""
+Decodes every frame of every non-empty brick (26-direction files, format version 3: the
+palette undone, direction values placed at the blocks that emit, docs/format.md) and
+recompresses the decoded frames with zstd at the given level: as the blocks are (what version 1
+stored), after version 2's filter for direction frames (a delta along x between non-zero
+neighbours), and after others: the halves split into byte planes, a delta toward the direction,
+and two lossy ones (halves and normals with fewer bits). "as stored" is the file's own
+compressed frames (version 3). An independent decoder of the format: its own code, not the
+reader's. Needs the PyPI packages numpy and zstandard."""
 import argparse, struct
 
 import numpy as np
@@ -25,12 +26,19 @@ def undo_palette(stored, n):
     return pal[:, idx].astype("<u2").tobytes() + stored[4 + 8 * k + w * n:]
 
 
-def undo_delta(stored, b):
-    a = np.frombuffer(stored, dtype=np.uint8).reshape(-1, b).astype(np.int32)
-    for x in range(1, b):
-        v, p = a[:, x], a[:, x - 1]
-        a[:, x] = np.where((v != 0) & (p != 0), (v + p - 2) % 255 + 1, v)
-    return a.astype(np.uint8).tobytes()
+def emitting(voxels, n):
+    """The blocks whose red, green or blue half is not zero (either sign)."""
+    h = np.frombuffer(voxels[:6 * n], dtype="<u2").reshape(3, n) & 0x7FFF
+    return np.flatnonzero(h.any(axis=0))
+
+
+def undo_sequence(stored, active, n):
+    v = np.frombuffer(stored, dtype=np.uint8)
+    if len(v) != len(active):
+        raise SystemExit(f"a direction frame of {len(v)} values for {len(active)} blocks that emit")
+    plane = np.zeros(n, dtype=np.uint8)
+    plane[active] = (np.cumsum(v, dtype=np.uint64) % 256).astype(np.uint8)
+    return plane.tobytes()
 
 
 def frames(path):
@@ -38,8 +46,8 @@ def frames(path):
     b = open(path, "rb").read()
     version = struct.unpack_from("<I", b, 8)[0]
     brick, order, quant = struct.unpack_from("<III", b, 32)
-    if order != 1 or quant != 1 or version != 2:
-        raise SystemExit("26-direction u8 files of format version 2 only")
+    if order != 1 or quant != 1 or version != 3:
+        raise SystemExit("26-direction u8 files of format version 3 only")
     idx_off, _, count = struct.unpack_from("<QQQ", b, 120)
     n_dirs = 26
     entry = 40 + 22 * n_dirs
@@ -52,8 +60,12 @@ def frames(path):
         out, lens = [], []
         for f in range(n_dirs + 1):
             off, ln, _ = struct.unpack_from("<QIQ", b, base + 20 * f)
-            raw = d.decompress(b[off:off + ln])
-            out.append(undo_palette(raw, brick ** 3) if f == 0 else undo_delta(raw, brick))
+            raw = d.decompress(b[off:off + ln], max_output_size=12 * brick ** 3 + 4)
+            if f == 0:
+                out.append(undo_palette(raw, brick ** 3))
+                active = emitting(out[0], brick ** 3)
+            else:
+                out.append(undo_sequence(raw, active, brick ** 3))
             lens.append(ln)
         yield brick, out, lens
 
@@ -86,7 +98,7 @@ def main():
             add("direction frames, unfiltered (version 1)", size(att))
             prev = np.zeros_like(att)
             prev[:, :, 1:] = att[:, :, :-1]
-            add("direction frames, delta along x where both emit", size(np.where((att != 0) & (prev != 0), att - prev, att)))
+            add("direction frames, delta along x where both emit (version 2)", size(np.where((att != 0) & (prev != 0), att - prev, att)))
             nb = np.zeros_like(att)
             src = att[tuple(slice(max(0, k), B + min(0, k)) for k in (z, y, x))]
             nb[tuple(slice(max(0, -k), B - max(0, k)) for k in (z, y, x))] = src

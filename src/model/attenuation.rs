@@ -363,7 +363,7 @@ impl ShearedSweep {
                     *row = (Some(ys[j]), 0.0);
                 }
                 tau[j] = row.1;
-                row.1 = sigma[j] as f64 * l + row.1;
+                row.1 += sigma[j] as f64 * l;
             };
             let mut row = (None, 0.0);
             if dx > 0 {

@@ -161,7 +161,7 @@ impl BrickCache {
         let f = &self.file;
         match self.get((brick, 1 + d as u16), || {
             let read = f.entries[brick as usize].frames[1 + d].len as u64;
-            let tau = f.tau_plane(brick, d)?;
+            let tau = f.tau_plane(brick, d, &*self.voxels(brick)?)?;
             let size = (tau.len() * 4) as u64;
             Ok((Decoded::Tau(Arc::new(tau)), size, read))
         })? {

@@ -4,9 +4,11 @@
 //!   brick, ascending, and one index per block. At level 0 those four halves are a function
 //!   of the scalar alone, so a brick holds about as many distinct values as distinct scalars,
 //!   and the index plane compresses like the scalar does instead of like four noisy planes.
-//! - Direction frames are stored as a delta along x between neighbours that both hold a
-//!   value, in an alphabet that keeps zero for "no value": neighbours along a row of
-//!   translucent material differ by little, and blocks that store nothing still cost nothing.
+//! - Direction frames hold a value only for the blocks that emit (which the voxel frame says:
+//!   the others are never splatted, so their attenuation is never read), each stored as its
+//!   difference from the one before: consecutive emitting blocks are mostly neighbours along
+//!   a row of material, and differ by little. A brick a fifth of whose blocks emit (bonsai)
+//!   compresses a fifth of the bytes.
 //!
 //! Decoding is checked: any bytes either decode to a frame of the right size or give an
 //! error that says what is wrong; nothing here panics or allocates more than the frame.
@@ -135,62 +137,64 @@ pub fn palette_decode(stored: &[u8], n: usize) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
-/// Delta-codes a direction frame in place: rows of `row` blocks (x fastest); within a row,
-/// a block whose value and left neighbour's value are both non-zero stores
-/// `((a - left) mod M) + 1` (`M` the quantisation's largest value), any other block its value.
-pub fn delta_encode(plane: &mut [u8], row: usize, q: Quant) {
-    // From a copy, so that each block sees its neighbour's value and the loop vectorises.
-    let src = plane.to_vec();
+/// Codes a direction frame (format version 3): the values of the brick's active blocks
+/// (`values`, `q.bytes()` each, little-endian, in block order), each stored as its difference
+/// from the one before (the first from 0), modulo 2^8 or 2^16. Every byte string of the right
+/// length decodes.
+pub fn sequence_encode(values: &mut [u8], q: Quant) {
     match q {
         Quant::U8 => {
-            for (out, r) in plane.chunks_exact_mut(row).zip(src.chunks_exact(row)) {
-                for (o, (&a, &p)) in out[1..].iter_mut().zip(r[1..].iter().zip(r)) {
-                    // (a - p) mod 255 + 1 for a, p in 1..=255, without a division.
-                    let t = a as u16 + 255 - p as u16;
-                    let d = if t >= 255 { t - 254 } else { t + 1 };
-                    *o = if a != 0 && p != 0 { d as u8 } else { a };
-                }
+            let mut prev = 0u8;
+            for v in values.iter_mut() {
+                let a = *v;
+                *v = a.wrapping_sub(prev);
+                prev = a;
             }
         }
         Quant::U16 => {
-            let at = |r: &[u8], x: usize| u16::from_le_bytes([r[2 * x], r[2 * x + 1]]) as u32;
-            for (out, r) in plane.chunks_exact_mut(2 * row).zip(src.chunks_exact(2 * row)) {
-                for x in 1..row {
-                    let (a, p) = (at(r, x), at(r, x - 1));
-                    if a != 0 && p != 0 {
-                        out[2 * x..2 * x + 2].copy_from_slice(&(((a + 65535 - p) % 65535 + 1) as u16).to_le_bytes());
-                    }
-                }
+            let mut prev = 0u16;
+            for c in values.chunks_exact_mut(2) {
+                let a = u16::from_le_bytes([c[0], c[1]]);
+                c.copy_from_slice(&a.wrapping_sub(prev).to_le_bytes());
+                prev = a;
             }
         }
     }
 }
 
-/// Undoes [`delta_encode`] in place. Every byte string decodes (the alphabet has no holes).
-pub fn delta_decode(plane: &mut [u8], row: usize, q: Quant) {
+/// Undoes [`sequence_encode`] and places the values at the `active` blocks (increasing, below
+/// `n`) of a plane of `n` blocks, the others 0. The stored frame must hold exactly one value
+/// per active block.
+pub fn sequence_decode(stored: &[u8], active: &[u32], n: usize, q: Quant) -> Result<Vec<u8>, String> {
+    let k = q.bytes();
+    if stored.len() != active.len() * k {
+        return Err(format!("{} bytes for {} blocks with emission: needs {}", stored.len(), active.len(), active.len() * k));
+    }
+    let mut plane = vec![0u8; n * k];
     match q {
         Quant::U8 => {
-            for r in plane.chunks_exact_mut(row) {
-                for x in 1..r.len() {
-                    let (v, p) = (r[x] as u32, r[x - 1] as u32);
-                    if v != 0 && p != 0 {
-                        r[x] = ((v + p - 2) % 255 + 1) as u8;
-                    }
-                }
+            let mut prev = 0u8;
+            for (&i, &d) in active.iter().zip(stored) {
+                prev = prev.wrapping_add(d);
+                plane[i as usize] = prev;
             }
         }
         Quant::U16 => {
-            for r in plane.chunks_exact_mut(2 * row) {
-                let at = |r: &[u8], x: usize| u16::from_le_bytes([r[2 * x], r[2 * x + 1]]) as u32;
-                for x in 1..row {
-                    let (v, p) = (at(r, x), at(r, x - 1));
-                    if v != 0 && p != 0 {
-                        r[2 * x..2 * x + 2].copy_from_slice(&(((v + p - 2) % 65535 + 1) as u16).to_le_bytes());
-                    }
-                }
+            let mut prev = 0u16;
+            for (&i, c) in active.iter().zip(stored.chunks_exact(2)) {
+                prev = prev.wrapping_add(u16::from_le_bytes([c[0], c[1]]));
+                plane[2 * i as usize..2 * i as usize + 2].copy_from_slice(&prev.to_le_bytes());
             }
         }
     }
+    Ok(plane)
+}
+
+/// Whether block `i` of a planar voxel frame of `n` blocks (as decoded) emits: one of its
+/// emission halves is not zero (either sign). Direction frames hold values for these blocks.
+#[inline]
+pub fn emits(planar: &[u8], n: usize, i: usize) -> bool {
+    (0..3).any(|c| planar[2 * (c * n + i)] != 0 || planar[2 * (c * n + i) + 1] & 0x7f != 0)
 }
 
 #[cfg(test)]
@@ -224,15 +228,6 @@ mod tests {
             prop_assert_eq!(palette_decode(&enc, keys.len()).unwrap(), raw);
         }
 
-        #[test]
-        fn deltas_round_trip(plane in proptest::collection::vec(prop_oneof![Just(0u8), any::<u8>()], 64)) {
-            for q in [Quant::U8, Quant::U16] {
-                let mut p = plane.clone();
-                delta_encode(&mut p, 16 / q.bytes(), q);
-                delta_decode(&mut p, 16 / q.bytes(), q);
-                prop_assert_eq!(&p, &plane);
-            }
-        }
     }
 
     #[test]
@@ -270,20 +265,33 @@ mod tests {
         assert!(with(&|b| b[4 + 24 + 10] = 3).contains("block 10 indexes palette entry 3 of 3"));
     }
 
-    #[test]
-    fn deltas_keep_zero_for_no_value_and_store_small_steps_near_one() {
-        let mut p = vec![0, 10, 11, 9, 0, 255, 1, 0];
-        delta_encode(&mut p, 8, Quant::U8);
-        assert_eq!(p, vec![0, 10, 2, 254, 0, 255, 2, 0]);
-        delta_decode(&mut p, 8, Quant::U8);
-        assert_eq!(p, vec![0, 10, 11, 9, 0, 255, 1, 0]);
-        // Rows are independent: the first block of a row stores its value.
-        let mut p = vec![7, 8, 7, 8];
-        delta_encode(&mut p, 2, Quant::U8);
-        assert_eq!(p, vec![7, 2, 7, 2]);
-        let mut p: Vec<u8> = [1u16, 65535, 3].iter().flat_map(|v| v.to_le_bytes()).collect();
-        delta_encode(&mut p, 3, Quant::U16);
-        let got: Vec<u16> = p.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
-        assert_eq!(got, vec![1, 65535, 4]);
+    proptest! {
+        #[test]
+        fn sequences_round_trip_at_the_active_blocks(plane in proptest::collection::vec(any::<u8>(), 64), mask in proptest::collection::vec(any::<bool>(), 32)) {
+            for q in [Quant::U8, Quant::U16] {
+                let k = q.bytes();
+                let n = 64 / k;
+                let active: Vec<u32> = (0..n as u32).filter(|&i| mask[i as usize % 32]).collect();
+                let mut values: Vec<u8> = active.iter().flat_map(|&i| plane[k * i as usize..k * i as usize + k].to_vec()).collect();
+                sequence_encode(&mut values, q);
+                let back = sequence_decode(&values, &active, n, q).unwrap();
+                for i in 0..n {
+                    let want = if active.contains(&(i as u32)) { &plane[k * i..k * i + k] } else { &[0u8, 0][..k] };
+                    prop_assert_eq!(&back[k * i..k * i + k], want);
+                }
+            }
+        }
     }
+
+    #[test]
+    fn a_sequence_of_the_wrong_length_is_refused() {
+        let active = [1u32, 5, 6];
+        assert!(sequence_decode(&[1, 2], &active, 8, Quant::U8).unwrap_err().contains("2 bytes for 3 blocks with emission: needs 3"));
+        assert!(sequence_decode(&[1, 2, 3, 4], &active, 8, Quant::U8).is_err());
+        assert!(sequence_decode(&[0; 6], &active, 8, Quant::U16).is_ok());
+        let mut v = vec![10, 11, 9, 255, 0];
+        sequence_encode(&mut v, Quant::U8);
+        assert_eq!(v, vec![10, 1, 254, 246, 1]);
+    }
+
 }

@@ -14,9 +14,11 @@
 use crate::model::directions::Set;
 
 pub const MAGIC: [u8; 8] = *b"FVOXEL\r\n";
-/// 2: voxel frames palette-coded, direction frames delta-coded ([`super::codec`]); version 1
-/// files (the frames as the blocks) are refused by name and must be packed again.
-pub const VERSION: u32 = 2;
+/// 3: voxel frames palette-coded, direction frames holding the values of the blocks that emit
+/// only, sequence-delta-coded ([`super::codec`]). Older files (1: the frames as the blocks; 2:
+/// direction frames with every block, delta-coded along x) are refused by name and must be
+/// packed again.
+pub const VERSION: u32 = 3;
 pub const HEADER_LEN: usize = 256;
 /// Frames per brick with the paper's 26 directions: one voxel frame (emission, normal), then
 /// one per direction ([`frames_per_brick`] for any set).
@@ -260,8 +262,9 @@ impl Header {
         }
     }
 
-    /// Largest decompressed length of frame `f` as stored: a direction frame is its decoded
-    /// length, a palette-coded voxel frame at most [`super::codec::voxel_frame_capacity`].
+    /// Largest decompressed length of frame `f` as stored: a direction frame at most its
+    /// decoded length (a value per block), a palette-coded voxel frame at most
+    /// [`super::codec::voxel_frame_capacity`].
     pub fn stored_frame_capacity(&self, f: usize) -> usize {
         if f == 0 {
             super::codec::voxel_frame_capacity((self.brick as usize).pow(3))
@@ -314,8 +317,8 @@ impl Header {
         }
         let version = u32_at(b, at::VERSION);
         if version != VERSION {
-            return Err(FormatError::Unsupported { what: "version", detail: if version == 1 {
-                format!("1 (this reader knows {VERSION}: pack the volume again)")
+            return Err(FormatError::Unsupported { what: "version", detail: if (1..VERSION).contains(&version) {
+                format!("{version} (this reader knows {VERSION}: pack the volume again)")
             } else {
                 format!("{version} (this reader knows {VERSION})")
             } });
@@ -560,14 +563,16 @@ mod tests {
     }
 
     #[test]
-    fn a_version_1_file_is_refused_with_what_to_do() {
+    fn older_versions_are_refused_with_what_to_do() {
         let h = header();
-        let mut b = h.encode();
-        b[at::VERSION..at::VERSION + 4].copy_from_slice(&1u32.to_le_bytes());
-        let sum = xxhash_rust::xxh3::xxh3_64(&b[..at::HEADER_HASH]);
-        b[at::HEADER_HASH..].copy_from_slice(&sum.to_le_bytes());
-        let e = Header::decode(&b, h.index_offset + h.index_len).unwrap_err().to_string();
-        assert!(e.contains("version: 1") && e.contains("pack the volume again"), "{e}");
+        for (version, again) in [(1u32, true), (2, true), (4, false)] {
+            let mut b = h.encode();
+            b[at::VERSION..at::VERSION + 4].copy_from_slice(&version.to_le_bytes());
+            let sum = xxhash_rust::xxh3::xxh3_64(&b[..at::HEADER_HASH]);
+            b[at::HEADER_HASH..].copy_from_slice(&sum.to_le_bytes());
+            let e = Header::decode(&b, h.index_offset + h.index_len).unwrap_err().to_string();
+            assert!(e.contains(&format!("version: {version}")) && e.contains("knows 3") && e.contains("pack the volume again") == again, "{e}");
+        }
     }
 
     #[test]

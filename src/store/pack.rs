@@ -155,6 +155,9 @@ struct Frame {
     bytes: Vec<u8>,
     amax: Option<u16>,
     emax: Option<f32>,
+    /// A voxel frame's blocks that emit, one bit each (block i: bit i % 64 of word i / 64):
+    /// the blocks its direction frames hold values for.
+    emits: Option<Vec<u64>>,
 }
 
 /// One level of a slice pyramid: the slab of the current brick row being filled (records
@@ -550,6 +553,8 @@ struct Dir {
     pyramid: Pyramid<AttFilter>,
     frames: Vec<Frame>,
     recs: Vec<AttRec>,
+    /// The first error this direction met (reading the scratch file).
+    failed: Option<PackError>,
 }
 
 /// What every stream of directions shares.
@@ -561,9 +566,47 @@ struct StreamCtx<'a> {
     /// Whether each brick is empty, final for a slab once pass 1 has pushed the slice after
     /// it (or finished): a direction emits a slab at that same slice, never earlier.
     empty: &'a [AtomicBool],
+    /// Where each brick's blocks that emit are in the scratch file (set with `empty`).
+    emits_at: &'a [AtomicU64],
+    scratch: &'a File,
+    scratch_path: &'a Path,
     done: &'a AtomicU64,
     total: u64,
     progress: &'a (dyn Fn(u64, u64) + Sync),
+}
+
+impl StreamCtx<'_> {
+    /// The values of brick `[bx, by]` of a slab (`buf`, slice-major records of the
+    /// quantisation's bytes, of a level `dims` blocks) at its blocks that emit, in block order,
+    /// into `out`.
+    fn emitting_values(&self, brick: u64, buf: &[u8], dims: [usize; 3], [bx, by]: [usize; 2], out: &mut Vec<u8>) -> Result<(), PackError> {
+        let b = self.opts.brick as usize;
+        let n = b * b * b;
+        let k = self.opts.quant.bytes();
+        let at = self.emits_at[brick as usize].load(Ordering::Relaxed);
+        let mut bits = vec![0u8; n.div_ceil(64) * 8];
+        self.scratch.read_exact_at(&mut bits, at).map_err(|e| PackError::Io { file: self.scratch_path.to_path_buf(), source: e })?;
+        let [nx, ny, _] = dims;
+        let lb = b.trailing_zeros();
+        let (x0, y0) = (bx * b, by * b);
+        out.clear();
+        for (w, word) in bits.chunks_exact(8).enumerate() {
+            let mut word = u64::from_le_bytes(word.try_into().unwrap());
+            while word != 0 {
+                let i = 64 * w + word.trailing_zeros() as usize;
+                word &= word - 1;
+                // Blocks that emit lie inside the level.
+                let (x, y, z) = (i & (b - 1), (i >> lb) & (b - 1), i >> (2 * lb));
+                let o = (x0 + x + nx * (y0 + y + ny * z)) * k;
+                if k == 1 {
+                    out.push(buf[o]);
+                } else {
+                    out.extend_from_slice(&[buf[o], buf[o + 1]]);
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A group of directions swept together, in one z order, writing its frames to a file of its
@@ -594,7 +637,7 @@ impl<'a> Stream<'a> {
                     Some(s) => Sweep::Sheared(s, Vec::new()),
                     None => Sweep::Dense(DirectionSweep::rational(v, ctx.set.order(), ctx.info)),
                 };
-                Dir { d, sweep, pyramid: Pyramid::new(AttFilter(ctx.opts.filter, ctx.opts.quant), ctx.layout), frames: Vec::new(), recs: Vec::new() }
+                Dir { d, sweep, pyramid: Pyramid::new(AttFilter(ctx.opts.filter, ctx.opts.quant), ctx.layout), frames: Vec::new(), recs: Vec::new(), failed: None }
             })
             .collect();
         let dense = work.iter().any(|dw| matches!(dw.sweep, Sweep::Dense(_)));
@@ -612,7 +655,7 @@ impl<'a> Stream<'a> {
         let layout = ctx.layout;
         let [nx, ny, nz] = ctx.info.dims;
         let slice = nx * ny;
-        let (b, q, zstd_level) = (ctx.opts.brick as usize, ctx.opts.quant, ctx.opts.zstd_level);
+        let (q, zstd_level) = (ctx.opts.quant, ctx.opts.zstd_level);
         let sparse_filter = ctx.opts.filter == Filter::EnergyPreserving;
         let first = self.slices;
         self.slices += batch.len();
@@ -675,6 +718,7 @@ impl<'a> Stream<'a> {
                 }
                 let d = dw.d;
                 let frames = &mut dw.frames;
+                let failed = &mut dw.failed;
                 let mut emit = |l: usize, s: usize, buf: &[u8]| {
                     let dims = layout.level_dims[l].map(|x| x as usize);
                     let bricks = layout.level_bricks[l];
@@ -685,16 +729,19 @@ impl<'a> Stream<'a> {
                         if ctx.empty[brick as usize].load(Ordering::Relaxed) {
                             continue;
                         }
-                        gather(buf, dims, b, q.bytes(), bx, by, &mut raw);
+                        if let Err(e) = ctx.emitting_values(brick, buf, dims, [bx, by], &mut raw) {
+                            *failed = Some(e);
+                            return;
+                        }
                         let amax_q = match q {
                             Quant::U8 => raw.iter().map(|&a| a as u16).max().unwrap_or(0),
                             Quant::U16 => raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).max().unwrap_or(0),
                         };
                         // An upper bound of the true attenuation: half a quantisation step up.
                         let amax = ((amax_q as f64 + 0.5) / q.max() * 65535.0).ceil().min(65535.0) as u16;
-                        super::codec::delta_encode(&mut raw, b, q);
+                        super::codec::sequence_encode(&mut raw, q);
                         let bytes = compress(&raw, zstd_level);
-                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None });
+                        frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None, emits: None });
                     }
                 };
                 let recs = std::mem::take(&mut dw.recs);
@@ -715,6 +762,9 @@ impl<'a> Stream<'a> {
                     self.recent.pop_front();
                 }
             }
+        }
+        if let Some(e) = self.work.iter_mut().find_map(|dw| dw.failed.take()) {
+            return Err(e);
         }
         // Whatever finished, in direction order, then brick order.
         for dw in self.work.iter_mut() {
@@ -882,7 +932,9 @@ pub fn pack(
     let done = AtomicU64::new(0);
     let total_work = (1 + usize::from(!first_group.is_empty()) + groups.len()) as u64 * nz as u64;
     let empty: Vec<AtomicBool> = (0..entries.len()).map(|_| AtomicBool::new(true)).collect();
-    let ctx = StreamCtx { layout: &layout, info: &info, set, opts, empty: &empty, done: &done, total: total_work, progress };
+    // Where each brick's emitting blocks are in the scratch file.
+    let emits_at: Vec<AtomicU64> = (0..entries.len()).map(|_| AtomicU64::new(u64::MAX)).collect();
+    let ctx = StreamCtx { layout: &layout, info: &info, set, opts, empty: &empty, emits_at: &emits_at, scratch: &scratch, scratch_path: &scratch_path, done: &done, total: total_work, progress };
     let part_path = |g: usize| dir.join(format!(".{name}.part{g}-{}", std::process::id()));
     let mut swept: Vec<Swept> = Vec::new();
 
@@ -957,6 +1009,7 @@ pub fn pack(
                 // halves are not negative: the largest is the one with the largest bits.
                 let mut raw = vec![0u8; recs.len()];
                 let mut emax_bits = 0u16;
+                let mut emits = vec![0u64; n.div_ceil(64)];
                 for (i, r) in recs.chunks_exact(VOXEL_RECORD_LEN).enumerate() {
                     for c in 0..4 {
                         raw[2 * (c * n + i)..2 * (c * n + i) + 2].copy_from_slice(&r[2 * c..2 * c + 2]);
@@ -966,20 +1019,30 @@ pub fn pack(
                     }
                     raw[8 * n + 2 * i..8 * n + 2 * i + 2].copy_from_slice(&r[8..10]);
                 }
+                for (i, w) in emits.iter_mut().enumerate() {
+                    for j in 0..64.min(n - 64 * i) {
+                        *w |= (super::codec::emits(&raw, n, 64 * i + j) as u64) << j;
+                    }
+                }
                 let emax = half::f16::from_bits(emax_bits).to_f32();
                 let brick = layout.brick_index(l, [bx as u64, by as u64, s as u64]);
                 let bytes = compress(&super::codec::palette_encode(&raw, n), opts.zstd_level);
-                Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax) })
+                Some(Frame { brick, slot: 0, bytes, amax: None, emax: Some(emax), emits: Some(emits) })
             })
             .collect()
     };
-    let write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry]| -> Result<(), PackError> {
+    let write_voxel_frames = |pending: &mut Vec<Frame>, output: &mut Output, entries: &mut [IndexEntry], scratch_pos: &mut u64| -> Result<(), PackError> {
         for f in pending.drain(..) {
             let r = output.write(&f.bytes)?;
             let e = &mut entries[f.brick as usize];
             e.frames[0] = r;
             e.emax = f.emax.unwrap_or(0.0);
             e.flags = 0;
+            // Which blocks emit, for the direction frames: to the scratch file.
+            let bits: Vec<u8> = f.emits.expect("a voxel frame's blocks that emit").iter().flat_map(|w| w.to_le_bytes()).collect();
+            scratch.write_all_at(&bits, *scratch_pos).map_err(io(&scratch_path))?;
+            emits_at[f.brick as usize].store(*scratch_pos, Ordering::Relaxed);
+            *scratch_pos += bits.len() as u64;
             empty[f.brick as usize].store(false, Ordering::Relaxed);
         }
         Ok(())
@@ -1058,7 +1121,7 @@ pub fn pack(
             if z + 1 == nz {
                 voxels.finish(&mut |l, s, buf| pending.extend(voxel_frames(l, s, buf)));
             }
-            write_voxel_frames(&mut pending, &mut output, &mut entries)?;
+            write_voxel_frames(&mut pending, &mut output, &mut entries, &mut scratch_pos)?;
             let d = done.fetch_add(1, Ordering::Relaxed) + 1;
             progress(d, total_work);
             out.push((z, m));

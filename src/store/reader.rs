@@ -88,8 +88,7 @@ impl BrickVoxels {
             let (c, i, h) = (0..4).flat_map(|c| halves(c).enumerate().map(move |(i, h)| (c, i, h))).find(|&(_, _, h)| !valid(h)).expect("an invalid half");
             return Err((c, i, f16_table()[h as usize]));
         }
-        let zero = |c: usize, i: usize| raw[2 * (c * n + i)] == 0 && raw[2 * (c * n + i) + 1] & 0x7f == 0;
-        let active = (0..n).filter(|&i| !(zero(0, i) && zero(1, i) && zero(2, i))).map(|i| i as u32).collect();
+        let active = (0..n).filter(|&i| super::codec::emits(&raw, n, i)).map(|i| i as u32).collect();
         Ok(BrickVoxels { raw, n, active })
     }
 
@@ -221,23 +220,29 @@ impl FvFile {
     }
 
     /// A frame decompressed and decoded ([`super::codec`]), exactly the size the header
-    /// implies.
+    /// implies. A direction frame needs its brick's voxel frame (which blocks emit): decoded
+    /// here; [`FvFile::direction_frame`] takes it from the caller.
     pub fn frame(&self, brick: u64, frame: usize) -> Result<Vec<u8>, ReadError> {
+        if frame == 0 {
+            let raw = self.decompressed(brick, 0)?;
+            let b = self.header.brick as usize;
+            return super::codec::palette_decode(&raw, b * b * b).map_err(|e| self.frame_err(brick, frame, e));
+        }
+        let v = self.voxels(brick)?;
+        self.direction_frame(brick, frame, &v)
+    }
+
+    fn decompressed(&self, brick: u64, frame: usize) -> Result<Vec<u8>, ReadError> {
         let raw = self.raw_frame(brick, frame)?;
         let cap = self.header.stored_frame_capacity(frame);
-        let mut out = DECOMPRESSOR
-            .with(|d| d.borrow_mut().decompress(raw, cap))
-            .map_err(|e| self.frame_err(brick, frame, format!("zstd: {e}")))?;
-        let b = self.header.brick as usize;
-        if frame == 0 {
-            return super::codec::palette_decode(&out, b * b * b).map_err(|e| self.frame_err(brick, frame, e));
-        }
-        let want = self.header.frame_len(frame);
-        if out.len() != want {
-            return Err(self.frame_err(brick, frame, format!("decompresses to {} bytes, expected {want}", out.len())));
-        }
-        super::codec::delta_decode(&mut out, b, self.header.quant);
-        Ok(out)
+        DECOMPRESSOR.with(|d| d.borrow_mut().decompress(raw, cap)).map_err(|e| self.frame_err(brick, frame, format!("zstd: {e}")))
+    }
+
+    /// Direction frame `frame` (1 or more) of a brick whose decoded voxels are `voxels`: a
+    /// value for every block, 0 for those that do not emit.
+    pub fn direction_frame(&self, brick: u64, frame: usize, voxels: &BrickVoxels) -> Result<Vec<u8>, ReadError> {
+        let raw = self.decompressed(brick, frame)?;
+        super::codec::sequence_decode(&raw, voxels.active(), voxels.len(), self.header.quant).map_err(|e| self.frame_err(brick, frame, e))
     }
 
     pub fn voxels(&self, brick: u64) -> Result<BrickVoxels, ReadError> {
@@ -246,7 +251,8 @@ impl FvFile {
         BrickVoxels::from_frame(raw, n).map_err(|(plane, i, v)| self.frame_err(brick, 0, format!("{} {v} at block {i}", if plane < 3 { "emission" } else { "extinction" })))
     }
 
-    /// Attenuation toward lattice direction `d` of every block of a brick.
+    /// Attenuation toward lattice direction `d` of every block of a brick (0 for the blocks
+    /// that do not emit).
     pub fn attenuation(&self, brick: u64, d: usize) -> Result<Vec<f32>, ReadError> {
         assert!(d < self.header.directions.count(), "direction index {d}");
         let raw = self.frame(brick, 1 + d)?;
@@ -258,11 +264,12 @@ impl FvFile {
         })
     }
 
-    /// Optical depth toward lattice direction `d` of every block of a brick, capped at
-    /// [`TAU_MAX`] (where the stored attenuation is 0).
-    pub fn tau_plane(&self, brick: u64, d: usize) -> Result<Vec<f32>, ReadError> {
+    /// Optical depth toward lattice direction `d` of every block of a brick whose decoded
+    /// voxels are `voxels`, capped at [`TAU_MAX`] (where the stored attenuation is 0, and for
+    /// the blocks that do not emit).
+    pub fn tau_plane(&self, brick: u64, d: usize, voxels: &BrickVoxels) -> Result<Vec<f32>, ReadError> {
         assert!(d < self.header.directions.count(), "direction index {d}");
-        let raw = self.frame(brick, 1 + d)?;
+        let raw = self.direction_frame(brick, 1 + d, voxels)?;
         let q = self.header.quant;
         let table = self.tau_tables.get_or_init(|| tau_table(q, TAU_MAX));
         Ok(match q {
@@ -278,11 +285,12 @@ impl FvFile {
             if e.is_empty() {
                 continue;
             }
-            for f in 0..self.header.frames_per_brick() {
-                self.frame(i as u64, f)?;
+            let v = self.voxels(i as u64)?;
+            frames += 1;
+            for f in 1..self.header.frames_per_brick() {
+                self.direction_frame(i as u64, f, &v)?;
                 frames += 1;
             }
-            self.voxels(i as u64)?;
         }
         Ok(frames)
     }

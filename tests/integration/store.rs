@@ -151,8 +151,9 @@ fn denser_sets_store_the_march_along_each_direction() {
         let shared = std::sync::Arc::new(FvFile::open(&path).unwrap());
         let cache = freevoxel::store::cache::BrickCache::new(shared.clone(), 1 << 30);
         let brick = f.entries.iter().position(|e| !e.is_empty()).unwrap() as u64;
+        let v = f.voxels(brick).unwrap();
         for d in 0..set.count() {
-            assert_eq!(*cache.tau(brick, d).unwrap(), f.tau_plane(brick, d).unwrap(), "direction {d}");
+            assert_eq!(*cache.tau(brick, d).unwrap(), f.tau_plane(brick, d, &v).unwrap(), "direction {d}");
         }
         let (a, b) = (cache.voxels(brick).unwrap(), f.voxels(brick).unwrap());
         assert!((0..a.len()).all(|i| a.sigma(i) == b.sigma(i)) && a.active() == b.active());
@@ -431,16 +432,23 @@ fn a_consistent_lie_in_the_index_is_caught() {
         let e = check(b).unwrap_err();
         assert!(e.contains("corrupt index"), "{what}: {e}");
     }
-    // A frame that decompresses to the wrong size, correctly checksummed.
-    let mut entry = f.entries[brick].clone();
-    let r = entry.frames[5];
-    let mut b = good.clone();
-    let short = zstd::bulk::compress(&[7u8; 10], 1).unwrap();
-    b[r.offset as usize..r.offset as usize + short.len()].copy_from_slice(&short);
-    entry.frames[5] = FrameRef { offset: r.offset, len: short.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(&short) };
-    forge(&mut b, &f, brick, &entry);
-    let e = check(b).unwrap_err();
-    assert!(e.contains("decompresses to 10 bytes"), "{e}");
+    // A direction frame that holds a value too many or too few for the blocks that emit,
+    // correctly checksummed.
+    let emitting = f.voxels(brick as u64).unwrap().active().len();
+    let slot = (1..f.header.frames_per_brick()).max_by_key(|&s| f.entries[brick].frames[s].len).unwrap();
+    for values in [emitting + 1, emitting - 1] {
+        let mut entry = f.entries[brick].clone();
+        let r = entry.frames[slot];
+        let mut b = good.clone();
+        // Written over the true frame, which it must fit.
+        let forged = zstd::bulk::compress(&vec![7u8; values], 19).unwrap();
+        assert!(forged.len() <= r.len as usize, "{} bytes forged over {}", forged.len(), r.len);
+        b[r.offset as usize..r.offset as usize + forged.len()].copy_from_slice(&forged);
+        entry.frames[slot] = FrameRef { offset: r.offset, len: forged.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(&forged) };
+        forge(&mut b, &f, brick, &entry);
+        let e = check(b).unwrap_err();
+        assert!(e.contains(&format!("{values} bytes for {emitting} blocks with emission")) && e.contains(&format!("brick {brick}")) && e.contains(&format!("frame {slot}")), "{e}");
+    }
     // Voxel frames that lie about their palette, correctly compressed and checksummed.
     let n = (f.header.brick as usize).pow(3);
     let stored = zstd::bulk::decompress(f.raw_frame(brick as u64, 0).unwrap(), 12 * n + 4).unwrap();
