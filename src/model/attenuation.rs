@@ -111,12 +111,7 @@ impl DirectionSweep {
 
     /// The z-slices in the order this direction must visit them.
     pub fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
-        let nz = self.dims[2];
-        if self.d[2] > 0 {
-            Box::new((0..nz).rev())
-        } else {
-            Box::new(0..nz)
-        }
+        z_order(self.d[2], self.dims[2])
     }
 
     /// Computes the next slice of the sweep order. `window[k]` is the extinction of slice
@@ -139,6 +134,16 @@ impl DirectionSweep {
         }
         self.cur = out;
         &self.cur
+    }
+}
+
+/// The order in which a sweep of a direction with z component `dz` visits `nz` slices: the far
+/// end of the direction first (descending z when it points up the slices).
+pub fn z_order(dz: i32, nz: usize) -> Box<dyn Iterator<Item = usize>> {
+    if dz > 0 {
+        Box::new((0..nz).rev())
+    } else {
+        Box::new(0..nz)
     }
 }
 
@@ -271,12 +276,7 @@ impl ShearedSweep {
 
     /// The z-slices in the order this direction must visit them (the far end of `d` first).
     pub fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
-        let nz = self.dims[2];
-        if self.d[2] > 0 {
-            Box::new((0..nz).rev())
-        } else {
-            Box::new(0..nz)
-        }
+        z_order(self.d[2], self.dims[2])
     }
 
     /// Slice `z` (the next in [`z_order`](Self::z_order)) given its voxels with material:

@@ -902,7 +902,7 @@ pub fn pack(
     let edge = (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt();
 
     // Directions with d_z <= 0 sweep in ascending z, d_z = +1 in descending z. A direction
-    // in flight holds two f64 state slices, a slice of records and accumulators, and one slab
+    // in flight holds at most two f64 state slices, a slice of records and accumulators, and one slab
     // of stored attenuation per level (a third more for the levels above 0): as many share a
     // group as the budget allows. Denser sets keep up to `order` state slices and the shared
     // extinction window.
@@ -927,8 +927,19 @@ pub fn pack(
     for chunk in descending.chunks(group) {
         groups.push((chunk.to_vec(), true));
     }
-    // Groups after pass 1 run side by side, as many at once as the budget holds.
-    let wave = ((opts.memory_budget / (per_direction * group as u64 + batch_bytes).max(1)) as usize).max(1);
+    // Groups after pass 1 run side by side, in waves of as many as the budget holds (at least
+    // one).
+    let mut waves: Vec<Vec<usize>> = Vec::new();
+    let mut held = u64::MAX;
+    for (g, (dirs, _)) in groups.iter().enumerate() {
+        let bytes = dirs.len() as u64 * per_direction + batch_bytes;
+        if held.saturating_add(bytes) > opts.memory_budget {
+            waves.push(Vec::new());
+            held = 0;
+        }
+        waves.last_mut().expect("a wave").push(g);
+        held += bytes;
+    }
     let done = AtomicU64::new(0);
     let total_work = (1 + usize::from(!first_group.is_empty()) + groups.len()) as u64 * nz as u64;
     let empty: Vec<AtomicBool> = (0..entries.len()).map(|_| AtomicBool::new(true)).collect();
@@ -938,7 +949,7 @@ pub fn pack(
     let part_path = |g: usize| dir.join(format!(".{name}.part{g}-{}", std::process::id()));
     let mut swept: Vec<Swept> = Vec::new();
 
-    // ---- Pass 1: voxels, and the first group of directions one slice behind.
+    // ---- Pass 1: voxels, and the first group of directions one batch of slices behind.
     let mut window: [Vec<f32>; 3] = [Vec::new(), Vec::new(), Vec::new()];
     // Where each slice's records went in the scratch file, and how many.
     let mut scratch_slices: Vec<(u64, usize)> = Vec::with_capacity(nz);
@@ -1148,17 +1159,17 @@ pub fn pack(
     swept.extend(first.map(Stream::done));
 
     // ---- Then the other groups over the scratch file, a wave of them at a time.
-    for (w, chunk) in groups.chunks(wave).enumerate() {
+    for wave in &waves {
         let t_wave = std::time::Instant::now();
         let mut wave_streams: Vec<(Stream, bool)> = Vec::new();
-        for (i, (dirs, descending)) in chunk.iter().enumerate() {
-            wave_streams.push((Stream::new(&ctx, dirs, part_path(1 + w * wave + i))?, *descending));
+        for &g in wave {
+            let (dirs, descending) = &groups[g];
+            wave_streams.push((Stream::new(&ctx, dirs, part_path(1 + g))?, *descending));
         }
         let results: Vec<Result<Swept, PackError>> = wave_streams
             .into_par_iter()
             .map(|(mut stream, descending)| {
-                let zs: Box<dyn Iterator<Item = usize>> = if descending { Box::new((0..nz).rev()) } else { Box::new(0..nz) };
-                let zs: Vec<usize> = zs.collect();
+                let zs: Vec<usize> = crate::model::attenuation::z_order(if descending { 1 } else { -1 }, nz).collect();
                 for chunk in zs.chunks(batch) {
                     let batch: Vec<(usize, Material)> = chunk
                         .iter()
