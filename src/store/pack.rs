@@ -116,7 +116,8 @@ impl Material {
 const SWEEP_BATCH: usize = 8;
 
 /// Bytes a batch of slices may hold per slice cell: its voxels with material (index,
-/// coordinates, parent, extinction, weight) and their emitting subset's lists.
+/// coordinates, parent, extinction, weight), their emitting subset's lists, and the input
+/// slices received for it.
 const BATCH_BYTES_PER_CELL: u64 = 40;
 
 /// Bytes written to a file between forced writebacks.
@@ -1063,13 +1064,17 @@ pub fn pack(
     // The voxels with material of the slices not yet swept by the first group.
     let mut behind: Vec<(usize, Material)> = Vec::new();
     for z0 in (0..nz).step_by(batch) {
+      // The batch's input slices, received here: the classification below runs on the thread
+      // pool, where waiting on the reader (which may use the pool itself) could deadlock.
+      let end = (z0 + batch).min(nz);
+      let mut incoming: std::collections::VecDeque<Vec<f32>> = (z0..end).filter(|&z| z + 1 < nz).map(|_| recv()).collect::<Result<_, _>>()?;
       let mut voxel_side = || -> Result<Vec<(usize, Material)>, PackError> {
         let mut out = Vec::new();
-        for z in z0..(z0 + batch).min(nz) {
+        for z in z0..end {
             window.rotate_left(1);
             window[1] = std::mem::take(&mut next);
             if z + 1 < nz {
-                next = recv()?;
+                next = incoming.pop_front().expect("the batch's slices were received");
             }
             let (below, cur) = (if z > 0 { &window[0] } else { &window[1] }, &window[1]);
             let above = if z + 1 < nz { &next } else { &window[1] };
