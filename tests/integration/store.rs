@@ -488,3 +488,25 @@ fn truncation_anywhere_is_an_error_not_a_panic() {
     }
     let _ = directions::COUNT;
 }
+
+#[test]
+fn packs_side_by_side_from_readers_that_use_the_pool_finish() {
+    // Synthetic volumes are generated on the thread pool. Four packs at once, each with such a
+    // reader: a pack that waited for its reader on a pool worker could leave no worker to
+    // generate the slices (a deadlock once seen in `cargo test`). Each must finish.
+    let dir = tempfile::tempdir().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    for k in 0..4 {
+        let (tx, path) = (tx.clone(), tmp(&dir, &format!("side{k}.fv")));
+        std::thread::spawn(move || {
+            let mut s = Synth::new(SynthKind::MarschnerLobb, 40).unwrap();
+            let tf = freevoxel::model::tf::TransferFunction::preset("ramp").unwrap().resolve(0.0, 1.0).compile(1.0).unwrap();
+            let r = pack(&mut s, &tf, &path, &PackOptions { brick: 8, ..PackOptions::default() }, &|_, _| {});
+            let _ = tx.send(r.map(|_| ()).map_err(|e| e.to_string()));
+        });
+    }
+    for _ in 0..4 {
+        let r = rx.recv_timeout(std::time::Duration::from_secs(60)).expect("a pack finished within a minute");
+        r.unwrap();
+    }
+}
