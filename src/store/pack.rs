@@ -124,8 +124,15 @@ const BATCH_BYTES_PER_CELL: u64 = 40;
 const WRITEBACK_BYTES: usize = 64 << 20;
 
 impl Output {
+    /// Writes one frame and says where it went.
     fn write(&mut self, bytes: &[u8]) -> Result<FrameRef, PackError> {
         let r = FrameRef { offset: self.pos, len: bytes.len() as u32, hash: xxhash_rust::xxh3::xxh3_64(bytes) };
+        self.append(bytes)?;
+        Ok(r)
+    }
+
+    /// Writes bytes at the end.
+    fn append(&mut self, bytes: &[u8]) -> Result<(), PackError> {
         let err = |e| PackError::Io { file: self.path.clone(), source: e };
         self.file.write_all(bytes).map_err(err)?;
         self.dirty += bytes.len();
@@ -135,7 +142,7 @@ impl Output {
             self.dirty = 0;
         }
         self.pos += bytes.len() as u64;
-        Ok(r)
+        Ok(())
     }
 }
 
@@ -808,7 +815,7 @@ impl Swept {
             if n == 0 {
                 break;
             }
-            output.write(&buf[..n])?;
+            output.append(&buf[..n])?;
         }
         for (brick, slot, mut r, amax) in self.placed.drain(..) {
             r.offset += base;
@@ -871,6 +878,10 @@ pub fn pack(
         return Err(PackError::Options(format!("zstd level {} (1 to 22)", opts.zstd_level)));
     }
     let layout = Layout::new(info.dims.map(|d| d as u64), opts.brick as u64)?;
+    // Voxels are indexed within their slice by u32.
+    if info.dims[0] * info.dims[1] > u32::MAX as usize {
+        return Err(PackError::Options(format!("slices of {}x{} voxels: at most 2^32 a slice", info.dims[0], info.dims[1])));
+    }
     // Level 1's width, where level-0 records find their parents (0 with a single level).
     let pnx = layout.level_dims.get(1).map_or(0, |d| d[0] as usize);
     let io = |p: &Path| {
@@ -890,9 +901,6 @@ pub fn pack(
 
     let [nx, ny, nz] = info.dims;
     let slice = nx * ny;
-    if slice > u32::MAX as usize {
-        return Err(PackError::Options(format!("slices of {nx}x{ny} voxels: at most 2^32 a slice")));
-    }
     let mut entries: Vec<IndexEntry> = (0..layout.brick_count())
         .map(|i| {
             let (l, c) = layout.brick_at(i);

@@ -510,3 +510,32 @@ fn packs_side_by_side_from_readers_that_use_the_pool_finish() {
         r.unwrap();
     }
 }
+
+#[test]
+fn a_slice_too_large_to_index_is_refused_before_anything_is_read() {
+    // 65536 x 65537 voxels a slice (over 2^32, under the format's 2^40 voxels): pack says so,
+    // reads nothing and leaves nothing behind.
+    struct Huge(VolumeInfo);
+    impl SlabReader for Huge {
+        fn info(&self) -> &VolumeInfo {
+            &self.0
+        }
+        fn path(&self) -> &Path {
+            Path::new("<huge>")
+        }
+        fn remaining_slices(&self) -> usize {
+            self.0.dims[2]
+        }
+        fn read_slices(&mut self, _: &mut [f32]) -> Result<(), VolumeError> {
+            panic!("nothing should be read");
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = tmp(&dir, "huge.fv");
+    let mut r = Huge(VolumeInfo { dims: [65536, 65537, 1], spacing: [1.0; 3], origin: [0.0; 3] });
+    let tf = freevoxel::model::tf::TransferFunction::preset("ramp").unwrap().resolve(0.0, 1.0).compile(1.0).unwrap();
+    let e = pack(&mut r, &tf, &out, &PackOptions::default(), &|_, _| {}).unwrap_err().to_string();
+    assert!(e.contains("65536x65537") && e.contains("2^32"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
