@@ -594,22 +594,34 @@ impl StreamCtx<'_> {
         let at = self.emits_at[brick as usize].load(Ordering::Relaxed);
         let mut bits = vec![0u8; n.div_ceil(64) * 8];
         self.scratch.read_exact_at(&mut bits, at).map_err(|e| PackError::Io { file: self.scratch_path.to_path_buf(), source: e })?;
+        let words: Vec<u64> = bits.chunks_exact(8).map(|w| u64::from_le_bytes(w.try_into().unwrap())).collect();
         let [nx, ny, _] = dims;
-        let lb = b.trailing_zeros();
         let (x0, y0) = (bx * b, by * b);
         out.clear();
-        for (w, word) in bits.chunks_exact(8).enumerate() {
-            let mut word = u64::from_le_bytes(word.try_into().unwrap());
-            while word != 0 {
-                let i = 64 * w + word.trailing_zeros() as usize;
-                word &= word - 1;
-                // Blocks that emit lie inside the level.
-                let (x, y, z) = (i & (b - 1), (i >> lb) & (b - 1), i >> (2 * lb));
-                let o = (x0 + x + nx * (y0 + y + ny * z)) * k;
-                if k == 1 {
-                    out.push(buf[o]);
-                } else {
-                    out.extend_from_slice(&[buf[o], buf[o + 1]]);
+        // Row by row of the brick (blocks that emit lie inside the level): a row that emits
+        // throughout is copied whole, others value by value.
+        for row in 0..b * b {
+            let (y, z) = (row % b, row / b);
+            let o = (x0 + nx * (y0 + y + ny * z)) * k;
+            let (first, end) = (row * b, row * b + b);
+            let word_bits = |w: usize| {
+                let lo = (64 * w).max(first) - 64 * w;
+                let hi = (64 * w + 64).min(end) - 64 * w;
+                let mask = if hi - lo == 64 { u64::MAX } else { ((1u64 << (hi - lo)) - 1) << lo };
+                words[w] & mask
+            };
+            let span = first / 64..(end - 1) / 64 + 1;
+            let ones: u32 = span.clone().map(|w| word_bits(w).count_ones()).sum();
+            if ones as usize == b {
+                out.extend_from_slice(&buf[o..o + b * k]);
+                continue;
+            }
+            for w in span {
+                let mut word = word_bits(w);
+                while word != 0 {
+                    let x = 64 * w + word.trailing_zeros() as usize - first;
+                    word &= word - 1;
+                    out.extend_from_slice(&buf[o + x * k..o + x * k + k]);
                 }
             }
         }
