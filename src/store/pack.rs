@@ -3,9 +3,11 @@
 //!
 //! Pass 1 streams the input once, slice by slice, with a window of three slices for the
 //! normals: it builds the voxel frames (emission, normal) of every level and, beside them, one
-//! slice behind, sweeps as many of the directions with d_z <= 0 (ascending z) as the memory
-//! budget leaves room for. The voxels with material (extinction and emission weight) go to a
-//! scratch file beside the output, which later passes sweep for the other directions: those
+//! batch of slices behind, sweeps as many of the directions with d_z <= 0 (ascending z) as the
+//! memory budget leaves room for. The voxels with material (extinction and emission weight) go
+//! to a scratch file beside the output, with each voxel frame's blocks that emit (the blocks a
+//! direction frame holds values for, format version 3). Later passes sweep the scratch file
+//! for the other directions: those
 //! with d_z = +1 descending, any ascending ones left over ascending, as many groups side by
 //! side as the budget holds. The paper's 26 directions are swept per ray
 //! ([`ShearedSweep`]): a slice costs its voxels with material only. Each direction builds its
