@@ -600,30 +600,29 @@ impl StreamCtx<'_> {
         let [nx, ny, _] = dims;
         let (x0, y0) = (bx * b, by * b);
         out.clear();
-        // Row by row of the brick (blocks that emit lie inside the level): a row that emits
-        // throughout is copied whole, others value by value.
+        out.reserve(words.iter().map(|w| w.count_ones() as usize).sum::<usize>() * k);
+        // Row by row of the brick (blocks that emit lie inside the level), a run of blocks
+        // that emit at a time.
         for row in 0..b * b {
             let (y, z) = (row % b, row / b);
             let o = (x0 + nx * (y0 + y + ny * z)) * k;
             let (first, end) = (row * b, row * b + b);
-            let word_bits = |w: usize| {
+            for w in first / 64..(end - 1) / 64 + 1 {
                 let lo = (64 * w).max(first) - 64 * w;
                 let hi = (64 * w + 64).min(end) - 64 * w;
                 let mask = if hi - lo == 64 { u64::MAX } else { ((1u64 << (hi - lo)) - 1) << lo };
-                words[w] & mask
-            };
-            let span = first / 64..(end - 1) / 64 + 1;
-            let ones: u32 = span.clone().map(|w| word_bits(w).count_ones()).sum();
-            if ones as usize == b {
-                out.extend_from_slice(&buf[o..o + b * k]);
-                continue;
-            }
-            for w in span {
-                let mut word = word_bits(w);
+                let mut word = words[w] & mask;
+                // Bit `at` of the word is block `64 w + at - first` of the row.
+                let mut at = 0usize;
                 while word != 0 {
-                    let x = 64 * w + word.trailing_zeros() as usize - first;
-                    word &= word - 1;
-                    out.extend_from_slice(&buf[o + x * k..o + x * k + k]);
+                    let skip = word.trailing_zeros();
+                    word >>= skip;
+                    at += skip as usize;
+                    let run = word.trailing_ones();
+                    word = word.checked_shr(run).unwrap_or(0);
+                    let x = 64 * w + at - first;
+                    out.extend_from_slice(&buf[o + x * k..o + (x + run as usize) * k]);
+                    at += run as usize;
                 }
             }
         }
