@@ -504,6 +504,221 @@ impl Filtering for AttFilter {
     }
 }
 
+/// What one flush of a level's parent slice makes in the level above, under the energy-
+/// preserving filter, in index order: each parent's index in that level's slice, its own
+/// parent's index in the level above that, the sum of its children's emission weights, and its
+/// weight (a quarter of that sum).
+#[derive(Default)]
+struct Flush {
+    idx: Vec<u32>,
+    grand: Vec<u32>,
+    wsum: Vec<f64>,
+    w: Vec<f64>,
+}
+
+/// Which attenuation records exist at every level and their weights, under the energy-
+/// preserving filter. Only blocks that emit count there, so this is the same for every
+/// direction: computed once for a group of directions, following the control flow of the
+/// generic `Pyramid` fed sparse, recording what each of its parent flushes makes, in order.
+/// Each direction's `AttPyramid` replays the flushes.
+struct Topology {
+    levels: Vec<TopoLevel>,
+}
+
+struct TopoLevel {
+    /// Widths of the levels one and two above (0 past the top).
+    pnx: usize,
+    gnx: usize,
+    /// Parent slice being accumulated, its weight sums, and the rows of it added to.
+    parent: Option<usize>,
+    wsum: Vec<f64>,
+    rows: Option<(usize, usize)>,
+}
+
+impl Topology {
+    fn new(layout: &Layout) -> Self {
+        let d = &layout.level_dims;
+        let levels = (0..d.len())
+            .map(|l| {
+                let width = |m: usize| d.get(m).map_or(0, |p| p[0] as usize);
+                let parent_len = d.get(l + 1).map_or(0, |p| (p[0] * p[1]) as usize);
+                TopoLevel { pnx: width(l + 1), gnx: width(l + 2), parent: None, wsum: vec![0.0; parent_len], rows: None }
+            })
+            .collect();
+        Topology { levels }
+    }
+
+    /// Level `l`'s slice `z` has records whose parents are `parent` and whose weights are `w`
+    /// (all positive), in increasing index order.
+    fn push(&mut self, l: usize, z: usize, parent: &[u32], w: &[f64], out: &mut Vec<Flush>) {
+        if l + 1 >= self.levels.len() {
+            return;
+        }
+        let pz = z / 2;
+        if self.levels[l].parent != Some(pz) {
+            self.flush(l, out);
+            self.levels[l].parent = Some(pz);
+        }
+        let lv = &mut self.levels[l];
+        for (&p, &wv) in parent.iter().zip(w) {
+            lv.wsum[p as usize] += wv;
+        }
+        if let (Some(&first), Some(&last)) = (parent.first(), parent.last()) {
+            let pnx = lv.pnx as u32;
+            let (r0, r1) = ((first / pnx) as usize, (last / pnx) as usize);
+            lv.rows = Some(lv.rows.map_or((r0, r1), |(a, b)| (a.min(r0), b.max(r1))));
+        }
+    }
+
+    fn flush(&mut self, l: usize, out: &mut Vec<Flush>) {
+        let Some(pz) = self.levels[l].parent.take() else { return };
+        let lv = &mut self.levels[l];
+        let mut f = Flush::default();
+        if let Some((r0, r1)) = lv.rows.take() {
+            for y in r0..=r1 {
+                for x in 0..lv.pnx {
+                    let i = x + lv.pnx * y;
+                    let ws = std::mem::take(&mut lv.wsum[i]);
+                    if ws > 0.0 {
+                        f.idx.push(i as u32);
+                        f.grand.push((x / 2 + lv.gnx * (y / 2)) as u32);
+                        f.wsum.push(ws);
+                        f.w.push(ws / 4.0);
+                    }
+                }
+            }
+        }
+        // Recorded before the flushes its parents' push makes, which a replay meets after it.
+        let at = out.len();
+        let (grand, w) = (std::mem::take(&mut f.grand), std::mem::take(&mut f.w));
+        out.push(f);
+        self.push(l + 1, pz, &grand, &w, out);
+        (out[at].grand, out[at].w) = (grand, w);
+    }
+
+    /// Completes every pending parent, level by level.
+    fn finish(&mut self, out: &mut Vec<Flush>) {
+        for l in 0..self.levels.len() {
+            self.flush(l, out);
+        }
+    }
+}
+
+/// One direction's pyramid of attenuation under the energy-preserving filter, fed the
+/// attenuation of level 0's blocks that emit and replaying the group's `Topology` for which
+/// parents exist and their weights: per record it stores the quantised value and adds its
+/// weighted attenuation to its parent. The same records, sums and bits as the generic
+/// `Pyramid<AttFilter>` fed sparse (test `the_shared_topology_gives_the_generic_pyramid_s_slabs`),
+/// which scans for the parents and sums the weights in every direction.
+struct AttPyramid {
+    quant: Quant,
+    brick: usize,
+    levels: Vec<AttLevel>,
+    /// Per level, the attenuation of the parents a flush makes.
+    scratch: Vec<Vec<f64>>,
+}
+
+struct AttLevel {
+    dims: [usize; 3],
+    slab: Option<usize>,
+    /// The slab's stored records. Not cleared between slabs: a direction frame reads only the
+    /// blocks that emit, and every one of those has a record here (its weight is positive),
+    /// written for this slab.
+    slab_buf: Vec<u8>,
+    parent: Option<usize>,
+    /// Weighted attenuation sums of the parent slice being accumulated.
+    wa: Vec<f64>,
+}
+
+/// A batch's flushes and how far a direction has replayed them.
+struct Replay<'a> {
+    flushes: &'a [Flush],
+    next: usize,
+}
+
+impl AttPyramid {
+    fn new(quant: Quant, layout: &Layout) -> Self {
+        let d = &layout.level_dims;
+        let levels = (0..d.len())
+            .map(|l| {
+                let parent_len = d.get(l + 1).map_or(0, |p| (p[0] * p[1]) as usize);
+                AttLevel { dims: d[l].map(|x| x as usize), slab: None, slab_buf: Vec::new(), parent: None, wa: vec![0.0; parent_len] }
+            })
+            .collect();
+        AttPyramid { quant, brick: layout.brick as usize, levels, scratch: vec![Vec::new(); d.len()] }
+    }
+
+    /// Feeds level `l`'s slice `z`: records at `idx` with parents `parent`, weights `w` and
+    /// attenuation `a`, in increasing index order.
+    #[allow(clippy::too_many_arguments)]
+    fn push(&mut self, l: usize, z: usize, idx: &[u32], parent: &[u32], w: &[f64], a: &[f64], replay: &mut Replay, emit: &mut Emit) {
+        let b = self.brick;
+        let (q, k) = (self.quant, self.quant.bytes());
+        let [nx, ny, _] = self.levels[l].dims;
+        let s = z / b;
+        if self.levels[l].slab != Some(s) {
+            self.flush_slab(l, emit);
+            let lv = &mut self.levels[l];
+            lv.slab = Some(s);
+            lv.slab_buf.resize(nx * ny * b * k, 0);
+        }
+        let o = (z % b) * nx * ny;
+        let lv = &mut self.levels[l];
+        match q {
+            Quant::U8 => {
+                let slab = &mut lv.slab_buf[o..];
+                for (&i, &av) in idx.iter().zip(a) {
+                    slab[i as usize] = quantise(av, q) as u8;
+                }
+            }
+            Quant::U16 => {
+                let slab = &mut lv.slab_buf[2 * o..];
+                for (&i, &av) in idx.iter().zip(a) {
+                    slab[2 * i as usize..2 * i as usize + 2].copy_from_slice(&quantise(av, q).to_le_bytes());
+                }
+            }
+        }
+        if l + 1 < self.levels.len() {
+            let pz = z / 2;
+            if self.levels[l].parent != Some(pz) {
+                self.flush_parent(l, replay, emit);
+                self.levels[l].parent = Some(pz);
+            }
+            let wa = &mut self.levels[l].wa;
+            for (&p, (&wv, &av)) in parent.iter().zip(w.iter().zip(a)) {
+                wa[p as usize] += wv * av;
+            }
+        }
+    }
+
+    fn flush_parent(&mut self, l: usize, replay: &mut Replay, emit: &mut Emit) {
+        let Some(pz) = self.levels[l].parent.take() else { return };
+        let flushes = replay.flushes;
+        let f = flushes.get(replay.next).expect("the group's topology has this flush");
+        replay.next += 1;
+        let mut a = std::mem::take(&mut self.scratch[l]);
+        a.clear();
+        let wa = &mut self.levels[l].wa;
+        a.extend(f.idx.iter().zip(&f.wsum).map(|(&i, &ws)| std::mem::take(&mut wa[i as usize]) / ws));
+        self.push(l + 1, pz, &f.idx, &f.grand, &f.w, &a, replay, emit);
+        self.scratch[l] = a;
+    }
+
+    fn flush_slab(&mut self, l: usize, emit: &mut Emit) {
+        if let Some(s) = self.levels[l].slab.take() {
+            emit(l, s, &self.levels[l].slab_buf);
+        }
+    }
+
+    /// Completes every pending parent and slab, level by level.
+    fn finish(&mut self, replay: &mut Replay, emit: &mut Emit) {
+        for l in 0..self.levels.len() {
+            self.flush_parent(l, replay, emit);
+            self.flush_slab(l, emit);
+        }
+    }
+}
+
 /// Gathers brick `bx, by` of a slab (slice-major records of `k` bytes) into block order,
 /// x fastest; blocks outside the level are zero.
 fn gather(buf: &[u8], dims: [usize; 3], b: usize, k: usize, bx: usize, by: usize, out: &mut Vec<u8>) {
@@ -560,11 +775,21 @@ enum Sweep {
 struct Dir {
     d: usize,
     sweep: Sweep,
-    pyramid: Pyramid<AttFilter>,
+    pyramid: AttPyramids,
     frames: Vec<Frame>,
+    /// Level 0's records (the geometric filter) or attenuation at its blocks that emit (the
+    /// energy-preserving one).
     recs: Vec<AttRec>,
+    a: Vec<f64>,
     /// The first error this direction met (reading the scratch file).
     failed: Option<PackError>,
+}
+
+/// A direction's pyramid: the geometric filter counts every block, the energy-preserving one
+/// only the blocks that emit, replaying the group's topology.
+enum AttPyramids {
+    Geometric(Pyramid<AttFilter>),
+    EnergyPreserving(AttPyramid),
 }
 
 /// What every stream of directions shares.
@@ -636,6 +861,8 @@ impl StreamCtx<'_> {
 struct Stream<'a> {
     ctx: &'a StreamCtx<'a>,
     work: Vec<Dir>,
+    /// Which records exist at each level (the energy-preserving filter).
+    topology: Option<Topology>,
     dense: bool,
     /// How many dense slices back the dense directions reach, and those slices.
     reach: usize,
@@ -658,7 +885,12 @@ impl<'a> Stream<'a> {
                     Some(s) => Sweep::Sheared(s, Vec::new()),
                     None => Sweep::Dense(DirectionSweep::rational(v, ctx.set.order(), ctx.info)),
                 };
-                Dir { d, sweep, pyramid: Pyramid::new(AttFilter(ctx.opts.filter, ctx.opts.quant), ctx.layout), frames: Vec::new(), recs: Vec::new(), failed: None }
+                let pyramid = if sparse_filter {
+                    AttPyramids::EnergyPreserving(AttPyramid::new(ctx.opts.quant, ctx.layout))
+                } else {
+                    AttPyramids::Geometric(Pyramid::new(AttFilter(ctx.opts.filter, ctx.opts.quant), ctx.layout))
+                };
+                Dir { d, sweep, pyramid, frames: Vec::new(), recs: Vec::new(), a: Vec::new(), failed: None }
             })
             .collect();
         let dense = work.iter().any(|dw| matches!(dw.sweep, Sweep::Dense(_)));
@@ -666,7 +898,8 @@ impl<'a> Stream<'a> {
         let guard = TempPath(part_path.clone(), false);
         let file = File::create(&part_path).map_err(|e| PackError::Io { file: part_path.clone(), source: e })?;
         let part = Output { path: part_path, file: BufWriter::with_capacity(1 << 20, file), pos: 0, dirty: 0 };
-        Ok(Stream { ctx, work, dense, reach, recent: Default::default(), slices: 0, part, _part_guard: guard, placed: Vec::new() })
+        let topology = sparse_filter.then(|| Topology::new(ctx.layout));
+        Ok(Stream { ctx, work, topology, dense, reach, recent: Default::default(), slices: 0, part, _part_guard: guard, placed: Vec::new() })
     }
 
     /// Sweeps the next slices of this stream's z order, given each one's voxels with
@@ -698,30 +931,42 @@ impl<'a> Stream<'a> {
         struct Prepared {
             emitting: Vec<u32>,
             sparse: Option<(Vec<u32>, Vec<u32>)>,
+            w: Vec<f64>,
         }
         let prepared: Vec<Prepared> = batch
             .iter()
             .map(|(_, m)| {
                 let emitting: Vec<u32> = (0..m.idx.len() as u32).filter(|&j| m.w[j as usize] > 0.0).collect();
                 let sparse = sparse_filter.then(|| emitting.iter().map(|&j| (m.idx[j as usize], m.parent[j as usize])).unzip());
-                Prepared { emitting, sparse }
+                let w = emitting.iter().map(|&j| m.w[j as usize] as f64).collect();
+                Prepared { emitting, sparse, w }
             })
             .collect();
+        // Which parents the batch's slices make at every level, once for all directions.
+        let mut flushes = Vec::new();
+        if let Some(topology) = &mut self.topology {
+            for (t, (z, _)) in batch.iter().enumerate() {
+                let (_, parent) = prepared[t].sparse.as_ref().expect("the energy-preserving filter feeds sparse");
+                topology.push(0, *z, parent, &prepared[t].w, &mut flushes);
+                if first + t + 1 == nz {
+                    topology.finish(&mut flushes);
+                }
+            }
+        }
         let recent = &self.recent;
-        let (dense_ref, prepared) = (&dense, &prepared);
+        let (dense_ref, prepared, flushes) = (&dense, &prepared, &flushes[..]);
         self.work.par_iter_mut().for_each(|dw| {
             let dense = dense_ref;
+            let mut replay = Replay { flushes, next: 0 };
             for (t, (z, m)) in batch.iter().enumerate() {
-                let (z, Prepared { emitting, sparse }) = (*z, &prepared[t]);
+                let (z, Prepared { emitting, sparse, w: w0 }) = (*z, &prepared[t]);
                 let last = first + t + 1 == nz;
                 dw.recs.clear();
+                dw.a.clear();
                 match &mut dw.sweep {
                     Sweep::Sheared(sweep, tau) => {
                         sweep.step(z, &m.xs, &m.ys, &m.sigma, tau);
-                        dw.recs.extend(emitting.iter().map(|&j| {
-                            let t = tau[j as usize];
-                            AttRec { tau: t, a: (-t).exp(), w: m.w[j as usize] as f64 }
-                        }));
+                        dw.a.extend(emitting.iter().map(|&j| (-tau[j as usize]).exp()));
                     }
                     Sweep::Dense(sweep) => {
                         // This slice, then the ones before it in sweep order.
@@ -729,10 +974,7 @@ impl<'a> Stream<'a> {
                         let w = &dense[t].1;
                         let tau = sweep.step(&window);
                         match sparse {
-                            Some((idx, _)) => dw.recs.extend(idx.iter().map(|&i| {
-                                let t = tau[i as usize];
-                                AttRec { tau: t, a: (-t).exp(), w: w[i as usize] as f64 }
-                            })),
+                            Some((idx, _)) => dw.a.extend(idx.iter().map(|&i| (-tau[i as usize]).exp())),
                             None => dw.recs.extend(tau.iter().zip(w).map(|(&t, &wv)| AttRec { tau: t, a: if wv > 0.0 { (-t).exp() } else { 0.0 }, w: wv as f64 })),
                         }
                     }
@@ -765,16 +1007,23 @@ impl<'a> Stream<'a> {
                         frames.push(Frame { brick, slot: 1 + d, bytes, amax: Some(amax), emax: None, emits: None });
                     }
                 };
-                let recs = std::mem::take(&mut dw.recs);
-                match sparse {
-                    Some((idx, parent)) => dw.pyramid.push_sparse(z, idx, parent, &recs, &mut emit),
-                    None => dw.pyramid.push(0, z, &recs, &mut emit),
+                match (&mut dw.pyramid, sparse) {
+                    (AttPyramids::EnergyPreserving(p), Some((idx, parent))) => {
+                        p.push(0, z, idx, parent, w0, &dw.a, &mut replay, &mut emit);
+                        if last {
+                            p.finish(&mut replay, &mut emit);
+                        }
+                    }
+                    (AttPyramids::Geometric(p), None) => {
+                        p.push(0, z, &dw.recs, &mut emit);
+                        if last {
+                            p.finish(&mut emit);
+                        }
+                    }
+                    _ => unreachable!("the pyramid is the filter's"),
                 }
-                if last {
-                    dw.pyramid.finish(&mut emit);
-                }
-                dw.recs = recs;
             }
+            debug_assert_eq!(replay.next, flushes.len(), "every flush of the batch replayed");
         });
         for (sigma, _) in dense {
             if self.reach > 0 {
@@ -1264,4 +1513,82 @@ pub fn pack(
 /// The volume geometry of a packed file.
 pub fn volume_info(h: &Header) -> VolumeInfo {
     VolumeInfo { dims: h.dims.map(|d| d as usize), spacing: h.spacing, origin: h.origin }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Level-0 slices of random blocks that emit (weights and attenuation random, some
+    /// slices and rows empty), fed to the generic pyramid sparse and to the shared topology
+    /// with a direction's `AttPyramid`: the same slabs, in the same order, the same stored
+    /// bytes at every record (attenuation is at least 0.05, so every record stores a non-zero
+    /// value and the generic pyramid's zeros mark where there are none).
+    #[test]
+    fn the_shared_topology_gives_the_generic_pyramid_s_slabs() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rand = move || {
+            seed = seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = seed;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for (dims, brick, quant, density) in [([37u64, 21, 45], 4u64, Quant::U8, 0.3), ([16, 16, 16], 2, Quant::U16, 0.05), ([9, 33, 70], 8, Quant::U8, 0.9), ([64, 8, 5], 4, Quant::U16, 0.5)] {
+            let layout = Layout::new(dims, brick).unwrap();
+            let [nx, ny, nz] = dims.map(|d| d as usize);
+            let pnx = layout.level_dims.get(1).map_or(0, |d| d[0] as usize);
+            let mut generic = Pyramid::new(AttFilter(Filter::EnergyPreserving, quant), &layout);
+            let mut topology = Topology::new(&layout);
+            let mut direction = AttPyramid::new(quant, &layout);
+            let (mut want, mut got): (Vec<(usize, usize, Vec<u8>)>, Vec<(usize, usize, Vec<u8>)>) = (Vec::new(), Vec::new());
+            for z in 0..nz {
+                // Some slices and some rows are empty.
+                let slice_empty = rand() < 0.1;
+                let (mut idx, mut parent, mut w, mut a) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+                for y in 0..ny {
+                    let row_empty = rand() < 0.2;
+                    for x in 0..nx {
+                        if !slice_empty && !row_empty && rand() < density {
+                            idx.push((x + nx * y) as u32);
+                            parent.push((x / 2 + pnx * (y / 2)) as u32);
+                            w.push(((rand() * 3.0) as f32 + 1e-3) as f64);
+                            a.push(0.05 + 0.95 * rand());
+                        }
+                    }
+                }
+                let recs: Vec<AttRec> = a.iter().zip(&w).map(|(&a, &w)| AttRec { tau: 0.0, a, w }).collect();
+                let last = z + 1 == nz;
+                generic.push_sparse(z, &idx, &parent, &recs, &mut |l, s, buf| want.push((l, s, buf.to_vec())));
+                if last {
+                    generic.finish(&mut |l, s, buf| want.push((l, s, buf.to_vec())));
+                }
+                let mut flushes = Vec::new();
+                topology.push(0, z, &parent, &w, &mut flushes);
+                if last {
+                    topology.finish(&mut flushes);
+                }
+                let mut replay = Replay { flushes: &flushes, next: 0 };
+                direction.push(0, z, &idx, &parent, &w, &a, &mut replay, &mut |l, s, buf| got.push((l, s, buf.to_vec())));
+                if last {
+                    direction.finish(&mut replay, &mut |l, s, buf| got.push((l, s, buf.to_vec())));
+                }
+                assert_eq!(replay.next, flushes.len(), "slice {z}: every flush replayed");
+            }
+            assert_eq!(want.len(), got.len(), "{dims:?}: slabs");
+            let k = quant.bytes();
+            let mut records = 0;
+            for ((wl, ws, wb), (gl, gs, gb)) in want.iter().zip(&got) {
+                assert_eq!((wl, ws, wb.len()), (gl, gs, gb.len()), "{dims:?}: slab order");
+                for (i, (wr, gr)) in wb.chunks_exact(k).zip(gb.chunks_exact(k)).enumerate() {
+                    if wr.iter().any(|&v| v != 0) {
+                        records += 1;
+                        assert_eq!(wr, gr, "{dims:?}: level {wl} slab {ws} record {i}");
+                    }
+                }
+            }
+            assert!(records > 100, "{dims:?}: {records} records compared");
+            assert!(want.iter().any(|(l, _, _)| *l + 1 == layout.levels()), "{dims:?}: the top level was reached");
+        }
+    }
 }
