@@ -832,7 +832,7 @@ impl StreamCtx<'_> {
             let (y, z) = (row % b, row / b);
             let o = (x0 + nx * (y0 + y + ny * z)) * k;
             let (first, end) = (row * b, row * b + b);
-            for w in first / 64..(end - 1) / 64 + 1 {
+            for w in first / 64..=(end - 1) / 64 {
                 let lo = (64 * w).max(first) - 64 * w;
                 let hi = (64 * w + 64).min(end) - 64 * w;
                 let mask = if hi - lo == 64 { u64::MAX } else { ((1u64 << (hi - lo)) - 1) << lo };
@@ -1541,7 +1541,8 @@ mod tests {
             let mut generic = Pyramid::new(AttFilter(Filter::EnergyPreserving, quant), &layout);
             let mut topology = Topology::new(&layout);
             let mut direction = AttPyramid::new(quant, &layout);
-            let (mut want, mut got): (Vec<(usize, usize, Vec<u8>)>, Vec<(usize, usize, Vec<u8>)>) = (Vec::new(), Vec::new());
+            type Slabs = Vec<(usize, usize, Vec<u8>)>;
+            let (mut want, mut got): (Slabs, Slabs) = (Vec::new(), Vec::new());
             for z in 0..nz {
                 // Some slices and some rows are empty.
                 let slice_empty = rand() < 0.1;
