@@ -846,7 +846,15 @@ impl StreamCtx<'_> {
                     let run = word.trailing_ones();
                     word = word.checked_shr(run).unwrap_or(0);
                     let x = 64 * w + at - first;
-                    out.extend_from_slice(&buf[o + x * k..o + (x + run as usize) * k]);
+                    let bytes = &buf[o + x * k..o + (x + run as usize) * k];
+                    if bytes.len() <= 8 {
+                        // Short runs byte by byte: a call to copy them costs more.
+                        for &v in bytes {
+                            out.push(v);
+                        }
+                    } else {
+                        out.extend_from_slice(bytes);
+                    }
                     at += run as usize;
                 }
             }
