@@ -1199,11 +1199,17 @@ pub fn pack(
     let ascending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] <= 0).collect();
     let descending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] > 0).collect();
     let first_group: Vec<usize> = ascending[..in_pass1.min(group).min(ascending.len())].to_vec();
+    // The directions after pass 1 split into at least two groups where there are enough, so
+    // that a wave has two streams with no barrier between them (bonsai's wave: 0.18 s in one
+    // group, 0.16 in two, 0.20 in three; a fixed number, not the thread count: the byte
+    // layout depends on the job alone).
+    let per_group = |n: usize| group.min(n.div_ceil(2)).max(1);
     let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
-    for chunk in ascending[first_group.len()..].chunks(group) {
+    let rest = &ascending[first_group.len()..];
+    for chunk in rest.chunks(per_group(rest.len())) {
         groups.push((chunk.to_vec(), false));
     }
-    for chunk in descending.chunks(group) {
+    for chunk in descending.chunks(per_group(descending.len())) {
         groups.push((chunk.to_vec(), true));
     }
     // Groups after pass 1 run side by side, in waves of as many as the budget holds (at least
