@@ -66,11 +66,8 @@ impl Synth {
                 }
             }
             SynthKind::Blobs => {
-                let v: f64 = self
-                    .blobs
-                    .iter()
-                    .map(|b| b[4] * (-((p[0] - b[0]).powi(2) + (p[1] - b[1]).powi(2) + (p[2] - b[2]).powi(2)) / (b[3] * b[3])).exp())
-                    .sum();
+                // Each Gaussian as the product of its three axes' (as `read_slices` tabulates).
+                let v: f64 = self.blobs.iter().map(|b| blob_axis(b, 0, p[0]) * (blob_axis(b, 1, p[1]) * blob_axis(b, 2, p[2]))).sum();
                 v.min(1.0)
             }
             SynthKind::MarschnerLobb => {
@@ -81,6 +78,17 @@ impl Synth {
                 (1.0 - (pi * z / 2.0).sin() + a * (1.0 + rho_r)) / (2.0 * (1.0 + a))
             }
         }
+    }
+}
+
+/// Blob `b`'s Gaussian along axis `a` at normalised coordinate `c` (the x factor carries its
+/// amplitude).
+fn blob_axis(b: &[f64; 5], a: usize, c: f64) -> f64 {
+    let g = (-(c - b[a]).powi(2) / (b[3] * b[3])).exp();
+    if a == 0 {
+        b[4] * g
+    } else {
+        g
     }
 }
 
@@ -106,6 +114,23 @@ impl SlabReader for Synth {
         use rayon::prelude::*;
         let z0 = self.z;
         let this = &*self;
+        let at = |i: usize| (i as f64 + 0.5) / n as f64;
+        if self.kind == SynthKind::Blobs {
+            // Separable: the x factors tabulated once (x-major), the y and z ones per row, the
+            // same products as `value`.
+            let k = self.blobs.len();
+            let fx: Vec<f64> = (0..n).flat_map(|x| this.blobs.iter().map(move |b| blob_axis(b, 0, at(x)))).collect();
+            out.par_chunks_mut(n).enumerate().for_each(|(row, s)| {
+                let (py, pz) = (at(row % n), at(z0 + row / n));
+                let fyz: Vec<f64> = this.blobs.iter().map(|b| blob_axis(b, 1, py) * blob_axis(b, 2, pz)).collect();
+                for (x, v) in s.iter_mut().enumerate() {
+                    let sum: f64 = fx[k * x..k * x + k].iter().zip(&fyz).map(|(a, b)| a * b).sum();
+                    *v = sum.min(1.0) as f32;
+                }
+            });
+            self.z += out.len() / slice;
+            return Ok(());
+        }
         out.par_chunks_mut(n).enumerate().for_each(|(row, s)| {
             let (y, z) = (row % n, z0 + row / n);
             let (py, pz) = ((y as f64 + 0.5) / n as f64, (z as f64 + 0.5) / n as f64);
@@ -115,5 +140,28 @@ impl SlabReader for Synth {
         });
         self.z += out.len() / slice;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tabulated slices are `value` at every voxel centre, bit for bit.
+    #[test]
+    fn slices_are_the_value_at_every_voxel() {
+        for kind in [SynthKind::Blobs, SynthKind::Shells, SynthKind::MarschnerLobb] {
+            let n = 19;
+            let mut synth = Synth::new(kind, n).unwrap();
+            let mut out = vec![0f32; n * n * n];
+            synth.read_slices(&mut out[..2 * n * n]).unwrap();
+            synth.read_slices(&mut out[2 * n * n..]).unwrap();
+            let at = |i: usize| (i as f64 + 0.5) / n as f64;
+            for (i, &v) in out.iter().enumerate() {
+                let (x, y, z) = (i % n, i / n % n, i / (n * n));
+                assert_eq!(v.to_bits(), (synth.value([at(x), at(y), at(z)]) as f32).to_bits(), "{kind:?} at {x},{y},{z}");
+            }
+            assert!(out.iter().any(|&v| v > 0.1), "{kind:?}: not all empty");
+        }
     }
 }
