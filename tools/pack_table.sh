@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Packs each CT and MRI volume of ../shared/data under a memory limit, three times: the median
 # pack time, throughput, size, RSS peak and the cgroup peak, as a BENCHMARKS.md table.
-# usage: tools/pack_table.sh [DATA_DIR] [LIMIT]   (defaults ../shared/data 4G)
+# usage: [FVTOOL=build] tools/pack_table.sh [DATA_DIR] [LIMIT]   (defaults target/release/fvtool, ../shared/data, 4G)
 set -euo pipefail
 data=${1:-../shared/data}; limit=${2:-4G}
-F=target/release/fvtool
+F=${FVTOOL:-target/release/fvtool}
 out=target/pack_table; mkdir -p $out
 echo "| volume | TF | voxels | bricks (empty) | file MB | bytes/voxel | pack s (median of 3) | M voxels/s | passes s | RSS peak MiB | cgroup peak MiB |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|"
