@@ -46,8 +46,9 @@ pub enum Cells {
     /// Every cell of the grid.
     All,
     /// Only the cells within one cell (on every axis) of material, extinction above zero; the
-    /// others are left at zero. That is every cell a renderer reads when it samples the field
-    /// trilinearly at blocks that hold material, at the field's level or a finer one.
+    /// others are left at zero (or, by a sweep toward a point into a reused buffer, as an
+    /// earlier such sweep left them). That is every cell a renderer reads when it samples the
+    /// field trilinearly at blocks that hold material, at the field's level or a finer one.
     NearMaterial,
 }
 
@@ -109,6 +110,7 @@ fn reach_of(span: (u32, u32), ox: i64, lo: usize, hi: usize) -> (usize, usize) {
 
 /// Per slice `ia` and row `ic` of a sweep's slices, the columns `[lo, hi)` holding material
 /// (`lo >= hi`: none).
+#[derive(Debug)]
 struct Spans {
     data: Vec<(u32, u32)>,
     na: usize,
@@ -144,6 +146,36 @@ impl Spans {
             (lo.saturating_sub(1) as usize, (hi as usize + 1).min(self.nb))
         }
     }
+}
+
+/// A grid's [`Spans`] along each slice axis, computed when a sweep first asks: the sweeps of
+/// a frame share them (a sweep toward a point uses all three axes), and later frames swept
+/// from the same grid reuse them (whoever keeps one must keep it with its grid: it is a pass
+/// over the whole grid to build, a sixth of a warm perspective frame on the pelvis).
+#[derive(Default)]
+pub struct GridSpans([std::sync::OnceLock<Spans>; 3]);
+
+impl GridSpans {
+    fn along(&self, ax: &SliceAxes, sigma: &[f32]) -> &Spans {
+        self.0[ax.a].get_or_init(|| ax.spans(sigma))
+    }
+}
+
+impl std::fmt::Debug for GridSpans {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let built: Vec<bool> = self.0.iter().map(|s| s.get().is_some()).collect();
+        f.debug_struct("GridSpans").field("built", &built).finish()
+    }
+}
+
+/// How a sweep left a depth field's buffer, for a later frame's sweep of the same grid to
+/// reuse it without zeroing: every cell the sweep does not ask for is still zero.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SweepTag {
+    /// An orthographic sweep along this slice axis, for these cells.
+    Along(usize, Cells),
+    /// A sweep toward a point (any point), for these cells.
+    TowardPoint(Cells),
 }
 
 /// The storage layout seen by a sweep along axis `a`: slices of `a`, each with rows of `c` made
@@ -276,19 +308,6 @@ impl SliceAxes {
         self.write_back(buf, ias, grid, cols, |d, s| *d = s);
     }
 
-    /// Writes the non-zero values of the slices `ias` held in `buf` into `grid`, leaving the
-    /// other cells as they are: for sweeps that each give their own cells (all others zero)
-    /// into a grid that starts at zero. Not reading the grid matters: a read-modify-write of
-    /// fresh zeroed pages faults twice a page.
-    fn scatter_nonzero(&self, buf: &[f32], ias: &[usize], grid: &mut [f32]) {
-        let nb = self.dims[self.b];
-        self.write_back(buf, ias, grid, &|_, _| (0, nb), |d, s| {
-            if s != 0.0 {
-                *d = s
-            }
-        });
-    }
-
     fn write_back(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync), put: impl Fn(&mut f32, f32) + Sync) {
         let [d0, d1, _] = self.dims;
         let nb = self.dims[self.b];
@@ -340,7 +359,7 @@ impl SliceAxes {
 /// rows near material are computed, and rays gather only planes' rows that hold material. The
 /// brute-force twin in the tests keeps the `f64`, cell-by-cell form.
 pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells) -> TauField {
-    sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, Vec::new(), false)
+    sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default())
 }
 
 /// Scratch buffers of the sweeps, kept between calls (at most [`POOL_BYTES`]): each frame's
@@ -397,7 +416,7 @@ pub fn slice_axis(toward: DVec3) -> usize {
 /// same `cells` left, and is not zeroed first: such a sweep writes every cell it asks for (zeros included) and nothing else, so the
 /// cells it does not ask for are still the zeros the first of them started from.
 #[allow(clippy::too_many_arguments)]
-pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool) -> TauField {
+pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans) -> TauField {
     let d = toward.to_array();
     let a = slice_axis(toward);
     let ax = SliceAxes::new(a, dims);
@@ -415,7 +434,7 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
     let (ub0, ub1) = ((span * sb).min(0.0).floor() as i64 - 1, (nb as f64 - 1.0 + (span * sb).max(0.0)).ceil() as i64 + 1);
     let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
     let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
-    let spans = ax.spans(sigma);
+    let spans = spans.along(&ax, sigma);
     let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
     let near = near_slices(sb.abs().max(sc.abs()));
     let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
@@ -606,13 +625,19 @@ fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize, usize) {
 /// meet no material are skipped. The brute-force twin in the tests is the cell-by-cell `f64`
 /// form.
 pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells) -> TauField {
-    sweep_toward_point_into(sigma, dims, spacing, eye, cells, Vec::new())
+    sweep_toward_point_into(sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default())
 }
 
-/// [`sweep_toward_point_cells`] into `out`'s memory (its contents do not matter).
-pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>) -> TauField {
+/// [`sweep_toward_point_cells`] into `out`'s memory. Its contents do not matter unless
+/// `clean`: then `out` is what an earlier sweep toward a point (any point) of the same `sigma`
+/// for the same `cells` left, and is not zeroed. Such a sweep writes every cell it asks for,
+/// zeros included (each in the one pyramid of the eye it belongs to; the eye's own cell, in
+/// none, is set to zero), and nothing else, so the cells it does not ask for are still the zeros
+/// the first of them started from. `spans` are `sigma`'s.
+#[allow(clippy::too_many_arguments)]
+pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>, clean: bool, grid_spans: &GridSpans) -> TauField {
     let e = eye.to_array();
-    let mut out = zeroed(out, sigma.len());
+    let mut out = if clean && out.len() == sigma.len() { out } else { zeroed(out, sigma.len()) };
     if sigma.is_empty() {
         return TauField { dims, data: out };
     }
@@ -620,7 +645,7 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
         let ax = SliceAxes::new(a, dims);
         let (b, c) = (ax.b, ax.c);
         let (na, nb, nc) = (dims[a], dims[b], dims[c]);
-        let mut spans: Option<Spans> = None;
+        let mut spans: Option<&Spans> = None;
         for positive in [true, false] {
             // Slices away from the eye, with their distance from it along a, that the pyramid
             // meets: its cross-section at distance delta, |offset| <= delta on b and c, must
@@ -632,7 +657,7 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                 .collect();
             slices.sort_by(|x, y| x.1.total_cmp(&y.1));
             let Some(&(_, far)) = slices.last() else { continue };
-            let spans = spans.get_or_insert_with(|| ax.spans(sigma));
+            let spans = *spans.get_or_insert_with(|| grid_spans.along(&ax, sigma));
             let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
             let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
             // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
@@ -663,6 +688,10 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
             let mut planes = [scratch(nc * BATCH * nb), scratch(nc * BATCH * nb)];
             let mut outb = scratch(nc * BATCH * nb);
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
+            let mut t_of = vec![usize::MAX; na];
+            for (t, &ia) in ia_of.iter().enumerate() {
+                t_of[ia] = t;
+            }
             // The cells of row `ic` of step `t`'s slice in this pyramid and asked for: |db| <=
             // delta (an interval), the pyramid's own among ties, none if |dc| > delta.
             let pyramid_row = |t: usize, ic: usize| -> Option<(usize, usize)> {
@@ -787,11 +816,21 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                         }
                     });
                 }
-                ax.scatter_nonzero(&outb, ias, &mut out);
+                // The pyramid's cells of each row, zeros included (see `clean`).
+                ax.scatter_cols(&outb, ias, &mut out, &|ia, ic| pyramid_row(t_of[ia], ic).unwrap_or((0, 0)));
             }
             let [p0, p1] = planes;
             recycle(pending.into_iter().chain([rays, p0, p1, outb]));
         }
+    }
+    // The eye's own cell, when the eye is at its centre, is in no pyramid (its offset is zero
+    // on every axis).
+    let centre = |k: usize| {
+        let i = (e[k] - 0.5).round();
+        (i >= 0.0 && i < dims[k] as f64 && i + 0.5 - e[k] == 0.0).then_some(i as usize)
+    };
+    if let (Some(x), Some(y), Some(z)) = (centre(0), centre(1), centre(2)) {
+        out[x + dims[0] * (y + dims[1] * z)] = 0.0;
     }
     TauField { dims, data: out }
 }
@@ -890,6 +929,24 @@ pub fn trilinear(data: &[f32], dims: [usize; 3], p: DVec3) -> f64 {
         lerp(lerp(v(i0[0], i0[1], i1[2]), v(i1[0], i0[1], i1[2]), f[0]), lerp(v(i0[0], i1[1], i1[2]), v(i1[0], i1[1], i1[2]), f[0]), f[1]),
         f[2],
     )
+}
+
+#[cfg(test)]
+/// The cells within one cell (on every axis) of material: those [`Cells::NearMaterial`]
+/// promises.
+pub(crate) fn near_material(sigma: &[f32], dims: [usize; 3]) -> Vec<bool> {
+    let mut near = vec![false; sigma.len()];
+    for (i, _) in sigma.iter().enumerate().filter(|(_, &s)| s > 0.0) {
+        let v = [i % dims[0], i / dims[0] % dims[1], i / (dims[0] * dims[1])];
+        for z in v[2].saturating_sub(1)..(v[2] + 2).min(dims[2]) {
+            for y in v[1].saturating_sub(1)..(v[1] + 2).min(dims[1]) {
+                for x in v[0].saturating_sub(1)..(v[0] + 2).min(dims[0]) {
+                    near[x + dims[0] * (y + dims[1] * z)] = true;
+                }
+            }
+        }
+    }
+    near
 }
 
 #[cfg(test)]
@@ -1311,6 +1368,50 @@ mod tests {
             let all = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::All);
             let sparse = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::NearMaterial);
             agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("eye {eye}"));
+        }
+    }
+
+    /// A sweep toward a point into the buffer the previous one left, unzeroed, with the spans
+    /// kept from the first: the same bits as a fresh sweep at every cell it promises (all of
+    /// them with `Cells::All`; with `NearMaterial` those near material, as the others may hold
+    /// an earlier eye's depth: each pyramid computes its rows' bounding runs, which depend on
+    /// its axis), for a run of eyes outside, inside, at a cell's centre (its cell in no
+    /// pyramid) and on a boundary.
+    #[test]
+    fn a_point_sweep_into_the_last_one_s_buffer_is_a_fresh_one() {
+        let dims = [37, 29, 34];
+        let spacing = [1.0, 0.8, 1.3];
+        let sigma = sparse_blobs(dims);
+        let near = near_material(&sigma, dims);
+        let eyes = [
+            DVec3::new(18.0, 14.0, 120.0),
+            // At the centre of cell (9, 8, 9), in material.
+            DVec3::new(9.5, 8.5, 9.5),
+            DVec3::new(-70.0, 20.0, 10.0),
+            DVec3::new(19.3, 13.7, 16.2),
+            DVec3::new(9.0, 8.0, 20.0),
+            DVec3::new(9.3, 8.2, 9.6),
+            DVec3::new(90.0, -40.0, 17.0),
+        ];
+        let centre_cell = 9 + dims[0] * (8 + dims[1] * 9);
+        assert!(near[centre_cell]);
+        for cells in [Cells::NearMaterial, Cells::All] {
+            let spans = GridSpans::default();
+            let mut buf = Vec::new();
+            let mut at_centre = 0.0;
+            for (i, eye) in eyes.into_iter().enumerate() {
+                let fresh = sweep_toward_point_cells(&sigma, dims, spacing, eye, cells);
+                let reused = sweep_toward_point_into(&sigma, dims, spacing, eye, cells, buf, i > 0, &spans);
+                let promised = |k: usize| cells == Cells::All || near[k];
+                let differ = (0..sigma.len()).filter(|&k| promised(k) && fresh.data[k].to_bits() != reused.data[k].to_bits()).count();
+                assert_eq!(differ, 0, "{cells:?}, eye {eye} after {}: cells differ", if i > 0 { format!("{}", eyes[i - 1]) } else { "none".into() });
+                if i == 0 {
+                    // The eye-centre cell held a depth for the eye before (the test's point).
+                    at_centre = reused.data[centre_cell];
+                }
+                buf = reused.data;
+            }
+            assert!(at_centre > 0.0, "{cells:?}: the cell at the next eye's centre has a depth from the first");
         }
     }
 

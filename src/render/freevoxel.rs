@@ -121,7 +121,7 @@ pub struct FrameContext<'a> {
     refined_lights: Vec<Refined>,
     /// How each refined field (view, then lights) was swept: the slice axis and cells of an
     /// orthographic sweep, None for the perspective fan.
-    field_tags: Vec<Option<(usize, crate::model::refine::Cells)>>,
+    field_tags: Vec<Option<crate::model::refine::SweepTag>>,
     /// Orthographic, eye inside: optical depth from the eye plane, over the image.
     near_map: Option<NearMap>,
     ortho_inside: bool,
@@ -153,9 +153,9 @@ impl Refined {
     }
 }
 
-/// A refined depth field's buffer kept from an earlier frame, with the slice axis and cells
-/// of the orthographic sweep that last wrote it (None: written otherwise, or unknown).
-pub type SpareField = (Vec<f32>, Option<(usize, crate::model::refine::Cells)>);
+/// A refined depth field's buffer kept from an earlier frame, with how the sweep that last
+/// wrote it left it (None: unknown).
+pub type SpareField = (Vec<f32>, Option<crate::model::refine::SweepTag>);
 
 /// See [`FrameContext::fast_level`].
 #[derive(Clone, Copy, Debug)]
@@ -426,25 +426,27 @@ impl<'a> FrameContext<'a> {
     /// levels for blocks larger than the cells (as many as the coarsest block rendered needs:
     /// building them costs an exponential per cell, wasted at level 0).
     pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize) {
-        self.refine_reusing(grid, dims, cell, coarse_levels, &mut Vec::new());
+        self.refine_reusing(grid, dims, cell, coarse_levels, &mut Vec::new(), &crate::model::refine::GridSpans::default());
     }
 
     /// [`FrameContext::refine`] writing the fields into buffers of `spare` where it has them:
     /// an earlier frame's, from [`FrameContext::into_fields`], swept from this same `grid`
-    /// (the caller's to ensure; else strip the tags). A buffer tagged with the slice axis and
-    /// cells an orthographic sweep here asks for is used without zeroing.
-    pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<SpareField>) {
-        use crate::model::refine::{slice_axis, sweep_toward_point_into, sweep_true_direction_reusing, Cells};
+    /// (the caller's to ensure; else strip the tags), and `spans` the grid's (the same holds). A
+    /// buffer tagged as a sweep here would leave it is used without zeroing.
+    pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<SpareField>, spans: &crate::model::refine::GridSpans) {
+        use crate::model::refine::{slice_axis, sweep_toward_point_into, sweep_true_direction_reusing, Cells, SweepTag};
         let spacing = self.info.spacing.map(|s| s * cell);
-        // An orthographic sweep takes a buffer it left clean, if there is one.
-        let ortho = |dir: DVec3, cells: Cells, tags: &mut Vec<Option<(usize, Cells)>>, spare: &mut Vec<SpareField>| {
-            let tag = (slice_axis(dir), cells);
-            let (buf, clean) = match spare.iter().position(|f| f.1 == Some(tag)) {
+        // A sweep takes a buffer it left clean, if there is one.
+        let take = |tag: SweepTag, tags: &mut Vec<Option<SweepTag>>, spare: &mut Vec<SpareField>| {
+            tags.push(Some(tag));
+            match spare.iter().position(|f| f.1 == Some(tag)) {
                 Some(k) => (spare.swap_remove(k).0, true),
                 None => (spare.pop().map(|f| f.0).unwrap_or_default(), false),
-            };
-            tags.push(Some(tag));
-            sweep_true_direction_reusing(grid, dims, spacing, dir, cells, buf, clean)
+            }
+        };
+        let ortho = |dir: DVec3, cells: Cells, tags: &mut Vec<Option<SweepTag>>, spare: &mut Vec<SpareField>| {
+            let (buf, clean) = take(SweepTag::Along(slice_axis(dir), cells), tags, spare);
+            sweep_true_direction_reusing(grid, dims, spacing, dir, cells, buf, clean, spans)
         };
         let mut tags = Vec::new();
         // Blocks read the field where their material is (and trilinearly around it), but with
@@ -453,9 +455,8 @@ impl<'a> FrameContext<'a> {
         let field = match self.fixed_view {
             Some((dir, _)) => ortho(dir, view_cells, &mut tags, spare),
             None => {
-                tags.push(None);
-                let buf = spare.pop().map(|f| f.0).unwrap_or_default();
-                sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buf)
+                let (buf, clean) = take(SweepTag::TowardPoint(view_cells), &mut tags, spare);
+                sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buf, clean, spans)
             }
         };
         self.refined = Some((Refined::new(field, grid, coarse_levels), cell));
@@ -807,27 +808,33 @@ mod tests {
             })
             .collect();
         let opts = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
-        let views = [(20.0, 30.0, None), (28.0, 24.0, None), (85.0, 10.0, None), (40.0, 15.0, Some(40.0)), (15.0, 35.0, None)];
+        let views = [(20.0, 30.0, None), (28.0, 24.0, None), (85.0, 10.0, None), (40.0, 15.0, Some(40.0)), (70.0, 25.0, Some(30.0)), (15.0, 35.0, None)];
+        let near = crate::model::refine::near_material(&grid, info.dims);
         let mut spare: Vec<SpareField> = Vec::new();
-        let mut reused_clean = 0;
-        for (az, el, persp) in views {
+        // The grid's spans, kept across the frames as the pipeline keeps them.
+        let spans = crate::model::refine::GridSpans::default();
+        let mut reused_clean = Vec::new();
+        for (i, (az, el, persp)) in views.into_iter().enumerate() {
             let cam = Camera::orbit(&info, az, el, 1.0, persp, 48, 48);
-            if persp.is_none() {
-                let mut probe = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
-                probe.refine(&grid, info.dims, 1.0, 0);
-                let tag = probe.field_tags[0];
-                reused_clean += spare.iter().filter(|f| f.1 == tag).count().min(1);
+            let mut probe = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+            probe.refine(&grid, info.dims, 1.0, 0);
+            let tag = probe.field_tags[0];
+            if spare.iter().any(|f| f.1 == tag) {
+                reused_clean.push(i);
             }
             let mut ctx = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
-            ctx.refine_reusing(&grid, info.dims, 1.0, 0, &mut spare);
+            ctx.refine_reusing(&grid, info.dims, 1.0, 0, &mut spare, &spans);
             let mut fresh = FrameContext::for_volume(&info, &cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
             fresh.refine(&grid, info.dims, 1.0, 0);
             let (a, b) = (&ctx.refined.as_ref().unwrap().0.levels[0].data, &fresh.refined.as_ref().unwrap().0.levels[0].data);
-            assert!(a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits()), "view {az},{el}: a reused field differs from a fresh one");
+            // The cells a frame reads: near material (a reused perspective buffer may hold an
+            // earlier eye's depths elsewhere; an orthographic one holds zeros there).
+            let read = |k: usize| persp.is_none() || near[k];
+            assert!((0..a.len()).all(|k| !read(k) || a[k].to_bits() == b[k].to_bits()), "view {az},{el}: a reused field differs from a fresh one");
             spare = ctx.into_fields();
             assert_eq!(spare.len(), 1);
         }
-        assert_eq!(reused_clean, 1, "the second view (the first one's axis) reuses its field unzeroed, and no other");
+        assert_eq!(reused_clean, [1, 4], "the second view (the first one's axis) and the second perspective view reuse their fields unzeroed, and no other");
     }
 
     #[test]

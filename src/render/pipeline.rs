@@ -256,10 +256,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         // Kept fields say how they were swept only from the grid they were swept from.
         if !spare.fields_grid.as_ref().is_some_and(|g| Arc::ptr_eq(g, &grid)) {
             spare.fields.iter_mut().for_each(|f| f.1 = None);
+            spare.spans = Default::default();
         }
         // Blocks of level L take field level L - l: build as many as the coarsest needs.
         let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
-        ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), &mut spare.fields);
+        ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), &mut spare.fields, &spare.spans);
         swept_from = Some(grid);
         seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
@@ -523,6 +524,9 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         seconds_render: t1.elapsed().as_secs_f64(),
     };
     kept.fields = ctx.into_fields();
+    if swept_from.is_some() {
+        kept.spans = std::mem::take(&mut spare.spans);
+    }
     kept.fields_grid = swept_from;
     source.keep_buffers(kept);
     Ok((film, stats))

@@ -63,6 +63,8 @@ pub struct Buffers {
     /// that no other grid can take its place in memory while the tags refer to it).
     pub fields: Vec<crate::render::freevoxel::SpareField>,
     pub fields_grid: Option<Arc<Vec<f32>>>,
+    /// That grid's spans along each slice axis, built by the first sweep that asked.
+    pub spans: crate::model::refine::GridSpans,
     /// Films: the workers' zeroed by the merge, the result handed back as it was
     /// (`Film::reusing` zeroes what is not).
     pub films: Vec<Vec<u64>>,
