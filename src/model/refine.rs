@@ -715,7 +715,17 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
             for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
                 let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
                 let t0 = bi * BATCH;
-                ax.gather(sigma, ias, 1.0, cur);
+                // Only the columns of each row that taps can read: its material and one column
+                // either side (a tap's two samples straddle the span's ends; rows without
+                // material are never read).
+                ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
+                    let (l, h) = span_of(ia, ic);
+                    if l < h {
+                        ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
+                    } else {
+                        (0, 0)
+                    }
+                });
                 // Each slice stands for the slab of one cell around it; the first one also for
                 // the stretch between the eye and its slab when the eye is inside the volume's
                 // span along a (the extinction there taken as this slice's).
@@ -756,17 +766,19 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                     let [ahead, own] = pending.get_disjoint_mut([tn % (near_max + 1), t % (near_max + 1)]).expect("near_max >= 1: two slots");
                     let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
                     ahead.par_chunks_mut(nb).zip(outb.par_chunks_mut(BATCH * nb)).enumerate().with_min_len(8).for_each(|(ic, (far_row, rows))| {
+                        // Each row is written and read only over its pyramid's cells.
                         if let Some((tb, tc)) = &far_taps {
-                            far_row.fill(0.0);
                             if let Some((lo, hi)) = pyramid_row(tn, ic) {
+                                far_row[lo..hi].fill(0.0);
                                 add_taps(far_row, lo, hi, |y| Some((&rays_now[y * rb..(y + 1) * rb], 0, rb as u32)), tc[ic], tb);
                             }
                         }
                         let row = &mut rows[kk * nb..(kk + 1) * nb];
-                        row.fill(0.0);
                         let Some((lo, hi)) = pyramid_row(t, ic) else { return };
                         if t >= near_max {
                             row[lo..hi].copy_from_slice(&own[ic * nb + lo..ic * nb + hi]);
+                        } else {
+                            row[lo..hi].fill(0.0);
                         }
                         for j in 1..=near {
                             // Rows of the plane without material add nothing.
