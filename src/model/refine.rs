@@ -255,16 +255,10 @@ impl SliceAxes {
         Spans { data: spans, na, nb, nc }
     }
 
-    /// Copies the slices `ias` (at most [`BATCH`]) of `grid`, times `scale`, into `buf` laid
-    /// out row-major as `[c][k][b]` (row `ic` of the `k`-th slice at `(ic * BATCH + k) * nb`).
-    fn gather(&self, grid: &[f32], ias: &[usize], scale: f32, buf: &mut [f32]) {
-        let nb = self.dims[self.b];
-        self.gather_cols(grid, ias, scale, buf, &|_, _| (0, nb));
-    }
-
-    /// [`SliceAxes::gather`] of the columns `cols(ia, ic)` of each row only (the rest of `buf`
-    /// is left as it was); with the x-slices' transposed layout, of the union of the batch's
-    /// columns in each row.
+    /// Copies the columns `cols(ia, ic)` of each row of the slices `ias` (at most [`BATCH`]) of
+    /// `grid`, times `scale`, into `buf` laid out row-major as `[c][k][b]` (row `ic` of the
+    /// `k`-th slice at `(ic * BATCH + k) * nb`); the rest of `buf` is left as it was. With the
+    /// x-slices' transposed layout, the union of the batch's columns in each row.
     fn gather_cols(&self, grid: &[f32], ias: &[usize], scale: f32, buf: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync)) {
         let [d0, d1, _] = self.dims;
         let nb = self.dims[self.b];
@@ -302,7 +296,7 @@ impl SliceAxes {
     }
 
     /// Writes the columns `cols(ia, ic)` of each row of the slices `ias` held in `buf` (laid
-    /// out as [`SliceAxes::gather`] makes) into `grid`: into a grid that starts at zero, from
+    /// out as [`SliceAxes::gather_cols`] makes) into `grid`: into a grid that starts at zero, from
     /// rows that are zero elsewhere.
     fn scatter_cols(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync)) {
         self.write_back(buf, ias, grid, cols, |d, s| *d = s);
@@ -367,7 +361,7 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
 /// core (about 3000 a warm bonsai frame at 512^2). Their contents never matter: [`scratch`]
 /// zeroes what it hands out.
 static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
-const POOL_BYTES: usize = 64 << 20;
+const POOL_BYTES: usize = 256 << 20;
 
 /// `n` zeros in the smallest pooled buffer that holds them, else a fresh one.
 fn scratch(n: usize) -> Vec<f32> {
@@ -861,28 +855,27 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
 /// no material get 0: no block reads them (a block with light has material, and blocks of a
 /// coarser level read their own cell's centre), so only cells with material cost an
 /// exponential. Stops at a single cell, or after `max_levels` levels.
-pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauField> {
-    // Per cell of the level being built: (sum of weight * transmittance, sum of weight); each
-    // level from the one below, planes of the new level in parallel, children added in
-    // storage order.
-    // `at(i)` gives cell i's pair, or None without material; `empty_row(i)` whether the row
-    // starting at cell i has none (rows of empty space are skipped whole).
-    fn halve(dims: [usize; 3], at: impl Fn(usize) -> Option<[f32; 2]> + Sync, empty_row: impl Fn(usize) -> bool + Sync) -> ([usize; 3], Vec<[f32; 2]>) {
+/// `spans` are `sigma`'s (the first halving reads only its rows' material); the levels'
+/// buffers come from the sweeps' pool ([`recycle_field`] hands them back).
+pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize, spans: &GridSpans) -> Vec<TauField> {
+    // Per cell of the level being built: (sum of weight * transmittance, sum of weight), as
+    // pairs; each level from the one below, planes of the new level in parallel, children
+    // added in storage order. `at(i)` gives cell i's pair, or None without material;
+    // `cols(y, z)` the columns of row (y, z) that may have some (rows of empty space are
+    // skipped whole).
+    fn halve(dims: [usize; 3], at: impl Fn(usize) -> Option<[f32; 2]> + Sync, cols: impl Fn(usize, usize) -> (usize, usize) + Sync) -> ([usize; 3], Vec<f32>) {
         let nd = dims.map(|n| n.div_ceil(2));
-        let mut next = vec![[0f32; 2]; nd[0] * nd[1] * nd[2]];
-        next.par_chunks_mut(nd[0] * nd[1]).enumerate().for_each(|(z2, plane)| {
+        let mut next = scratch(2 * nd[0] * nd[1] * nd[2]);
+        next.par_chunks_mut(2 * nd[0] * nd[1]).enumerate().for_each(|(z2, plane)| {
             for z in 2 * z2..(2 * z2 + 2).min(dims[2]) {
                 for y in 0..dims[1] {
+                    let (lo, hi) = cols(y, z);
                     let row = dims[0] * (y + dims[1] * z);
-                    if empty_row(row) {
-                        continue;
-                    }
-                    let out = &mut plane[nd[0] * (y / 2)..][..nd[0]];
-                    for x in 0..dims[0] {
+                    let out = &mut plane[2 * nd[0] * (y / 2)..][..2 * nd[0]];
+                    for x in lo..hi {
                         if let Some(a) = at(row + x) {
-                            let n = &mut out[x / 2];
-                            n[0] += a[0];
-                            n[1] += a[1];
+                            out[2 * (x / 2)] += a[0];
+                            out[2 * (x / 2) + 1] += a[1];
                         }
                     }
                 }
@@ -890,21 +883,47 @@ pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize) -> Vec<TauFie
         });
         (nd, next)
     }
-    let finish = |dims: [usize; 3], acc: &[[f32; 2]]| TauField { dims, data: acc.par_iter().map(|a| if a[1] > 0.0 { -(a[0] / a[1]).max(1e-30).ln() } else { 0.0 }).collect() };
+    let finish = |dims: [usize; 3], acc: &[f32]| {
+        let mut data = scratch(dims[0] * dims[1] * dims[2]);
+        data.par_iter_mut().zip(acc.par_chunks_exact(2)).for_each(|(d, a)| *d = if a[1] > 0.0 { -(a[0] / a[1]).max(1e-30).ln() } else { 0.0 });
+        TauField { dims, data }
+    };
     let mut levels = Vec::new();
     if field.dims.iter().all(|&n| n <= 1) || max_levels == 0 {
         return levels;
     }
-    let n0 = field.dims[0];
-    let (mut dims, mut acc) = halve(field.dims, |i| (sigma[i] > 0.0).then(|| [sigma[i] * (-field.data[i]).exp(), sigma[i]]), |i| sigma[i..i + n0].iter().all(|&s| s <= 0.0));
+    let z_spans = spans.along(&SliceAxes::new(2, field.dims), sigma);
+    let (mut dims, mut acc) = halve(
+        field.dims,
+        |i| (sigma[i] > 0.0).then(|| [sigma[i] * (-field.data[i]).exp(), sigma[i]]),
+        |y, z| {
+            let (lo, hi) = z_spans.of(z, y);
+            (lo as usize, hi.max(lo) as usize)
+        },
+    );
     levels.push(finish(dims, &acc));
     while dims.iter().any(|&n| n > 1) && levels.len() < max_levels {
         let below = acc;
         let n = dims[0];
-        (dims, acc) = halve(dims, |i| (below[i][1] > 0.0).then_some(below[i]), |i| below[i..i + n].iter().all(|a| a[1] <= 0.0));
+        let d = dims;
+        (dims, acc) = halve(dims, |i| (below[2 * i + 1] > 0.0).then(|| [below[2 * i], below[2 * i + 1]]), |y, z| {
+            let row = n * (y + d[1] * z);
+            if below[2 * row..2 * (row + n)].chunks_exact(2).all(|a| a[1] <= 0.0) {
+                (0, 0)
+            } else {
+                (0, n)
+            }
+        });
+        recycle([below]);
         levels.push(finish(dims, &acc));
     }
+    recycle([acc]);
     levels
+}
+
+/// Hands a field's buffer back to the sweeps' pool (for a coarser level's, every frame).
+pub fn recycle_field(field: TauField) {
+    recycle([field.data]);
 }
 
 impl TauField {
@@ -1553,22 +1572,22 @@ mod tests {
         // Two cells: an opaque-ish front (tau 0) and a back behind it (tau 4), equal material:
         // the pair's level keeps the mean light, (1 + e^-4) / 2, not e^-2.
         let field = TauField { dims: [2, 1, 1], data: vec![0.0, 4.0] };
-        let levels = coarsen(&field, &[1.0, 1.0], usize::MAX);
+        let levels = coarsen(&field, &[1.0, 1.0], usize::MAX, &GridSpans::default());
         assert_eq!(levels.len(), 1);
         let t = (-(levels[0].data[0] as f64)).exp();
         assert!((t - (1.0 + (-4f64).exp()) / 2.0).abs() < 1e-6, "{t}");
         // Material only in the back cell: its transmittance alone.
-        let levels = coarsen(&field, &[0.0, 2.0], usize::MAX);
+        let levels = coarsen(&field, &[0.0, 2.0], usize::MAX, &GridSpans::default());
         assert!((levels[0].data[0] - 4.0).abs() < 1e-5);
         // Odd dims round up and end at one cell.
         let f = TauField { dims: [5, 3, 1], data: vec![1.0; 15] };
         let mut sigma = [0.0; 15];
         sigma[14] = 0.5;
-        let l = coarsen(&f, &sigma, usize::MAX);
+        let l = coarsen(&f, &sigma, usize::MAX, &GridSpans::default());
         assert_eq!(l.iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1], [1, 1, 1]]);
         // As many levels as asked for, the same ones.
-        assert_eq!(coarsen(&f, &sigma, 2).iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1]]);
-        assert!(coarsen(&f, &sigma, 0).is_empty());
+        assert_eq!(coarsen(&f, &sigma, 2, &GridSpans::default()).iter().map(|l| l.dims).collect::<Vec<_>>(), vec![[3, 2, 1], [2, 1, 1]]);
+        assert!(coarsen(&f, &sigma, 0, &GridSpans::default()).is_empty());
         // The cells over the material (the last one) keep its depth; the others, never read,
         // are 0.
         for lv in &l {

@@ -135,9 +135,9 @@ struct Refined {
 }
 
 impl Refined {
-    fn new(field: crate::model::refine::TauField, sigma: &[f32], coarse_levels: usize) -> Refined {
+    fn new(field: crate::model::refine::TauField, sigma: &[f32], coarse_levels: usize, spans: &crate::model::refine::GridSpans) -> Refined {
         let mut levels = vec![];
-        let coarse = crate::model::refine::coarsen(&field, sigma, coarse_levels);
+        let coarse = crate::model::refine::coarsen(&field, sigma, coarse_levels, spans);
         levels.push(field);
         levels.extend(coarse);
         Refined { levels }
@@ -459,15 +459,22 @@ impl<'a> FrameContext<'a> {
                 sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buf, clean, spans)
             }
         };
-        self.refined = Some((Refined::new(field, grid, coarse_levels), cell));
-        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(ortho(d, Cells::NearMaterial, &mut tags, spare), grid, coarse_levels)).collect();
+        self.refined = Some((Refined::new(field, grid, coarse_levels, spans), cell));
+        self.refined_lights = self.light_index_dir.iter().map(|&d| Refined::new(ortho(d, Cells::NearMaterial, &mut tags, spare), grid, coarse_levels, spans)).collect();
         self.field_tags = tags;
     }
 
     /// The finest level of each refined field (view, then lights) with how it was swept, for a
     /// later frame's [`FrameContext::refine_reusing`] from the same grid.
     pub fn into_fields(self) -> Vec<SpareField> {
-        let fields = self.refined.into_iter().map(|(r, _)| r).chain(self.refined_lights).filter_map(|r| r.levels.into_iter().next()).map(|f| f.data);
+        // The coarser levels' buffers go back to the sweeps' pool.
+        let fields = self.refined.into_iter().map(|(r, _)| r).chain(self.refined_lights).filter_map(|r| {
+            let mut levels = r.levels.into_iter();
+            let first = levels.next();
+            levels.for_each(crate::model::refine::recycle_field);
+            first
+        });
+        let fields = fields.map(|f| f.data);
         fields.zip(self.field_tags).collect()
     }
 
