@@ -148,7 +148,7 @@ impl Spans {
     }
 }
 
-/// A grid's [`Spans`] along each slice axis, computed when a sweep first asks: the sweeps of
+/// A grid's spans (per slice and row, the columns holding material) along each slice axis, computed when a sweep first asks: the sweeps of
 /// a frame share them (a sweep toward a point uses all three axes), and later frames swept
 /// from the same grid reuse them (whoever keeps one must keep it with its grid: it is a pass
 /// over the whole grid to build, a sixth of a warm perspective frame on the pelvis).
