@@ -119,8 +119,8 @@ pub struct FrameContext<'a> {
     refined: Option<(Refined, f64)>,
     /// Per light, the refined optical depth toward it (same cells).
     refined_lights: Vec<Refined>,
-    /// How each refined field (view, then lights) was swept: the slice axis and cells of an
-    /// orthographic sweep, None for the perspective fan.
+    /// How each refined field (view, then lights) was swept, so that a later frame can reuse
+    /// its buffer unzeroed.
     field_tags: Vec<Option<crate::model::refine::SweepTag>>,
     /// Orthographic, eye inside: optical depth from the eye plane, over the image.
     near_map: Option<NearMap>,
