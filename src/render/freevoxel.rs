@@ -532,7 +532,7 @@ impl<'a> FrameContext<'a> {
             Some(sh) => sh,
             None => Shape::of(screen_cov(cam, centre, level.v)),
         };
-        let footprint = Footprint { cx: px, cy: py, shape };
+        let footprint = Footprint::at(px, py, shape);
         if !footprint.touches(cam.width, cam.height) {
             return FastSplat::Off;
         }
@@ -594,7 +594,7 @@ impl<'a> FrameContext<'a> {
                 Some(sh) => *sh,
                 None => Shape::of(screen_cov(cam, centre, v)),
             };
-            let footprint = Footprint { cx: px, cy: py, shape };
+            let footprint = Footprint::at(px, py, shape);
             if !footprint.touches(cam.width, cam.height) {
                 return None;
             }

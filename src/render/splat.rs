@@ -156,31 +156,39 @@ impl Shape {
     }
 }
 
-/// A projected footprint: centre in continuous pixel coordinates and its shape.
+/// A projected footprint: centre in continuous pixel coordinates and its shape, with the pixel
+/// rectangle of its cutoff box computed once (every use of a splat asks for it).
 #[derive(Clone, Copy, Debug)]
 pub struct Footprint {
     pub cx: f64,
     pub cy: f64,
     pub shape: Shape,
+    ext: (i64, i64, i64, i64),
 }
 
 impl Footprint {
     /// At `(cx, cy)` with covariance `cov` ([xx, xy, yy], pixels^2).
     pub fn new(cx: f64, cy: f64, cov: [f64; 3]) -> Footprint {
-        Footprint { cx, cy, shape: Shape::of(cov) }
+        Footprint::at(cx, cy, Shape::of(cov))
+    }
+
+    /// At `(cx, cy)` with a shape computed before (shared by many footprints).
+    #[inline]
+    pub fn at(cx: f64, cy: f64, shape: Shape) -> Footprint {
+        let (ex, ey) = (shape.ex, shape.ey);
+        // Pixel i has its centre at i + 0.5.
+        let x0 = ceil_i64(cx - ex - 0.5);
+        let x1 = floor_i64(cx + ex - 0.5) + 1;
+        let y0 = ceil_i64(cy - ey - 0.5);
+        let y1 = floor_i64(cy + ey - 0.5) + 1;
+        Footprint { cx, cy, shape, ext: (x0, x1, y0, y1) }
     }
 
     /// Pixel rectangle `[x0, x1) x [y0, y1)` of centres within the cutoff (may lie partly
     /// outside the image).
     #[inline]
     pub fn extent(&self) -> (i64, i64, i64, i64) {
-        let (ex, ey) = (self.shape.ex, self.shape.ey);
-        // Pixel i has its centre at i + 0.5.
-        let x0 = ceil_i64(self.cx - ex - 0.5);
-        let x1 = floor_i64(self.cx + ex - 0.5) + 1;
-        let y0 = ceil_i64(self.cy - ey - 0.5);
-        let y1 = floor_i64(self.cy + ey - 0.5) + 1;
-        (x0, x1, y0, y1)
+        self.ext
     }
 
     /// Whether any part of the footprint can touch a `width x height` image.
@@ -216,7 +224,8 @@ pub struct Scratch {
 /// instead of an exp; the quadratic form for the cutoff test follows by two additions. The
 /// rows' first weights and ratios follow the same recurrences down the columns (six exps a
 /// splat, not two a row); rows restart from an exact exp every ROW_RESTART rows, so the
-/// relative error stays near 1e-14.
+/// relative error stays near 1e-13 (after k rows the row's first weight carries about k^2/2
+/// roundings: 128 for k = 16). Footprints of up to 16 rows, the usual ones, take three exps.
 #[inline]
 fn weights(fp: &Footprint, s: &mut Scratch) -> f64 {
     let sh = &fp.shape;
@@ -225,11 +234,14 @@ fn weights(fp: &Footprint, s: &mut Scratch) -> f64 {
         return 0.0;
     }
     let cols = (x1 - x0) as usize;
-    s.weights.clear();
-    s.weights.resize(cols * (y1 - y0) as usize, 0.0);
+    let n = cols * (y1 - y0) as usize;
+    // Every weight of the box is written below: grow without clearing.
+    if s.weights.len() < n {
+        s.weights.resize(n, 0.0);
+    }
     let [ia, ib, ic] = sh.inv;
     let cut2 = CUTOFF * CUTOFF;
-    const ROW_RESTART: i64 = 4;
+    const ROW_RESTART: i64 = 16;
     let step = sh.step;
     let dx0 = x0 as f64 + 0.5 - fp.cx;
     // Per row: w0(y + 1) / w0(y) = exp(-0.5 * (2 ib dx0 + ic (2 dy + 1))), itself changing by
@@ -237,7 +249,7 @@ fn weights(fp: &Footprint, s: &mut Scratch) -> f64 {
     let (col_step, ratio_step) = (sh.col_step, sh.ratio_step);
     let (mut w_row, mut w_row_ratio, mut ratio_row) = (0.0, 0.0, 0.0);
     let mut total = 0.0;
-    for (row, y) in s.weights.chunks_exact_mut(cols).zip(y0..y1) {
+    for (row, y) in s.weights[..n].chunks_exact_mut(cols).zip(y0..y1) {
         let dy = y as f64 + 0.5 - fp.cy;
         let q0 = ia * dx0 * dx0 + 2.0 * ib * dx0 * dy + ic * dy * dy;
         if (y - y0) % ROW_RESTART == 0 {
@@ -449,9 +461,13 @@ mod tests {
 
     #[test]
     fn recurrent_weights_match_a_direct_exp_per_pixel() {
-        // Round, elongated and tilted footprints, small and large, at odd sub-pixel centres.
+        // Round, elongated and tilted footprints, small and large, at odd sub-pixel centres;
+        // tall ones run through several row restarts (47 and 139 rows).
         let mut scratch = Scratch::default();
-        for (k, cov) in [[0.3, 0.0, 0.3], [1.7, 0.4, 0.9], [6.0, -5.2, 5.0], [0.05, 0.0, 0.05], [12.0, 3.0, 2.0], [2.0, 1.9, 2.0]].into_iter().enumerate() {
+        for (k, cov) in [[0.3, 0.0, 0.3], [1.7, 0.4, 0.9], [6.0, -5.2, 5.0], [0.05, 0.0, 0.05], [12.0, 3.0, 2.0], [2.0, 1.9, 2.0], [1.0, 0.3, 60.0], [30.0, -20.0, 540.0]]
+            .into_iter()
+            .enumerate()
+        {
             let fp = Footprint::new(20.37 + k as f64 * 0.11, 19.81 - k as f64 * 0.07, cov);
             let [a, b, c] = cov;
             let det = a * c - b * b;
@@ -464,13 +480,13 @@ mod tests {
             };
             let total: f64 = (y0..y1).flat_map(|y| (x0..x1).map(move |x| (x, y))).map(|(x, y)| direct(x, y)).sum();
             let mut got = std::collections::HashMap::new();
-            for_each_weight(&fp, 64, 64, &mut scratch, |i, w| {
+            for_each_weight(&fp, 256, 256, &mut scratch, |i, w| {
                 got.insert(i, w);
             });
             for y in y0..y1 {
                 for x in x0..x1 {
                     let want = direct(x, y) / total;
-                    let g = got.get(&(x as usize + 64 * y as usize)).copied().unwrap_or(0.0);
+                    let g = if (0..256).contains(&x) && (0..256).contains(&y) { got.get(&(x as usize + 256 * y as usize)).copied().unwrap_or(0.0) } else { continue };
                     assert!((g - want).abs() <= 1e-12 * want.max(1e-300) + 1e-300, "{cov:?} at ({x}, {y}): {g} vs {want}");
                 }
             }
