@@ -474,8 +474,12 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
             let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
             ahead.par_chunks_mut(nb).zip(outb.par_chunks_mut(BATCH * nb)).enumerate().with_min_len(8).for_each(|(ic, (far_row, rows))| {
                 if let Some((ia_n, (ox, oy, w))) = far_ahead {
-                    far_row.fill(0.0);
+                    // Only the cells asked for are read back from the slot (at step t + near,
+                    // the same slice's cells): clear those, not the row.
                     let (lo, hi) = wanted(ia_n, ic);
+                    if lo < hi {
+                        far_row[lo..hi].fill(0.0);
+                    }
                     for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
                         let y = ic as i64 + oy + dy;
                         if y >= 0 && y < rc as i64 && lo < hi {
@@ -484,13 +488,15 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
                     }
                 }
                 let row = &mut rows[k * nb..(k + 1) * nb];
-                row.fill(0.0);
                 let (lo, hi) = wanted(ia, ic);
                 if lo >= hi {
                     return;
                 }
+                // Only these cells are written back (`scatter_cols`).
                 if t >= near {
                     row[lo..hi].copy_from_slice(&own[ic * nb + lo..ic * nb + hi]);
+                } else {
+                    row[lo..hi].fill(0.0);
                 }
                 for &(tj, (ox, oy, w)) in &nears {
                     for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
