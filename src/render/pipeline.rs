@@ -260,7 +260,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         }
         // Blocks of level L take field level L - l: build as many as the coarsest needs.
         let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
-        ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), &mut spare.fields, &spare.spans);
+        // On a thread of the pool: the sweeps' hundreds of parallel steps then fork and join
+        // among its threads, instead of each being injected from outside and the caller woken
+        // when it ends (two futex round trips a step).
+        let (fields, spans) = (&mut spare.fields, &spare.spans);
+        rayon::scope(|_| ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), fields, spans));
         swept_from = Some(grid);
         seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
