@@ -157,7 +157,8 @@ impl Shape {
 }
 
 /// A projected footprint: centre in continuous pixel coordinates and its shape, with the pixel
-/// rectangle of its cutoff box computed once (every use of a splat asks for it).
+/// rectangle of its cutoff box computed once (every use of a splat asks for it); built by
+/// [`Footprint::at`] or [`Footprint::new`], read-only after.
 #[derive(Clone, Copy, Debug)]
 pub struct Footprint {
     pub cx: f64,
@@ -222,8 +223,8 @@ pub struct Scratch {
 /// Along a row the exponent is a quadratic in x, so each weight is the previous one times a
 /// ratio that itself changes by the constant factor exp(-ia): two multiplications a pixel
 /// instead of an exp; the quadratic form for the cutoff test follows by two additions. The
-/// rows' first weights and ratios follow the same recurrences down the columns (six exps a
-/// splat, not two a row); rows restart from an exact exp every ROW_RESTART rows, so the
+/// rows' first weights and ratios follow the same recurrences down the columns (three exps a
+/// restart, not two a row); rows restart from an exact exp every ROW_RESTART rows, so the
 /// relative error stays near 1e-13 (after k rows the row's first weight carries about k^2/2
 /// roundings: 128 for k = 16). Footprints of up to 16 rows, the usual ones, take three exps.
 #[inline]
