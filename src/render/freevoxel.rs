@@ -153,6 +153,26 @@ impl Refined {
     }
 }
 
+/// Where a block of `scale` voxels centred at index point `p` reads a depth field swept on
+/// cells of `cell` voxels, toward unit index direction `toward` (the eye's or a light's).
+///
+/// A cell's depth counts the cells in front of it and none of its own extinction, as a block's
+/// must (its own is in its opacity): at the cell's own level, its own point. A block finer than
+/// the cells sits inside one, and the part of that cell in front of it shadows it: the depth a
+/// cell holds is the continuous depth half a slice step toward the eye from its centre, so a
+/// finer block reads the field half the difference of the two slice steps away from `toward`
+/// (interpolated between cells as before). Without it a field swept on a coarser grid than the
+/// blocks (volumes over `REFINE_MAX_CELLS` voxels at level 0) lost most of the shadow of
+/// structures thinner than a cell (bonsai at level 0 on a level-1 grid: 24.9 dB against 37.2).
+#[inline]
+pub fn fine_sample_point(p: DVec3, scale: f64, cell: f64, toward: DVec3) -> DVec3 {
+    let m = toward.x.abs().max(toward.y.abs()).max(toward.z.abs());
+    if scale >= cell || !(m > 0.0) {
+        return p;
+    }
+    p - toward * ((cell - scale) * 0.5 / m)
+}
+
 /// A refined depth field's buffer kept from an earlier frame, with how the sweep that last
 /// wrote it left it (None: unknown).
 pub type SpareField = (Vec<f32>, Option<crate::model::refine::SweepTag>);
@@ -484,7 +504,17 @@ impl<'a> FrameContext<'a> {
     #[inline]
     pub fn refined_view_tau(&self, centre: DVec3, scale: f64) -> Option<f64> {
         match &self.refined {
-            Some((field, cell)) if !self.ortho_inside => Some(field.sample(centre, scale, *cell)),
+            Some((field, cell)) if !self.ortho_inside => {
+                let toward = match &self.fixed_view {
+                    Some((d, _)) => *d,
+                    None => {
+                        let info = self.info;
+                        let world = DVec3::new(info.origin[0] + centre.x * info.spacing[0], info.origin[1] + centre.y * info.spacing[1], info.origin[2] + centre.z * info.spacing[2]);
+                        to_index_dir(info, self.camera.toward_viewer(world))
+                    }
+                };
+                Some(field.sample(fine_sample_point(centre, scale, *cell, toward), scale, *cell))
+            }
             _ => None,
         }
     }
@@ -617,7 +647,7 @@ impl<'a> FrameContext<'a> {
         };
         let tau_view = match (oracle, &self.refined) {
             (None, Some((field, cell))) => {
-                let t = b.view_tau.unwrap_or_else(|| field.sample(b.centre, b.scale, *cell));
+                let t = b.view_tau.unwrap_or_else(|| field.sample(fine_sample_point(b.centre, b.scale, *cell, view_dir), b.scale, *cell));
                 if self.ortho_inside {
                     // Subtract what lies beyond the eye plane, if the plane point is inside.
                     let q = to_index_pos(info, centre - cam.forward * z);
@@ -664,7 +694,7 @@ impl<'a> FrameContext<'a> {
             self.opts.lighting.shade(b.colour, b.normal, |li| {
                 let t = match (oracle, self.refined_lights.get(li), &self.refined) {
                     (Some(march), _, _) => march(b.centre, self.light_index_dir[li], f64::INFINITY),
-                    (None, Some(field), Some((_, cell))) => field.sample(b.centre, b.scale, *cell),
+                    (None, Some(field), Some((_, cell))) => field.sample(fine_sample_point(b.centre, b.scale, *cell, self.light_index_dir[li]), b.scale, *cell),
                     (None, _, _) => self.light_weights[li].tau(tau),
                 };
                 (-t).exp()
@@ -790,6 +820,59 @@ pub fn render(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions, order: Opti
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn finer_blocks_read_a_coarse_field_half_a_step_behind_and_see_the_shadow_of_their_own_cell() {
+        // A dense sheet one voxel thick in front of fainter material, seen obliquely: the depth
+        // of each material voxel swept on the voxels is the truth; swept on cells of 2 voxels
+        // (the mean extinction of 8) and read at the voxel's own point, it misses part of the
+        // sheet in front of it within its cell; read half a step behind, the mean error is
+        // smaller (by about a sixth here: the coarse cells still smear the sheet).
+        let n = 32;
+        let mut sigma = vec![0f32; n * n * n];
+        let at = |x: usize, y: usize, z: usize| x + n * (y + n * z);
+        for z in 4..28 {
+            for y in 4..28 {
+                sigma[at(11, y, z)] = 3.0;
+                for x in 12..16 {
+                    sigma[at(x, y, z)] = 0.2;
+                }
+            }
+        }
+        let m = n / 2;
+        let mut coarse = vec![0f32; m * m * m];
+        for z in 0..n {
+            for y in 0..n {
+                for x in 0..n {
+                    coarse[x / 2 + m * (y / 2 + m * (z / 2))] += sigma[at(x, y, z)] / 8.0;
+                }
+            }
+        }
+        for toward in [DVec3::new(-1.0, 0.3, 0.2), DVec3::new(-1.0, -0.6, 0.5), DVec3::new(-0.7, 0.7, 0.1)] {
+            let toward = toward.normalize();
+            let fine = crate::model::refine::sweep_true_direction(&sigma, [n; 3], [1.0; 3], toward);
+            let field = crate::model::refine::sweep_true_direction(&coarse, [m; 3], [2.0; 3], toward);
+            let (mut plain, mut shifted, mut count) = (0.0, 0.0, 0);
+            for z in 8..24 {
+                for y in 8..24 {
+                    for x in 11..16 {
+                        let p = DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5);
+                        let truth = fine.data[at(x, y, z)] as f64;
+                        plain += (field.sample(p / 2.0) - truth).abs();
+                        shifted += (field.sample(fine_sample_point(p, 1.0, 2.0, toward) / 2.0) - truth).abs();
+                        count += 1;
+                    }
+                }
+            }
+            let (plain, shifted) = (plain / count as f64, shifted / count as f64);
+            assert!(shifted < 0.9 * plain, "{toward}: mean error {shifted} shifted against {plain}");
+        }
+        // Blocks of the cells' size or coarser read their own point.
+        let p = DVec3::new(3.5, 2.5, 1.5);
+        assert_eq!(fine_sample_point(p, 2.0, 2.0, DVec3::X), p);
+        assert_eq!(fine_sample_point(p, 4.0, 2.0, DVec3::X), p);
+        assert_eq!(fine_sample_point(p, 1.0, 2.0, DVec3::ZERO), p);
+    }
 
     #[test]
     fn powers_of_two_are_recognised_and_nothing_else() {

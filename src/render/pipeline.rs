@@ -105,11 +105,14 @@ pub struct StreamOptions {
     /// The refined grid from every brick with material, also those whose material no
     /// rendered block's ray to the eye can meet (the partial grid's twin, for tests).
     pub full_grid: bool,
+    /// The most cells the refined grid may have: it is the finest level within this
+    /// ([`REFINE_MAX_CELLS`] by default; 8 bytes a cell while a frame is swept).
+    pub grid_max_cells: u64,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), general_path: false, full_grid: false }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), general_path: false, full_grid: false, grid_max_cells: REFINE_MAX_CELLS }
     }
 }
 
@@ -198,7 +201,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         // along the true direction. Even when coarser levels are splatted: a coarse field
         // smears thin occluders (bonsai at --lod-pixels 4: 35.4 dB with the level-0 field,
         // 23.3 with the level-1 one).
-        let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= REFINE_MAX_CELLS).unwrap_or(layout.levels() - 1);
+        let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= opts.grid_max_cells).unwrap_or(layout.levels() - 1);
         let d = layout.level_dims[l].map(|v| v as usize);
         let lb = layout.level_bricks[l];
         let material: Vec<[u64; 3]> = (0..lb[2])

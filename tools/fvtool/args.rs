@@ -451,6 +451,11 @@ pub struct RenderArgs {
     /// .fv input: brick cache budget in MiB.
     #[arg(long, default_value_t = 1024)]
     pub cache_mb: u64,
+    /// .fv input, refined attenuation: the most cells the extinction grid may have; it is the
+    /// finest level within this (8 bytes a cell while a frame is swept). A volume over it is
+    /// swept on a coarser level, with less accurate shadows of thin structures.
+    #[arg(long, default_value_t = freevoxel::render::pipeline::REFINE_MAX_CELLS)]
+    pub grid_cells: u64,
     /// .fv input: attenuation toward the viewer below which a brick (stored lookup) or a
     /// block (refined attenuation) counts as occluded and is skipped (0: no occlusion culling).
     #[arg(long, default_value_t = 1.0 / 1024.0)]
@@ -525,6 +530,7 @@ pub struct RenderJob {
     pub threads: usize,
     pub lod: freevoxel::render::lod::LodOptions,
     pub cache_bytes: u64,
+    pub grid_cells: u64,
     pub loaders: usize,
     pub orbit: Option<usize>,
     pub repeat: Option<usize>,
@@ -612,6 +618,9 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     if !(a.fov > 0.0 && a.fov < 180.0) {
         bail!("--fov {}: must lie strictly between 0 and 180 degrees", a.fov);
     }
+    if a.grid_cells == 0 {
+        bail!("--grid-cells 0: must be at least 1");
+    }
     if !(a.lod_pixels.is_finite() && a.lod_pixels >= 0.0) {
         bail!("--lod-pixels {}: must be a non-negative number", a.lod_pixels);
     }
@@ -694,6 +703,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         threads: a.threads,
         lod: freevoxel::render::lod::LodOptions { lod_pixels: a.lod_pixels, occlusion: a.occlusion },
         cache_bytes: a.cache_mb << 20,
+        grid_cells: a.grid_cells,
         loaders: a.loaders,
         orbit: a.orbit,
         repeat: a.repeat,

@@ -191,7 +191,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         b2.set_length(total);
         b2.set_position(done);
     }));
-    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part, distribution: job.distribution, general_path: false, full_grid: false };
+    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part, distribution: job.distribution, general_path: false, full_grid: false, grid_max_cells: job.grid_cells };
     let mut images = Vec::new();
     let mut frame_seconds = Vec::new();
     let mut last = None;
