@@ -140,6 +140,9 @@ pub struct StreamStats {
     /// left out because no rendered block's ray to the eye can meet them.
     pub grid_bricks: u64,
     pub grid_bricks_left_out: u64,
+    /// The octree level the grid was swept at (the finest within `grid_max_cells`; None
+    /// without refined attenuation).
+    pub grid_level: Option<u64>,
     pub seconds_select: f64,
     /// Of which: reading the grid and sweeping the refined fields (view and lights).
     pub seconds_refine_read: f64,
@@ -192,7 +195,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         }
     }
     let (mut seconds_refine_read, mut seconds_refine_sweep) = (0.0, 0.0);
-    let (mut grid_bricks, mut grid_bricks_left_out) = (0, 0);
+    let (mut grid_bricks, mut grid_bricks_left_out, mut grid_level) = (0, 0, None);
     let mut spare = source.take_buffers();
     let mut swept_from = None;
     if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
@@ -202,6 +205,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         // smears thin occluders (bonsai at --lod-pixels 4: 35.4 dB with the level-0 field,
         // 23.3 with the level-1 one).
         let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= opts.grid_max_cells).unwrap_or(layout.levels() - 1);
+        grid_level = Some(l as u64);
         let d = layout.level_dims[l].map(|v| v as usize);
         let lb = layout.level_bricks[l];
         let material: Vec<[u64; 3]> = (0..lb[2])
@@ -525,6 +529,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         cache: source.cache_stats().unwrap_or_default(),
         grid_bricks,
         grid_bricks_left_out,
+        grid_level,
         seconds_select,
         seconds_refine_read,
         seconds_refine_sweep,

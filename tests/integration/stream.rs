@@ -456,3 +456,22 @@ fn a_denser_direction_set_is_exact_along_its_own_directions() {
     }
     assert!(got[1] > 45.0 && got[1] > got[0] + 6.0, "PSNR against the oracle: 26 directions {:.2} dB, 98 directions {:.2} dB", got[0], got[1]);
 }
+
+#[test]
+fn a_grid_over_its_cap_is_swept_on_a_coarser_level_and_still_shadows() {
+    // The grid is the finest level within `grid_max_cells`: level 0 of a 48^3 file by default,
+    // level 1 (24^3 cells) under a cap between the two. Refined, level-0 blocks read the
+    // coarser grid between its cells; the image stays near the level-0 grid's.
+    let (_d, f, vol) = packed(48, Quant::U8, 8);
+    let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, workers: 2, ..StreamOptions::default() };
+    for cam in [Camera::orbit(&vol.info, 25.0, 20.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 30.0, 1.2, Some(40.0), 64, 64)] {
+        let render = |cells: u64| render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &StreamOptions { grid_max_cells: cells, ..opts.clone() }).unwrap();
+        let ((fine, fs), (coarse, cs)) = (render(48 * 48 * 48), render(48 * 48 * 48 - 1));
+        assert_eq!((fs.grid_level, cs.grid_level), (Some(0), Some(1)));
+        let (fine, coarse) = (fine.to_rgb(), coarse.to_rgb());
+        assert!(fine != coarse, "the cap changed nothing");
+        let p = freevoxel::judge::metrics::psnr(&fine, &coarse);
+        // Smooth blobs: about 50 dB here (thin sheets lose more: BENCHMARKS.md).
+        assert!(p > 40.0, "coarse grid {p} dB from the level-0 grid's image");
+    }
+}

@@ -269,6 +269,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         "bytes_decoded": cache_stats.bytes_decoded,
         "grid_bricks": st.grid_bricks,
         "grid_bricks_left_out": st.grid_bricks_left_out,
+        "grid_level": st.grid_level,
         "seconds_select": st.seconds_select,
         "seconds_refine_read": st.seconds_refine_read,
         "seconds_refine_sweep": st.seconds_refine_sweep,
