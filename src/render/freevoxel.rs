@@ -167,7 +167,7 @@ impl Refined {
 #[inline]
 pub fn fine_sample_point(p: DVec3, scale: f64, cell: f64, toward: DVec3) -> DVec3 {
     let m = toward.x.abs().max(toward.y.abs()).max(toward.z.abs());
-    if scale >= cell || !(m > 0.0) {
+    if scale >= cell || m.is_nan() || m == 0.0 {
         return p;
     }
     p - toward * ((cell - scale) * 0.5 / m)
