@@ -56,6 +56,11 @@ pub enum Cells {
 /// axis, so that a sweep along it reads and writes each line once, not once per slice.
 const BATCH: usize = 16;
 const _: () = assert!(MAX_NEAR_SLICES <= BATCH, "the near field reaches back one batch at most");
+/// Rows of rays a task of a sweep toward a point takes through a group of steps.
+const BAND: usize = 16;
+/// Most bytes of far-field slots a sweep toward a point keeps (the slots of up to a batch of
+/// steps taken together, and of the near field's depth).
+const RING_BYTES: usize = 32 << 20;
 
 /// `dst[i] += wl * src[i + ox] + wr * src[i + ox + 1]` for `i` in `lo..hi`, `src` zero outside.
 #[inline]
@@ -363,6 +368,19 @@ pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64
 static POOL: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
 const POOL_BYTES: usize = 256 << 20;
 
+/// A buffer of `n` values from the pool, its contents whatever they were (for buffers every
+/// read of which follows a write), else a fresh one.
+fn scratch_any(n: usize) -> Vec<f32> {
+    let mut v = {
+        let mut pool = POOL.lock().expect("pool lock");
+        let best = pool.iter().enumerate().filter(|(_, v)| v.capacity() >= n).min_by_key(|(_, v)| v.capacity()).map(|(i, _)| i);
+        best.map(|i| pool.swap_remove(i)).unwrap_or_default()
+    };
+    v.truncate(n);
+    v.resize(n, 0.0);
+    v
+}
+
 /// `n` zeros in the smallest pooled buffer that holds them, else a fresh one.
 fn scratch(n: usize) -> Vec<f32> {
     let v = {
@@ -636,6 +654,14 @@ pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 
 /// the first of them started from. `spans` are `sigma`'s.
 #[allow(clippy::too_many_arguments)]
 pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>, clean: bool, grid_spans: &GridSpans) -> TauField {
+    sweep_toward_point_ring(sigma, dims, spacing, eye, cells, out, clean, grid_spans, RING_BYTES)
+}
+
+/// [`sweep_toward_point_into`] keeping at most `ring_bytes` of far-field slots (at least the
+/// near field's depth and one more: a group of one step). The group's size changes the order
+/// in which rows are visited, never a cell's arithmetic.
+#[allow(clippy::too_many_arguments)]
+fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>, clean: bool, grid_spans: &GridSpans, ring_bytes: usize) -> TauField {
     let e = eye.to_array();
     let mut out = if clean && out.len() == sigma.len() { out } else { zeroed(out, sigma.len()) };
     if sigma.is_empty() {
@@ -684,7 +710,11 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
             // far field (taken from the rays as they are then), and the batches as in the
             // orthographic sweep.
             let mut rays = scratch(rb * rc);
-            let mut pending: Vec<Vec<f32>> = (0..=near_max).map(|_| scratch(nb * nc)).collect();
+            // Steps are taken `group` at a time (fewer when a slot is large), and the far fields
+            // wait in a ring of slots, each written at step t - near_max and read at step t.
+            let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
+            let ring = group + near_max;
+            let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
             let mut planes = [scratch(nc * BATCH * nb), scratch(nc * BATCH * nb)];
             let mut outb = scratch(nc * BATCH * nb);
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
@@ -711,6 +741,54 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                 let lo = (lo..hi).find(|&ib| mine(ib))?;
                 let hi = (lo..hi).rev().find(|&ib| mine(ib)).unwrap() + 1;
                 Some((lo, hi))
+            };
+            // What a step needs besides the planes: its near field's taps per slice in front
+            // (column taps, row taps), the fan's taps for the far field of slice t + near_max,
+            // the cells' squared step lengths along b, and the rays that cross the slice with
+            // their column taps.
+            struct FanStep {
+                t: usize,
+                ia: usize,
+                nears: Vec<(Vec<PadTap>, Vec<PadTap>)>,
+                far: Option<(Vec<PadTap>, Vec<PadTap>)>,
+                step_b: Vec<f32>,
+                jb: std::ops::Range<usize>,
+                jc: std::ops::Range<usize>,
+                ray_taps: Vec<PadTap>,
+                inv: f64,
+            }
+            let step_of = |t: usize| -> FanStep {
+                let (ia, delta) = slices[t];
+                let k = far / delta;
+                // A cell's crossing of another plane moves along b with ib only and along c
+                // with ic only, so the taps are per column and per row.
+                let ratio = |j: usize| slices[t - j].1 / delta;
+                let nears = (1..=t.min(near_max))
+                    .map(|j| {
+                        let tb = (0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect();
+                        let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect();
+                        (tb, tc)
+                    })
+                    .collect();
+                let tn = t + near_max;
+                let far = (tn < slices.len()).then(|| {
+                    let kn = far / slices[tn].1;
+                    let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
+                    let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
+                    (tb, tc)
+                });
+                let step_b = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
+                let inv = 1.0 / k;
+                let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
+                    // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
+                    // lie in [-0.5, n + 0.5].
+                    let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
+                    let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
+                    lo.min(hi)..hi
+                };
+                let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
+                let ray_taps = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
+                FanStep { t, ia, nears, far, step_b, jb, jc, ray_taps, inv }
             };
             for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
                 let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
@@ -740,90 +818,108 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
                     let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
                     &buf[(ic * BATCH + k) * nb..][..nb]
                 };
-                for (kk, &ia) in ias.iter().enumerate() {
-                    let t = t0 + kk;
-                    let delta = slices[t].1;
-                    let k = far / delta;
-                    // Cells of this slice in this pyramid: far field from the fan (computed
-                    // near_max steps early, from the rays as they were before step
-                    // t - near_max), near field from the planes in front, times the cell's own
-                    // step length per slice. A cell's crossing of another plane moves along b
-                    // with ib only and along c with ic only, so the taps are per column and per
-                    // row.
-                    let near = t.min(near_max);
-                    let ratio = |j: usize| slices[t - j].1 / delta;
-                    let taps_b: Vec<Vec<PadTap>> = (1..=near).map(|j| (0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect()).collect();
-                    let taps_c: Vec<Vec<PadTap>> = (1..=near).map(|j| (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect()).collect();
-                    // The fan's taps for the far field of slice t + near_max.
-                    let tn = t + near_max;
-                    let far_taps = (tn < slices.len()).then(|| {
-                        let kn = far / slices[tn].1;
-                        let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
-                        let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
-                        (tb, tc)
+                                // Ray `j` of the fan gathers step `st`'s slice where it crosses it (only rays whose
+                // crossing can touch the slice, over the material of the rows they read).
+                let gather_ray = |row: &mut [f32], j: usize, st: &FanStep| {
+                    if !st.jc.contains(&j) {
+                        return;
+                    }
+                    let row = &mut row[st.jb.clone()];
+                    let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
+                    for (y, wy) in ty.rows() {
+                        if wy == 0.0 {
+                            continue;
+                        }
+                        let (l, h) = span_of(st.ia, y as usize);
+                        if l >= h {
+                            continue;
+                        }
+                        let r = plane_row(st.t, y as usize);
+                        let (a, b) = tap_range(&st.ray_taps, 0, l, h);
+                        for (o, tx) in row[a..b].iter_mut().zip(&st.ray_taps[a..b]) {
+                            *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
+                        }
+                    }
+                };
+                for g0 in (0..ias.len()).step_by(group) {
+                    let steps: Vec<FanStep> = (t0 + g0..t0 + ias.len().min(g0 + group)).into_par_iter().map(step_of).collect();
+                    // The rays, a band of rows at a time through all the group's steps: at
+                    // each, first the far field of slice t + near_max from the rays as they
+                    // are (the rows whose first tap row is the band's; the second may be the
+                    // row after the band, which the band carries along as its own copy), then
+                    // every ray gathers slice t where it crosses it.
+                    let bands = rc.div_ceil(BAND);
+                    let mut slots: Vec<Option<&mut Vec<f32>>> = pending.iter_mut().map(Some).collect();
+                    let mut per_band: Vec<Vec<Option<(usize, &mut [f32])>>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
+                    for st in &steps {
+                        let Some((_, tc)) = &st.far else {
+                            per_band.iter_mut().for_each(|p| p.push(None));
+                            continue;
+                        };
+                        let slot = slots[(st.t + near_max) % ring].take().expect("a group's far fields go to distinct slots");
+                        let mut rest: &mut [f32] = &mut slot[..nb * nc];
+                        let mut from = 0;
+                        for (m, p) in per_band.iter_mut().enumerate() {
+                            let to = if m + 1 == bands { nc } else { tc.partition_point(|tp| (tp.i0 as usize) < (m + 1) * BAND) };
+                            let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
+                            rest = r;
+                            p.push(Some((from, piece)));
+                            from = to;
+                        }
+                    }
+                    let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+                        let r0 = m * BAND;
+                        for (st, piece) in steps.iter().zip(pieces.iter_mut()) {
+                            if let (Some((tb, tc)), Some((ic0, piece))) = (&st.far, piece) {
+                                let row_at = |y: usize| -> &[f32] {
+                                    match &ghost {
+                                        Some(g) if y == r0 + BAND => g,
+                                        _ => &band[(y - r0) * rb..][..rb],
+                                    }
+                                };
+                                for (i, far_row) in piece.chunks_mut(nb).enumerate() {
+                                    let ic = *ic0 + i;
+                                    if let Some((lo, hi)) = pyramid_row(st.t + near_max, ic) {
+                                        far_row[lo..hi].fill(0.0);
+                                        add_taps(far_row, lo, hi, |y| Some((row_at(y), 0, rb as u32)), tc[ic], tb);
+                                    }
+                                }
+                            }
+                            for (j, row) in band.chunks_mut(rb).enumerate() {
+                                gather_ray(row, r0 + j, st);
+                            }
+                            if let Some(g) = &mut ghost {
+                                gather_ray(g, r0 + BAND, st);
+                            }
+                        }
                     });
-                    let step_b: Vec<f32> = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
-                    let [ahead, own] = pending.get_disjoint_mut([tn % (near_max + 1), t % (near_max + 1)]).expect("near_max >= 1: two slots");
-                    let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
-                    ahead.par_chunks_mut(nb).zip(outb.par_chunks_mut(BATCH * nb)).enumerate().with_min_len(8).for_each(|(ic, (far_row, rows))| {
-                        // Each row is written and read only over its pyramid's cells.
-                        if let Some((tb, tc)) = &far_taps {
-                            if let Some((lo, hi)) = pyramid_row(tn, ic) {
-                                far_row[lo..hi].fill(0.0);
-                                add_taps(far_row, lo, hi, |y| Some((&rays_now[y * rb..(y + 1) * rb], 0, rb as u32)), tc[ic], tb);
+                    // The cells of each row through the group's slices: far field from its
+                    // slot, near field from the planes in front, times the step length.
+                    let pending: &[Vec<f32>] = &pending;
+                    outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(2).for_each(|(ic, rows)| {
+                        for st in &steps {
+                            let t = st.t;
+                            let row = &mut rows[(t - t0) * nb..][..nb];
+                            // Each row is written and read only over its pyramid's cells.
+                            let Some((lo, hi)) = pyramid_row(t, ic) else { continue };
+                            if t >= near_max {
+                                row[lo..hi].copy_from_slice(&pending[t % ring][ic * nb + lo..ic * nb + hi]);
+                            } else {
+                                row[lo..hi].fill(0.0);
                             }
-                        }
-                        let row = &mut rows[kk * nb..(kk + 1) * nb];
-                        let Some((lo, hi)) = pyramid_row(t, ic) else { return };
-                        if t >= near_max {
-                            row[lo..hi].copy_from_slice(&own[ic * nb + lo..ic * nb + hi]);
-                        } else {
-                            row[lo..hi].fill(0.0);
-                        }
-                        for j in 1..=near {
-                            // Rows of the plane without material add nothing.
-                            let tj = t - j;
-                            add_taps(row, lo, hi, |y| {
-                                let (l, h) = span_of(ia_of[tj], y);
-                                (l < h).then(|| (plane_row(tj, y), l, h))
-                            }, taps_c[j - 1][ic], &taps_b[j - 1]);
-                        }
-                        let dc = ic as f64 + 0.5 - e[c];
-                        let dc2 = ((dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)) as f32;
-                        for (o, &sb2) in row[lo..hi].iter_mut().zip(&step_b[lo..hi]) {
-                            *o *= (sb2 + dc2).sqrt();
-                        }
-                    });
-                    // Every ray of the fan gathers this slice where it crosses it (only those
-                    // whose crossing can touch the slice), in place.
-                    let inv = 1.0 / k;
-                    let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
-                        // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
-                        // lie in [-0.5, n + 0.5].
-                        let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
-                        let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
-                        lo.min(hi)..hi
-                    };
-                    let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
-                    let ray_taps: Vec<PadTap> = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
-                    rays.par_chunks_mut(rb).enumerate().with_min_len(8).for_each(|(j, row)| {
-                        if !jc.contains(&j) {
-                            return;
-                        }
-                        let row = &mut row[jb.clone()];
-                        let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * inv, nc);
-                        for (y, wy) in ty.rows() {
-                            if wy == 0.0 {
-                                continue;
+                            for (j, (taps_b, taps_c)) in st.nears.iter().enumerate() {
+                                // Rows of the plane without material add nothing.
+                                let tj = t - j - 1;
+                                add_taps(row, lo, hi, |y| {
+                                    let (l, h) = span_of(ia_of[tj], y);
+                                    (l < h).then(|| (plane_row(tj, y), l, h))
+                                }, taps_c[ic], taps_b);
                             }
-                            let (l, h) = span_of(ia, y as usize);
-                            if l >= h {
-                                continue;
-                            }
-                            let r = plane_row(t, y as usize);
-                            let (a, b) = tap_range(&ray_taps, 0, l, h);
-                            for (o, tx) in row[a..b].iter_mut().zip(&ray_taps[a..b]) {
-                                *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
+                            let dc = ic as f64 + 0.5 - e[c];
+                            let dc2 = ((dc / slices[t].1 * spacing[c]).powi(2) + spacing[a].powi(2)) as f32;
+                            for (o, &sb2) in row[lo..hi].iter_mut().zip(&st.step_b[lo..hi]) {
+                                *o *= (sb2 + dc2).sqrt();
                             }
                         }
                     });
@@ -1405,6 +1501,25 @@ mod tests {
             let all = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::All);
             let sparse = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::NearMaterial);
             agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("eye {eye}"));
+        }
+    }
+
+    /// The steps of a sweep toward a point taken one at a time (a ring of one slot more than
+    /// the near field) and a batch at a time, bands of rays carrying the row after them: the
+    /// same bits at every cell, for eyes whose fans have many bands of rays.
+    #[test]
+    fn a_fan_swept_a_step_at_a_time_or_a_batch_at_a_time_is_the_same() {
+        let dims = [41, 53, 37];
+        let spacing = [1.0, 0.8, 1.3];
+        let sigma = sparse_blobs(dims);
+        for eye in [DVec3::new(20.0, 26.0, 140.0), DVec3::new(-45.0, 70.0, 12.0), DVec3::new(18.3, 30.2, 15.6), DVec3::new(70.0, -20.0, -30.0)] {
+            for cells in [Cells::All, Cells::NearMaterial] {
+                let one = sweep_toward_point_ring(&sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default(), 1);
+                let batch = sweep_toward_point_ring(&sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default(), usize::MAX);
+                assert!(one.data.iter().any(|&v| v > 0.0), "eye {eye}: the field has depth");
+                let differ = one.data.iter().zip(&batch.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+                assert_eq!(differ, 0, "eye {eye}, {cells:?}: {differ} cells differ");
+            }
         }
     }
 
