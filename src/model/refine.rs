@@ -378,6 +378,10 @@ fn scratch_any(n: usize) -> Vec<f32> {
     };
     v.truncate(n);
     v.resize(n, 0.0);
+    if cfg!(test) {
+        // A read before a write shows in the unit tests' fields.
+        v.fill(f32::NAN);
+    }
     v
 }
 
@@ -455,9 +459,9 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
     // at that step (so no copy of the rays is kept); two batches of extinction planes (the
     // near field reaches back into the previous one) and of output.
     let mut rays = scratch(rb * rc);
-    let mut pending: Vec<Vec<f32>> = (0..=near).map(|_| scratch(nb * nc)).collect();
-    let mut planes = [scratch(nc * BATCH * nb), scratch(nc * BATCH * nb)];
-    let mut outb = scratch(nc * BATCH * nb);
+    let mut pending: Vec<Vec<f32>> = (0..=near).map(|_| scratch_any(nb * nc)).collect();
+    let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
+    let mut outb = scratch_any(nc * BATCH * nb);
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
     for (bi, ias) in batches.iter().enumerate() {
         let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
@@ -715,8 +719,8 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
             let ring = group + near_max;
             let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
-            let mut planes = [scratch(nc * BATCH * nb), scratch(nc * BATCH * nb)];
-            let mut outb = scratch(nc * BATCH * nb);
+            let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
+            let mut outb = scratch_any(nc * BATCH * nb);
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
             let mut t_of = vec![usize::MAX; na];
             for (t, &ia) in ia_of.iter().enumerate() {
