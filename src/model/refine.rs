@@ -56,10 +56,10 @@ pub enum Cells {
 /// axis, so that a sweep along it reads and writes each line once, not once per slice.
 const BATCH: usize = 16;
 const _: () = assert!(MAX_NEAR_SLICES <= BATCH, "the near field reaches back one batch at most");
-/// Rows of rays a task of a sweep toward a point takes through a group of steps.
+/// Rows of rays a task of a sweep takes through a group of steps.
 const BAND: usize = 16;
-/// Most bytes of far-field slots a sweep toward a point keeps (the slots of up to a batch of
-/// steps taken together, and of the near field's depth).
+/// Most bytes of far-field slots a sweep keeps (the slots of up to a batch of steps taken
+/// together, and of the near field's depth).
 const RING_BYTES: usize = 32 << 20;
 
 /// `dst[i] += wl * src[i + ox] + wr * src[i + ox + 1]` for `i` in `lo..hi`, `src` zero outside.
@@ -433,6 +433,14 @@ pub fn slice_axis(toward: DVec3) -> usize {
 /// cells it does not ask for are still the zeros the first of them started from.
 #[allow(clippy::too_many_arguments)]
 pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans) -> TauField {
+    sweep_true_direction_ring(sigma, dims, spacing, toward, cells, out, clean, spans, RING_BYTES)
+}
+
+/// [`sweep_true_direction_reusing`] keeping at most `ring_bytes` of far-field slots (at least
+/// the near field's depth and one more: a group of one step). The group's size changes the
+/// order in which rows are visited, never a cell's arithmetic.
+#[allow(clippy::too_many_arguments)]
+fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans, ring_bytes: usize) -> TauField {
     let d = toward.to_array();
     let a = slice_axis(toward);
     let ax = SliceAxes::new(a, dims);
@@ -459,7 +467,12 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
     // at that step (so no copy of the rays is kept); two batches of extinction planes (the
     // near field reaches back into the previous one) and of output.
     let mut rays = scratch(rb * rc);
-    let mut pending: Vec<Vec<f32>> = (0..=near).map(|_| scratch_any(nb * nc)).collect();
+    // Steps are taken `group` at a time (fewer when a slot is large); the far fields wait in a
+    // ring of slots, each written at step t - near and read at step t.
+    let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near).clamp(1, BATCH);
+    let ring = group + near;
+    let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * sb, j as f64 * sc)).collect();
+    let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
     let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
     let mut outb = scratch_any(nc * BATCH * nb);
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
@@ -482,65 +495,110 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
             let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
             &buf[(ic * BATCH + k) * nb..][..nb]
         };
-        for (k, &ia) in ias.iter().enumerate() {
-            let t = t0 + k;
-            let tf = t as f64;
-            // The far field of slice t + near, from the rays before step t; the output of slice
-            // t: its far field (computed at step t - near) and the near field from the planes of
-            // the steps in between.
-            let tn = t + near;
-            let far_ahead = (tn < na).then(|| (order[tn], shift_weights(tn as f64 * sb - ub0 as f64, tn as f64 * sc - uc0 as f64)));
-            let nears: Vec<(usize, Shift)> = (1..=t.min(near)).map(|j| (t - j, shift_weights(j as f64 * sb, j as f64 * sc))).collect();
-            let (ahead_slot, own_slot) = (tn % (near + 1), t % (near + 1));
-            let [ahead, own] = pending.get_disjoint_mut([ahead_slot, own_slot]).expect("near >= 1: two slots");
-            let (own, rays_now): (&[f32], &[f32]) = (own, &rays);
-            ahead.par_chunks_mut(nb).zip(outb.par_chunks_mut(BATCH * nb)).enumerate().with_min_len(8).for_each(|(ic, (far_row, rows))| {
-                if let Some((ia_n, (ox, oy, w))) = far_ahead {
-                    // Only the cells asked for are read back from the slot (at step t + near,
-                    // the same slice's cells): clear those, not the row.
-                    let (lo, hi) = wanted(ia_n, ic);
-                    if lo < hi {
-                        far_row[lo..hi].fill(0.0);
-                    }
-                    for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                        let y = ic as i64 + oy + dy;
-                        if y >= 0 && y < rc as i64 && lo < hi {
-                            add_row(far_row, lo, hi, &rays_now[y as usize * rb..(y as usize + 1) * rb], ox, wl, wr);
-                        }
+        // Ray `j` gathers step `t`'s slice (`ia`) at its shift.
+        let gather_ray = |row: &mut [f32], j: usize, t: usize, ia: usize, (ox, oy, w): Shift| {
+            for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                let y = j as i64 + oy + dy;
+                if y >= 0 && y < nc as i64 {
+                    let (l2, h2) = reach_of(span_of(ia, y as usize), ox, 0, rb);
+                    if l2 < h2 {
+                        add_row(row, l2, h2, plane_row(t, y as usize), ox, wl, wr);
                     }
                 }
-                let row = &mut rows[k * nb..(k + 1) * nb];
-                let (lo, hi) = wanted(ia, ic);
-                if lo >= hi {
-                    return;
+            }
+        };
+        for g0 in (0..ias.len()).step_by(group) {
+            let ts = t0 + g0..t0 + ias.len().min(g0 + group);
+            // Per step: the far field of slice t + near (its slice and shift), from the rays
+            // before step t; the shift at which the rays gather slice t.
+            let fars: Vec<Option<(usize, Shift)>> = ts.clone().map(|t| (t + near < na).then(|| (order[t + near], shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)))).collect();
+            let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
+            // The rays a band of rows at a time through the group's steps, as in the sweep
+            // toward a point: a cell row belongs to the band of its first ray row, and the
+            // row after the band is carried along as a copy.
+            let bands = rc.div_ceil(BAND);
+            let mut slots: Vec<Option<&mut Vec<f32>>> = pending.iter_mut().map(Some).collect();
+            let mut per_band: Vec<Vec<Option<(usize, &mut [f32])>>> = (0..bands).map(|_| Vec::with_capacity(ts.len())).collect();
+            for (t, far) in ts.clone().zip(&fars) {
+                let Some((_, (_, oy, _))) = far else {
+                    per_band.iter_mut().for_each(|p| p.push(None));
+                    continue;
+                };
+                let slot = slots[(t + near) % ring].take().expect("a group's far fields go to distinct slots");
+                let mut rest: &mut [f32] = &mut slot[..nb * nc];
+                let mut from = 0;
+                for (m, p) in per_band.iter_mut().enumerate() {
+                    let to = if m + 1 == bands { nc } else { (((m + 1) * BAND) as i64 - oy).clamp(from as i64, nc as i64) as usize };
+                    let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
+                    rest = r;
+                    p.push(Some((from, piece)));
+                    from = to;
                 }
-                // Only these cells are written back (`scatter_cols`).
-                if t >= near {
-                    row[lo..hi].copy_from_slice(&own[ic * nb + lo..ic * nb + hi]);
-                } else {
-                    row[lo..hi].fill(0.0);
-                }
-                for &(tj, (ox, oy, w)) in &nears {
-                    for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                        let y = ic as i64 + oy + dy;
-                        if y >= 0 && y < nc as i64 {
-                            let (l2, h2) = reach_of(span_of(order[tj], y as usize), ox, lo, hi);
-                            if l2 < h2 {
-                                add_row(row, l2, h2, plane_row(tj, y as usize), ox, wl, wr);
+            }
+            let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+                let r0 = m * BAND;
+                for (s, piece) in pieces.iter_mut().enumerate() {
+                    let t = ts.start + s;
+                    if let (Some((ia_n, (ox, oy, w))), Some((ic0, piece))) = (fars[s], piece) {
+                        let row_at = |y: usize| -> &[f32] {
+                            match &ghost {
+                                Some(g) if y == r0 + BAND => g,
+                                _ => &band[(y - r0) * rb..][..rb],
+                            }
+                        };
+                        for (i, far_row) in piece.chunks_mut(nb).enumerate() {
+                            let ic = *ic0 + i;
+                            // Only the cells asked for are read back from the slot (at step
+                            // t + near, the same slice's cells): clear those, not the row.
+                            let (lo, hi) = wanted(ia_n, ic);
+                            if lo >= hi {
+                                continue;
+                            }
+                            far_row[lo..hi].fill(0.0);
+                            for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                                let y = ic as i64 + oy + dy;
+                                if y >= 0 && y < rc as i64 {
+                                    add_row(far_row, lo, hi, row_at(y as usize), ox, wl, wr);
+                                }
                             }
                         }
                     }
+                    for (j, row) in band.chunks_mut(rb).enumerate() {
+                        gather_ray(row, r0 + j, t, order[t], gathers[s]);
+                    }
+                    if let Some(g) = &mut ghost {
+                        gather_ray(g, r0 + BAND, t, order[t], gathers[s]);
+                    }
                 }
             });
-            // Every ray gathers this slice where it crosses it.
-            let (ox, oy, w) = shift_weights(ub0 as f64 - tf * sb, uc0 as f64 - tf * sc);
-            rays.par_chunks_mut(rb).enumerate().with_min_len(8).for_each(|(j, row)| {
-                for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                    let y = j as i64 + oy + dy;
-                    if y >= 0 && y < nc as i64 {
-                        let (l2, h2) = reach_of(span_of(ia, y as usize), ox, 0, rb);
-                        if l2 < h2 {
-                            add_row(row, l2, h2, plane_row(t, y as usize), ox, wl, wr);
+            // The output of each slice: its far field (computed at step t - near) and the near
+            // field from the planes of the steps in between.
+            let pending: &[Vec<f32>] = &pending;
+            outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(2).for_each(|(ic, rows)| {
+                for t in ts.clone() {
+                    let ia = order[t];
+                    let row = &mut rows[(t - t0) * nb..][..nb];
+                    let (lo, hi) = wanted(ia, ic);
+                    if lo >= hi {
+                        continue;
+                    }
+                    // Only these cells are written back (`scatter_cols`).
+                    if t >= near {
+                        row[lo..hi].copy_from_slice(&pending[t % ring][ic * nb + lo..ic * nb + hi]);
+                    } else {
+                        row[lo..hi].fill(0.0);
+                    }
+                    for (j, &(ox, oy, w)) in nears.iter().enumerate().take(t.min(near)) {
+                        let tj = t - j - 1;
+                        for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                            let y = ic as i64 + oy + dy;
+                            if y >= 0 && y < nc as i64 {
+                                let (l2, h2) = reach_of(span_of(order[tj], y as usize), ox, lo, hi);
+                                if l2 < h2 {
+                                    add_row(row, l2, h2, plane_row(tj, y as usize), ox, wl, wr);
+                                }
+                            }
                         }
                     }
                 }
@@ -1505,6 +1563,25 @@ mod tests {
             let all = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::All);
             let sparse = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::NearMaterial);
             agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("eye {eye}"));
+        }
+    }
+
+    /// The orthographic sweep's steps taken one at a time and a batch at a time: the same bits
+    /// at every cell, along each axis both ways, for grids with many bands of rays.
+    #[test]
+    fn an_orthographic_sweep_a_step_at_a_time_or_a_batch_at_a_time_is_the_same() {
+        let dims = [43, 51, 39];
+        let spacing = [1.0, 0.8, 1.3];
+        let sigma = sparse_blobs(dims);
+        for toward in [DVec3::new(0.3, -0.5, 0.81), DVec3::new(-0.9, 0.2, -0.38), DVec3::new(0.1, 0.95, 0.29), DVec3::new(0.0, 0.0, -1.0)] {
+            let toward = toward.normalize();
+            for cells in [Cells::All, Cells::NearMaterial] {
+                let one = sweep_true_direction_ring(&sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default(), 1);
+                let batch = sweep_true_direction_ring(&sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default(), usize::MAX);
+                assert!(one.data.iter().any(|&v| v > 0.0), "toward {toward}: the field has depth");
+                let differ = one.data.iter().zip(&batch.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+                assert_eq!(differ, 0, "toward {toward}, {cells:?}: {differ} cells differ");
+            }
         }
     }
 
