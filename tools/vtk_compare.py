@@ -4,7 +4,7 @@ transfer function, camera and image size, timed in the same run; both scored aga
 FreeVoxel reference ray caster.
 
 usage: python tools/vtk_compare.py VOLUME --tf TF [--size 512] [--view AZ,EL] [--perspective]
-       [--lod 0,2,4,8] [--runs 5] [--out DIR]
+       [--lod 0,2,4,8] [--runs 5] [--vtk-downsample 2,4] [--out DIR]
 
 Needs the PyPI packages vtk and numpy (e.g. in a virtual environment). The volume is handed to
 VTK as the float32 NRRD that `fvtool convert` writes, so both read the same samples; the
@@ -48,34 +48,11 @@ def write_pfm(path, rgb):
         f.write(np.ascontiguousarray(rgb[::-1].astype("<f4")).tobytes())
 
 
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("volume")
-    p.add_argument("--tf", required=True)
-    p.add_argument("--size", type=int, default=512)
-    p.add_argument("--view", default="30,20")
-    p.add_argument("--perspective", action="store_true")
-    p.add_argument("--lod", default="0,2,4,8")
-    p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--sample-distance", type=float, default=1.0, help="VTK sample distance, in units of the smallest spacing")
-    p.add_argument("--out", default="target/vtk_compare")
-    p.add_argument("--fvtool", default="target/release/fvtool")
-    a = p.parse_args()
-    os.makedirs(a.out, exist_ok=True)
-    fv = a.fvtool
-    az, el = [float(x) for x in a.view.split(",")]
-    view = ["--azimuth", str(az), "--elevation", str(el), "--size", str(a.size)] + (["--perspective"] if a.perspective else [])
-
-    nhdr = os.path.join(a.out, "volume.nhdr")
-    packed = os.path.join(a.out, "volume.fv")
-    sh([fv, "convert", a.volume, "-o", nhdr])
-    sh([fv, "pack", a.volume, "-o", packed, "--tf", a.tf])
-    tf = json.loads(sh([fv, "info", packed, "--json"]))["tf"]
-    ref = os.path.join(a.out, "reference.pfm")
-    sh([fv, "render", a.volume, "--tf", a.tf, "--method", "reference", "-o", os.path.join(a.out, "reference.png"), "--float-out", ref] + view)
-
-    # ---- VTK
-    dims, spacing, origin, data = read_nhdr(nhdr)
+def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs, sample_distance, extent, unit_spacing):
+    """VTK's fixed-point ray caster on the volume `data` (x fastest) with the camera of DESIGN 8
+    framed on `extent` (the full-resolution volume's (origin, size), so that a downsampled
+    volume is seen from the same camera), the opacity's unit distance in `unit_spacing` (the
+    full-resolution volume's smallest spacing): (first call s, the later calls' times, RGB floats)."""
     img = vtk.vtkImageData()
     img.SetDimensions(*dims)
     img.SetSpacing(*spacing)
@@ -94,11 +71,11 @@ def main():
     prop.SetInterpolationTypeToLinear()
     prop.ShadeOff()
     min_spacing = min(spacing)
-    prop.SetScalarOpacityUnitDistance(tf.get("unit", 1.0) * min_spacing)
+    prop.SetScalarOpacityUnitDistance(tf.get("unit", 1.0) * unit_spacing)
     mapper = vtk.vtkFixedPointVolumeRayCastMapper()
     mapper.SetInputData(img)
     mapper.AutoAdjustSampleDistancesOff()
-    mapper.SetSampleDistance(a.sample_distance * min_spacing)
+    mapper.SetSampleDistance(sample_distance * min_spacing)
     mapper.SetImageSampleDistance(1.0)
     volume = vtk.vtkVolume()
     volume.SetMapper(mapper)
@@ -109,10 +86,10 @@ def main():
     win = vtk.vtkRenderWindow()
     win.SetOffScreenRendering(1)
     win.AddRenderer(ren)
-    win.SetSize(a.size, a.size)
+    win.SetSize(size, size)
     # The orbit camera of DESIGN 8.
-    ext = [d * s for d, s in zip(dims, spacing)]
-    centre = [o + e / 2 for o, e in zip(origin, ext)]
+    eorigin, ext = extent
+    centre = [o + e / 2 for o, e in zip(eorigin, ext)]
     radius = math.sqrt(sum(e * e for e in ext)) / 2
     azr, elr = math.radians(az), math.radians(el)
     toward = [math.sin(azr) * math.cos(elr), math.sin(elr), math.cos(azr) * math.cos(elr)]
@@ -123,7 +100,7 @@ def main():
     cam.SetPosition(*[c + t * dist for c, t in zip(centre, toward)])
     cam.SetViewUp(*up)
     cam.SetViewAngle(30.0)
-    if a.perspective:
+    if perspective:
         cam.ParallelProjectionOff()
     else:
         cam.ParallelProjectionOn()
@@ -133,7 +110,7 @@ def main():
     win.Render()
     vtk_first = time.perf_counter() - t
     vtk_times = []
-    for _ in range(a.runs):
+    for _ in range(runs):
         volume.Modified()
         t = time.perf_counter()
         win.Render()
@@ -146,8 +123,55 @@ def main():
     out = grab.GetOutput()
     w, h, _ = out.GetDimensions()
     rgb = numpy_support.vtk_to_numpy(out.GetPointData().GetScalars()).reshape(h, w, 3)[::-1].astype(np.float32) / 255.0
+    return vtk_first, vtk_times, rgb
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("volume")
+    p.add_argument("--tf", required=True)
+    p.add_argument("--size", type=int, default=512)
+    p.add_argument("--view", default="30,20")
+    p.add_argument("--perspective", action="store_true")
+    p.add_argument("--lod", default="0,2,4,8")
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--sample-distance", type=float, default=1.0, help="VTK sample distance, in units of the smallest spacing")
+    p.add_argument("--out", default="target/vtk_compare")
+    p.add_argument("--fvtool", default="target/release/fvtool")
+    p.add_argument("--vtk-downsample", default="", help="also VTK on the volume averaged over k^3 blocks, for each k of this comma-separated list (e.g. 2,4)")
+    a = p.parse_args()
+    os.makedirs(a.out, exist_ok=True)
+    fv = a.fvtool
+    az, el = [float(x) for x in a.view.split(",")]
+    view = ["--azimuth", str(az), "--elevation", str(el), "--size", str(a.size)] + (["--perspective"] if a.perspective else [])
+
+    nhdr = os.path.join(a.out, "volume.nhdr")
+    packed = os.path.join(a.out, "volume.fv")
+    sh([fv, "convert", a.volume, "-o", nhdr])
+    sh([fv, "pack", a.volume, "-o", packed, "--tf", a.tf])
+    tf = json.loads(sh([fv, "info", packed, "--json"]))["tf"]
+    ref = os.path.join(a.out, "reference.pfm")
+    sh([fv, "render", a.volume, "--tf", a.tf, "--method", "reference", "-o", os.path.join(a.out, "reference.png"), "--float-out", ref] + view)
+
+    # ---- VTK
+    dims, spacing, origin, data = read_nhdr(nhdr)
+    az_el = (az, el)
+    extent = (origin, [d * s for d, s in zip(dims, spacing)])
+    vtk_first, vtk_times, rgb = render_vtk(dims, spacing, origin, data, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
     vtk_pfm = os.path.join(a.out, "vtk.pfm")
     write_pfm(vtk_pfm, rgb)
+    # VTK on the volume averaged over k^3 blocks (the scalars, as a ray caster's own
+    # multiresolution would be built), sampled at its own spacing: what a level of detail
+    # costs a ray caster in accuracy.
+    coarse = []
+    for k in [int(x) for x in a.vtk_downsample.split(",") if x]:
+        nd = [d // k for d in dims]
+        v = data.reshape(dims[2], dims[1], dims[0])[: nd[2] * k, : nd[1] * k, : nd[0] * k]
+        v = v.reshape(nd[2], k, nd[1], k, nd[0], k).mean(axis=(1, 3, 5), dtype=np.float64).astype(np.float32).ravel()
+        first_k, times_k, rgb_k = render_vtk(nd, [s * k for s in spacing], origin, v, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
+        pfm_k = os.path.join(a.out, f"vtk-down{k}.pfm")
+        write_pfm(pfm_k, rgb_k)
+        coarse.append((k, nd, statistics.median(times_k), json.loads(sh([fv, "compare", ref, pfm_k, "--json"]))))
     vtk_med = statistics.median(vtk_times)
     m = json.loads(sh([fv, "compare", ref, vtk_pfm, "--json"]))
     proj = "perspective" if a.perspective else "orthographic"
@@ -155,6 +179,8 @@ def main():
     print("| renderer | PSNR dB | FLIP | bytes read | median s (render stage) | median s (whole command) | VTK / this (whole) | warm frame s | VTK / this (warm) |")
     print("|---|---|---|---|---|---|---|---|---|")
     print(f"| VTK fixed-point ray caster (first call {vtk_first:.2f} s) | {m['psnr']:.2f} | {m['flip']:.4f} | - | {vtk_med:.3f} | - | 1.00 | {vtk_med:.3f} | 1.00 |")
+    for k, nd, med, mk in coarse:
+        print(f"| VTK, the volume averaged over {k}^3 blocks ({nd[0]}x{nd[1]}x{nd[2]}) | {mk['psnr']:.2f} | {mk['flip']:.4f} | - | {med:.3f} | - | {vtk_med / med:.2f} | {med:.3f} | {vtk_med / med:.2f} |")
     for lp in a.lod.split(","):
         stats = os.path.join(a.out, f"lod{lp}.json")
         pfm = os.path.join(a.out, f"lod{lp}.pfm")
