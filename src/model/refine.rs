@@ -680,6 +680,70 @@ fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) ->
     }
 }
 
+/// Column taps with their weights apart and their runs: stretches of columns whose two
+/// samples are the next two columns at one offset (`i0 = ib + off`, `i1 = i0 + 1`), which a
+/// tap loop reads as two slices, not gathered per column. Taps that are clamped at an end are
+/// runs of their own without an offset.
+struct ColumnTaps {
+    taps: Vec<PadTap>,
+    w0: Vec<f32>,
+    w1: Vec<f32>,
+    runs: Vec<(usize, usize, Option<isize>)>,
+}
+
+impl ColumnTaps {
+    fn new(taps: Vec<PadTap>) -> ColumnTaps {
+        let mut runs: Vec<(usize, usize, Option<isize>)> = Vec::new();
+        for (ib, t) in taps.iter().enumerate() {
+            let off = (t.i1 == t.i0 + 1).then_some(t.i0 as isize - ib as isize);
+            match runs.last_mut() {
+                Some((_, end, Some(o))) if off == Some(*o) => *end = ib + 1,
+                _ => runs.push((ib, ib + 1, off)),
+            }
+        }
+        let w0 = taps.iter().map(|t| t.w0).collect();
+        let w1 = taps.iter().map(|t| t.w1).collect();
+        ColumnTaps { taps, w0, w1, runs }
+    }
+}
+
+/// [`add_taps`] with column taps read by runs: the same sums, term by term.
+#[inline]
+fn add_column_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) -> Option<(&'s [f32], u32, u32)>, tc: PadTap, cols: &ColumnTaps) {
+    for (y, wy) in tc.rows() {
+        if wy == 0.0 {
+            continue;
+        }
+        let Some((r, l, h)) = row_at(y as usize) else { continue };
+        let (lo, hi) = tap_range(&cols.taps[..hi], lo, l, h);
+        if lo >= hi {
+            continue;
+        }
+        let first = cols.runs.partition_point(|run| run.1 <= lo);
+        for &(s, e, off) in &cols.runs[first..] {
+            if s >= hi {
+                break;
+            }
+            let (a, z) = (s.max(lo), e.min(hi));
+            match off {
+                Some(o) => {
+                    let i0 = (a as isize + o) as usize;
+                    let n = z - a;
+                    let (r0, r1) = (&r[i0..i0 + n], &r[i0 + 1..i0 + 1 + n]);
+                    for ((((o, &w0), &w1), &x0), &x1) in row[a..z].iter_mut().zip(&cols.w0[a..z]).zip(&cols.w1[a..z]).zip(r0).zip(r1) {
+                        *o += wy * (w0 * x0 + w1 * x1);
+                    }
+                }
+                None => {
+                    for (o, t) in row[a..z].iter_mut().zip(&cols.taps[a..z]) {
+                        *o += wy * (t.w0 * r[t.i0 as usize] + t.w1 * r[t.i1 as usize]);
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Of the taps `taps[from..]` (their indices rise along the slice), the range whose two
 /// samples can touch columns `[l, h)`: the others sample only columns outside it.
 #[inline]
@@ -811,7 +875,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             struct FanStep {
                 t: usize,
                 ia: usize,
-                nears: Vec<(Vec<PadTap>, Vec<PadTap>)>,
+                nears: Vec<(ColumnTaps, Vec<PadTap>)>,
                 far: Option<(Vec<PadTap>, Vec<PadTap>)>,
                 step_b: Vec<f32>,
                 jb: std::ops::Range<usize>,
@@ -827,7 +891,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 let ratio = |j: usize| slices[t - j].1 / delta;
                 let nears = (1..=t.min(near_max))
                     .map(|j| {
-                        let tb = (0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect();
+                        let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect());
                         let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect();
                         (tb, tc)
                     })
@@ -973,7 +1037,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             for (j, (taps_b, taps_c)) in st.nears.iter().enumerate() {
                                 // Rows of the plane without material add nothing.
                                 let tj = t - j - 1;
-                                add_taps(row, lo, hi, |y| {
+                                add_column_taps(row, lo, hi, |y| {
                                     let (l, h) = span_of(ia_of[tj], y);
                                     (l < h).then(|| (plane_row(tj, y), l, h))
                                 }, taps_c[ic], taps_b);
