@@ -300,51 +300,51 @@ impl SliceAxes {
         });
     }
 
-    /// Writes the columns `cols(ia, ic)` of each row of the slices `ias` held in `buf` (laid
-    /// out as [`SliceAxes::gather_cols`] makes) into `grid`: into a grid that starts at zero, from
-    /// rows that are zero elsewhere.
-    fn scatter_cols(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync)) {
-        self.write_back(buf, ias, grid, cols, |d, s| *d = s);
-    }
-
-    fn write_back(&self, buf: &[f32], ias: &[usize], grid: &mut [f32], cols: &(dyn Fn(usize, usize) -> (usize, usize) + Sync), put: impl Fn(&mut f32, f32) + Sync) {
+    /// Where the rows `ic` of the slices `ias` (at most [`BATCH`], distinct) go in `grid`, a
+    /// target per `ic`: with `c` = z, the storage plane `z = ic` (which holds row `ic` of every
+    /// slice); with `a` = z, row `ic` of each slice's plane. Tasks over `ic` write their rows
+    /// straight into the grid.
+    fn out_rows<'g>(&self, grid: &'g mut [f32], ias: &[usize]) -> Vec<RowsOut<'g>> {
         let [d0, d1, _] = self.dims;
-        let nb = self.dims[self.b];
         match self.a {
-            0 | 1 => {
-                // c = z: storage plane z holds row z of every slice.
-                let a = self.a;
-                grid.par_chunks_mut(d0 * d1).enumerate().for_each(|(z, plane)| {
-                    let rows = &buf[z * BATCH * nb..(z + 1) * BATCH * nb];
-                    for (k, &ia) in ias.iter().enumerate() {
-                        let (lo, hi) = cols(ia, z);
-                        if lo >= hi {
-                            continue;
-                        }
-                        let row = &rows[k * nb..(k + 1) * nb];
-                        if a == 0 {
-                            for (y, &v) in row.iter().enumerate().take(hi).skip(lo) {
-                                put(&mut plane[d0 * y + ia], v);
-                            }
-                        } else {
-                            plane[d0 * ia + lo..d0 * ia + hi].iter_mut().zip(&row[lo..hi]).for_each(|(d, &v)| put(d, v));
-                        }
-                    }
-                });
-            }
+            0 | 1 => grid.chunks_mut(d0 * d1).map(RowsOut::Plane).collect(),
             _ => {
-                let lo = *ias.iter().min().unwrap();
-                let hi = *ias.iter().max().unwrap() + 1;
-                grid[lo * d0 * d1..hi * d0 * d1].par_chunks_mut(d0 * d1).enumerate().for_each(|(i, plane)| {
-                    let Some(k) = ias.iter().position(|&ia| ia == lo + i) else { return };
-                    for y in 0..d1 {
-                        let (c0, c1) = cols(lo + i, y);
-                        if c0 < c1 {
-                            plane[d0 * y + c0..d0 * y + c1].iter_mut().zip(&buf[(y * BATCH + k) * nb + c0..][..c1 - c0]).for_each(|(d, &v)| put(d, v));
-                        }
+                let mut planes: Vec<Option<&mut [f32]>> = grid.chunks_mut(d0 * d1).map(Some).collect();
+                let mut rows: Vec<Vec<&mut [f32]>> = (0..d1).map(|_| Vec::with_capacity(ias.len())).collect();
+                for &ia in ias {
+                    let plane = planes[ia].take().expect("the slices of a batch are distinct");
+                    for (r, row) in rows.iter_mut().zip(plane.chunks_mut(d0)) {
+                        r.push(row);
                     }
-                });
+                }
+                rows.into_iter().map(RowsOut::Rows).collect()
             }
+        }
+    }
+}
+
+/// The cells of row `ic` of some slices in a grid (see [`SliceAxes::out_rows`]).
+enum RowsOut<'g> {
+    /// The storage plane z = ic: row `ic` of slice `ia` is `plane[d0 * ia..]` (a = y) or the
+    /// column `plane[d0 * y + ia]` (a = x).
+    Plane(&'g mut [f32]),
+    /// Row `ic` of each slice, in the order of the slices asked for (a = z).
+    Rows(Vec<&'g mut [f32]>),
+}
+
+impl RowsOut<'_> {
+    /// Writes cells `lo..hi` of `row` as the row of slice `ia`, the `k`-th asked for.
+    #[inline]
+    fn put(&mut self, ax: &SliceAxes, k: usize, ia: usize, lo: usize, hi: usize, row: &[f32]) {
+        let d0 = ax.dims[0];
+        match self {
+            RowsOut::Plane(plane) if ax.a == 0 => {
+                for (y, &v) in row.iter().enumerate().take(hi).skip(lo) {
+                    plane[d0 * y + ia] = v;
+                }
+            }
+            RowsOut::Plane(plane) => plane[d0 * ia + lo..d0 * ia + hi].copy_from_slice(&row[lo..hi]),
+            RowsOut::Rows(rows) => rows[k][lo..hi].copy_from_slice(&row[lo..hi]),
         }
     }
 }
@@ -465,7 +465,7 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
     // The ray depths, updated in place as the sweep goes; for the slices `near` steps ahead,
     // the far field their cells take from the rays as they are before step t - near, computed
     // at that step (so no copy of the rays is kept); two batches of extinction planes (the
-    // near field reaches back into the previous one) and of output.
+    // near field reaches back into the previous one); output rows go straight into `out`.
     let mut rays = scratch(rb * rc);
     // Steps are taken `group` at a time (fewer when a slot is large); the far fields wait in a
     // ring of slots, each written at step t - near and read at step t.
@@ -474,7 +474,6 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
     let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * sb, j as f64 * sc)).collect();
     let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
     let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
-    let mut outb = scratch_any(nc * BATCH * nb);
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
     for (bi, ias) in batches.iter().enumerate() {
         let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
@@ -573,17 +572,16 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                 }
             });
             // The output of each slice: its far field (computed at step t - near) and the near
-            // field from the planes of the steps in between.
+            // field from the planes of the steps in between, the cells asked for of each row
+            // (zeros included: see `clean`) straight into the grid.
             let pending: &[Vec<f32>] = &pending;
-            outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(2).for_each(|(ic, rows)| {
-                for t in ts.clone() {
+            ax.out_rows(&mut out, &order[ts.clone()]).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
+                for (k, t) in ts.clone().enumerate() {
                     let ia = order[t];
-                    let row = &mut rows[(t - t0) * nb..][..nb];
                     let (lo, hi) = wanted(ia, ic);
                     if lo >= hi {
                         continue;
                     }
-                    // Only these cells are written back (`scatter_cols`).
                     if t >= near {
                         row[lo..hi].copy_from_slice(&pending[t % ring][ic * nb + lo..ic * nb + hi]);
                     } else {
@@ -601,14 +599,13 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                             }
                         }
                     }
+                    target.put(&ax, k, ia, lo, hi, row);
                 }
             });
         }
-        // Rows are zero outside the cells asked for, and so is `out`.
-        ax.scatter_cols(&outb, ias, &mut out, &wanted);
     }
     let [p0, p1] = planes;
-    recycle(pending.into_iter().chain([rays, p0, p1, outb]));
+    recycle(pending.into_iter().chain([rays, p0, p1]));
     TauField { dims, data: out }
 }
 
@@ -842,7 +839,6 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             let ring = group + near_max;
             let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
             let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
-            let mut outb = scratch_any(nc * BATCH * nb);
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
             let mut t_of = vec![usize::MAX; na];
             for (t, &ia) in ia_of.iter().enumerate() {
@@ -1021,12 +1017,14 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                         }
                     });
                     // The cells of each row through the group's slices: far field from its
-                    // slot, near field from the planes in front, times the step length.
+                    // slot, near field from the planes in front, times the step length; the
+                    // pyramid's cells of the row, zeros included (see `clean`), go straight
+                    // into the grid.
                     let pending: &[Vec<f32>] = &pending;
-                    outb.par_chunks_mut(BATCH * nb).enumerate().with_min_len(2).for_each(|(ic, rows)| {
-                        for st in &steps {
+                    let group_ias: Vec<usize> = steps.iter().map(|st| st.ia).collect();
+                    ax.out_rows(&mut out, &group_ias).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
+                        for (k, st) in steps.iter().enumerate() {
                             let t = st.t;
-                            let row = &mut rows[(t - t0) * nb..][..nb];
                             // Each row is written and read only over its pyramid's cells.
                             let Some((lo, hi)) = pyramid_row(t, ic) else { continue };
                             if t >= near_max {
@@ -1047,14 +1045,13 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             for (o, &sb2) in row[lo..hi].iter_mut().zip(&st.step_b[lo..hi]) {
                                 *o *= (sb2 + dc2).sqrt();
                             }
+                            target.put(&ax, k, st.ia, lo, hi, row);
                         }
                     });
                 }
-                // The pyramid's cells of each row, zeros included (see `clean`).
-                ax.scatter_cols(&outb, ias, &mut out, &|ia, ic| pyramid_row(t_of[ia], ic).unwrap_or((0, 0)));
             }
             let [p0, p1] = planes;
-            recycle(pending.into_iter().chain([rays, p0, p1, outb]));
+            recycle(pending.into_iter().chain([rays, p0, p1]));
         }
     }
     // The eye's own cell, when the eye is at its centre, is in no pyramid (its offset is zero
