@@ -838,7 +838,16 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
             let ring = group + near_max;
             let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
-            let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
+            // Each slice stands for the slab of one cell around it; the first one also for the
+            // stretch between the eye and its slab when the eye is inside the volume's span
+            // along a (the extinction there taken as this slice's, weighted in a gathered
+            // copy). Otherwise, when the slices' rows are contiguous in `sigma` (a is not x),
+            // they are read where they are: a tap reads only columns within one of a row's
+            // material, where a gathered copy holds the same values.
+            let eye_in_span = e[a] > 0.0 && e[a] < na as f64;
+            let in_place = a != 0 && !eye_in_span;
+            let plane_len = if in_place { 0 } else { nc * BATCH * nb };
+            let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
             let mut t_of = vec![usize::MAX; na];
             for (t, &ia) in ia_of.iter().enumerate() {
@@ -918,29 +927,33 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 // Only the columns of each row that taps can read: its material and one column
                 // either side (a tap's two samples straddle the span's ends; rows without
                 // material are never read).
-                ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
-                    let (l, h) = span_of(ia, ic);
-                    if l < h {
-                        ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
-                    } else {
-                        (0, 0)
-                    }
-                });
-                // Each slice stands for the slab of one cell around it; the first one also for
-                // the stretch between the eye and its slab when the eye is inside the volume's
-                // span along a (the extinction there taken as this slice's).
-                if t0 == 0 && e[a] > 0.0 && e[a] < na as f64 {
-                    let weight = (slices[0].1 + 0.5) as f32;
-                    for ic in 0..nc {
-                        cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
+                if !in_place {
+                    ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
+                        let (l, h) = span_of(ia, ic);
+                        if l < h {
+                            ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
+                        } else {
+                            (0, 0)
+                        }
+                    });
+                    if eye_in_span && t0 == 0 {
+                        let weight = (slices[0].1 + 0.5) as f32;
+                        for ic in 0..nc {
+                            cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
+                        }
                     }
                 }
                 let cur: &[f32] = cur;
                 let plane_row = |t: usize, ic: usize| -> &[f32] {
+                    if in_place {
+                        let ia = ia_of[t];
+                        let at = if a == 1 { dims[0] * (ia + dims[1] * ic) } else { dims[0] * (ic + dims[1] * ia) };
+                        return &sigma[at..][..nb];
+                    }
                     let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
                     &buf[(ic * BATCH + k) * nb..][..nb]
                 };
-                                // Ray `j` of the fan gathers step `st`'s slice where it crosses it (only rays whose
+                // Ray `j` of the fan gathers step `st`'s slice where it crosses it (only rays whose
                 // crossing can touch the slice, over the material of the rows they read).
                 let gather_ray = |row: &mut [f32], j: usize, st: &FanStep| {
                     if !st.jc.contains(&j) {
