@@ -65,6 +65,15 @@ const RING_BYTES: usize = 32 << 20;
 /// `dst[i] += wl * src[i + ox] + wr * src[i + ox + 1]` for `i` in `lo..hi`, `src` zero outside.
 #[inline]
 fn add_row(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i64, wl: f32, wr: f32) {
+    add_row_scaled::<false>(dst, lo, hi, src, ox, wl, wr, 1.0);
+}
+
+/// [`add_row`] of `src` times `scale` (each sample scaled first, as a copy scaled beforehand
+/// would hold it) when `SCALED`.
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn add_row_scaled<const SCALED: bool>(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i64, wl: f32, wr: f32, scale: f32) {
+    let at = |x: f32| if SCALED { x * scale } else { x };
     let sw = src.len() as i64;
     // Interior: both source columns inside.
     let ilo = ((-ox).max(lo as i64)).min(hi as i64).max(lo as i64) as usize;
@@ -74,17 +83,17 @@ fn add_row(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i64, wl: f32,
         let n = ihi - ilo;
         let (left, right) = (&src[x0..x0 + n], &src[x0 + 1..x0 + 1 + n]);
         for ((d, &a), &b) in dst[ilo..ihi].iter_mut().zip(left).zip(right) {
-            *d += wl * a + wr * b;
+            *d += wl * at(a) + wr * at(b);
         }
     }
     for i in (lo..ilo).chain(ihi.max(lo)..hi) {
         let x0 = i as i64 + ox;
         let mut v = 0.0;
         if x0 >= 0 && x0 < sw {
-            v += wl * src[x0 as usize];
+            v += wl * at(src[x0 as usize]);
         }
         if x0 + 1 >= 0 && x0 + 1 < sw {
-            v += wr * src[(x0 + 1) as usize];
+            v += wr * at(src[(x0 + 1) as usize]);
         }
         dst[i] += v;
     }
@@ -473,26 +482,41 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
     let ring = group + near;
     let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * sb, j as f64 * sc)).collect();
     let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
-    let mut planes = [scratch_any(nc * BATCH * nb), scratch_any(nc * BATCH * nb)];
+    // Slices whose rows are contiguous in `sigma` (a is not x) are read where they are (a step
+    // reads only columns within one of a row's material, as from a gathered copy).
+    let in_place = a != 0;
+    let plane_len = if in_place { 0 } else { nc * BATCH * nb };
+    let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
     for (bi, ias) in batches.iter().enumerate() {
         let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
         // Only the columns a sweep step reads: a row's material and one cell either side
         // (`reach_of`); the rest of the buffer is stale and never read.
-        ax.gather_cols(sigma, ias, l as f32, cur, &|ia, ic| {
-            let (lo, hi) = span_of(ia, ic);
-            if lo >= hi {
-                (0, 0)
-            } else {
-                ((lo as usize).saturating_sub(1), (hi as usize + 1).min(nb))
-            }
-        });
+        if !in_place {
+            ax.gather_cols(sigma, ias, l as f32, cur, &|ia, ic| {
+                let (lo, hi) = span_of(ia, ic);
+                if lo >= hi {
+                    (0, 0)
+                } else {
+                    ((lo as usize).saturating_sub(1), (hi as usize + 1).min(nb))
+                }
+            });
+        }
         let cur: &[f32] = cur;
-        // Row `ic` of the plane of step `t` (within this batch or the one before).
+        // `dst += wl * plane[i + ox] + wr * plane[i + ox + 1]` over `lo..hi` for row `ic` of
+        // the plane of step `t` (within this batch or the one before), times the step length:
+        // in place, each sample scaled as it is read; else from the gathered copy, scaled
+        // when gathered.
         let t0 = bi * BATCH;
-        let plane_row = |t: usize, ic: usize| -> &[f32] {
-            let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
-            &buf[(ic * BATCH + k) * nb..][..nb]
+        let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, t: usize, ic: usize, ox: i64, wl: f32, wr: f32| {
+            if in_place {
+                let ia = order[t];
+                let at = if a == 1 { dims[0] * (ia + dims[1] * ic) } else { dims[0] * (ic + dims[1] * ia) };
+                add_row_scaled::<true>(dst, lo, hi, &sigma[at..][..nb], ox, wl, wr, l as f32);
+            } else {
+                let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
+                add_row(dst, lo, hi, &buf[(ic * BATCH + k) * nb..][..nb], ox, wl, wr);
+            }
         };
         // Ray `j` gathers step `t`'s slice (`ia`) at its shift.
         let gather_ray = |row: &mut [f32], j: usize, t: usize, ia: usize, (ox, oy, w): Shift| {
@@ -501,7 +525,7 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                 if y >= 0 && y < nc as i64 {
                     let (l2, h2) = reach_of(span_of(ia, y as usize), ox, 0, rb);
                     if l2 < h2 {
-                        add_row(row, l2, h2, plane_row(t, y as usize), ox, wl, wr);
+                        add_plane_row(row, l2, h2, t, y as usize, ox, wl, wr);
                     }
                 }
             }
@@ -594,7 +618,7 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                             if y >= 0 && y < nc as i64 {
                                 let (l2, h2) = reach_of(span_of(order[tj], y as usize), ox, lo, hi);
                                 if l2 < h2 {
-                                    add_row(row, l2, h2, plane_row(tj, y as usize), ox, wl, wr);
+                                    add_plane_row(row, l2, h2, tj, y as usize, ox, wl, wr);
                                 }
                             }
                         }
