@@ -330,6 +330,29 @@ impl SliceAxes {
             }
         }
     }
+
+    /// Row `ic` of each slice of `ias` (distinct), as `[k][ic]` for the `k`-th slice asked
+    /// for: rows are contiguous unless `a` is x, which this is not for.
+    fn slice_rows<'g>(&self, grid: &'g mut [f32], ias: &[usize]) -> Vec<Vec<&'g mut [f32]>> {
+        let [d0, d1, _] = self.dims;
+        assert!(self.a != 0, "rows of x-slices are not contiguous");
+        let mut out: Vec<Vec<&mut [f32]>> = ias.iter().map(|_| Vec::new()).collect();
+        if self.a == 2 {
+            let mut planes: Vec<Option<&mut [f32]>> = grid.chunks_mut(d0 * d1).map(Some).collect();
+            for (k, &ia) in ias.iter().enumerate() {
+                out[k] = planes[ia].take().expect("distinct slices").chunks_mut(d0).collect();
+            }
+        } else {
+            // c = z: storage plane z holds row z of every y-slice.
+            for plane in grid.chunks_mut(d0 * d1) {
+                let mut rows: Vec<Option<&mut [f32]>> = plane.chunks_mut(d0).map(Some).collect();
+                for (k, &ia) in ias.iter().enumerate() {
+                    out[k].push(rows[ia].take().expect("distinct slices"));
+                }
+            }
+        }
+        out
+    }
 }
 
 /// The cells of row `ic` of some slices in a grid (see [`SliceAxes::out_rows`]).
@@ -765,6 +788,44 @@ fn add_column_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(us
     }
 }
 
+/// Where each band of [`BAND`] rays' rows ends in the cell rows of a far field read through
+/// the row taps `tc` (rising): a cell row belongs to the band of its first tap's row.
+fn band_ends(tc: &[PadTap], bands: usize) -> impl Iterator<Item = usize> + '_ {
+    (0..bands).map(move |m| if m + 1 == bands { tc.len() } else { tc.partition_point(|tp| (tp.i0 as usize) < (m + 1) * BAND) })
+}
+
+/// A fan ray's row of rays `row` (the columns that cross the slice) gathers the slice at row
+/// tap `ty` and column taps `ray_taps`, over the material of the rows `plane(y)` gives (`None`
+/// without).
+#[inline]
+fn fan_gather<'s>(row: &mut [f32], ty: PadTap, ray_taps: &[PadTap], plane: impl Fn(usize) -> Option<(&'s [f32], u32, u32)>) {
+    for (y, wy) in ty.rows() {
+        if wy == 0.0 {
+            continue;
+        }
+        let Some((r, l, h)) = plane(y as usize) else { continue };
+        let (a, b) = tap_range(ray_taps, 0, l, h);
+        for (o, tx) in row[a..b].iter_mut().zip(&ray_taps[a..b]) {
+            *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
+        }
+    }
+}
+
+/// The rest of a fan sweep's cells `lo..hi` of row `ic` once `row` holds their far field: the
+/// near field from the slices in front (`nears[j]`: the column and row taps into the slice
+/// `j + 1` steps nearer the eye, whose rows `plane(j, y)` gives with their material, `None`
+/// without), then each cell's step length (`step_b` along b, `dc2` the rest, squared).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn fan_near_and_scale<'s>(row: &mut [f32], lo: usize, hi: usize, ic: usize, nears: &[(ColumnTaps, Vec<PadTap>)], step_b: &[f32], dc2: f32, plane: impl Fn(usize, usize) -> Option<(&'s [f32], u32, u32)>) {
+    for (j, (taps_b, taps_c)) in nears.iter().enumerate() {
+        add_column_taps(row, lo, hi, |y| plane(j, y), taps_c[ic], taps_b);
+    }
+    for (o, &sb2) in row[lo..hi].iter_mut().zip(&step_b[lo..hi]) {
+        *o *= (sb2 + dc2).sqrt();
+    }
+}
+
 /// Of the taps `taps[from..]` (their indices rise along the slice), the range whose two
 /// samples can touch columns `[l, h)`: the others sample only columns outside it.
 #[inline]
@@ -861,7 +922,6 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             // wait in a ring of slots, each written at step t - near_max and read at step t.
             let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
             let ring = group + near_max;
-            let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
             // Each slice stands for the slab of one cell around it; the first one also for the
             // stretch between the eye and its slab when the eye is inside the volume's span
             // along a (the extinction there taken as this slice's, weighted in a gathered
@@ -872,6 +932,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             let in_place = a != 0 && !eye_in_span;
             let plane_len = if in_place { 0 } else { nc * BATCH * nb };
             let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
+            let mut pending: Vec<Vec<f32>> = (0..if in_place { 0 } else { ring }).map(|_| scratch_any(nb * nc)).collect();
             let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
             let mut t_of = vec![usize::MAX; na];
             for (t, &ia) in ia_of.iter().enumerate() {
@@ -904,6 +965,10 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
             struct FanStep {
                 t: usize,
                 ia: usize,
+                // The slice whose cells the step finishes (t, or t + near_max when its cells
+                // are finished as soon as their far field is known), with its near field's
+                // taps and step lengths (none past the last slice).
+                u: usize,
                 nears: Vec<(ColumnTaps, Vec<PadTap>)>,
                 far: Option<(Vec<PadTap>, Vec<PadTap>)>,
                 step_b: Vec<f32>,
@@ -912,19 +977,34 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 ray_taps: Vec<PadTap>,
                 inv: f64,
             }
-            let step_of = |t: usize| -> FanStep {
-                let (ia, delta) = slices[t];
-                let k = far / delta;
+            // The near field's taps of slice u's cells and their squared step lengths along b.
+            let cells_of = |u: usize| -> (Vec<(ColumnTaps, Vec<PadTap>)>, Vec<f32>) {
+                if u >= slices.len() {
+                    return (Vec::new(), Vec::new());
+                }
+                let delta = slices[u].1;
                 // A cell's crossing of another plane moves along b with ib only and along c
                 // with ic only, so the taps are per column and per row.
-                let ratio = |j: usize| slices[t - j].1 / delta;
-                let nears = (1..=t.min(near_max))
+                let ratio = |j: usize| slices[u - j].1 / delta;
+                let nears = (1..=u.min(near_max))
                     .map(|j| {
                         let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect());
                         let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect();
                         (tb, tc)
                     })
                     .collect();
+                let step_b = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
+                (nears, step_b)
+            };
+            // The rest of a cell's step length, squared: along c and a.
+            let dc2_of = |u: usize, ic: usize| {
+                let dc = ic as f64 + 0.5 - e[c];
+                ((dc / slices[u].1 * spacing[c]).powi(2) + spacing[a].powi(2)) as f32
+            };
+            let step_of = |t: usize, u: usize| -> FanStep {
+                let (ia, delta) = slices[t];
+                let k = far / delta;
+                let (nears, step_b) = cells_of(u);
                 let tn = t + near_max;
                 let far = (tn < slices.len()).then(|| {
                     let kn = far / slices[tn].1;
@@ -932,7 +1012,6 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                     let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
                     (tb, tc)
                 });
-                let step_b = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
                 let inv = 1.0 / k;
                 let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
                     // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
@@ -943,65 +1022,120 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 };
                 let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
                 let ray_taps = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
-                FanStep { t, ia, nears, far, step_b, jb, jc, ray_taps, inv }
+                FanStep { t, ia, u, nears, far, step_b, jb, jc, ray_taps, inv }
             };
-            for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
+            if in_place {
+                // Slices whose rows are contiguous in `sigma` (a is not x), read where they are
+                // (a tap reads only columns within one of a row's material, where a gathered
+                // copy would hold the same values), and a cell is finished in the step that
+                // gives its far field: its near field needs only the planes in front. So the
+                // steps run a group at a time, each band of rays through the group's steps, at
+                // each finishing the cells of slice t + near_max whose first far tap row is the
+                // band's (straight into the grid), then gathering slice t; the first near_max
+                // slices have no far field.
+                let plane_at = |u: usize, y: usize| -> Option<(&[f32], u32, u32)> {
+                    let ia = ia_of[u];
+                    let (l, h) = span_of(ia, y);
+                    let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
+                    (l < h).then(|| (&sigma[at..][..nb], l, h))
+                };
+                for u in 0..near_max.min(slices.len()) {
+                    let (nears, step_b) = cells_of(u);
+                    ax.slice_rows(&mut out, &[ia_of[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
+                        if let Some((lo, hi)) = pyramid_row(u, ic) {
+                            row[lo..hi].fill(0.0);
+                            fan_near_and_scale(row, lo, hi, ic, &nears, &step_b, dc2_of(u, ic), |j, y| plane_at(u - j - 1, y));
+                        }
+                    });
+                }
+                let steps_needed = slices.len().saturating_sub(near_max);
+                for g0 in (0..steps_needed).step_by(group) {
+                    let steps: Vec<FanStep> = (g0..steps_needed.min(g0 + group)).into_par_iter().map(|t| step_of(t, t + near_max)).collect();
+                    let us: Vec<usize> = steps.iter().map(|st| ia_of[st.u]).collect();
+                    let bands = rc.div_ceil(BAND);
+                    let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
+                    for (st, rows) in steps.iter().zip(ax.slice_rows(&mut out, &us)) {
+                        let (_, tc) = st.far.as_ref().expect("a finishing step has a far field");
+                        let mut rows = rows.into_iter();
+                        let mut from = 0;
+                        for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
+                            p.push((from, rows.by_ref().take(to - from).collect()));
+                            from = to;
+                        }
+                    }
+                    let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+                        let r0 = m * BAND;
+                        for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
+                            let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
+                            let row_at = |y: usize| -> &[f32] {
+                                match &ghost {
+                                    Some(g) if y == r0 + BAND => g,
+                                    _ => &band[(y - r0) * rb..][..rb],
+                                }
+                            };
+                            for (i, row) in rows.iter_mut().enumerate() {
+                                let ic = *ic0 + i;
+                                if let Some((lo, hi)) = pyramid_row(st.u, ic) {
+                                    row[lo..hi].fill(0.0);
+                                    add_taps(row, lo, hi, |y| Some((row_at(y), 0, rb as u32)), tc[ic], tb);
+                                    fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2_of(st.u, ic), |j, y| plane_at(st.u - j - 1, y));
+                                }
+                            }
+                            // The rays need slice t only for the far fields of later slices.
+                            if st.u + 1 < slices.len() {
+                                let gather = |row: &mut [f32], j: usize| {
+                                    if st.jc.contains(&j) {
+                                        let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
+                                        fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
+                                    }
+                                };
+                                for (j, row) in band.chunks_mut(rb).enumerate() {
+                                    gather(row, r0 + j);
+                                }
+                                if let Some(g) = &mut ghost {
+                                    gather(g, r0 + BAND);
+                                }
+                            }
+                        }
+                    });
+                }
+            }
+            for (bi, ias) in ia_of.chunks(BATCH).enumerate().filter(|_| !in_place) {
                 let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
                 let t0 = bi * BATCH;
                 // Only the columns of each row that taps can read: its material and one column
                 // either side (a tap's two samples straddle the span's ends; rows without
                 // material are never read).
-                if !in_place {
-                    ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
-                        let (l, h) = span_of(ia, ic);
-                        if l < h {
-                            ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
-                        } else {
-                            (0, 0)
-                        }
-                    });
-                    if eye_in_span && t0 == 0 {
-                        let weight = (slices[0].1 + 0.5) as f32;
-                        for ic in 0..nc {
-                            cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
-                        }
+                ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
+                    let (l, h) = span_of(ia, ic);
+                    if l < h {
+                        ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
+                    } else {
+                        (0, 0)
+                    }
+                });
+                if eye_in_span && t0 == 0 {
+                    let weight = (slices[0].1 + 0.5) as f32;
+                    for ic in 0..nc {
+                        cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
                     }
                 }
                 let cur: &[f32] = cur;
-                let plane_row = |t: usize, ic: usize| -> &[f32] {
-                    if in_place {
-                        let ia = ia_of[t];
-                        let at = if a == 1 { dims[0] * (ia + dims[1] * ic) } else { dims[0] * (ic + dims[1] * ia) };
-                        return &sigma[at..][..nb];
-                    }
+                // Row `y` of slice t's plane with its material, if it has some.
+                let plane_at = |t: usize, y: usize| -> Option<(&[f32], u32, u32)> {
+                    let (l, h) = span_of(ia_of[t], y);
                     let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
-                    &buf[(ic * BATCH + k) * nb..][..nb]
+                    (l < h).then(|| (&buf[(y * BATCH + k) * nb..][..nb], l, h))
                 };
-                // Ray `j` of the fan gathers step `st`'s slice where it crosses it (only rays whose
-                // crossing can touch the slice, over the material of the rows they read).
                 let gather_ray = |row: &mut [f32], j: usize, st: &FanStep| {
-                    if !st.jc.contains(&j) {
-                        return;
-                    }
-                    let row = &mut row[st.jb.clone()];
-                    let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
-                    for (y, wy) in ty.rows() {
-                        if wy == 0.0 {
-                            continue;
-                        }
-                        let (l, h) = span_of(st.ia, y as usize);
-                        if l >= h {
-                            continue;
-                        }
-                        let r = plane_row(st.t, y as usize);
-                        let (a, b) = tap_range(&st.ray_taps, 0, l, h);
-                        for (o, tx) in row[a..b].iter_mut().zip(&st.ray_taps[a..b]) {
-                            *o += wy * (tx.w0 * r[tx.i0 as usize] + tx.w1 * r[tx.i1 as usize]);
-                        }
+                    if st.jc.contains(&j) {
+                        let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
+                        fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
                     }
                 };
                 for g0 in (0..ias.len()).step_by(group) {
-                    let steps: Vec<FanStep> = (t0 + g0..t0 + ias.len().min(g0 + group)).into_par_iter().map(step_of).collect();
+                    let steps: Vec<FanStep> = (t0 + g0..t0 + ias.len().min(g0 + group)).into_par_iter().map(|t| step_of(t, t)).collect();
                     // The rays, a band of rows at a time through all the group's steps: at
                     // each, first the far field of slice t + near_max from the rays as they
                     // are (the rows whose first tap row is the band's; the second may be the
@@ -1018,8 +1152,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                         let slot = slots[(st.t + near_max) % ring].take().expect("a group's far fields go to distinct slots");
                         let mut rest: &mut [f32] = &mut slot[..nb * nc];
                         let mut from = 0;
-                        for (m, p) in per_band.iter_mut().enumerate() {
-                            let to = if m + 1 == bands { nc } else { tc.partition_point(|tp| (tp.i0 as usize) < (m + 1) * BAND) };
+                        for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
                             let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
                             rest = r;
                             p.push(Some((from, piece)));
@@ -1069,19 +1202,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             } else {
                                 row[lo..hi].fill(0.0);
                             }
-                            for (j, (taps_b, taps_c)) in st.nears.iter().enumerate() {
-                                // Rows of the plane without material add nothing.
-                                let tj = t - j - 1;
-                                add_column_taps(row, lo, hi, |y| {
-                                    let (l, h) = span_of(ia_of[tj], y);
-                                    (l < h).then(|| (plane_row(tj, y), l, h))
-                                }, taps_c[ic], taps_b);
-                            }
-                            let dc = ic as f64 + 0.5 - e[c];
-                            let dc2 = ((dc / slices[t].1 * spacing[c]).powi(2) + spacing[a].powi(2)) as f32;
-                            for (o, &sb2) in row[lo..hi].iter_mut().zip(&st.step_b[lo..hi]) {
-                                *o *= (sb2 + dc2).sqrt();
-                            }
+                            fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2_of(t, ic), |j, y| plane_at(t - j - 1, y));
                             target.put(&ax, k, st.ia, lo, hi, row);
                         }
                     });
