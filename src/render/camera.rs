@@ -131,16 +131,23 @@ impl Camera {
     /// The 2x3 Jacobian of [`Self::project`] (pixel coordinates per world offset) at `p`.
     #[inline]
     pub fn jacobian(&self, p: DVec3) -> [DVec3; 2] {
+        self.project_with_jacobian(p).1
+    }
+
+    /// [`Self::project`] and [`Self::jacobian`] at `p` together, from one offset, depth and
+    /// scale (the same values as each alone).
+    #[inline]
+    pub fn project_with_jacobian(&self, p: DVec3) -> ((f64, f64, f64), [DVec3; 2]) {
         let rel = p - self.eye;
         let z = rel.dot(self.forward);
         let k = self.scale_at(z);
-        match self.projection {
+        let (x, y) = (rel.dot(self.right), rel.dot(self.up));
+        let at = (self.width as f64 * 0.5 + x * k, self.height as f64 * 0.5 - y * k, z);
+        let j = match self.projection {
             Projection::Orthographic { .. } => [self.right * k, -self.up * k],
-            Projection::Perspective { .. } => {
-                let (x, y) = (rel.dot(self.right), rel.dot(self.up));
-                [(self.right - self.forward * (x / z)) * k, -(self.up - self.forward * (y / z)) * k]
-            }
-        }
+            Projection::Perspective { .. } => [(self.right - self.forward * (x / z)) * k, -(self.up - self.forward * (y / z)) * k],
+        };
+        (at, j)
     }
 
     /// The ray through continuous pixel position `(px, py)`: origin and unit direction.

@@ -293,7 +293,12 @@ fn power_of_two(x: f64) -> Option<u32> {
 /// point `p`: the camera's Jacobian applied to it.
 #[inline]
 fn screen_cov(cam: &Camera, p: DVec3, v: [f64; 3]) -> [f64; 3] {
-    let j = cam.jacobian(p);
+    cov_through(cam.jacobian(p), v)
+}
+
+/// The screen covariance of per-axis world variances `v` through the Jacobian `j`.
+#[inline]
+fn cov_through(j: [DVec3; 2], v: [f64; 3]) -> [f64; 3] {
     [
         j[0].x * j[0].x * v[0] + j[0].y * j[0].y * v[1] + j[0].z * j[0].z * v[2],
         j[0].x * j[1].x * v[0] + j[0].y * j[1].y * v[1] + j[0].z * j[1].z * v[2],
@@ -552,17 +557,22 @@ impl<'a> FrameContext<'a> {
     #[inline]
     pub fn fast_splat(&self, level: &FastLevel, centre: DVec3) -> FastSplat {
         let cam = self.camera;
-        let (px, py, z) = cam.project(centre);
+        // The level's shape, else (perspective) the Jacobian from the projection's own
+        // offset and depth.
+        let ((px, py, z), shape) = match level.shape {
+            Some(sh) => (cam.project(centre), Ok(sh)),
+            None => {
+                let (at, j) = cam.project_with_jacobian(centre);
+                (at, Err(j))
+            }
+        };
         if z <= 1e-9 * self.info.min_spacing() {
             return FastSplat::Off;
         }
         if cam.is_perspective() && z < NEAR_REACHES * level.reach {
             return FastSplat::General;
         }
-        let shape = match level.shape {
-            Some(sh) => sh,
-            None => Shape::of(screen_cov(cam, centre, level.v)),
-        };
+        let shape = shape.unwrap_or_else(|j| Shape::of(cov_through(j, level.v)));
         let footprint = Footprint::at(px, py, shape);
         if !footprint.touches(cam.width, cam.height) {
             return FastSplat::Off;
