@@ -504,42 +504,130 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
     let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near).clamp(1, BATCH);
     let ring = group + near;
     let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * sb, j as f64 * sc)).collect();
-    let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
-    // Slices whose rows are contiguous in `sigma` (a is not x) are read where they are (a step
-    // reads only columns within one of a row's material, as from a gathered copy).
     let in_place = a != 0;
+    let mut pending: Vec<Vec<f32>> = (0..if in_place { 0 } else { ring }).map(|_| scratch_any(nb * nc)).collect();
     let plane_len = if in_place { 0 } else { nc * BATCH * nb };
     let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
-    let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
-    for (bi, ias) in batches.iter().enumerate() {
-        let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
-        // Only the columns a sweep step reads: a row's material and one cell either side
-        // (`reach_of`); the rest of the buffer is stale and never read.
-        if !in_place {
-            ax.gather_cols(sigma, ias, l as f32, cur, &|ia, ic| {
-                let (lo, hi) = span_of(ia, ic);
-                if lo >= hi {
-                    (0, 0)
-                } else {
-                    ((lo as usize).saturating_sub(1), (hi as usize + 1).min(nb))
+    if in_place {
+        // Slices whose rows are contiguous in `sigma` (a is not x) are read where they are (a
+        // step reads only columns within one of a row's material, as from a gathered copy),
+        // each sample scaled by the step length as it is read, and a cell is finished in the
+        // step that gives its far field, by the band of rays that owns its row, straight into
+        // the grid (as in the sweep toward a point); the first `near` slices have no far field.
+        let plane_row = |u: usize, y: usize| -> &[f32] {
+            let ia = order[u];
+            let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
+            &sigma[at..][..nb]
+        };
+        // `dst += (wl, wr)` taps of row `y` of slice `u` at column shift `ox`, over the part of
+        // `lo..hi` that reaches its material.
+        let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, u: usize, y: i64, (ox, wl, wr): (i64, f32, f32)| {
+            if y >= 0 && y < nc as i64 {
+                let (l2, h2) = reach_of(span_of(order[u], y as usize), ox, lo, hi);
+                if l2 < h2 {
+                    add_row_scaled::<true>(dst, l2, h2, plane_row(u, y as usize), ox, wl, wr, l as f32);
+                }
+            }
+        };
+        let near_field = |row: &mut [f32], lo: usize, hi: usize, u: usize, ic: usize| {
+            for (j, &(ox, oy, w)) in nears.iter().enumerate().take(u.min(near)) {
+                for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                    add_plane_row(row, lo, hi, u - j - 1, ic as i64 + oy + dy, (ox, wl, wr));
+                }
+            }
+        };
+        for u in 0..near.min(na) {
+            ax.slice_rows(&mut out, &[order[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
+                let (lo, hi) = wanted(order[u], ic);
+                if lo < hi {
+                    row[lo..hi].fill(0.0);
+                    near_field(row, lo, hi, u, ic);
                 }
             });
         }
+        let steps_needed = na.saturating_sub(near);
+        for g0 in (0..steps_needed).step_by(group) {
+            let ts = g0..steps_needed.min(g0 + group);
+            let fars: Vec<Shift> = ts.clone().map(|t| shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)).collect();
+            let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
+            let bands = rc.div_ceil(BAND);
+            let us: Vec<usize> = ts.clone().map(|t| order[t + near]).collect();
+            let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(ts.len())).collect();
+            for (&(_, oy, _), rows) in fars.iter().zip(ax.slice_rows(&mut out, &us)) {
+                let mut rows = rows.into_iter();
+                let mut from = 0;
+                for (p, to) in per_band.iter_mut().zip(shifted_band_ends(oy, bands, nc)) {
+                    p.push((from, rows.by_ref().take(to - from).collect()));
+                    from = to;
+                }
+            }
+            let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+                let r0 = m * BAND;
+                for (s, (ic0, rows)) in pieces.iter_mut().enumerate() {
+                    let (t, (ox, oy, w)) = (ts.start + s, fars[s]);
+                    let u = t + near;
+                    let row_at = |y: usize| -> &[f32] {
+                        match &ghost {
+                            Some(g) if y == r0 + BAND => g,
+                            _ => &band[(y - r0) * rb..][..rb],
+                        }
+                    };
+                    for (i, row) in rows.iter_mut().enumerate() {
+                        let ic = *ic0 + i;
+                        let (lo, hi) = wanted(order[u], ic);
+                        if lo >= hi {
+                            continue;
+                        }
+                        row[lo..hi].fill(0.0);
+                        for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                            let y = ic as i64 + oy + dy;
+                            if y >= 0 && y < rc as i64 {
+                                add_row(row, lo, hi, row_at(y as usize), ox, wl, wr);
+                            }
+                        }
+                        near_field(row, lo, hi, u, ic);
+                    }
+                    // The rays need slice t only for the far fields of later slices.
+                    if u + 1 < na {
+                        let (gx, gy, gw) = gathers[s];
+                        let gather = |row: &mut [f32], j: usize| {
+                            for (dy, wl, wr) in [(0, gw[0], gw[1]), (1, gw[2], gw[3])] {
+                                add_plane_row(row, 0, rb, t, j as i64 + gy + dy, (gx, wl, wr));
+                            }
+                        };
+                        for (j, row) in band.chunks_mut(rb).enumerate() {
+                            gather(row, r0 + j);
+                        }
+                        if let Some(g) = &mut ghost {
+                            gather(g, r0 + BAND);
+                        }
+                    }
+                }
+            });
+        }
+    }
+    let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
+    for (bi, ias) in batches.iter().enumerate().filter(|_| !in_place) {
+        let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
+        // Only the columns a sweep step reads: a row's material and one cell either side
+        // (`reach_of`); the rest of the buffer is stale and never read.
+        ax.gather_cols(sigma, ias, l as f32, cur, &|ia, ic| {
+            let (lo, hi) = span_of(ia, ic);
+            if lo >= hi {
+                (0, 0)
+            } else {
+                ((lo as usize).saturating_sub(1), (hi as usize + 1).min(nb))
+            }
+        });
         let cur: &[f32] = cur;
         // `dst += wl * plane[i + ox] + wr * plane[i + ox + 1]` over `lo..hi` for row `ic` of
-        // the plane of step `t` (within this batch or the one before), times the step length:
-        // in place, each sample scaled as it is read; else from the gathered copy, scaled
-        // when gathered.
+        // the plane of step `t` (within this batch or the one before), scaled by the step
+        // length when gathered.
         let t0 = bi * BATCH;
         let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, t: usize, ic: usize, ox: i64, wl: f32, wr: f32| {
-            if in_place {
-                let ia = order[t];
-                let at = if a == 1 { dims[0] * (ia + dims[1] * ic) } else { dims[0] * (ic + dims[1] * ia) };
-                add_row_scaled::<true>(dst, lo, hi, &sigma[at..][..nb], ox, wl, wr, l as f32);
-            } else {
-                let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
-                add_row(dst, lo, hi, &buf[(ic * BATCH + k) * nb..][..nb], ox, wl, wr);
-            }
+            let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
+            add_row(dst, lo, hi, &buf[(ic * BATCH + k) * nb..][..nb], ox, wl, wr);
         };
         // Ray `j` gathers step `t`'s slice (`ia`) at its shift.
         let gather_ray = |row: &mut [f32], j: usize, t: usize, ia: usize, (ox, oy, w): Shift| {
@@ -573,8 +661,7 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                 let slot = slots[(t + near) % ring].take().expect("a group's far fields go to distinct slots");
                 let mut rest: &mut [f32] = &mut slot[..nb * nc];
                 let mut from = 0;
-                for (m, p) in per_band.iter_mut().enumerate() {
-                    let to = if m + 1 == bands { nc } else { (((m + 1) * BAND) as i64 - oy).clamp(from as i64, nc as i64) as usize };
+                for (p, to) in per_band.iter_mut().zip(shifted_band_ends(*oy, bands, nc)) {
                     let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
                     rest = r;
                     p.push(Some((from, piece)));
@@ -792,6 +879,18 @@ fn add_column_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(us
 /// the row taps `tc` (rising): a cell row belongs to the band of its first tap's row.
 fn band_ends(tc: &[PadTap], bands: usize) -> impl Iterator<Item = usize> + '_ {
     (0..bands).map(move |m| if m + 1 == bands { tc.len() } else { tc.partition_point(|tp| (tp.i0 as usize) < (m + 1) * BAND) })
+}
+
+/// Where each band of [`BAND`] rays' rows ends in the cell rows of a far field read at row
+/// shift `oy` (cell row `ic` reads ray rows `ic + oy` and the next): a cell row belongs to the
+/// band of its first ray row, the rows before the first ray row to the first band.
+fn shifted_band_ends(oy: i64, bands: usize, nc: usize) -> impl Iterator<Item = usize> {
+    let mut from = 0;
+    (0..bands).map(move |m| {
+        let to = if m + 1 == bands { nc } else { (((m + 1) * BAND) as i64 - oy).clamp(from as i64, nc as i64) as usize };
+        from = to;
+        to
+    })
 }
 
 /// A fan ray's row of rays `row` (the columns that cross the slice) gathers the slice at row
