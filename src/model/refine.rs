@@ -384,8 +384,12 @@ impl RowsOut<'_> {
 /// Optical depth along the unit index-space direction `toward` (toward the viewer) for the
 /// `cells` asked of `sigma` (x fastest; per world length), cells of size `spacing`.
 ///
-/// The slices are read and written in batches of [`BATCH`] (a sweep along x would otherwise
-/// touch a cache line per cell and slice), the arithmetic is in `f32` (sums of a few thousand
+/// Rays are updated a band of rows at a time through a group of steps (a band stays in
+/// cache). Slices along y or z are read where they are, and a cell is finished in the step
+/// that gives its far field (its near field needs only the slices in front), by the band that
+/// owns its row, straight into the grid; slices along x are gathered in batches of [`BATCH`]
+/// (a sweep along x would otherwise touch a cache line per cell and slice), their far fields
+/// kept in slots until their step. The arithmetic is in `f32` (sums of a few thousand
 /// positive terms: a relative error near 1e-4 at most), and with [`Cells::NearMaterial`] only
 /// rows near material are computed, and rays gather only planes' rows that hold material. The
 /// brute-force twin in the tests keeps the `f64`, cell-by-cell form.
@@ -468,9 +472,10 @@ pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f
     sweep_true_direction_ring(sigma, dims, spacing, toward, cells, out, clean, spans, RING_BYTES)
 }
 
-/// [`sweep_true_direction_reusing`] keeping at most `ring_bytes` of far-field slots (at least
-/// the near field's depth and one more: a group of one step). The group's size changes the
-/// order in which rows are visited, never a cell's arithmetic.
+/// [`sweep_true_direction_reusing`] with groups of steps of the size that keeps at most
+/// `ring_bytes` of far-field slots (at least the near field's depth and one more: a group of
+/// one step; slots are kept only for x-slices). The group's size changes the order in which
+/// rows are visited, never a cell's arithmetic.
 #[allow(clippy::too_many_arguments)]
 fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans, ring_bytes: usize) -> TauField {
     let d = toward.to_array();
@@ -946,9 +951,11 @@ fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize, usize) {
 /// bilinear interpolation of the fan's rays around its own: rays through one point keep their
 /// relative position, so the weights are exact at every depth. The cell itself is excluded.
 ///
-/// Slices are read and written in batches, in `f32`, with branch-free taps; rows and rays that
-/// meet no material are skipped. The brute-force twin in the tests is the cell-by-cell `f64`
-/// form.
+/// Slices are read and written as in [`sweep_true_direction_cells`] (in place and cells
+/// finished with their far field along y and z, unless the eye lies within the volume's span
+/// along the slice axis; gathered in batches otherwise), in `f32`, with branch-free taps; rows
+/// and rays that meet no material are skipped. The brute-force twin in the tests is the
+/// cell-by-cell `f64` form.
 pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells) -> TauField {
     sweep_toward_point_into(sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default())
 }
@@ -964,9 +971,10 @@ pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3
     sweep_toward_point_ring(sigma, dims, spacing, eye, cells, out, clean, grid_spans, RING_BYTES)
 }
 
-/// [`sweep_toward_point_into`] keeping at most `ring_bytes` of far-field slots (at least the
-/// near field's depth and one more: a group of one step). The group's size changes the order
-/// in which rows are visited, never a cell's arithmetic.
+/// [`sweep_toward_point_into`] with groups of steps of the size that keeps at most
+/// `ring_bytes` of far-field slots (at least the near field's depth and one more: a group of
+/// one step; slots are kept only where slices are gathered). The group's size changes the
+/// order in which rows are visited, never a cell's arithmetic.
 #[allow(clippy::too_many_arguments)]
 fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>, clean: bool, grid_spans: &GridSpans, ring_bytes: usize) -> TauField {
     let e = eye.to_array();
