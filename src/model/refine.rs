@@ -1892,6 +1892,13 @@ mod tests {
         }
     }
 
+    /// Two fields of depth, bit for bit.
+    fn same_bits(one: &TauField, other: &TauField, case: &str) {
+        assert!(one.data.iter().any(|&v| v > 0.0), "{case}: the field has depth");
+        let differ = one.data.iter().zip(&other.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+        assert_eq!(differ, 0, "{case}: {differ} cells differ");
+    }
+
     /// The orthographic sweep's steps taken one at a time and a batch at a time: the same bits
     /// at every cell, along each axis both ways, for grids with many bands of rays.
     #[test]
@@ -1904,9 +1911,7 @@ mod tests {
             for cells in [Cells::All, Cells::NearMaterial] {
                 let one = sweep_true_direction_ring(&sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default(), 1);
                 let batch = sweep_true_direction_ring(&sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default(), usize::MAX);
-                assert!(one.data.iter().any(|&v| v > 0.0), "toward {toward}: the field has depth");
-                let differ = one.data.iter().zip(&batch.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-                assert_eq!(differ, 0, "toward {toward}, {cells:?}: {differ} cells differ");
+                same_bits(&one, &batch, &format!("toward {toward}, {cells:?}"));
             }
         }
     }
@@ -1923,9 +1928,7 @@ mod tests {
             for cells in [Cells::All, Cells::NearMaterial] {
                 let one = sweep_toward_point_ring(&sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default(), 1);
                 let batch = sweep_toward_point_ring(&sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default(), usize::MAX);
-                assert!(one.data.iter().any(|&v| v > 0.0), "eye {eye}: the field has depth");
-                let differ = one.data.iter().zip(&batch.data).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-                assert_eq!(differ, 0, "eye {eye}, {cells:?}: {differ} cells differ");
+                same_bits(&one, &batch, &format!("eye {eye}, {cells:?}"));
             }
         }
     }
