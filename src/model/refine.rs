@@ -566,18 +566,13 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                     from = to;
                 }
             }
-            let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+            let ghosts = band_ghosts(&rays, rb, rc);
             rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
                 let r0 = m * BAND;
                 for (s, (ic0, rows)) in pieces.iter_mut().enumerate() {
                     let (t, (ox, oy, w)) = (ts.start + s, fars[s]);
                     let u = t + near;
-                    let row_at = |y: usize| -> &[f32] {
-                        match &ghost {
-                            Some(g) if y == r0 + BAND => g,
-                            _ => &band[(y - r0) * rb..][..rb],
-                        }
-                    };
+                    let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
                     for (i, row) in rows.iter_mut().enumerate() {
                         let ic = *ic0 + i;
                         let (lo, hi) = wanted(order[u], ic);
@@ -673,18 +668,13 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                     from = to;
                 }
             }
-            let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+            let ghosts = band_ghosts(&rays, rb, rc);
             rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
                 let r0 = m * BAND;
                 for (s, piece) in pieces.iter_mut().enumerate() {
                     let t = ts.start + s;
                     if let (Some((ia_n, (ox, oy, w))), Some((ic0, piece))) = (fars[s], piece) {
-                        let row_at = |y: usize| -> &[f32] {
-                            match &ghost {
-                                Some(g) if y == r0 + BAND => g,
-                                _ => &band[(y - r0) * rb..][..rb],
-                            }
-                        };
+                        let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
                         for (i, far_row) in piece.chunks_mut(nb).enumerate() {
                             let ic = *ic0 + i;
                             // Only the cells asked for are read back from the slot (at step
@@ -896,6 +886,22 @@ fn shifted_band_ends(oy: i64, bands: usize, nc: usize) -> impl Iterator<Item = u
         from = to;
         to
     })
+}
+
+/// Copies of the row of rays after each band (none after the last): what a band's far-field
+/// taps read beyond it, updated by the band alongside its own rows.
+fn band_ghosts(rays: &[f32], rb: usize, rc: usize) -> Vec<Option<Vec<f32>>> {
+    (0..rc.div_ceil(BAND)).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect()
+}
+
+/// Ray row `y` as the band whose first row is `r0` holds it: one of its own rows, or its copy
+/// of the row after it.
+#[inline]
+fn band_row<'b>(band: &'b [f32], ghost: &'b Option<Vec<f32>>, r0: usize, rb: usize, y: usize) -> &'b [f32] {
+    match ghost {
+        Some(g) if y == r0 + BAND => g,
+        _ => &band[(y - r0) * rb..][..rb],
+    }
 }
 
 /// A fan ray's row of rays `row` (the columns that cross the slice) gathers the slice at row
@@ -1170,17 +1176,12 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             from = to;
                         }
                     }
-                    let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+                    let ghosts = band_ghosts(&rays, rb, rc);
                     rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
                         let r0 = m * BAND;
                         for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
                             let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
-                            let row_at = |y: usize| -> &[f32] {
-                                match &ghost {
-                                    Some(g) if y == r0 + BAND => g,
-                                    _ => &band[(y - r0) * rb..][..rb],
-                                }
-                            };
+                            let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
                             for (i, row) in rows.iter_mut().enumerate() {
                                 let ic = *ic0 + i;
                                 if let Some((lo, hi)) = pyramid_row(st.u, ic) {
@@ -1266,17 +1267,12 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             from = to;
                         }
                     }
-                    let ghosts: Vec<Option<Vec<f32>>> = (0..bands).map(|m| ((m + 1) * BAND < rc).then(|| rays[(m + 1) * BAND * rb..][..rb].to_vec())).collect();
+                    let ghosts = band_ghosts(&rays, rb, rc);
                     rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
                         let r0 = m * BAND;
                         for (st, piece) in steps.iter().zip(pieces.iter_mut()) {
                             if let (Some((tb, tc)), Some((ic0, piece))) = (&st.far, piece) {
-                                let row_at = |y: usize| -> &[f32] {
-                                    match &ghost {
-                                        Some(g) if y == r0 + BAND => g,
-                                        _ => &band[(y - r0) * rb..][..rb],
-                                    }
-                                };
+                                let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
                                 for (i, far_row) in piece.chunks_mut(nb).enumerate() {
                                     let ic = *ic0 + i;
                                     if let Some((lo, hi)) = pyramid_row(st.t + near_max, ic) {
