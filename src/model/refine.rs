@@ -940,8 +940,15 @@ fn fan_near_and_scale<'s>(row: &mut [f32], lo: usize, hi: usize, ic: usize, near
 /// samples can touch columns `[l, h)`: the others sample only columns outside it.
 #[inline]
 fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize, usize) {
-    let a = taps.partition_point(|t| t.i1 < l).max(from);
-    let b = taps.partition_point(|t| t.i0 < h).max(a);
+    // Searched only where the material ends within the taps (a full row of rays never does).
+    let a = match taps.get(from) {
+        Some(t) if t.i1 < l => from + taps[from..].partition_point(|t| t.i1 < l),
+        _ => from,
+    };
+    let b = match taps.last() {
+        Some(t) if t.i0 >= h => a + taps[a.min(taps.len())..].partition_point(|t| t.i0 < h),
+        _ => taps.len().max(a),
+    };
     (a, b)
 }
 
@@ -1469,6 +1476,27 @@ pub(crate) fn near_material(sigma: &[f32], dims: [usize; 3]) -> Vec<bool> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_tap_range_is_the_one_a_search_over_every_tap_gives() {
+        // Taps at spreads below, at and above one column a tap, clamped at both ends, against
+        // material intervals inside, across and past the taps' reach, from every start.
+        for (n, count, ratio, shift) in [(40usize, 40usize, 1.0, 0.0), (40, 55, 0.7, 3.2), (30, 20, 1.6, -4.7), (12, 12, 1.0, 20.0), (12, 1, 1.0, 5.5)] {
+            let taps: Vec<PadTap> = (0..count).map(|i| PadTap::at((i as f64 + 0.5) * ratio + shift, n)).collect();
+            for l in 0..=n as u32 + 1 {
+                for h in l..=n as u32 + 2 {
+                    for end in [count, count / 2] {
+                        for from in 0..=end {
+                            let t = &taps[..end];
+                            let a = t.partition_point(|t| t.i1 < l).max(from);
+                            let want = (a, t.partition_point(|t| t.i0 < h).max(a));
+                            assert_eq!(tap_range(t, from, l, h), want, "n {n} count {count} l {l} h {h} end {end} from {from}");
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     /// Appends a copy of `rays` to the last `keep` snapshots, reusing the oldest one's buffer once
     /// `keep` are held (no allocation per slice).

@@ -219,6 +219,39 @@ impl BlockField<'_> {
             0.0
         }
     }
+
+    /// The depths of the blocks at `cells` (as [`BlockField::at`]) into `out`, for blocks taken
+    /// row by row through a brick. Their rows lie a field row or plane apart, each a cache miss,
+    /// so the cell a few rows further on is prefetched: the misses then overlap instead of each
+    /// waiting on the last.
+    #[inline]
+    pub fn gather(&self, cells: impl Iterator<Item = [usize; 3]>, out: &mut Vec<f32>) {
+        const AHEAD_ROWS: usize = 4;
+        let d = self.dims;
+        out.clear();
+        out.extend(cells.map(|g| {
+            if g[0] < d[0] && g[1] < d[1] && g[2] < d[2] {
+                let i = g[0] + d[0] * (g[1] + d[1] * g[2]);
+                prefetch(self.data.as_ptr().wrapping_add(i + AHEAD_ROWS * d[0]));
+                self.data[i]
+            } else {
+                0.0
+            }
+        }));
+    }
+}
+
+/// A hint to fetch the cache line at `p` (any address: a prefetch never faults).
+#[inline(always)]
+fn prefetch(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: PREFETCHT0 reads nothing architecturally and never faults, whatever the address;
+    // SSE is part of the x86-64 baseline.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p as *const i8);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 /// Optical depth toward each looked-up lattice direction from the points of the eye plane of an
@@ -831,6 +864,23 @@ pub fn render(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions, order: Opti
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_gathered_block_field_reads_what_reading_cell_by_cell_does() {
+        // Cells inside, on the edges and past the end of every axis (padding blocks), in a
+        // brick's order and in a scattered one.
+        let dims = [7, 5, 4];
+        let data: Vec<f32> = (0..7 * 5 * 4).map(|i| (i as f32 * 0.37).sin() + 1.5).collect();
+        let field = BlockField { data: &data, dims };
+        let brick: Vec<[usize; 3]> = (0..8).flat_map(|z| (0..8).flat_map(move |y| (0..8).map(move |x| [x, y, z]))).collect();
+        let scattered: Vec<[usize; 3]> = (0..200).map(|i| [(i * 7) % 9, (i * 3) % 6, (i * 5) % 5]).collect();
+        for cells in [brick, scattered] {
+            let mut got = vec![f32::NAN; 3];
+            field.gather(cells.iter().copied(), &mut got);
+            let want: Vec<u32> = cells.iter().map(|&g| field.at(g).to_bits()).collect();
+            assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
+        }
+    }
 
     #[test]
     fn finer_blocks_read_a_coarse_field_half_a_step_behind_and_see_the_shadow_of_their_own_cell() {

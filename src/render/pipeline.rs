@@ -366,6 +366,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     // Optical depth of the current block per direction: only the needed
                     // directions' entries are written, and only they are read.
                     let mut taus = vec![0f32; file.header.directions.count()];
+                    let mut active_taus: Vec<f32> = Vec::new();
                     for mut item in rx.iter() {
                         if cancel.load(Ordering::SeqCst) {
                             continue; // drain, so that no loader waits on a full channel
@@ -397,10 +398,15 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         if let Some((level, field)) = fast {
                             // The fast path: what prepare_block does there, in the same
                             // arithmetic (the general loop below is its twin in the tests).
-                            for &i in voxels.active() {
+                            // The blocks' field cells are read first, in a loop of loads alone
+                            // (`BlockField::gather`): read between splats, each row's would
+                            // stall on its own.
+                            let active = voxels.active();
+                            field.gather(active.iter().map(|&i| place(i as usize).0), &mut active_taus);
+                            for (&i, &tau) in active.iter().zip(&active_taus) {
                                 let i = i as usize;
-                                let (g, centre, world) = place(i);
-                                let tau = field.at(g) as f64;
+                                let (_, centre, world) = place(i);
+                                let tau = tau as f64;
                                 if tau > occluded_tau {
                                     occluded_blocks += 1;
                                     continue;
