@@ -138,6 +138,7 @@ def main():
     p.add_argument("--sample-distance", type=float, default=1.0, help="VTK sample distance, in units of the smallest spacing")
     p.add_argument("--out", default="target/vtk_compare")
     p.add_argument("--fvtool", default="target/release/fvtool")
+    p.add_argument("--classify-samples", default="2", help="fvtool pack --classify-samples: one packed file per value of this comma-separated list (e.g. 1,2)")
     p.add_argument("--vtk-downsample", default="", help="also VTK on the volume averaged over k^3 blocks, for each k of this comma-separated list (e.g. 2,4)")
     a = p.parse_args()
     os.makedirs(a.out, exist_ok=True)
@@ -146,10 +147,14 @@ def main():
     view = ["--azimuth", str(az), "--elevation", str(el), "--size", str(a.size)] + (["--perspective"] if a.perspective else [])
 
     nhdr = os.path.join(a.out, "volume.nhdr")
-    packed = os.path.join(a.out, "volume.fv")
     sh([fv, "convert", a.volume, "-o", nhdr])
-    sh([fv, "pack", a.volume, "-o", packed, "--tf", a.tf])
-    tf = json.loads(sh([fv, "info", packed, "--json"]))["tf"]
+    samples = [int(x) for x in a.classify_samples.split(",") if x]
+    packs = {}
+    for k in samples:
+        packs[k] = os.path.join(a.out, f"volume-c{k}.fv")
+        sh([fv, "pack", a.volume, "-o", packs[k], "--tf", a.tf, "--classify-samples", str(k)])
+    tf = json.loads(sh([fv, "info", packs[samples[0]], "--json"]))["tf"]
+    tf.pop("classify_samples", None)
     ref = os.path.join(a.out, "reference.pfm")
     sh([fv, "render", a.volume, "--tf", a.tf, "--method", "reference", "-o", os.path.join(a.out, "reference.png"), "--float-out", ref] + view)
 
@@ -181,12 +186,13 @@ def main():
     print(f"| VTK fixed-point ray caster (first call {vtk_first:.2f} s) | {m['psnr']:.2f} | {m['flip']:.4f} | - | {vtk_med:.3f} | - | 1.00 | {vtk_med:.3f} | 1.00 |")
     for k, nd, med, mk in coarse:
         print(f"| VTK, the volume averaged over {k}^3 blocks ({nd[0]}x{nd[1]}x{nd[2]}) | {mk['psnr']:.2f} | {mk['flip']:.4f} | - | {med:.3f} | - | {vtk_med / med:.2f} | {med:.3f} | {vtk_med / med:.2f} |")
-    for lp in a.lod.split(","):
-        stats = os.path.join(a.out, f"lod{lp}.json")
-        pfm = os.path.join(a.out, f"lod{lp}.pfm")
+    for k, lp in [(k, lp) for k in samples for lp in a.lod.split(",")]:
+        packed = packs[k]
+        stats = os.path.join(a.out, f"c{k}-lod{lp}.json")
+        pfm = os.path.join(a.out, f"c{k}-lod{lp}.pfm")
         whole, stage = [], []
         for _ in range(a.runs):
-            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"lod{lp}.png"), "--float-out", pfm, "--stats-json", stats] + view)
+            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"c{k}-lod{lp}.png"), "--float-out", pfm, "--stats-json", stats] + view)
             s = json.load(open(stats))
             whole.append(s["seconds"])
             stage.append(s["seconds_render"] + s["seconds_select"])
@@ -194,9 +200,9 @@ def main():
         ws, ss = statistics.median(whole), statistics.median(stage)
         # Warm frames: the same view again with the brick cache kept, as VTK's repeated
         # Render() calls are (the first call, which builds VTK's tables, is not counted).
-        sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"lod{lp}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + view)
+        sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"c{k}-lod{lp}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + view)
         warm = json.load(open(stats))["seconds_warm_frame_median"]
-        print(f"| FreeVoxel .fv, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f} | {vtk_med / warm:.2f} |")
+        print(f"| FreeVoxel .fv, {k} TF sample(s) an axis, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f} | {vtk_med / warm:.2f} |")
 
 
 if __name__ == "__main__":

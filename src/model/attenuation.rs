@@ -487,19 +487,32 @@ impl FreeVoxels {
     /// Builds level 0 from a volume, all cores, calling `progress(done, total)` as directions
     /// finish (total = 26).
     pub fn build(vol: &Volume, tf: &CompiledTf, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<Self, String> {
+        Self::build_classified(vol, tf, crate::model::classify::DEFAULT_SAMPLES, progress)
+    }
+
+    /// [`FreeVoxels::build`] with `samples` TF samples per axis over each voxel's box
+    /// ([`crate::model::classify`]; 1: at the centre), as `fvtool pack --classify-samples`.
+    pub fn build_classified(vol: &Volume, tf: &CompiledTf, samples: usize, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<Self, String> {
         let info = vol.info.clone();
         let n = info.voxel_count();
         if n > u32::MAX as usize {
             return Err(format!("{n} voxels is too many to render in memory; pack the volume first"));
         }
-        let sigma_grid: Vec<f32> = vol.data.par_iter().map(|&s| tf.sigma(s as f64) as f32).collect();
-        let active: Vec<u32> = (0..n as u32).filter(|&i| sigma_grid[i as usize] > 0.0).collect();
+        let classifier = crate::model::classify::Classifier::new(tf, samples)?;
         let [nx, ny, nz] = info.dims;
         let slice = nx * ny;
+        // Voxel `i`'s extinction and colour, from its slice and the slices on either side.
+        let classify = |i: usize| {
+            let z = i / slice.max(1);
+            let at = |z: usize| &vol.data[z * slice..(z + 1) * slice];
+            classifier.voxel(at(z.saturating_sub(1)), at(z), at((z + 1).min(nz - 1)), nx, ny, i % nx, (i / nx) % ny)
+        };
+        let sigma_grid: Vec<f32> = (0..n).into_par_iter().map(|i| classify(i).0 as f32).collect();
+        let active: Vec<u32> = (0..n as u32).filter(|&i| sigma_grid[i as usize] > 0.0).collect();
         let colour = active
             .par_iter()
             .map(|&i| {
-                let c = tf.colour(vol.data[i as usize] as f64);
+                let c = classify(i as usize).1;
                 [c[0] as f32, c[1] as f32, c[2] as f32]
             })
             .collect();

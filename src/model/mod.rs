@@ -2,6 +2,7 @@
 //! and FreeVoxel attenuation. No file output and no rendering here.
 
 pub mod attenuation;
+pub mod classify;
 pub mod directions;
 pub mod synth;
 pub mod refine;

@@ -22,6 +22,7 @@
 
 use super::format::*;
 use crate::model::attenuation::{DirectionSweep, ShearedSweep};
+use crate::model::classify::Classifier;
 use crate::model::directions::Set;
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{SlabReader, VolumeError, VolumeInfo};
@@ -43,11 +44,22 @@ pub struct PackOptions {
     pub memory_budget: u64,
     /// The stored direction set (issue 7): the paper's 26, or a denser cube-face lattice.
     pub directions: Set,
+    /// Transfer-function samples per axis over each voxel's box ([`crate::model::classify`]):
+    /// 1 classifies the voxel at its centre (the paper).
+    pub classify_samples: usize,
 }
 
 impl Default for PackOptions {
     fn default() -> Self {
-        PackOptions { brick: 32, quant: Quant::U8, filter: Filter::EnergyPreserving, zstd_level: 3, memory_budget: 512 << 20, directions: Set::PAPER }
+        PackOptions {
+            brick: 32,
+            quant: Quant::U8,
+            filter: Filter::EnergyPreserving,
+            zstd_level: 3,
+            memory_budget: 512 << 20,
+            directions: Set::PAPER,
+            classify_samples: crate::model::classify::DEFAULT_SAMPLES,
+        }
     }
 }
 
@@ -1147,6 +1159,7 @@ pub fn pack(
     if !(1..=22).contains(&opts.zstd_level) {
         return Err(PackError::Options(format!("zstd level {} (1 to 22)", opts.zstd_level)));
     }
+    let classifier = Classifier::new(tf, opts.classify_samples).map_err(PackError::Options)?;
     let layout = Layout::new(info.dims.map(|d| d as u64), opts.brick as u64)?;
     // Voxels are indexed within their slice by u32.
     if info.dims[0] * info.dims[1] > u32::MAX as usize {
@@ -1262,17 +1275,21 @@ pub fn pack(
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
     // Extinction and premultiplied emission of a scalar; integer scalars (most volumes) are
     // looked up, classified once each.
-    let classify = |v: f32| -> (f32, [f32; 3]) {
-        let s = v as f64;
-        let sigma = tf.sigma(s) as f32;
+    // Over the voxel's box with several samples an axis ([`Classifier`]), else at the centre.
+    let premultiplied = |sigma: f64, c: [f64; 3]| -> (f32, [f32; 3]) {
+        let sigma = sigma as f32;
         if sigma <= 0.0 {
             return (0.0, [0.0; 3]);
         }
-        let c = tf.colour(s);
         let alpha = -(-(sigma as f64) * edge).exp_m1();
         (sigma, [(c[0] * alpha) as f32, (c[1] * alpha) as f32, (c[2] * alpha) as f32])
     };
+    let classify = |v: f32| -> (f32, [f32; 3]) {
+        let s = v as f64;
+        premultiplied(tf.sigma(s), tf.colour(s))
+    };
     let lut = ScalarTable::new(&classify);
+    let centred = classifier.samples() == 1;
     let mut pending: Vec<Frame> = Vec::new();
     let mut scratch_row: Vec<u8> = Vec::new();
     let mut bands: Vec<Vec<([u32; 2], VoxelRec, f32)>> = Vec::new();
@@ -1373,7 +1390,12 @@ pub fn pack(
                     for y in band * BAND..(band * BAND + BAND).min(ny) {
                         for x in 0..nx {
                             let i = x + nx * y;
-                            let (sigma, e) = lut.get(cur[i]).unwrap_or_else(|| classify(cur[i]));
+                            let (sigma, e) = if centred {
+                                lut.get(cur[i]).unwrap_or_else(|| classify(cur[i]))
+                            } else {
+                                let (sigma, c) = classifier.voxel(below, cur, above, nx, ny, x, y);
+                                premultiplied(sigma, c)
+                            };
                             if sigma <= 0.0 {
                                 continue;
                             }
@@ -1484,7 +1506,10 @@ pub fn pack(
     }
 
     // ---- Transfer function, index, header.
-    let tf_json = serde_json::to_vec(tf.source()).expect("a transfer function serialises");
+    // The transfer function, with how it was applied (readers of the TF ignore the extra key).
+    let mut tf_value = serde_json::to_value(tf.source()).expect("a transfer function serialises");
+    tf_value["classify_samples"] = classifier.samples().into();
+    let tf_json = serde_json::to_vec(&tf_value).expect("a transfer function serialises");
     let tf_ref = output.write(&tf_json)?;
     let mut index = Vec::with_capacity(entries.len() * INDEX_ENTRY_LEN);
     for e in &entries {

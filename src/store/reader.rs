@@ -57,6 +57,9 @@ pub struct FvFile {
     pub header: Header,
     pub layout: Layout,
     pub tf: TransferFunction,
+    /// Transfer-function samples per axis each voxel was classified with
+    /// ([`crate::model::classify`]).
+    pub classify_samples: usize,
     pub entries: Vec<IndexEntry>,
     tau_tables: std::sync::OnceLock<Vec<f32>>,
 }
@@ -162,6 +165,14 @@ impl FvFile {
             .map_err(|_| fmt(FormatError::Corrupt { what: "transfer function", detail: "not UTF-8".into() }))?;
         let tf = TransferFunction::from_json(tf_text)
             .map_err(|d| fmt(FormatError::Corrupt { what: "transfer function", detail: d }))?;
+        // Files from before the key was written were classified at the voxels' centres.
+        let classify_samples = match serde_json::from_str::<serde_json::Value>(tf_text).ok().and_then(|v| v.get("classify_samples").cloned()) {
+            None => 1,
+            Some(v) => match v.as_u64() {
+                Some(k) if (1..=crate::model::classify::MAX_SAMPLES as u64).contains(&k) => k as usize,
+                _ => return Err(fmt(FormatError::Corrupt { what: "transfer function", detail: format!("classify_samples {v}: not 1 to {}", crate::model::classify::MAX_SAMPLES) })),
+            },
+        };
         let index = &map[header.index_offset as usize..(header.index_offset + header.index_len) as usize];
         if xxhash_rust::xxh3::xxh3_64(index) != header.index_hash {
             return Err(fmt(FormatError::Corrupt { what: "index", detail: "checksum mismatch".into() }));
@@ -174,7 +185,7 @@ impl FvFile {
             .map(|(i, b)| IndexEntry::decode(b, i as u64, &layout, payload_end, header.directions))
             .collect::<Result<Vec<_>, _>>()
             .map_err(fmt)?;
-        Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, entries, tau_tables: std::sync::OnceLock::new() })
+        Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, classify_samples, entries, tau_tables: std::sync::OnceLock::new() })
     }
 
     pub fn path(&self) -> &Path {

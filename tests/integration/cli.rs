@@ -146,6 +146,22 @@ fn pack_info_verify_and_synth() {
     let o = fvtool(&["render", &p("d.fv"), "--directions", "interpolate", "--azimuth", "26.565", "--size", "48", "-o", &p("d.png")]);
     assert!(o.status.success() && Path::new(&p("d.png")).exists(), "{}", stderr(&o));
     fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--direction-order", "5"], "direction-order", Path::new(&p("x.fv")));
+    // The classification: said by info, another file at the centres only, refused out of range
+    // and when rendering a file (it was fixed at pack time).
+    assert_eq!(info_json(&p("s.fv"))["classify_samples"], 2);
+    let o = fvtool(&["pack", "--synthetic", "shells:24", "-o", &p("c.fv"), "--tf", "ramp", "--brick", "8", "--classify-samples", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(info_json(&p("c.fv"))["classify_samples"], 1);
+    assert_ne!(std::fs::read(p("s.fv")).unwrap(), std::fs::read(p("c.fv")).unwrap());
+    fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--classify-samples", "5"], "classify-samples", Path::new(&p("x.fv")));
+    fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--classify-samples", "0"], "classify-samples", Path::new(&p("x.fv")));
+    fails_with(&["render", &p("s.fv"), "-o", &p("y.png"), "--classify-samples", "1"], "classified when it was packed", Path::new(&p("y.png")));
+}
+
+fn info_json(file: &str) -> serde_json::Value {
+    let o = fvtool(&["info", file, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_slice(&o.stdout).unwrap()
 }
 
 #[test]

@@ -5,6 +5,7 @@ use crate::util::*;
 use freevoxel::judge::{baseline, reference};
 use freevoxel::model::attenuation::{step_length, tau_direct, FreeVoxels};
 use freevoxel::model::directions::{self, Lookup};
+use freevoxel::model::tf::TransferFunction;
 use freevoxel::render::camera::{Camera, Projection};
 use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
@@ -134,7 +135,9 @@ fn discrete_model(vol: &freevoxel::model::volume::Volume, fv: &FreeVoxels, cam: 
                 }
                 let s = cam.scale_at(0.0);
                 let alpha = 1.0 - (-sigma).exp();
-                let colour = tf_colour(vol, i);
+                // The voxel's colour as classified (over its box: the model starts from c_v).
+                let r = fv.active.binary_search(&(i as u32)).expect("a voxel with extinction is active");
+                let colour = fv.colour[r].map(|v| v as f64);
                 for (px, py, wt) in weights {
                     if px >= 0 && py >= 0 && (px as usize) < w && (py as usize) < h {
                         for k in 0..3 {
@@ -146,10 +149,6 @@ fn discrete_model(vol: &freevoxel::model::volume::Volume, fv: &FreeVoxels, cam: 
         }
     }
     img.into_iter().map(|v| v as f32).collect()
-}
-
-fn tf_colour(vol: &freevoxel::model::volume::Volume, i: usize) -> [f64; 3] {
-    smooth_tf(0.3).compile(vol.info.min_spacing()).unwrap().colour(vol.data[i] as f64)
 }
 
 #[test]
@@ -357,4 +356,27 @@ fn refined_attenuation_removes_most_of_the_angular_error() {
             assert!(pr > pi + 3.0, "{name}: interpolated {pi:.1} dB, refined {pr:.1} dB");
         }
     }
+}
+
+#[test]
+fn classifying_over_each_voxel_s_box_brings_a_thin_shell_closer_to_the_ray_caster() {
+    // A ball whose scalar is its radius, under a TF that makes a shell of it, 0.6 voxels thick
+    // at radius 9.3: classified at their centres, only the voxels whose centres fall in the
+    // shell hold it, in rings and holes; classified over their boxes, each voxel takes the part
+    // of the shell its box holds.
+    let n = 28;
+    let c = n as f64 / 2.0;
+    let vol = volume([n, n, n], [1.0; 3], |x, y, z| ((x - c).powi(2) + (y - c).powi(2) + (z - c).powi(2)).sqrt());
+    let tf = TransferFunction { colour: vec![[0.0, 1.0, 0.8, 0.6], [20.0, 0.6, 0.8, 1.0]], opacity: vec![[9.0, 0.0], [9.3, 0.5], [9.6, 0.0]], unit: 1.0, relative: false };
+    let ctf = tf.compile(1.0).unwrap();
+    let cam = Camera::orbit(&vol.info, 25.0, 35.0, 1.0, None, 96, 96);
+    let reference = reference::render(&vol, &ctf, &cam, &reference::ReferenceOptions::default());
+    let db = |samples: usize| {
+        let fv = FreeVoxels::build_classified(&vol, &ctf, samples, &|_, _| {}).unwrap();
+        psnr(&reference, &render(&fv, &cam, &SplatOptions::default(), None).unwrap().to_rgb())
+    };
+    let (centre, boxed, finer) = (db(1), db(2), db(4));
+    // Measured 25.87, 28.53 and 28.54 dB.
+    assert!(boxed > centre + 2.0, "centre {centre:.2} dB, 2 samples an axis {boxed:.2} dB");
+    assert!(finer > centre + 2.0, "centre {centre:.2} dB, 4 samples an axis {finer:.2} dB");
 }

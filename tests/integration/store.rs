@@ -410,6 +410,26 @@ fn forge(b: &mut [u8], f: &FvFile, brick: usize, entry: &IndexEntry) {
 }
 
 #[test]
+fn a_consistently_signed_impossible_classification_is_caught() {
+    // The samples per axis a file says it was classified with, rewritten and re-signed.
+    let good = small_file();
+    let f = FvFile::from_bytes(Path::new("x"), Box::new(good.clone())).unwrap();
+    assert_eq!(f.classify_samples, freevoxel::model::classify::DEFAULT_SAMPLES);
+    let (o, n) = (f.header.tf_offset as usize, f.header.tf_len as usize);
+    let key = b"\"classify_samples\":";
+    let at = o + good[o..o + n].windows(key.len()).position(|w| w == key).expect("the key is written") + key.len();
+    for bad in [b'0', b'9'] {
+        let mut b = good.clone();
+        b[at] = bad;
+        let mut h = f.header.clone();
+        h.tf_hash = xxhash_rust::xxh3::xxh3_64(&b[o..o + n]);
+        b[..HEADER_LEN].copy_from_slice(&h.encode());
+        let e = check(b).unwrap_err();
+        assert!(e.contains("transfer function") && e.contains("classify_samples"), "{e}");
+    }
+}
+
+#[test]
 fn a_consistent_lie_in_the_index_is_caught() {
     // Rewrite an index entry to point outside the payload and fix the checksums: the reader
     // must still refuse it.

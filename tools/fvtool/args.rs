@@ -99,6 +99,11 @@ pub struct PackArgs {
     /// directions at the cost of pack time and disk; refined attenuation needs none of them.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
     pub direction_order: u8,
+    /// Transfer-function samples per axis over each voxel's box: a voxel takes their mean
+    /// extinction and extinction-weighted colour (1: the TF at the voxel's centre only, the
+    /// paper's way; 2, the default, gives surfaces under sharp TFs without voxel steps).
+    #[arg(long, default_value_t = freevoxel::model::classify::DEFAULT_SAMPLES as u8, value_parser = clap::value_parser!(u8).range(1..=4))]
+    pub classify_samples: u8,
     /// Memory (MiB) the attenuation sweeps plan for; less means more passes over the scratch file.
     #[arg(long, default_value_t = 512)]
     pub memory_mb: u64,
@@ -474,6 +479,10 @@ pub struct RenderArgs {
     /// Splat kernel standard deviation, in voxel spacings.
     #[arg(long, default_value_t = DEFAULT_KERNEL_SIGMA)]
     pub kernel_sigma: f64,
+    /// Volume input, splatting methods: transfer-function samples per axis over each voxel's
+    /// box, as `fvtool pack --classify-samples` (default 2; a .fv file keeps its pack's).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
+    pub classify_samples: Option<u8>,
     /// Reference ray caster step, in units of the smallest spacing.
     #[arg(long, default_value_t = 0.25)]
     pub step: f64,
@@ -535,6 +544,7 @@ pub struct RenderJob {
     pub orbit: Option<usize>,
     pub repeat: Option<usize>,
     pub kernel_sigma: f64,
+    pub classify_samples: usize,
     pub step: f64,
     pub float_out: Option<PathBuf>,
     pub png_depth: PngDepth,
@@ -674,6 +684,9 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
             }
         }
     }
+    if a.classify_samples.is_some() && input.is_fv() {
+        bail!("--classify-samples: a .fv file was classified when it was packed (fvtool pack --classify-samples)");
+    }
     let part = a.part.as_deref().map(|s| freevoxel::render::partition::Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
     if part.is_some() {
         if !input.is_fv() {
@@ -708,6 +721,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         orbit: a.orbit,
         repeat: a.repeat,
         kernel_sigma: a.kernel_sigma,
+        classify_samples: a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from),
         step: a.step,
         float_out: a.float_out.clone(),
         png_depth: if a.png16 { PngDepth::Sixteen } else { PngDepth::Eight },

@@ -112,7 +112,7 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
             method => {
                 let t = Instant::now();
                 let bar = progress_bar(26, "attenuation");
-                let fv = FreeVoxels::build(vol, &tf, &|done, _| bar.set_position(done)).map_err(anyhow::Error::msg)?;
+                let fv = FreeVoxels::build_classified(vol, &tf, job.classify_samples, &|done, _| bar.set_position(done)).map_err(anyhow::Error::msg)?;
                 bar.finish_and_clear();
                 stats.insert("seconds_attenuation".into(), t.elapsed().as_secs_f64().into());
                 stats.insert("voxels".into(), vol.info.voxel_count().into());

@@ -53,6 +53,7 @@ pub fn pack_cmd(a: PackArgs) -> Result<()> {
             zstd_level: a.zstd_level,
             memory_budget: a.memory_mb << 20,
             directions: Set::of_order(a.direction_order as usize).expect("clap checks the range"),
+            classify_samples: a.classify_samples as usize,
         };
         let bar = progress_bar(4 * reader.info().dims[2] as u64, "pack");
         let report = pack(reader.as_mut(), &ctf, &a.output, &opts, &|done, total| {
@@ -116,6 +117,7 @@ pub fn info_cmd(a: FileArgs) -> Result<()> {
         "filter": format!("{:?}", h.filter).to_lowercase(),
         "direction_order": h.directions.order(), "directions": h.directions.count(),
         "tf": f.tf,
+        "classify_samples": f.classify_samples,
         "file_bytes": file_bytes,
         "bytes_per_voxel": file_bytes as f64 / voxels as f64,
         "voxel_frame_bytes": voxel_bytes, "direction_frame_bytes": dir_bytes,
@@ -127,6 +129,7 @@ pub fn info_cmd(a: FileArgs) -> Result<()> {
     } else {
         println!("{}: {}x{}x{} voxels, spacing {:?}", a.file.display(), h.dims[0], h.dims[1], h.dims[2], h.spacing);
         println!("  {} levels of {}^3-block bricks, {} directions (order {}), attenuation {:?}, filter {:?}, zstd", h.levels, h.brick, h.directions.count(), h.directions.order(), h.quant, h.filter);
+        println!("  classified with {} transfer-function sample(s) per axis over each voxel", f.classify_samples);
         println!("  {} bytes: {:.3} bytes per voxel (the paper stores 27), compression {:.1}x", file_bytes, json["bytes_per_voxel"].as_f64().unwrap(), json["compression_ratio"].as_f64().unwrap());
         println!("  frames: voxels {} bytes, directions {} bytes", voxel_bytes, dir_bytes);
         println!("  level  blocks             bricks  empty  voxel-bytes  direction-bytes");
