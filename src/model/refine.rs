@@ -810,15 +810,22 @@ fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) ->
 /// samples are the next two columns at one offset (`i0 = ib + off`, `i1 = i0 + 1`), which a
 /// tap loop reads as two slices, not gathered per column. Taps that are clamped at an end are
 /// runs of their own without an offset.
+///
+/// The taps sample a slice of `n` columns; which of them reach a row's material `[l, h)` is
+/// looked up (`first_reaching[l]`, `first_past[h]`: what [`tap_range`]'s searches give), as is
+/// the run each tap is in: every row of a step asks, twice per near slice.
 struct ColumnTaps {
     taps: Vec<PadTap>,
     w0: Vec<f32>,
     w1: Vec<f32>,
     runs: Vec<(usize, usize, Option<isize>)>,
+    first_reaching: Vec<u32>,
+    first_past: Vec<u32>,
+    run_of: Vec<u32>,
 }
 
 impl ColumnTaps {
-    fn new(taps: Vec<PadTap>) -> ColumnTaps {
+    fn new(taps: Vec<PadTap>, n: usize) -> ColumnTaps {
         let mut runs: Vec<(usize, usize, Option<isize>)> = Vec::new();
         for (ib, t) in taps.iter().enumerate() {
             let off = (t.i1 == t.i0 + 1).then_some(t.i0 as isize - ib as isize);
@@ -829,7 +836,29 @@ impl ColumnTaps {
         }
         let w0 = taps.iter().map(|t| t.w0).collect();
         let w1 = taps.iter().map(|t| t.w1).collect();
-        ColumnTaps { taps, w0, w1, runs }
+        // Tap indices rise along the slice: one walk each.
+        let walk = |key: fn(&PadTap) -> u32| {
+            let mut k = 0;
+            (0..=n as u32)
+                .map(|c| {
+                    while k < taps.len() && key(&taps[k]) < c {
+                        k += 1;
+                    }
+                    k as u32
+                })
+                .collect()
+        };
+        let (first_reaching, first_past) = (walk(|t| t.i1), walk(|t| t.i0));
+        let run_of = runs.iter().enumerate().flat_map(|(r, &(s, e, _))| std::iter::repeat_n(r as u32, e - s)).collect();
+        ColumnTaps { taps, w0, w1, runs, first_reaching, first_past, run_of }
+    }
+
+    /// [`tap_range`] of `taps[..hi]` from `from` for columns `[l, h)`, looked up.
+    #[inline]
+    fn range(&self, from: usize, hi: usize, l: u32, h: u32) -> (usize, usize) {
+        let at = |t: &[u32], c: u32| t.get(c as usize).map_or(self.taps.len(), |&k| k as usize);
+        let a = at(&self.first_reaching, l).min(hi).max(from);
+        (a, at(&self.first_past, h).min(hi).max(a))
     }
 }
 
@@ -841,11 +870,11 @@ fn add_column_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(us
             continue;
         }
         let Some((r, l, h)) = row_at(y as usize) else { continue };
-        let (lo, hi) = tap_range(&cols.taps[..hi], lo, l, h);
+        let (lo, hi) = cols.range(lo, hi, l, h);
         if lo >= hi {
             continue;
         }
-        let first = cols.runs.partition_point(|run| run.1 <= lo);
+        let first = cols.run_of[lo] as usize;
         for &(s, e, off) in &cols.runs[first..] {
             if s >= hi {
                 break;
@@ -1108,7 +1137,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 let ratio = |j: usize| slices[u - j].1 / delta;
                 let nears = (1..=u.min(near_max))
                     .map(|j| {
-                        let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect());
+                        let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect(), nb);
                         let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect();
                         (tb, tc)
                     })
@@ -1491,6 +1520,12 @@ mod tests {
                             let a = t.partition_point(|t| t.i1 < l).max(from);
                             let want = (a, t.partition_point(|t| t.i0 < h).max(a));
                             assert_eq!(tap_range(t, from, l, h), want, "n {n} count {count} l {l} h {h} end {end} from {from}");
+                            // Looked up by a column tap table, the same.
+                            let cols = ColumnTaps::new(taps.clone(), n);
+                            assert_eq!(cols.range(from, end, l, h), want, "table: n {n} count {count} l {l} h {h} end {end} from {from}");
+                            if want.0 < want.1 {
+                                assert_eq!(cols.run_of[want.0] as usize, cols.runs.partition_point(|r| r.1 <= want.0));
+                            }
                         }
                     }
                 }

@@ -233,7 +233,32 @@ impl CompiledTf {
     /// Extinction coefficient (per world length) at `s`.
     #[inline]
     pub fn sigma(&self, s: f64) -> f64 {
+        self.sigma_of_alpha(self.alpha_unit(s))
+    }
+
+    /// `(sigma(s), colour(s))`, the same values, with one search of the colour rows for the
+    /// three channels and no logarithm where the opacity is zero.
+    #[inline]
+    pub fn sigma_colour(&self, s: f64) -> (f64, [f64; 3]) {
         let a = self.alpha_unit(s);
+        let sigma = if a == 0.0 { 0.0 } else { self.sigma_of_alpha(a) };
+        let rows = &self.tf.colour;
+        let (first, last) = (&rows[0], &rows[rows.len() - 1]);
+        let colour = if s <= first[0] {
+            [first[1], first[2], first[3]]
+        } else if s >= last[0] {
+            [last[1], last[2], last[3]]
+        } else {
+            let i = rows.partition_point(|r| r[0] <= s);
+            let (a, b) = (&rows[i - 1], &rows[i]);
+            let t = if b[0] > a[0] { (s - a[0]) / (b[0] - a[0]) } else { 1.0 };
+            [1, 2, 3].map(|k| a[k] + t * (b[k] - a[k]))
+        };
+        (sigma, colour)
+    }
+
+    #[inline]
+    fn sigma_of_alpha(&self, a: f64) -> f64 {
         let per_unit = if a >= 1.0 { SIGMA_MAX_PER_UNIT } else { (-(-a).ln_1p()).min(SIGMA_MAX_PER_UNIT) };
         per_unit / self.unit_world
     }
@@ -250,6 +275,18 @@ impl CompiledTf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sigma_and_colour_together_are_each_alone() {
+        let tf = TransferFunction { colour: vec![[0.0, 0.1, 0.2, 0.3], [10.0, 0.9, 0.5, 0.1], [10.0, 0.2, 0.2, 0.2], [30.0, 1.0, 0.0, 0.5]], opacity: vec![[5.0, 0.0], [12.0, 0.6], [20.0, 1.0], [25.0, 0.0]], unit: 1.0, relative: false }
+            .compile(0.7)
+            .unwrap();
+        for i in -50..400 {
+            let s = i as f64 * 0.1 + 0.013;
+            let (sigma, colour) = tf.sigma_colour(s);
+            assert!(sigma == tf.sigma(s) && colour == tf.colour(s), "at {s}");
+        }
+    }
 
     #[test]
     fn sigma_matches_alpha_per_unit() {

@@ -1387,27 +1387,36 @@ pub fn pack(
                 .into_par_iter()
                 .map(|band| {
                     let mut out = Vec::new();
+                    let (mut lo, mut hi) = (Vec::new(), Vec::new());
+                    // A voxel with material: its normal from the central differences, its record.
+                    let mut keep = |x: usize, y: usize, sigma: f32, e: [f32; 3]| {
+                        let i = x + nx * y;
+                        let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
+                        let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
+                        let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
+                        let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
+                        let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
+                        let gz = g(below[i], above[i], dz_span);
+                        let len = (gx * gx + gy * gy + gz * gz).sqrt();
+                        let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
+                        out.push(([x as u32, y as u32], VoxelRec { e, sigma, n }, e[0] + e[1] + e[2]));
+                    };
                     for y in band * BAND..(band * BAND + BAND).min(ny) {
-                        for x in 0..nx {
-                            let i = x + nx * y;
-                            let (sigma, e) = if centred {
-                                lut.get(cur[i]).unwrap_or_else(|| classify(cur[i]))
-                            } else {
-                                let (sigma, c) = classifier.voxel(below, cur, above, nx, ny, x, y);
-                                premultiplied(sigma, c)
-                            };
-                            if sigma <= 0.0 {
-                                continue;
+                        if centred {
+                            for x in 0..nx {
+                                let v = cur[x + nx * y];
+                                let (sigma, e) = lut.get(v).unwrap_or_else(|| classify(v));
+                                if sigma > 0.0 {
+                                    keep(x, y, sigma, e);
+                                }
                             }
-                            let g = |lo: f32, hi: f32, span: f64| if span > 0.0 { (hi - lo) as f64 / span } else { 0.0 };
-                            let (x0, x1) = (x.saturating_sub(1), (x + 1).min(nx - 1));
-                            let (y0, y1) = (y.saturating_sub(1), (y + 1).min(ny - 1));
-                            let gx = g(cur[x0 + nx * y], cur[x1 + nx * y], (x1 - x0) as f64 * info.spacing[0]);
-                            let gy = g(cur[x + nx * y0], cur[x + nx * y1], (y1 - y0) as f64 * info.spacing[1]);
-                            let gz = g(below[i], above[i], dz_span);
-                            let len = (gx * gx + gy * gy + gz * gz).sqrt();
-                            let n = if len > 1e-12 && len.is_finite() { [(-gx / len) as f32, (-gy / len) as f32, (-gz / len) as f32] } else { [0.0; 3] };
-                            out.push(([x as u32, y as u32], VoxelRec { e, sigma, n }, e[0] + e[1] + e[2]));
+                        } else {
+                            classifier.row(below, cur, above, nx, ny, y, (&mut lo, &mut hi), |x, sigma, c| {
+                                let (sigma, e) = premultiplied(sigma, c);
+                                if sigma > 0.0 {
+                                    keep(x, y, sigma, e);
+                                }
+                            });
                         }
                     }
                     out
