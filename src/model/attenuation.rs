@@ -507,7 +507,15 @@ impl FreeVoxels {
             let at = |z: usize| &vol.data[z * slice..(z + 1) * slice];
             classifier.voxel(at(z.saturating_sub(1)), at(z), at((z + 1).min(nz - 1)), nx, ny, i % nx, (i / nx) % ny)
         };
-        let sigma_grid: Vec<f32> = (0..n).into_par_iter().map(|i| classify(i).0 as f32).collect();
+        let mut sigma_grid = vec![0f32; n];
+        sigma_grid.par_chunks_mut(nx.max(1)).enumerate().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(lo, hi), (r, row)| {
+                let (z, y) = (r / ny, r % ny);
+                let at = |z: usize| &vol.data[z * slice..(z + 1) * slice];
+                classifier.row(at(z.saturating_sub(1)), at(z), at((z + 1).min(nz - 1)), nx, ny, y, (lo, hi), |x, sigma, _| row[x] = sigma as f32);
+            },
+        );
         let active: Vec<u32> = (0..n as u32).filter(|&i| sigma_grid[i as usize] > 0.0).collect();
         let colour = active
             .par_iter()
