@@ -1273,9 +1273,9 @@ pub fn pack(
     };
     let mut next = recv()?;
     let mut voxels = Pyramid::new(VoxelFilter, &layout);
-    // Extinction and premultiplied emission of a scalar; integer scalars (most volumes) are
-    // looked up, classified once each.
-    // Over the voxel's box with several samples an axis ([`Classifier`]), else at the centre.
+    // A voxel's extinction and premultiplied emission: over its box with several samples an
+    // axis ([`Classifier::row`]), else from its own scalar, where integer scalars (most
+    // volumes) are looked up, classified once each.
     let premultiplied = |sigma: f64, c: [f64; 3]| -> (f32, [f32; 3]) {
         let sigma = sigma as f32;
         if sigma <= 0.0 {
