@@ -221,7 +221,19 @@ impl CompiledTf {
 
     #[inline]
     pub fn colour(&self, s: f64) -> [f64; 3] {
-        [piecewise(&self.tf.colour, s, 1), piecewise(&self.tf.colour, s, 2), piecewise(&self.tf.colour, s, 3)]
+        // One search of the rows for the three channels (each as `piecewise` computes it).
+        let rows = &self.tf.colour;
+        let (first, last) = (&rows[0], &rows[rows.len() - 1]);
+        if s <= first[0] {
+            return [first[1], first[2], first[3]];
+        }
+        if s >= last[0] {
+            return [last[1], last[2], last[3]];
+        }
+        let i = rows.partition_point(|r| r[0] <= s);
+        let (a, b) = (&rows[i - 1], &rows[i]);
+        let t = if b[0] > a[0] { (s - a[0]) / (b[0] - a[0]) } else { 1.0 };
+        [1, 2, 3].map(|k| a[k] + t * (b[k] - a[k]))
     }
 
     /// Opacity per unit length at `s`.
@@ -236,25 +248,12 @@ impl CompiledTf {
         self.sigma_of_alpha(self.alpha_unit(s))
     }
 
-    /// `(sigma(s), colour(s))`, the same values, with one search of the colour rows for the
-    /// three channels and no logarithm where the opacity is zero.
+    /// `(sigma(s), colour(s))`, the same values, with no logarithm where the opacity is zero.
     #[inline]
     pub fn sigma_colour(&self, s: f64) -> (f64, [f64; 3]) {
         let a = self.alpha_unit(s);
         let sigma = if a == 0.0 { 0.0 } else { self.sigma_of_alpha(a) };
-        let rows = &self.tf.colour;
-        let (first, last) = (&rows[0], &rows[rows.len() - 1]);
-        let colour = if s <= first[0] {
-            [first[1], first[2], first[3]]
-        } else if s >= last[0] {
-            [last[1], last[2], last[3]]
-        } else {
-            let i = rows.partition_point(|r| r[0] <= s);
-            let (a, b) = (&rows[i - 1], &rows[i]);
-            let t = if b[0] > a[0] { (s - a[0]) / (b[0] - a[0]) } else { 1.0 };
-            [1, 2, 3].map(|k| a[k] + t * (b[k] - a[k]))
-        };
-        (sigma, colour)
+        (sigma, self.colour(s))
     }
 
     #[inline]
@@ -285,6 +284,8 @@ mod tests {
             let s = i as f64 * 0.1 + 0.013;
             let (sigma, colour) = tf.sigma_colour(s);
             assert!(sigma == tf.sigma(s) && colour == tf.colour(s), "at {s}");
+            // The three channels from one search, as each from its own.
+            assert_eq!(colour, [1, 2, 3].map(|k| piecewise(&tf.source().colour, s, k)), "at {s}");
         }
     }
 
