@@ -99,6 +99,235 @@ fn add_row_scaled<const SCALED: bool>(dst: &mut [f32], lo: usize, hi: usize, src
     }
 }
 
+/// The depth of the mean transmittance of taps at depths `tau` weighted by `w`, with `missing`
+/// more weight at depth 0 (taps past the lattice's edge): `-ln(sum w e^-tau + missing)`, in
+/// `f64`. A cell's far field is interpolated between the rays around its own in
+/// transmittance, not in depth: where the rays differ (one past an occluder's edge, one
+/// through it) the depth of the mean depth is darker than the mean of what they let through,
+/// by Jensen's inequality, and the image came out dark along edges (vhf_pelvis at 30,20:
+/// 35.31 dB against the reference, the oracle's 36.74). The sweeps' twins use this; the
+/// sweeps [`mean_transmittance_depth`].
+pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 {
+    // Around the least depth that has weight, so that no term underflows all at once.
+    let m = w.iter().zip(tau).filter(|(&w, _)| w > 0.0).map(|(_, &t)| t).fold(if missing > 0.0 { 0.0 } else { f64::INFINITY }, f64::min);
+    if m == f64::INFINITY {
+        return 0.0;
+    }
+    let s: f64 = w.iter().zip(tau).map(|(&w, &t)| w * (m - t).exp()).sum::<f64>() + missing * m.exp();
+    m - s.ln()
+}
+
+/// `e^x` for `x <= 0` in `f32`, branch-free (so that a loop of it vectorises): within 2e-7
+/// relative of the exact value down to `x = -87`, 0 below `-103` (tested against `f64`).
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    let x = if x > -87.0 { x } else { -87.0 };
+    // x = n ln 2 + r, |r| <= ln 2 / 2, n rounded to nearest with the 1.5 * 2^23 trick.
+    // The integer n is then in the low bits of the rounded sum (its unit in the last place is
+    // 1): read from them, not converted (a conversion with its saturation does not vectorise).
+    const MAGIC: f32 = 12_582_912.0;
+    let z = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = z - MAGIC;
+    let ni = z.to_bits() as i32 - MAGIC.to_bits() as i32;
+    let r = (x - n * 0.693_145_75) - n * 1.428_606_8e-6;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    f32::from_bits(((ni + 127) << 23) as u32) * p
+}
+
+/// `ln y` for normal `y > 0` in `f32`, branch-free: within 2e-7 absolute for `y` in `(0, 1]`
+/// (tested against `f64`).
+#[inline(always)]
+pub fn ln_positive(y: f32) -> f32 {
+    let bits = y.to_bits() as i32;
+    // y = 2^e * m with m in [sqrt(1/2), sqrt(2)).
+    let shifted = bits - 0x3f35_04f3; // the bits of sqrt(1/2)
+    let e = shifted >> 23;
+    let m = f32::from_bits((bits - (e << 23)) as u32);
+    // ln m = 2 atanh(s), s = (m - 1) / (m + 1), |s| <= 0.1716.
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let l = 2.0 * s * (1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0)))));
+    e as f32 * std::f32::consts::LN_2 + l
+}
+
+/// [`depth_of_mean_transmittance`] of four taps at depths `s * t` (weights `w`, no weight
+/// missing), divided by `s`, in `f32` and branch-free, clamped to the bounds the exact value
+/// lies in: the least of the depths and their weighted mean `mu`.
+#[inline(always)]
+fn mean_transmittance_depth(t: [f32; 4], w: [f32; 4], mu: f32, s: f32) -> f32 {
+    let mn = |a: f32, b: f32| if a < b { a } else { b };
+    let m = mn(mn(t[0], t[1]), mn(t[2], t[3]));
+    let mut sum = 0.0;
+    for k in 0..4 {
+        sum += w[k] * exp_nonpositive((m - t[k]) * s);
+    }
+    let d = m - ln_positive(if sum > 1e-30 { sum } else { 1e-30 }) / s;
+    if d < m {
+        m
+    } else if d > mu {
+        mu
+    } else {
+        d
+    }
+}
+
+#[inline(always)]
+fn min_f(a: f32, b: f32) -> f32 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn max_f(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// The far-field depths `out[i]` of an orthographic sweep's cells from two rows of rays `r0`
+/// and `r1` (`n + 1` each; cell `i` reads columns `i` and `i + 1` of both), bilinear weights
+/// `w`, in transmittance. Neighbouring cells share their taps, so each ray's transmittance is
+/// taken once, into `scratch` (not relative to the least of a cell's depths: a depth past 87
+/// then counts as 87, which is opaque all the same).
+fn far_cells_shifted(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
+    #[inline(always)]
+    fn body(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
+        let n = out.len();
+        let (r0, r1) = (&r[0][..n + 1], &r[1][..n + 1]);
+        scratch.clear();
+        scratch.resize(2 * (n + 1), 0.0);
+        let (t0, t1) = scratch.split_at_mut(n + 1);
+        for (t, &x) in t0.iter_mut().zip(r0) {
+            *t = exp_nonpositive(-x);
+        }
+        for (t, &x) in t1.iter_mut().zip(r1) {
+            *t = exp_nonpositive(-x);
+        }
+        let (t0, t1) = (&t0[..n + 1], &t1[..n + 1]);
+        for i in 0..n {
+            let (a, b, c, d) = (r0[i], r0[i + 1], r1[i], r1[i + 1]);
+            let mu = (w[0] * a + w[1] * b) + (w[2] * c + w[3] * d);
+            let sum = (w[0] * t0[i] + w[1] * t0[i + 1]) + (w[2] * t1[i] + w[3] * t1[i + 1]);
+            let depth = -ln_positive(if sum > 1e-37 { sum } else { 1e-37 });
+            out[i] = min_f(max_f(depth, min_f(min_f(a, b), min_f(c, d))), mu);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn wide(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
+            body(out, r, w, scratch)
+        }
+        // SAFETY: the CPU has AVX2 (detected above). The same IEEE operations in wider
+        // registers: the same bits as the baseline loop.
+        return unsafe { wide(out, r, w, scratch) };
+    }
+    body(out, r, w, scratch)
+}
+
+/// The far-field depths `out[i]` of a fan's cells from taps at unscaled depths `t[k][i]`,
+/// weights column weights `cw` times row weights `wy`, scale `sqrt(step_b[i] + dc2)`:
+/// [`mean_transmittance_depth`] in a vector loop.
+fn far_cells_fan(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
+    #[inline(always)]
+    fn body(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
+        let n = out.len();
+        let (t0, t1, t2, t3) = (&t[0][..n], &t[1][..n], &t[2][..n], &t[3][..n]);
+        let (c0, c1, sb) = (&cw[0][..n], &cw[1][..n], &step_b[..n]);
+        for i in 0..n {
+            let v = [t0[i], t1[i], t2[i], t3[i]];
+            let w = [wy[0] * c0[i], wy[0] * c1[i], wy[1] * c0[i], wy[1] * c1[i]];
+            let mu = (w[0] * v[0] + w[1] * v[1]) + (w[2] * v[2] + w[3] * v[3]);
+            out[i] = mean_transmittance_depth(v, w, mu, (sb[i] + dc2).sqrt());
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn wide(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
+            body(out, t, cw, wy, step_b, dc2)
+        }
+        // SAFETY: the CPU has AVX2 (detected above). The same IEEE operations in wider
+        // registers: the same bits as the baseline loop.
+        return unsafe { wide(out, t, cw, wy, step_b, dc2) };
+    }
+    body(out, t, cw, wy, step_b, dc2)
+}
+
+/// [`depth_of_mean_transmittance`] of four taps at depths `s * t`, divided by `s`, in `f64`
+/// terms: where some weight lies past the lattice.
+fn exact_depth(t: [f32; 4], w: [f32; 4], missing: f32, s: f32) -> f32 {
+    let s = s as f64;
+    let tau = t.map(|t| t as f64 * s);
+    (depth_of_mean_transmittance(&w.map(|w| w as f64), &tau, missing as f64) / s) as f32
+}
+
+/// The far field of `row[lo..hi]` from ray rows `r0` and `r1` (`None`: past the lattice's
+/// edge, depth 0) read at columns `i + ox` and `i + ox + 1` (0 outside), bilinear weights `w`
+/// (row `r0`'s two, then `r1`'s), in transmittance ([`depth_of_mean_transmittance`]).
+fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<&[f32]>, r1: Option<&[f32]>, ox: i64, w: [f32; 4], scratch: &mut Vec<f32>) {
+    let rb = r0.or(r1).map_or(0, |r| r.len()) as i64;
+    // Interior: both rows, both columns inside (vectorised).
+    let (ilo, ihi) = match (r0, r1) {
+        (Some(_), Some(_)) => {
+            let ilo = (-ox).clamp(lo as i64, hi as i64) as usize;
+            let ihi = (rb - 1 - ox).clamp(ilo as i64, hi as i64) as usize;
+            (ilo, ihi)
+        }
+        _ => (lo, lo),
+    };
+    if let (Some(r0), Some(r1), true) = (r0, r1, ilo < ihi) {
+        let (x0, n) = ((ilo as i64 + ox) as usize, ihi - ilo);
+        far_cells_shifted(&mut row[ilo..ihi], [&r0[x0..x0 + n + 1], &r1[x0..x0 + n + 1]], w, scratch);
+    }
+    // Edges: taps outside at depth 0 with their weight.
+    for i in (lo..ilo).chain(ihi.max(lo)..hi) {
+        let at = |r: Option<&[f32]>, x: i64| r.filter(|_| x >= 0 && x < rb).map(|r| r[x as usize]);
+        let x0 = i as i64 + ox;
+        let taps = [at(r0, x0), at(r0, x0 + 1), at(r1, x0), at(r1, x0 + 1)];
+        let missing: f32 = taps.iter().zip(w).filter(|(t, _)| t.is_none()).map(|(_, w)| w).sum();
+        let w = [0, 1, 2, 3].map(|k| if taps[k].is_some() { w[k] } else { 0.0 });
+        row[i] = exact_depth(taps.map(|t| t.unwrap_or(0.0)), w, missing, 1.0);
+    }
+}
+
+/// The far field of a fan's cells `row[lo..hi]` from ray rows `r0` and `r1` at row weights
+/// `wy`, column taps `cols` (their weights apart), unscaled (the rays hold sums of
+/// extinction, which each cell's step length `sqrt(step_b[i] + dc2)` scales), in transmittance
+/// of the scaled depths ([`depth_of_mean_transmittance`]). The taps are gathered first, into
+/// `scratch`, so that the arithmetic is a vector loop.
+#[allow(clippy::too_many_arguments)]
+fn far_row_fan(row: &mut [f32], lo: usize, hi: usize, r0: &[f32], r1: &[f32], wy: [f32; 2], cols: &ColumnTaps, step_b: &[f32], dc2: f32, scratch: &mut Vec<f32>) {
+    let n = hi - lo;
+    scratch.clear();
+    scratch.resize(4 * n, 0.0);
+    let (ga, rest) = scratch.split_at_mut(n);
+    let (gb, rest) = rest.split_at_mut(n);
+    let (gc, gd) = rest.split_at_mut(n);
+    for ((((t, a), b), c), d) in cols.taps[lo..hi].iter().zip(ga.iter_mut()).zip(gb.iter_mut()).zip(gc.iter_mut()).zip(gd.iter_mut()) {
+        let (i0, i1) = (t.i0 as usize, t.i1 as usize);
+        (*a, *b, *c, *d) = (r0[i0], r0[i1], r1[i0], r1[i1]);
+    }
+    far_cells_fan(&mut row[lo..hi], [ga, gb, gc, gd], [&cols.w0[lo..hi], &cols.w1[lo..hi]], wy, &step_b[lo..hi], dc2);
+    // Taps past the lattice's edge (weight lost): at depth 0 with that weight.
+    if !cols.lossy && wy[0] + wy[1] >= 1.0 - 1e-5 {
+        return;
+    }
+    for (i, t) in (lo..hi).zip(&cols.taps[lo..hi]) {
+        let lost = 1.0 - (wy[0] + wy[1]) * (t.w0 + t.w1);
+        if lost > 1e-4 {
+            let (i0, i1) = (t.i0 as usize, t.i1 as usize);
+            let w = [wy[0] * t.w0, wy[0] * t.w1, wy[1] * t.w0, wy[1] * t.w1];
+            row[i] = exact_depth([r0[i0], r0[i1], r1[i0], r1[i1]], w, lost, (step_b[i] + dc2).sqrt());
+        }
+    }
+}
+
 /// A constant shift of a plane: its integer parts and bilinear weights.
 type Shift = (i64, i64, [f32; 4]);
 
@@ -567,7 +796,7 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                 }
             }
             let ghosts = band_ghosts(&rays, rb, rc);
-            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
                 let r0 = m * BAND;
                 for (s, (ic0, rows)) in pieces.iter_mut().enumerate() {
                     let (t, (ox, oy, w)) = (ts.start + s, fars[s]);
@@ -579,13 +808,8 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                         if lo >= hi {
                             continue;
                         }
-                        row[lo..hi].fill(0.0);
-                        for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                            let y = ic as i64 + oy + dy;
-                            if y >= 0 && y < rc as i64 {
-                                add_row(row, lo, hi, row_at(y as usize), ox, wl, wr);
-                            }
-                        }
+                        let ray_row = |dy: i64| Some(ic as i64 + oy + dy).filter(|&y| y >= 0 && y < rc as i64).map(|y| row_at(y as usize));
+                        far_row_shifted(row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
                         near_field(row, lo, hi, u, ic);
                     }
                     // The rays need slice t only for the far fields of later slices.
@@ -669,7 +893,7 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                 }
             }
             let ghosts = band_ghosts(&rays, rb, rc);
-            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
                 let r0 = m * BAND;
                 for (s, piece) in pieces.iter_mut().enumerate() {
                     let t = ts.start + s;
@@ -683,13 +907,8 @@ fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3],
                             if lo >= hi {
                                 continue;
                             }
-                            far_row[lo..hi].fill(0.0);
-                            for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                                let y = ic as i64 + oy + dy;
-                                if y >= 0 && y < rc as i64 {
-                                    add_row(far_row, lo, hi, row_at(y as usize), ox, wl, wr);
-                                }
-                            }
+                            let ray_row = |dy: i64| Some(ic as i64 + oy + dy).filter(|&y| y >= 0 && y < rc as i64).map(|y| row_at(y as usize));
+                            far_row_shifted(far_row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
                         }
                     }
                     for (j, row) in band.chunks_mut(rb).enumerate() {
@@ -788,24 +1007,6 @@ impl PadTap {
     }
 }
 
-/// Adds to `row[lo..hi]` the bilinear samples of a plane given by its rows (`None`: a row
-/// without material; else the row and the columns `[l, h)` outside which it is zero) at row tap
-/// `tc` and column taps `tb`.
-#[inline]
-fn add_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) -> Option<(&'s [f32], u32, u32)>, tc: PadTap, tb: &[PadTap]) {
-    for (y, wy) in tc.rows() {
-        if wy == 0.0 {
-            continue;
-        }
-        let Some((r, l, h)) = row_at(y as usize) else { continue };
-        // Only the cells whose taps reach the row's material (they add zeros elsewhere).
-        let (lo, hi) = tap_range(&tb[..hi], lo, l, h);
-        for (o, t) in row[lo..hi].iter_mut().zip(&tb[lo..hi]) {
-            *o += wy * (t.w0 * r[t.i0 as usize] + t.w1 * r[t.i1 as usize]);
-        }
-    }
-}
-
 /// Column taps with their weights apart and their runs: stretches of columns whose two
 /// samples are the next two columns at one offset (`i0 = ib + off`, `i1 = i0 + 1`), which a
 /// tap loop reads as two slices, not gathered per column. Taps that are clamped at an end are
@@ -822,6 +1023,8 @@ struct ColumnTaps {
     first_reaching: Vec<u32>,
     first_past: Vec<u32>,
     run_of: Vec<u32>,
+    /// Whether some tap's weights sum to less than one (a sample past the edge).
+    lossy: bool,
 }
 
 impl ColumnTaps {
@@ -850,7 +1053,8 @@ impl ColumnTaps {
         };
         let (first_reaching, first_past) = (walk(|t| t.i1), walk(|t| t.i0));
         let run_of = runs.iter().enumerate().flat_map(|(r, &(s, e, _))| std::iter::repeat_n(r as u32, e - s)).collect();
-        ColumnTaps { taps, w0, w1, runs, first_reaching, first_past, run_of }
+        let lossy = taps.iter().any(|t| t.w0 + t.w1 < 1.0 - 1e-5);
+        ColumnTaps { taps, w0, w1, runs, first_reaching, first_past, run_of, lossy }
     }
 
     /// [`tap_range`] of `taps[..hi]` from `from` for columns `[l, h)`, looked up.
@@ -862,7 +1066,9 @@ impl ColumnTaps {
     }
 }
 
-/// [`add_taps`] with column taps read by runs: the same sums, term by term.
+/// Adds to `row[lo..hi]` the bilinear samples of a plane given by its rows (`None`: a row
+/// without material; else the row and the columns `[l, h)` outside which it is zero) at row tap
+/// `tc` and column taps `cols`, read by runs.
 #[inline]
 fn add_column_taps<'s>(row: &mut [f32], lo: usize, hi: usize, row_at: impl Fn(usize) -> Option<(&'s [f32], u32, u32)>, tc: PadTap, cols: &ColumnTaps) {
     for (y, wy) in tc.rows() {
@@ -1119,13 +1325,21 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 // taps and step lengths (none past the last slice).
                 u: usize,
                 nears: Vec<(ColumnTaps, Vec<PadTap>)>,
-                far: Option<(Vec<PadTap>, Vec<PadTap>)>,
+                far: Option<(ColumnTaps, Vec<PadTap>)>,
                 step_b: Vec<f32>,
+                // The squared step lengths along b of the slice whose far field the step gives
+                // (t + near_max), when that is not u.
+                far_step_b: Option<Vec<f32>>,
                 jb: std::ops::Range<usize>,
                 jc: std::ops::Range<usize>,
                 ray_taps: Vec<PadTap>,
                 inv: f64,
             }
+            // The squared step lengths along b of slice u's cells.
+            let step_b_of = |u: usize| -> Vec<f32> {
+                let delta = slices[u].1;
+                (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect()
+            };
             // The near field's taps of slice u's cells and their squared step lengths along b.
             let cells_of = |u: usize| -> (Vec<(ColumnTaps, Vec<PadTap>)>, Vec<f32>) {
                 if u >= slices.len() {
@@ -1142,8 +1356,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                         (tb, tc)
                     })
                     .collect();
-                let step_b = (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect();
-                (nears, step_b)
+                (nears, step_b_of(u))
             };
             // The rest of a cell's step length, squared: along c and a.
             let dc2_of = |u: usize, ic: usize| {
@@ -1157,7 +1370,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 let tn = t + near_max;
                 let far = (tn < slices.len()).then(|| {
                     let kn = far / slices[tn].1;
-                    let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
+                    let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect(), rb);
                     let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
                     (tb, tc)
                 });
@@ -1171,7 +1384,8 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 };
                 let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
                 let ray_taps = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
-                FanStep { t, ia, u, nears, far, step_b, jb, jc, ray_taps, inv }
+                let far_step_b = (tn < slices.len() && tn != u).then(|| step_b_of(tn));
+                FanStep { t, ia, u, nears, far, step_b, far_step_b, jb, jc, ray_taps, inv }
             };
             if in_place {
                 // Slices whose rows are contiguous in `sigma` (a is not x), read where they are
@@ -1213,7 +1427,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                         }
                     }
                     let ghosts = band_ghosts(&rays, rb, rc);
-                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
                         let r0 = m * BAND;
                         for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
                             let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
@@ -1221,8 +1435,8 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             for (i, row) in rows.iter_mut().enumerate() {
                                 let ic = *ic0 + i;
                                 if let Some((lo, hi)) = pyramid_row(st.u, ic) {
-                                    row[lo..hi].fill(0.0);
-                                    add_taps(row, lo, hi, |y| Some((row_at(y), 0, rb as u32)), tc[ic], tb);
+                                    let t = tc[ic];
+                                    far_row_fan(row, lo, hi, row_at(t.i0 as usize), row_at(t.i1 as usize), [t.w0, t.w1], tb, &st.step_b, dc2_of(st.u, ic), scratch);
                                     fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2_of(st.u, ic), |j, y| plane_at(st.u - j - 1, y));
                                 }
                             }
@@ -1304,16 +1518,18 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                         }
                     }
                     let ghosts = band_ghosts(&rays, rb, rc);
-                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each(|(m, ((band, mut pieces), mut ghost))| {
+                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
                         let r0 = m * BAND;
                         for (st, piece) in steps.iter().zip(pieces.iter_mut()) {
                             if let (Some((tb, tc)), Some((ic0, piece))) = (&st.far, piece) {
                                 let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                                let tn = st.t + near_max;
+                                let step_b = st.far_step_b.as_deref().expect("a step with a far field has its slice's step lengths");
                                 for (i, far_row) in piece.chunks_mut(nb).enumerate() {
                                     let ic = *ic0 + i;
-                                    if let Some((lo, hi)) = pyramid_row(st.t + near_max, ic) {
-                                        far_row[lo..hi].fill(0.0);
-                                        add_taps(far_row, lo, hi, |y| Some((row_at(y), 0, rb as u32)), tc[ic], tb);
+                                    if let Some((lo, hi)) = pyramid_row(tn, ic) {
+                                        let t = tc[ic];
+                                        far_row_fan(far_row, lo, hi, row_at(t.i0 as usize), row_at(t.i1 as usize), [t.w0, t.w1], tb, step_b, dc2_of(tn, ic), scratch);
                                     }
                                 }
                             }
@@ -1582,6 +1798,24 @@ mod tests {
         v
     }
 
+    /// The far field of a cell from a `w x h` plane of rays (rows of `w`) at taps `tx`, `ty`:
+    /// the depth of the mean transmittance of the four rays around it, their depths scaled by
+    /// `s` (rays outside at depth 0), divided by `s`.
+    fn far_sample(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap, s: f64) -> f64 {
+        let (mut ws, mut taus, mut missing) = (vec![], vec![], 0.0);
+        for (y, wy) in [(ty.i0, ty.w0), (ty.i0 + 1, ty.w1)] {
+            for (x, wx) in [(tx.i0, tx.w0), (tx.i0 + 1, tx.w1)] {
+                if y >= 0 && y < h as i64 && x >= 0 && x < w as i64 {
+                    ws.push(wx * wy);
+                    taus.push(p[y as usize * w + x as usize] * s);
+                } else {
+                    missing += wx * wy;
+                }
+            }
+        }
+        depth_of_mean_transmittance(&ws, &taus, missing) / s
+    }
+
     /// The brute-force twin of [`sweep_toward_point_cells`] (its first form: `f64`, cell by cell).
     /// Optical depth from every cell of `sigma` (x fastest; per world length; cells of size
     /// `spacing`) to the point `eye` (index space: cell `i` spans `[i, i + 1]`): the perspective
@@ -1666,11 +1900,11 @@ mod tests {
                             if pyramid_of(d) != Some((a, positive)) {
                                 continue;
                             }
-                            let mut sum = if far_ok { sample_plane(&snapshots[0], rb, rc, taps_b[0][ib], taps_c[0][ic]) } else { 0.0 };
+                            let step = ((db / delta * spacing[b]).powi(2) + (dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)).sqrt();
+                            let mut sum = if far_ok { far_sample(&snapshots[0], rb, rc, taps_b[0][ib], taps_c[0][ic], step) } else { 0.0 };
                             for j in 1..=near {
                                 sum += sample_plane(&planes[planes.len() - j].0, nb, nc, taps_b[j][ib], taps_c[j][ic]);
                             }
-                            let step = ((db / delta * spacing[b]).powi(2) + (dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)).sqrt();
                             *o = (sum * step) as f32;
                         }
                     });
@@ -1810,7 +2044,12 @@ mod tests {
             // ray crosses that slice; near field: its own ray over the slices in between.
             cells.fill(0.0);
             if t >= near {
-                add_shifted_f64(&snapshots[0], rb, rc, &mut cells, nb, tf * sb - ub0 as f64, tf * sc - uc0 as f64);
+                let (tx, ty) = (tf * sb - ub0 as f64, tf * sc - uc0 as f64);
+                cells.par_chunks_mut(nb).enumerate().for_each(|(ic, row)| {
+                    for (ib, o) in row.iter_mut().enumerate() {
+                        *o = far_sample(&snapshots[0], rb, rc, Tap::at(ib as f64 + 0.5 + tx), Tap::at(ic as f64 + 0.5 + ty), 1.0);
+                    }
+                });
             }
             for j in 1..=t.min(near) {
                 add_shifted_f64(&planes[planes.len() - j], nb, nc, &mut cells, nb, j as f64 * sb, j as f64 * sc);
