@@ -7,10 +7,11 @@
 //! cell of an extended slice. Each ray sums extinction sampled bilinearly where it crosses each
 //! slice (on cell centres for a lattice direction). A cell's optical depth is its own ray's,
 //! sampled exactly over the first few slices toward the viewer ([`near_slices`]: the near field,
-//! where occluders are sharp), plus beyond them the bilinear interpolation of the four lattice
-//! rays around its own (the far field). Every depth is interpolated once, not once per slice: a
-//! sweep that interpolated the accumulated depth slice after slice would blur shadows by several
-//! voxels over a few hundred slices.
+//! where occluders are sharp), plus beyond them the four lattice rays around its own,
+//! interpolated bilinearly in transmittance (the far field: [`depth_of_mean_transmittance`];
+//! in depth, it darkened the cells behind occluders' edges). Every depth is interpolated once,
+//! not once per slice: a sweep that interpolated the accumulated depth slice after slice would
+//! blur shadows by several voxels over a few hundred slices.
 //!
 //! Pure: a grid in, a grid out. Splatting stays order-free: the field is computed before any
 //! splat and only read after.
@@ -117,7 +118,7 @@ pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 
     m - s.ln()
 }
 
-/// `e^x` for `x <= 0` in `f32`, branch-free (so that a loop of it vectorises): within 2e-7
+/// `e^x` for `x <= 0` in `f32`, branch-free (so that a loop of it vectorises): within 3e-7
 /// relative of the exact value down to `x = -87`, 0 below `-103` (tested against `f64`).
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
@@ -270,6 +271,7 @@ fn exact_depth(t: [f32; 4], w: [f32; 4], missing: f32, s: f32) -> f32 {
 /// The far field of `row[lo..hi]` from ray rows `r0` and `r1` (`None`: past the lattice's
 /// edge, depth 0) read at columns `i + ox` and `i + ox + 1` (0 outside), bilinear weights `w`
 /// (row `r0`'s two, then `r1`'s), in transmittance ([`depth_of_mean_transmittance`]).
+#[allow(clippy::too_many_arguments)]
 fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<&[f32]>, r1: Option<&[f32]>, ox: i64, w: [f32; 4], scratch: &mut Vec<f32>) {
     let rb = r0.or(r1).map_or(0, |r| r.len()) as i64;
     // Interior: both rows, both columns inside (vectorised).
@@ -2423,6 +2425,88 @@ mod tests {
             let last = lv.data.len() - 1;
             assert!((lv.data[last] - 1.0).abs() < 1e-6, "{:?}", lv.data);
             assert!(lv.data[..last].iter().all(|&v| v == 0.0), "{:?}", lv.data);
+        }
+    }
+
+    #[test]
+    fn the_vector_exp_and_log_are_within_their_stated_error() {
+        let mut worst = (0f64, 0f64);
+        for k in 0..200_000 {
+            let x = -(k as f64) * 87.0 / 200_000.0 - ((k * 7919) % 1000) as f64 * 1e-6;
+            let got = exp_nonpositive(x as f32) as f64;
+            let want = (x as f32 as f64).exp();
+            worst.0 = worst.0.max((got - want).abs() / want);
+        }
+        for k in 1..200_000 {
+            // From 1e-37 to 1, log-spaced, and exact powers of two.
+            let y = (10f64.powf(-37.0 * (1.0 - k as f64 / 200_000.0)) as f32).max(f32::MIN_POSITIVE);
+            let got = ln_positive(y) as f64;
+            worst.1 = worst.1.max((got - (y as f64).ln()).abs() / (y as f64).ln().abs().max(1.0));
+        }
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert_eq!(ln_positive(1.0), 0.0);
+        assert!(exp_nonpositive(-200.0) > 0.0 && exp_nonpositive(-200.0) < 2e-38);
+        assert!(worst.0 < 3e-7 && worst.1 < 2e-7, "exp {:.2e} relative, ln {:.2e}", worst.0, worst.1);
+    }
+
+    #[test]
+    fn the_far_field_s_mean_transmittance_is_its_exact_value() {
+        // Four taps, weights summing to one, depths 0 to 120 (past f32's exponent range) at
+        // scales 0.5 to 2: within 2e-6 of the f64 value, relative, or both opaque.
+        let mut s = 12345u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 1_000_000) as f64 / 1e6
+        };
+        for _ in 0..100_000 {
+            let (fx, fy) = (next(), next());
+            let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy].map(|w| w as f32);
+            let depth = [0.5, 4.0, 30.0, 120.0][(next() * 4.0) as usize];
+            let t = [next(), next(), next(), next()].map(|u| (u * depth) as f32);
+            let sc = (0.5 + 1.5 * next()) as f32;
+            let mu = (w[0] * t[0] + w[1] * t[1]) + (w[2] * t[2] + w[3] * t[3]);
+            let got = mean_transmittance_depth(t, w, mu, sc) as f64;
+            let want = depth_of_mean_transmittance(&w.map(|w| w as f64), &t.map(|t| t as f64 * sc as f64), 0.0) / sc as f64;
+            assert!((got - want).abs() <= 2e-6 * want.max(1.0) || got * sc as f64 > 80.0 && want * sc as f64 > 80.0, "taps {t:?} weights {w:?} scale {sc}: {got} vs {want}");
+            assert!(got <= mu as f64 + 1e-6 && got >= t.iter().fold(f32::INFINITY, |a, &b| a.min(b)) as f64 - 1e-6);
+        }
+    }
+
+    #[test]
+    fn the_shadow_of_a_sharp_edge_is_not_darkened_on_average() {
+        // An opaque plate over half the grid, seen obliquely: behind its edge the lattice rays
+        // around a cell's own differ by the plate's whole depth. Interpolated in depth, the far
+        // field darkened the cells there (exp of the mean depth is below the mean of exp); in
+        // transmittance, the mean light behind the edge is the marched one's.
+        let dims = [48, 40, 44];
+        let sigma: Vec<f32> = (0..dims[0] * dims[1] * dims[2]).map(|i| if i % dims[0] < 24 && (i / (dims[0] * dims[1])) >= 36 && (i / (dims[0] * dims[1])) < 38 { 3.0 } else { 0.0 }).collect();
+        let toward = DVec3::new(0.37, 0.21, 1.0).normalize();
+        let eye = DVec3::new(24.0, 20.0, 22.0) + toward * 400.0;
+        for point in [false, true] {
+            let f = if point { sweep_toward_point(&sigma, dims, [1.0; 3], eye) } else { sweep_true_direction(&sigma, dims, [1.0; 3], toward) };
+            // Cells well behind the plate (past the near field) whose rays pass within three
+            // cells of its edge.
+            let (mut got, mut want, mut n) = (0.0, 0.0, 0.0);
+            for z in 4..26 {
+                for y in 8..32 {
+                    for x in 0..48 {
+                        let dir = if point { eye - DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5) } else { toward };
+                        let cross = x as f64 + 0.5 + dir.x / dir.z * (36.5 - z as f64);
+                        if (cross - 24.0).abs() > 3.0 {
+                            continue;
+                        }
+                        got += (-(f.data[x + 48 * (y + 40 * z)] as f64)).exp();
+                        want += (-marched(&sigma, dims, [1.0; 3], [x, y, z], if point { eye } else { toward }, point)).exp();
+                        n += 1.0;
+                    }
+                }
+            }
+            let (got, want) = (got / n, want / n);
+            // (Interpolated in depth the orthographic field gave 0.380 against 0.424; now
+            // 0.414: what is left is the plate's edge sampled bilinearly.)
+            assert!(n > 500.0 && (got - want).abs() < 0.015, "point {point}: mean transmittance {got:.4} behind the edge, marched {want:.4} ({n} cells)");
         }
     }
 
