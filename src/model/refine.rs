@@ -100,6 +100,29 @@ fn add_row_scaled<const SCALED: bool>(dst: &mut [f32], lo: usize, hi: usize, src
     }
 }
 
+/// Defines `fn $name(args) body` compiled twice: for the baseline target, and with AVX2, which
+/// is picked at run time where the CPU has it. The same IEEE operations in wider registers (no
+/// fused multiply-adds: the compiler never contracts), so the same bits either way.
+macro_rules! with_avx2 {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        fn $name($($a: $t),*) {
+            #[inline(always)]
+            fn body($($a: $t),*) $body
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("avx2") {
+                #[target_feature(enable = "avx2")]
+                unsafe fn wide($($a: $t),*) {
+                    body($($a),*)
+                }
+                // SAFETY: the CPU has AVX2 (detected just above).
+                return unsafe { wide($($a),*) };
+            }
+            body($($a),*)
+        }
+    };
+}
+
 /// The depth of the mean transmittance of taps at depths `tau` weighted by `w`, with `missing`
 /// more weight at depth 0 (taps past the lattice's edge): `-ln(sum w e^-tau + missing)`, in
 /// `f64`. A cell's far field is interpolated between the rays around its own in
@@ -190,14 +213,13 @@ fn max_f(a: f32, b: f32) -> f32 {
     }
 }
 
-/// The far-field depths `out[i]` of an orthographic sweep's cells from two rows of rays `r0`
-/// and `r1` (`n + 1` each; cell `i` reads columns `i` and `i + 1` of both), bilinear weights
-/// `w`, in transmittance. Neighbouring cells share their taps, so each ray's transmittance is
-/// taken once, into `scratch` (not relative to the least of a cell's depths: a depth past 87
-/// then counts as 87, which is opaque all the same).
-fn far_cells_shifted(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
-    #[inline(always)]
-    fn body(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
+with_avx2! {
+    /// The far-field depths `out[i]` of an orthographic sweep's cells from two rows of rays `r0`
+    /// and `r1` (`n + 1` each; cell `i` reads columns `i` and `i + 1` of both), bilinear weights
+    /// `w`, in transmittance. Neighbouring cells share their taps, so each ray's transmittance is
+    /// taken once, into `scratch` (not relative to the least of a cell's depths: a depth past 87
+    /// then counts as 87, which is opaque all the same).
+    fn far_cells_shifted(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
         let n = out.len();
         let (r0, r1) = (&r[0][..n + 1], &r[1][..n + 1]);
         scratch.clear();
@@ -218,25 +240,13 @@ fn far_cells_shifted(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut
             out[i] = min_f(max_f(depth, min_f(min_f(a, b), min_f(c, d))), mu);
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        #[target_feature(enable = "avx2")]
-        unsafe fn wide(out: &mut [f32], r: [&[f32]; 2], w: [f32; 4], scratch: &mut Vec<f32>) {
-            body(out, r, w, scratch)
-        }
-        // SAFETY: the CPU has AVX2 (detected above). The same IEEE operations in wider
-        // registers: the same bits as the baseline loop.
-        return unsafe { wide(out, r, w, scratch) };
-    }
-    body(out, r, w, scratch)
 }
 
-/// The far-field depths `out[i]` of a fan's cells from taps at unscaled depths `t[k][i]`,
-/// weights column weights `cw` times row weights `wy`, scale `sqrt(step_b[i] + dc2)`:
-/// [`mean_transmittance_depth`] in a vector loop.
-fn far_cells_fan(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
-    #[inline(always)]
-    fn body(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
+with_avx2! {
+    /// The far-field depths `out[i]` of a fan's cells from taps at unscaled depths `t[k][i]`,
+    /// weights column weights `cw` times row weights `wy`, scale `sqrt(step_b[i] + dc2)`:
+    /// [`mean_transmittance_depth`] in a vector loop.
+    fn far_cells_fan(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
         let n = out.len();
         let (t0, t1, t2, t3) = (&t[0][..n], &t[1][..n], &t[2][..n], &t[3][..n]);
         let (c0, c1, sb) = (&cw[0][..n], &cw[1][..n], &step_b[..n]);
@@ -247,17 +257,6 @@ fn far_cells_fan(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2],
             out[i] = mean_transmittance_depth(v, w, mu, (sb[i] + dc2).sqrt());
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        #[target_feature(enable = "avx2")]
-        unsafe fn wide(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
-            body(out, t, cw, wy, step_b, dc2)
-        }
-        // SAFETY: the CPU has AVX2 (detected above). The same IEEE operations in wider
-        // registers: the same bits as the baseline loop.
-        return unsafe { wide(out, t, cw, wy, step_b, dc2) };
-    }
-    body(out, t, cw, wy, step_b, dc2)
 }
 
 /// [`depth_of_mean_transmittance`] of four taps at depths `s * t`, divided by `s`, in `f64`
@@ -1587,6 +1586,26 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
     sweep_toward_point_cells(sigma, dims, spacing, eye, Cells::All)
 }
 
+with_avx2! {
+    /// `out[i] = sigma[i] * e^-tau[i]` (a vector loop; wider where the CPU has AVX2).
+    fn weighted_transmittance(out: &mut [f32], sigma: &[f32], tau: &[f32]) {
+        for ((o, &s), &t) in out.iter_mut().zip(sigma).zip(tau) {
+            *o = s * exp_nonpositive(-t);
+        }
+    }
+}
+
+with_avx2! {
+    /// `d[i] = -ln(t[i] / w[i])` (floored at 1e-30 inside), 0 where `w[i]` is 0: the depths of
+    /// a coarse level's sums.
+    fn depths_of_sums(d: &mut [f32], t: &[f32], w: &[f32]) {
+        for ((d, &t), &w) in d.iter_mut().zip(t).zip(w) {
+            let r = if w > 0.0 { t / w } else { 1.0 };
+            *d = 0.0 - ln_positive(if r > 1e-30 { r } else { 1e-30 });
+        }
+    }
+}
+
 /// Coarser levels of a field for the blocks of coarser octree levels: a block of level `L`
 /// takes the extinction-weighted mean *transmittance* of the cells it covers (its emitters are
 /// where its material is, and the mean of `exp(-tau)`, not of `tau`, is what keeps the light
@@ -1598,34 +1617,39 @@ pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], ey
 /// `spans` are `sigma`'s (the first halving reads only its rows' material); the levels'
 /// buffers come from the sweeps' pool ([`recycle_field`] hands them back).
 pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize, spans: &GridSpans) -> Vec<TauField> {
-    // Per cell of the level being built: (sum of weight * transmittance, sum of weight), as
-    // pairs; each level from the one below, planes of the new level in parallel, children
-    // added in storage order. `at(i)` gives cell i's pair, or None without material;
-    // `cols(y, z)` the columns of row (y, z) that may have some (rows of empty space are
-    // skipped whole).
-    fn halve(dims: [usize; 3], at: impl Fn(usize) -> Option<[f32; 2]> + Sync, cols: impl Fn(usize, usize) -> (usize, usize) + Sync) -> ([usize; 3], Vec<f32>) {
+    // Per cell of the level being built: the sum of weight * transmittance, then (in the
+    // second half of the same buffer) the sum of weight; each level from the one below, planes
+    // of the new level in parallel, children added in storage order. `add(row, lo, hi, t, w,
+    // tmp)` adds columns `lo..hi` of the row starting at cell `row` to the new level's rows
+    // `t` and `w` (`tmp` is the thread's scratch); `cols(y, z)` gives the columns of row (y, z)
+    // that may have material (rows of empty space are skipped whole).
+    type Add<'a> = dyn Fn(usize, usize, usize, &mut [f32], &mut [f32], &mut Vec<f32>) + Sync + 'a;
+    fn halve(dims: [usize; 3], add: &Add<'_>, cols: impl Fn(usize, usize) -> (usize, usize) + Sync) -> ([usize; 3], Vec<f32>) {
         let nd = dims.map(|n| n.div_ceil(2));
-        let mut next = scratch(2 * nd[0] * nd[1] * nd[2]);
-        next.par_chunks_mut(2 * nd[0] * nd[1]).enumerate().for_each(|(z2, plane)| {
+        let cells = nd[0] * nd[1] * nd[2];
+        let mut next = scratch(2 * cells);
+        let (t, w) = next.split_at_mut(cells);
+        let plane = nd[0] * nd[1];
+        t.par_chunks_mut(plane).zip(w.par_chunks_mut(plane)).enumerate().for_each_init(Vec::new, |tmp, (z2, (pt, pw))| {
             for z in 2 * z2..(2 * z2 + 2).min(dims[2]) {
                 for y in 0..dims[1] {
                     let (lo, hi) = cols(y, z);
-                    let row = dims[0] * (y + dims[1] * z);
-                    let out = &mut plane[2 * nd[0] * (y / 2)..][..2 * nd[0]];
-                    for x in lo..hi {
-                        if let Some(a) = at(row + x) {
-                            out[2 * (x / 2)] += a[0];
-                            out[2 * (x / 2) + 1] += a[1];
-                        }
+                    if lo < hi {
+                        let at = nd[0] * (y / 2);
+                        add(dims[0] * (y + dims[1] * z), lo, hi, &mut pt[at..at + nd[0]], &mut pw[at..at + nd[0]], tmp);
                     }
                 }
             }
         });
         (nd, next)
     }
+    // A level's depths: -ln(sum w T / sum w), 0 without material; a vector loop.
     let finish = |dims: [usize; 3], acc: &[f32]| {
-        let mut data = scratch(dims[0] * dims[1] * dims[2]);
-        data.par_iter_mut().zip(acc.par_chunks_exact(2)).for_each(|(d, a)| *d = if a[1] > 0.0 { -(a[0] / a[1]).max(1e-30).ln() } else { 0.0 });
+        let cells = dims[0] * dims[1] * dims[2];
+        // (Every cell is written: no need to zero the buffer first.)
+        let mut data = scratch_any(cells);
+        let (t, w) = acc.split_at(cells);
+        data.par_chunks_mut(1 << 14).zip(t.par_chunks(1 << 14)).zip(w.par_chunks(1 << 14)).for_each(|((d, t), w)| depths_of_sums(d, t, w));
         TauField { dims, data }
     };
     let mut levels = Vec::new();
@@ -1633,22 +1657,36 @@ pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize, spans: &GridS
         return levels;
     }
     let z_spans = spans.along(&SliceAxes::new(2, field.dims), sigma);
-    let (mut dims, mut acc) = halve(
-        field.dims,
-        |i| (sigma[i] > 0.0).then(|| [sigma[i] * (-field.data[i]).exp(), sigma[i]]),
-        |y, z| {
-            let (lo, hi) = z_spans.of(z, y);
-            (lo as usize, hi.max(lo) as usize)
-        },
-    );
+    // The first level from the cells' extinction and transmittance (a vector loop for the
+    // exponentials, then added in pairs; cells without material add zeros).
+    let first = |row: usize, lo: usize, hi: usize, ot: &mut [f32], ow: &mut [f32], tmp: &mut Vec<f32>| {
+        let (sg, tau) = (&sigma[row + lo..row + hi], &field.data[row + lo..row + hi]);
+        tmp.clear();
+        tmp.resize(hi - lo, 0.0);
+        weighted_transmittance(tmp, sg, tau);
+        for ((x, &t), &w) in (lo..hi).zip(tmp.iter()).zip(sg) {
+            ot[x / 2] += t;
+            ow[x / 2] += w;
+        }
+    };
+    let (mut dims, mut acc) = halve(field.dims, &first, |y, z| {
+        let (lo, hi) = z_spans.of(z, y);
+        (lo as usize, hi.max(lo) as usize)
+    });
     levels.push(finish(dims, &acc));
     while dims.iter().any(|&n| n > 1) && levels.len() < max_levels {
         let below = acc;
-        let n = dims[0];
-        let d = dims;
-        (dims, acc) = halve(dims, |i| (below[2 * i + 1] > 0.0).then(|| [below[2 * i], below[2 * i + 1]]), |y, z| {
+        let (n, d) = (dims[0], dims);
+        let (bt, bw) = below.split_at(d[0] * d[1] * d[2]);
+        let add = |row: usize, lo: usize, hi: usize, ot: &mut [f32], ow: &mut [f32], _: &mut Vec<f32>| {
+            for ((x, &t), &w) in (lo..hi).zip(&bt[row + lo..row + hi]).zip(&bw[row + lo..row + hi]) {
+                ot[x / 2] += t;
+                ow[x / 2] += w;
+            }
+        };
+        (dims, acc) = halve(dims, &add, |y, z| {
             let row = n * (y + d[1] * z);
-            if below[2 * row..2 * (row + n)].chunks_exact(2).all(|a| a[1] <= 0.0) {
+            if bw[row..row + n].iter().all(|&w| w <= 0.0) {
                 (0, 0)
             } else {
                 (0, n)
