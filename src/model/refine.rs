@@ -130,7 +130,7 @@ macro_rules! with_avx2 {
 /// through it) the depth of the mean depth is darker than the mean of what they let through,
 /// by Jensen's inequality, and the image came out dark along edges (vhf_pelvis at 30,20:
 /// 35.31 dB against the reference, the oracle's 36.74). The sweeps' twins use this; the
-/// sweeps [`mean_transmittance_depth`].
+/// sweeps the same in `f32` ([`far_row_shifted`], [`far_row_fan`]).
 pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 {
     // Around the least depth that has weight, so that no term underflows all at once.
     let m = w.iter().zip(tau).filter(|(&w, _)| w > 0.0).map(|(_, &t)| t).fold(if missing > 0.0 { 0.0 } else { f64::INFINITY }, f64::min);
@@ -172,27 +172,6 @@ pub fn ln_positive(y: f32) -> f32 {
     let s2 = s * s;
     let l = 2.0 * s * (1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0)))));
     e as f32 * std::f32::consts::LN_2 + l
-}
-
-/// [`depth_of_mean_transmittance`] of four taps at depths `s * t` (weights `w`, no weight
-/// missing), divided by `s`, in `f32` and branch-free, clamped to the bounds the exact value
-/// lies in: the least of the depths and their weighted mean `mu`.
-#[inline(always)]
-fn mean_transmittance_depth(t: [f32; 4], w: [f32; 4], mu: f32, s: f32) -> f32 {
-    let mn = |a: f32, b: f32| if a < b { a } else { b };
-    let m = mn(mn(t[0], t[1]), mn(t[2], t[3]));
-    let mut sum = 0.0;
-    for k in 0..4 {
-        sum += w[k] * exp_nonpositive((m - t[k]) * s);
-    }
-    let d = m - ln_positive(if sum > 1e-30 { sum } else { 1e-30 }) / s;
-    if d < m {
-        m
-    } else if d > mu {
-        mu
-    } else {
-        d
-    }
 }
 
 #[inline(always)]
@@ -243,18 +222,22 @@ with_avx2! {
 }
 
 with_avx2! {
-    /// The far-field depths `out[i]` of a fan's cells from taps at unscaled depths `t[k][i]`,
-    /// weights column weights `cw` times row weights `wy`, scale `sqrt(step_b[i] + dc2)`:
-    /// [`mean_transmittance_depth`] in a vector loop.
-    fn far_cells_fan(out: &mut [f32], t: [&[f32]; 4], cw: [&[f32]; 2], wy: [f32; 2], step_b: &[f32], dc2: f32) {
-        let n = out.len();
-        let (t0, t1, t2, t3) = (&t[0][..n], &t[1][..n], &t[2][..n], &t[3][..n]);
-        let (c0, c1, sb) = (&cw[0][..n], &cw[1][..n], &step_b[..n]);
-        for i in 0..n {
-            let v = [t0[i], t1[i], t2[i], t3[i]];
-            let w = [wy[0] * c0[i], wy[0] * c1[i], wy[1] * c0[i], wy[1] * c1[i]];
-            let mu = (w[0] * v[0] + w[1] * v[1]) + (w[2] * v[2] + w[3] * v[3]);
-            out[i] = mean_transmittance_depth(v, w, mu, (sb[i] + dc2).sqrt());
+    /// `out[j] = e^(-sqrt(sb2[j] + sc2) * r[j])`: the transmittance of a row of a fan's rays,
+    /// each along its own direction (`sb2[j] + sc2`: its step length per slice, squared).
+    fn fan_transmittance(out: &mut [f32], r: &[f32], sb2: &[f32], sc2: f32) {
+        for ((o, &r), &sb2) in out.iter_mut().zip(r).zip(sb2) {
+            *o = exp_nonpositive(-((sb2 + sc2).sqrt() * r));
+        }
+    }
+}
+
+with_avx2! {
+    /// `d[i] = -ln(sum[i]) / sqrt(step_b[i] + dc2)` (the sum floored at 1e-37): a fan's cells'
+    /// far fields from their mean transmittance, unscaled by their own step lengths.
+    fn fan_depths(d: &mut [f32], step_b: &[f32], dc2: f32) {
+        for (d, &sb2) in d.iter_mut().zip(step_b) {
+            let sum = *d;
+            *d = (0.0 - ln_positive(if sum > 1e-37 { sum } else { 1e-37 })) / (sb2 + dc2).sqrt();
         }
     }
 }
@@ -297,36 +280,50 @@ fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<&[f32]>, r1
     }
 }
 
-/// The far field of a fan's cells `row[lo..hi]` from ray rows `r0` and `r1` at row weights
-/// `wy`, column taps `cols` (their weights apart), unscaled (the rays hold sums of
-/// extinction, which each cell's step length `sqrt(step_b[i] + dc2)` scales), in transmittance
-/// of the scaled depths ([`depth_of_mean_transmittance`]). The taps are gathered first, into
-/// `scratch`, so that the arithmetic is a vector loop.
+/// The far field of a fan's cells `row[lo..hi]` from ray rows `r0` and `r1` (rows `k` of the
+/// lattice) at row weights `wy` and column taps `cols`, in transmittance
+/// ([`depth_of_mean_transmittance`]): each ray's depth along its own direction (the rays hold
+/// sums of extinction; `ray_sb2[j] + ray_sc2[k]` is ray (j, k)'s squared step length per
+/// slice), the mean's depth divided by each cell's own step length `sqrt(step_b[i] + dc2)`,
+/// which multiplies the far and near fields together later. Weight past the lattice's edge
+/// counts at depth 0. Each ray the row reads takes one exponential (into `scratch`), not one
+/// per cell that reads it, unless the taps skip most rays (near the eye).
 #[allow(clippy::too_many_arguments)]
-fn far_row_fan(row: &mut [f32], lo: usize, hi: usize, r0: &[f32], r1: &[f32], wy: [f32; 2], cols: &ColumnTaps, step_b: &[f32], dc2: f32, scratch: &mut Vec<f32>) {
-    let n = hi - lo;
-    scratch.clear();
-    scratch.resize(4 * n, 0.0);
-    let (ga, rest) = scratch.split_at_mut(n);
-    let (gb, rest) = rest.split_at_mut(n);
-    let (gc, gd) = rest.split_at_mut(n);
-    for ((((t, a), b), c), d) in cols.taps[lo..hi].iter().zip(ga.iter_mut()).zip(gb.iter_mut()).zip(gc.iter_mut()).zip(gd.iter_mut()) {
-        let (i0, i1) = (t.i0 as usize, t.i1 as usize);
-        (*a, *b, *c, *d) = (r0[i0], r0[i1], r1[i0], r1[i1]);
-    }
-    far_cells_fan(&mut row[lo..hi], [ga, gb, gc, gd], [&cols.w0[lo..hi], &cols.w1[lo..hi]], wy, &step_b[lo..hi], dc2);
-    // Taps past the lattice's edge (weight lost): at depth 0 with that weight.
-    if !cols.lossy && wy[0] + wy[1] >= 1.0 - 1e-5 {
+fn far_row_fan(row: &mut [f32], lo: usize, hi: usize, r: [&[f32]; 2], k: [usize; 2], wy: [f32; 2], cols: &ColumnTaps, step_b: &[f32], dc2: f32, (ray_sb2, ray_sc2): (&[f32], &[f32]), scratch: &mut Vec<f32>) {
+    if lo >= hi {
         return;
     }
-    for (i, t) in (lo..hi).zip(&cols.taps[lo..hi]) {
-        let lost = 1.0 - (wy[0] + wy[1]) * (t.w0 + t.w1);
-        if lost > 1e-4 {
+    let taps = &cols.taps[lo..hi];
+    let (j0, j1) = (taps[0].i0 as usize, taps[hi - lo - 1].i1 as usize + 1);
+    let lost = |t: &PadTap| {
+        let l = 1.0 - (wy[0] + wy[1]) * (t.w0 + t.w1);
+        if l > 1e-4 {
+            l
+        } else {
+            0.0
+        }
+    };
+    scratch.clear();
+    if j1 - j0 <= 2 * (hi - lo) + 2 {
+        // The rays from j0 to j1 of both rows, then each cell's four.
+        let m = j1 - j0;
+        scratch.resize(2 * m, 0.0);
+        let (t0, t1) = scratch.split_at_mut(m);
+        fan_transmittance(t0, &r[0][j0..j1], &ray_sb2[j0..j1], ray_sc2[k[0]]);
+        fan_transmittance(t1, &r[1][j0..j1], &ray_sb2[j0..j1], ray_sc2[k[1]]);
+        for (o, t) in row[lo..hi].iter_mut().zip(taps) {
+            let (i0, i1) = (t.i0 as usize - j0, t.i1 as usize - j0);
+            *o = (wy[0] * (t.w0 * t0[i0] + t.w1 * t0[i1]) + wy[1] * (t.w0 * t1[i0] + t.w1 * t1[i1])) + lost(t);
+        }
+    } else {
+        // Each cell's four rays on their own (the same values, ray by ray).
+        let tr = |q: usize, j: usize| exp_nonpositive(-((ray_sb2[j] + ray_sc2[k[q]]).sqrt() * r[q][j]));
+        for (o, t) in row[lo..hi].iter_mut().zip(taps) {
             let (i0, i1) = (t.i0 as usize, t.i1 as usize);
-            let w = [wy[0] * t.w0, wy[0] * t.w1, wy[1] * t.w0, wy[1] * t.w1];
-            row[i] = exact_depth([r0[i0], r0[i1], r1[i0], r1[i1]], w, lost, (step_b[i] + dc2).sqrt());
+            *o = (wy[0] * (t.w0 * tr(0, i0) + t.w1 * tr(0, i1)) + wy[1] * (t.w0 * tr(1, i0) + t.w1 * tr(1, i1))) + lost(t);
         }
     }
+    fan_depths(&mut row[lo..hi], &step_b[lo..hi], dc2);
 }
 
 /// A constant shift of a plane: its integer parts and bilinear weights.
@@ -1024,8 +1021,6 @@ struct ColumnTaps {
     first_reaching: Vec<u32>,
     first_past: Vec<u32>,
     run_of: Vec<u32>,
-    /// Whether some tap's weights sum to less than one (a sample past the edge).
-    lossy: bool,
 }
 
 impl ColumnTaps {
@@ -1054,8 +1049,7 @@ impl ColumnTaps {
         };
         let (first_reaching, first_past) = (walk(|t| t.i1), walk(|t| t.i0));
         let run_of = runs.iter().enumerate().flat_map(|(r, &(s, e, _))| std::iter::repeat_n(r as u32, e - s)).collect();
-        let lossy = taps.iter().any(|t| t.w0 + t.w1 < 1.0 - 1e-5);
-        ColumnTaps { taps, w0, w1, runs, first_reaching, first_past, run_of, lossy }
+        ColumnTaps { taps, w0, w1, runs, first_reaching, first_past, run_of }
     }
 
     /// [`tap_range`] of `taps[..hi]` from `from` for columns `[l, h)`, looked up.
@@ -1265,6 +1259,11 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 (lo, ((hi - lo).max(0.0) as usize) + 1)
             };
             let ((ub, rb), (uc, rc)) = (extent(nb, e[b]), extent(nc, e[c]));
+            // Each ray's squared step length per slice, along b (per column of the lattice)
+            // and the rest (per row).
+            let ray_sb2: Vec<f32> = (0..rb).map(|j| ((ub + j as f64 + 0.5 - e[b]) / far * spacing[b]).powi(2) as f32).collect();
+            let ray_sc2: Vec<f32> = (0..rc).map(|k| (((uc + k as f64 + 0.5 - e[c]) / far * spacing[c]).powi(2) + spacing[a].powi(2)) as f32).collect();
+            let ray_steps = (&ray_sb2[..], &ray_sc2[..]);
             // Near-field depth from the drift of the ray toward the volume's centre (the
             // pyramid's rays drift more toward its edges, and need fewer slices there).
             let centre = dims.map(|n| n as f64 / 2.0);
@@ -1437,7 +1436,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                                 let ic = *ic0 + i;
                                 if let Some((lo, hi)) = pyramid_row(st.u, ic) {
                                     let t = tc[ic];
-                                    far_row_fan(row, lo, hi, row_at(t.i0 as usize), row_at(t.i1 as usize), [t.w0, t.w1], tb, &st.step_b, dc2_of(st.u, ic), scratch);
+                                    far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2_of(st.u, ic), ray_steps, scratch);
                                     fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2_of(st.u, ic), |j, y| plane_at(st.u - j - 1, y));
                                 }
                             }
@@ -1530,7 +1529,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                                     let ic = *ic0 + i;
                                     if let Some((lo, hi)) = pyramid_row(tn, ic) {
                                         let t = tc[ic];
-                                        far_row_fan(far_row, lo, hi, row_at(t.i0 as usize), row_at(t.i1 as usize), [t.w0, t.w1], tb, step_b, dc2_of(tn, ic), scratch);
+                                        far_row_fan(far_row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, step_b, dc2_of(tn, ic), ray_steps, scratch);
                                     }
                                 }
                             }
@@ -1839,21 +1838,21 @@ mod tests {
     }
 
     /// The far field of a cell from a `w x h` plane of rays (rows of `w`) at taps `tx`, `ty`:
-    /// the depth of the mean transmittance of the four rays around it, their depths scaled by
-    /// `s` (rays outside at depth 0), divided by `s`.
-    fn far_sample(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap, s: f64) -> f64 {
+    /// the depth of the mean transmittance of the four rays around it, ray (x, y)'s depth
+    /// scaled by `s(x, y)` (rays outside at depth 0).
+    fn far_sample(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap, s: impl Fn(i64, i64) -> f64) -> f64 {
         let (mut ws, mut taus, mut missing) = (vec![], vec![], 0.0);
         for (y, wy) in [(ty.i0, ty.w0), (ty.i0 + 1, ty.w1)] {
             for (x, wx) in [(tx.i0, tx.w0), (tx.i0 + 1, tx.w1)] {
                 if y >= 0 && y < h as i64 && x >= 0 && x < w as i64 {
                     ws.push(wx * wy);
-                    taus.push(p[y as usize * w + x as usize] * s);
+                    taus.push(p[y as usize * w + x as usize] * s(x, y));
                 } else {
                     missing += wx * wy;
                 }
             }
         }
-        depth_of_mean_transmittance(&ws, &taus, missing) / s
+        depth_of_mean_transmittance(&ws, &taus, missing)
     }
 
     /// The brute-force twin of [`sweep_toward_point_cells`] (its first form: `f64`, cell by cell).
@@ -1941,7 +1940,8 @@ mod tests {
                                 continue;
                             }
                             let step = ((db / delta * spacing[b]).powi(2) + (dc / delta * spacing[c]).powi(2) + spacing[a].powi(2)).sqrt();
-                            let mut sum = if far_ok { far_sample(&snapshots[0], rb, rc, taps_b[0][ib], taps_c[0][ic], step) } else { 0.0 };
+                            let ray_step = |j: i64, k: i64| (((ub + j as f64 + 0.5 - e[b]) / far * spacing[b]).powi(2) + ((uc + k as f64 + 0.5 - e[c]) / far * spacing[c]).powi(2) + spacing[a].powi(2)).sqrt();
+                            let mut sum = if far_ok { far_sample(&snapshots[0], rb, rc, taps_b[0][ib], taps_c[0][ic], ray_step) / step } else { 0.0 };
                             for j in 1..=near {
                                 sum += sample_plane(&planes[planes.len() - j].0, nb, nc, taps_b[j][ib], taps_c[j][ic]);
                             }
@@ -2087,7 +2087,7 @@ mod tests {
                 let (tx, ty) = (tf * sb - ub0 as f64, tf * sc - uc0 as f64);
                 cells.par_chunks_mut(nb).enumerate().for_each(|(ic, row)| {
                     for (ib, o) in row.iter_mut().enumerate() {
-                        *o = far_sample(&snapshots[0], rb, rc, Tap::at(ib as f64 + 0.5 + tx), Tap::at(ic as f64 + 0.5 + ty), 1.0);
+                        *o = far_sample(&snapshots[0], rb, rc, Tap::at(ib as f64 + 0.5 + tx), Tap::at(ic as f64 + 0.5 + ty), |_, _| 1.0);
                     }
                 });
             }
@@ -2489,26 +2489,64 @@ mod tests {
 
     #[test]
     fn the_far_field_s_mean_transmittance_is_its_exact_value() {
-        // Four taps, weights summing to one, depths 0 to 120 (past f32's exponent range) at
-        // scales 0.5 to 2: within 2e-6 of the f64 value, relative, or both opaque.
+        // Rows of rays at depths 0 to 120 (past f32's exponent range), bilinear weights, cells
+        // over the rows' edges: an orthographic far-field row within 2e-6 (relative) of the
+        // f64 value, or both deep; and a fan's, at per-ray and per-cell scales, its rays
+        // denser than its cells (2.3 a cell) or nearly as sparse (1.2).
         let mut s = 12345u64;
-        let mut next = || {
+        let mut next = move || {
             s ^= s << 13;
             s ^= s >> 7;
             s ^= s << 17;
             (s % 1_000_000) as f64 / 1e6
         };
-        for _ in 0..100_000 {
+        let close = |got: f32, want: f64, what: &str| {
+            let got = got as f64;
+            // (A tap past depth 87 counts as 87: a mean depth past 70 is only known to be
+            // deep, a transmittance below 1e-30.)
+            assert!((got - want).abs() <= 2e-6 * want.max(1.0) || got > 60.0 && want > 70.0, "{what}: {got} vs {want}");
+        };
+        for case in 0..300 {
+            let depth = [0.5, 4.0, 30.0, 120.0][case % 4];
+            let rb = 40;
+            let rays: Vec<Vec<f32>> = (0..2).map(|_| (0..rb).map(|_| (next() * depth) as f32).collect()).collect();
             let (fx, fy) = (next(), next());
             let w = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy].map(|w| w as f32);
-            let depth = [0.5, 4.0, 30.0, 120.0][(next() * 4.0) as usize];
-            let t = [next(), next(), next(), next()].map(|u| (u * depth) as f32);
-            let sc = (0.5 + 1.5 * next()) as f32;
-            let mu = (w[0] * t[0] + w[1] * t[1]) + (w[2] * t[2] + w[3] * t[3]);
-            let got = mean_transmittance_depth(t, w, mu, sc) as f64;
-            let want = depth_of_mean_transmittance(&w.map(|w| w as f64), &t.map(|t| t as f64 * sc as f64), 0.0) / sc as f64;
-            assert!((got - want).abs() <= 2e-6 * want.max(1.0) || got * sc as f64 > 80.0 && want * sc as f64 > 80.0, "taps {t:?} weights {w:?} scale {sc}: {got} vs {want}");
-            assert!(got <= mu as f64 + 1e-6 && got >= t.iter().fold(f32::INFINITY, |a, &b| a.min(b)) as f64 - 1e-6);
+            let ox = (next() * 10.0) as i64 - 5;
+            let mut row = vec![0f32; 40];
+            let mut scratch = Vec::new();
+            far_row_shifted(&mut row, 0, 40, Some(&rays[0]), Some(&rays[1]), ox, w, &mut scratch);
+            for (i, &got) in row.iter().enumerate() {
+                let x = i as i64 + ox;
+                let taps = [(0, x), (0, x + 1), (1, x), (1, x + 1)].map(|(q, x)| (x >= 0 && x < rb as i64).then(|| rays[q][x as usize] as f64));
+                let missing: f64 = taps.iter().zip(w).filter(|(t, _)| t.is_none()).map(|(_, w)| w as f64).sum();
+                let ws: Vec<f64> = taps.iter().zip(w).filter(|(t, _)| t.is_some()).map(|(_, w)| w as f64).collect();
+                let ts: Vec<f64> = taps.iter().flatten().copied().collect();
+                close(got, depth_of_mean_transmittance(&ws, &ts, missing), &format!("orthographic case {case} cell {i}"));
+            }
+            let kn = if case % 2 == 0 { 1.2 } else { 2.3 };
+            let n = 12;
+            let taps: Vec<PadTap> = (0..n).map(|ib| PadTap::at(3.0 + (ib as f64 + 0.5) * kn, rb)).collect();
+            let cols = ColumnTaps::new(taps, rb);
+            let ray_sb2: Vec<f32> = (0..rb).map(|j| (0.01 * j as f64).powi(2) as f32).collect();
+            let ray_sc2 = [1.1f32, 1.3];
+            let step_b: Vec<f32> = (0..n).map(|i| (0.02 * i as f64).powi(2) as f32).collect();
+            let wy = [(1.0 - fy) as f32, fy as f32];
+            let mut row = vec![0f32; n];
+            far_row_fan(&mut row, 0, n, [&rays[0], &rays[1]], [0, 1], wy, &cols, &step_b, 1.05, (&ray_sb2, &ray_sc2), &mut scratch);
+            for (i, &got) in row.iter().enumerate() {
+                let t = cols.taps[i];
+                let mut ws = vec![];
+                let mut ts = vec![];
+                for (q, wq) in [(0, wy[0]), (1, wy[1])] {
+                    for (j, wj) in [(t.i0, t.w0), (t.i1, t.w1)] {
+                        ws.push((wq * wj) as f64);
+                        ts.push(rays[q][j as usize] as f64 * ((ray_sb2[j as usize] + ray_sc2[q]) as f64).sqrt());
+                    }
+                }
+                let s_cell = ((step_b[i] + 1.05) as f64).sqrt();
+                close(got * s_cell as f32, depth_of_mean_transmittance(&ws, &ts, 0.0), &format!("fan case {case} cell {i}"));
+            }
         }
     }
 
