@@ -142,7 +142,8 @@ pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 
 }
 
 /// `e^x` for `x <= 0` in `f32`, branch-free (so that a loop of it vectorises): within 3e-7
-/// relative of the exact value down to `x = -87`, 0 below `-103` (tested against `f64`).
+/// relative of the exact value down to `x = -87`, and `e^-87` (1.6e-38, still a normal `f32`)
+/// below it (tested against `f64`).
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     let x = if x > -87.0 { x } else { -87.0 };
@@ -242,12 +243,10 @@ with_avx2! {
     }
 }
 
-/// [`depth_of_mean_transmittance`] of four taps at depths `s * t`, divided by `s`, in `f64`
-/// terms: where some weight lies past the lattice.
-fn exact_depth(t: [f32; 4], w: [f32; 4], missing: f32, s: f32) -> f32 {
-    let s = s as f64;
-    let tau = t.map(|t| t as f64 * s);
-    (depth_of_mean_transmittance(&w.map(|w| w as f64), &tau, missing as f64) / s) as f32
+/// [`depth_of_mean_transmittance`] of four taps in `f64` terms: where some weight lies past the
+/// lattice.
+fn exact_depth(t: [f32; 4], w: [f32; 4], missing: f32) -> f32 {
+    depth_of_mean_transmittance(&w.map(|w| w as f64), &t.map(|t| t as f64), missing as f64) as f32
 }
 
 /// The far field of `row[lo..hi]` from ray rows `r0` and `r1` (`None`: past the lattice's
@@ -276,12 +275,12 @@ fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<&[f32]>, r1
         let taps = [at(r0, x0), at(r0, x0 + 1), at(r1, x0), at(r1, x0 + 1)];
         let missing: f32 = taps.iter().zip(w).filter(|(t, _)| t.is_none()).map(|(_, w)| w).sum();
         let w = [0, 1, 2, 3].map(|k| if taps[k].is_some() { w[k] } else { 0.0 });
-        row[i] = exact_depth(taps.map(|t| t.unwrap_or(0.0)), w, missing, 1.0);
+        row[i] = exact_depth(taps.map(|t| t.unwrap_or(0.0)), w, missing);
     }
 }
 
 /// The far field of a fan's cells `row[lo..hi]` from ray rows `r0` and `r1` (rows `k` of the
-/// lattice) at row weights `wy` and column taps `cols`, in transmittance
+/// lattice) at row weights `wy` and column taps `taps`, in transmittance
 /// ([`depth_of_mean_transmittance`]): each ray's depth along its own direction (the rays hold
 /// sums of extinction; `ray_sb2[j] + ray_sc2[k]` is ray (j, k)'s squared step length per
 /// slice), the mean's depth divided by each cell's own step length `sqrt(step_b[i] + dc2)`,
@@ -289,11 +288,11 @@ fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<&[f32]>, r1
 /// counts at depth 0. Each ray the row reads takes one exponential (into `scratch`), not one
 /// per cell that reads it, unless the taps skip most rays (near the eye).
 #[allow(clippy::too_many_arguments)]
-fn far_row_fan(row: &mut [f32], lo: usize, hi: usize, r: [&[f32]; 2], k: [usize; 2], wy: [f32; 2], cols: &ColumnTaps, step_b: &[f32], dc2: f32, (ray_sb2, ray_sc2): (&[f32], &[f32]), scratch: &mut Vec<f32>) {
+fn far_row_fan(row: &mut [f32], lo: usize, hi: usize, r: [&[f32]; 2], k: [usize; 2], wy: [f32; 2], taps: &[PadTap], step_b: &[f32], dc2: f32, (ray_sb2, ray_sc2): (&[f32], &[f32]), scratch: &mut Vec<f32>) {
     if lo >= hi {
         return;
     }
-    let taps = &cols.taps[lo..hi];
+    let taps = &taps[lo..hi];
     let (j0, j1) = (taps[0].i0 as usize, taps[hi - lo - 1].i1 as usize + 1);
     let lost = |t: &PadTap| {
         let l = 1.0 - (wy[0] + wy[1]) * (t.w0 + t.w1);
@@ -1325,7 +1324,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 // taps and step lengths (none past the last slice).
                 u: usize,
                 nears: Vec<(ColumnTaps, Vec<PadTap>)>,
-                far: Option<(ColumnTaps, Vec<PadTap>)>,
+                far: Option<(Vec<PadTap>, Vec<PadTap>)>,
                 step_b: Vec<f32>,
                 // The squared step lengths along b of the slice whose far field the step gives
                 // (t + near_max), when that is not u.
@@ -1370,7 +1369,7 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 let tn = t + near_max;
                 let far = (tn < slices.len()).then(|| {
                     let kn = far / slices[tn].1;
-                    let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect(), rb);
+                    let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
                     let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
                     (tb, tc)
                 });
@@ -2527,15 +2526,14 @@ mod tests {
             let kn = if case % 2 == 0 { 1.2 } else { 2.3 };
             let n = 12;
             let taps: Vec<PadTap> = (0..n).map(|ib| PadTap::at(3.0 + (ib as f64 + 0.5) * kn, rb)).collect();
-            let cols = ColumnTaps::new(taps, rb);
             let ray_sb2: Vec<f32> = (0..rb).map(|j| (0.01 * j as f64).powi(2) as f32).collect();
             let ray_sc2 = [1.1f32, 1.3];
             let step_b: Vec<f32> = (0..n).map(|i| (0.02 * i as f64).powi(2) as f32).collect();
             let wy = [(1.0 - fy) as f32, fy as f32];
             let mut row = vec![0f32; n];
-            far_row_fan(&mut row, 0, n, [&rays[0], &rays[1]], [0, 1], wy, &cols, &step_b, 1.05, (&ray_sb2, &ray_sc2), &mut scratch);
+            far_row_fan(&mut row, 0, n, [&rays[0], &rays[1]], [0, 1], wy, &taps, &step_b, 1.05, (&ray_sb2, &ray_sc2), &mut scratch);
             for (i, &got) in row.iter().enumerate() {
-                let t = cols.taps[i];
+                let t = taps[i];
                 let mut ws = vec![];
                 let mut ts = vec![];
                 for (q, wq) in [(0, wy[0]), (1, wy[1])] {
