@@ -175,6 +175,12 @@ pub fn ln_positive(y: f32) -> f32 {
     e as f32 * std::f32::consts::LN_2 + l
 }
 
+/// The depth `-ln t` of a mean transmittance `t`, floored at 1e-37 (a depth of 85: opaque).
+#[inline(always)]
+fn depth_of(t: f32) -> f32 {
+    0.0 - ln_positive(if t > 1e-37 { t } else { 1e-37 })
+}
+
 #[inline(always)]
 fn min_f(a: f32, b: f32) -> f32 {
     if a < b {
@@ -216,8 +222,7 @@ with_avx2! {
             let (a, b, c, d) = (r0[i], r0[i + 1], r1[i], r1[i + 1]);
             let mu = (w[0] * a + w[1] * b) + (w[2] * c + w[3] * d);
             let sum = (w[0] * t0[i] + w[1] * t0[i + 1]) + (w[2] * t1[i] + w[3] * t1[i + 1]);
-            let depth = -ln_positive(if sum > 1e-37 { sum } else { 1e-37 });
-            out[i] = min_f(max_f(depth, min_f(min_f(a, b), min_f(c, d))), mu);
+            out[i] = min_f(max_f(depth_of(sum), min_f(min_f(a, b), min_f(c, d))), mu);
         }
     }
 }
@@ -238,7 +243,7 @@ with_avx2! {
     fn fan_depths(d: &mut [f32], step_b: &[f32], dc2: f32) {
         for (d, &sb2) in d.iter_mut().zip(step_b) {
             let sum = *d;
-            *d = (0.0 - ln_positive(if sum > 1e-37 { sum } else { 1e-37 })) / (sb2 + dc2).sqrt();
+            *d = depth_of(sum) / (sb2 + dc2).sqrt();
         }
     }
 }
@@ -1434,9 +1439,9 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                             for (i, row) in rows.iter_mut().enumerate() {
                                 let ic = *ic0 + i;
                                 if let Some((lo, hi)) = pyramid_row(st.u, ic) {
-                                    let t = tc[ic];
-                                    far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2_of(st.u, ic), ray_steps, scratch);
-                                    fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2_of(st.u, ic), |j, y| plane_at(st.u - j - 1, y));
+                                    let (t, dc2) = (tc[ic], dc2_of(st.u, ic));
+                                    far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2, ray_steps, scratch);
+                                    fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2, |j, y| plane_at(st.u - j - 1, y));
                                 }
                             }
                             // The rays need slice t only for the far fields of later slices.
@@ -1594,12 +1599,11 @@ with_avx2! {
 }
 
 with_avx2! {
-    /// `d[i] = -ln(t[i] / w[i])` (floored at 1e-30 inside), 0 where `w[i]` is 0: the depths of
-    /// a coarse level's sums.
+    /// `d[i] = -ln(t[i] / w[i])` ([`depth_of`]), 0 where `w[i]` is 0: the depths of a coarse
+    /// level's sums.
     fn depths_of_sums(d: &mut [f32], t: &[f32], w: &[f32]) {
         for ((d, &t), &w) in d.iter_mut().zip(t).zip(w) {
-            let r = if w > 0.0 { t / w } else { 1.0 };
-            *d = 0.0 - ln_positive(if r > 1e-30 { r } else { 1e-30 });
+            *d = depth_of(if w > 0.0 { t / w } else { 1.0 });
         }
     }
 }
