@@ -41,11 +41,15 @@ pub struct SplatOptions {
     pub kernel_sigma: f64,
     pub lighting: Lighting,
     pub threads: usize,
+    /// Perspective: every block takes the footprint shape of its own centre's Jacobian,
+    /// instead of sharing its shape tile's (see [`SHAPE_TILE`]). The twin that bounds the
+    /// shared shapes' error.
+    pub exact_shapes: bool,
 }
 
 impl Default for SplatOptions {
     fn default() -> Self {
-        SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), kernel_sigma: DEFAULT_KERNEL_SIGMA, lighting: Lighting::default(), threads: 0 }
+        SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), kernel_sigma: DEFAULT_KERNEL_SIGMA, lighting: Lighting::default(), threads: 0, exact_shapes: false }
     }
 }
 
@@ -61,6 +65,21 @@ pub const MIN_CONTRIBUTION: f64 = 1.0 / (1u64 << 30) as f64;
 
 /// A perspective voxel nearer the eye than this many kernel reaches is splatted in ray space.
 const NEAR_REACHES: f64 = 20.0;
+
+/// Under perspective the blocks of a level share a footprint shape per tile of
+/// `SHAPE_TILE^3` blocks (aligned in the level's block coordinates): the shape of the
+/// Jacobian at the tile's centre, applied at each block's own projected centre with its own
+/// area (so each block's energy is exactly its own). A shape costs three exponentials, a
+/// division and two square roots, as much as the rest of a small splat; shared, it is
+/// taken once for up to 64 blocks.
+pub const SHAPE_TILE: usize = 4;
+
+/// A tile shares one shape only when its half-diagonal is at most this share of its depth:
+/// then every block's Jacobian differs from the tile centre's by at most about that much
+/// relatively (the scale f/z and the skew x/z, y/z each move by at most the tile's reach over
+/// its depth), and the footprint's standard deviations by as much. Nearer the eye each
+/// block takes its own.
+pub const SHAPE_TILE_SPREAD: f64 = 1.0 / 64.0;
 
 /// Pixels whose rays can pass within `reach` of `centre` (the projection of the kernel's
 /// bounding cube), or None if none can; the whole image when the cube holds the eye's plane.
@@ -347,6 +366,12 @@ fn kernel_variances(info: &VolumeInfo, opts: &SplatOptions, scale: f64) -> [f64;
     [(k * s[0]).powi(2), (k * s[1]).powi(2), (k * s[2]).powi(2)]
 }
 
+/// The shape tile (see [`SHAPE_TILE`]) of the block at `g` (block coordinates of its level).
+#[inline]
+pub fn tile_of(g: [usize; 3]) -> [usize; 3] {
+    g.map(|x| x / SHAPE_TILE)
+}
+
 /// A world direction expressed in index space (steps of one voxel per unit), normalised.
 #[inline]
 pub fn to_index_dir(info: &VolumeInfo, w: DVec3) -> DVec3 {
@@ -588,11 +613,11 @@ impl<'a> FrameContext<'a> {
     /// A block of `level`'s at world point `centre`, as [`FrameContext::prepare_block`] would
     /// splat it.
     #[inline]
-    pub fn fast_splat(&self, level: &FastLevel, centre: DVec3) -> FastSplat {
+    pub fn fast_splat(&self, level: &FastLevel, centre: DVec3, tile_shape: Option<Shape>) -> FastSplat {
         let cam = self.camera;
-        // The level's shape, else (perspective) the Jacobian from the projection's own
-        // offset and depth.
-        let ((px, py, z), shape) = match level.shape {
+        // The level's shape, else (perspective) the block's tile's, else the Jacobian from
+        // the projection's own offset and depth.
+        let ((px, py, z), shape) = match level.shape.or(tile_shape) {
             Some(sh) => (cam.project(centre), Ok(sh)),
             None => {
                 let (at, j) = cam.project_with_jacobian(centre);
@@ -612,6 +637,27 @@ impl<'a> FrameContext<'a> {
         }
         let k = cam.scale_at(z);
         FastSplat::Screen(footprint, level.cross * k * k)
+    }
+
+    /// The footprint shape the blocks of `scale` voxels in shape tile `tile` share under
+    /// perspective (see [`SHAPE_TILE`]), or None where each takes its own: orthographic (one
+    /// shape a level), [`SplatOptions::exact_shapes`], or a tile too near the eye for its
+    /// Jacobian to stand for its blocks'.
+    pub fn tile_shape(&self, tile: [usize; 3], scale: f64) -> Option<Shape> {
+        let cam = self.camera;
+        if !cam.is_perspective() || self.opts.exact_shapes {
+            return None;
+        }
+        let info = self.info;
+        let half = SHAPE_TILE as f64 * 0.5;
+        let c = DVec3::new(
+            info.origin[0] + (tile[0] as f64 * SHAPE_TILE as f64 + half) * scale * info.spacing[0],
+            info.origin[1] + (tile[1] as f64 * SHAPE_TILE as f64 + half) * scale * info.spacing[1],
+            info.origin[2] + (tile[2] as f64 * SHAPE_TILE as f64 + half) * scale * info.spacing[2],
+        );
+        let reach = half * scale * DVec3::from_array(info.spacing).length();
+        let ((_, _, z), j) = cam.project_with_jacobian(c);
+        (z * SHAPE_TILE_SPREAD >= reach).then(|| Shape::of(cov_through(j, kernel_variances(info, self.opts, scale))))
     }
 
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
@@ -663,10 +709,14 @@ impl<'a> FrameContext<'a> {
         let screen_kernel = if near {
             None
         } else {
-            // Orthographic: one shape per level, computed once a frame.
+            // Orthographic: one shape per level, computed once a frame; perspective: the
+            // block's tile's, or its own.
             let shape = match power_of_two(b.scale).and_then(|l| self.ortho_shapes.get(l as usize)) {
                 Some(sh) => *sh,
-                None => Shape::of(screen_cov(cam, centre, v)),
+                None => {
+                    let g = [b.centre.x, b.centre.y, b.centre.z].map(|x| (x / b.scale).floor().max(0.0) as usize);
+                    self.tile_shape(tile_of(g), b.scale).unwrap_or_else(|| Shape::of(screen_cov(cam, centre, v)))
+                }
             };
             let footprint = Footprint::at(px, py, shape);
             if !footprint.touches(cam.width, cam.height) {
@@ -1037,5 +1087,63 @@ mod tests {
                 assert_eq!(screen_cov(&cam, p, v), a, "level {l} at {p}");
             }
         }
+    }
+
+    #[test]
+    fn a_shape_tile_stands_for_its_blocks_within_its_stated_spread_and_only_far_from_the_eye() {
+        // Anisotropic spacing, cameras far off, close by and with the eye inside; levels 0 to 2.
+        // Every block of a tile that shares a shape has its own footprint's standard
+        // deviations within a few SHAPE_TILE_SPREADs of the tile's (the scale and the skew
+        // each move by at most the spread), and its shape's orientation too; tiles near the
+        // eye do not share, and nothing shares orthographic views or with exact shapes asked.
+        use crate::render::camera::Projection;
+        let info = VolumeInfo { dims: [96, 80, 64], spacing: [1.0, 0.8, 1.5], origin: [3.0, -2.0, 5.0] };
+        let persp = Projection::Perspective { fov_y: 50f64.to_radians() };
+        let cams = [
+            Camera::orbit(&info, 30.0, 20.0, 1.0, Some(30.0), 128, 128),
+            Camera::orbit(&info, -120.0, -40.0, 3.0, Some(60.0), 128, 96),
+            Camera::look_at(DVec3::new(20.0, 30.0, 200.0), DVec3::new(60.0, 30.0, 40.0), DVec3::Y, persp, 96, 96).unwrap(),
+            Camera::look_at(DVec3::new(50.0, 30.0, 40.0), DVec3::new(90.0, 60.0, 80.0), DVec3::Y, persp, 96, 96).unwrap(),
+        ];
+        let opts = SplatOptions::default();
+        let (mut shared, mut own, mut worst) = (0, 0, 0f64);
+        for cam in &cams {
+            let ctx = FrameContext::for_volume(&info, cam, &opts, Set::PAPER, &|_| 0.0).unwrap();
+            for l in 0..3 {
+                let scale = (1u64 << l) as f64;
+                let v = kernel_variances(&info, &opts, scale);
+                let n = info.dims.map(|d| (d as f64 / scale / SHAPE_TILE as f64).ceil() as usize);
+                for t in (0..n[0] * n[1] * n[2]).step_by(3) {
+                    let tile = [t % n[0], (t / n[0]) % n[1], t / (n[0] * n[1])];
+                    let Some(sh) = ctx.tile_shape(tile, scale) else {
+                        own += 1;
+                        continue;
+                    };
+                    shared += 1;
+                    for k in 0..SHAPE_TILE * SHAPE_TILE * SHAPE_TILE {
+                        let g = [0, 1, 2].map(|a| tile[a] * SHAPE_TILE + (k / SHAPE_TILE.pow(a as u32)) % SHAPE_TILE);
+                        assert_eq!(tile_of(g), tile);
+                        let c = voxel_centre(&info, [0, 1, 2].map(|a| g[a] << l)) + DVec3::from_array(info.spacing) * (scale - 1.0) * 0.5;
+                        let (_, _, z) = cam.project(c);
+                        assert!(z > 0.0, "a shared tile lies in front of the eye");
+                        let own = screen_cov(cam, c, v);
+                        let rel = |a: f64, b: f64| (a.sqrt() / b.sqrt() - 1.0).abs();
+                        let geo = |c: [f64; 3]| (c[0] * c[2] - c[1] * c[1]).sqrt();
+                        let off = (own[1] - sh.cov[1]).abs() / (own[0] * own[2]).sqrt();
+                        let e = rel(own[0], sh.cov[0]).max(rel(own[2], sh.cov[2])).max(rel(geo(own), geo(sh.cov))).max(off);
+                        worst = worst.max(e);
+                        assert!(e <= 1.5 * SHAPE_TILE_SPREAD, "tile {tile:?} level {l} block {g:?}: {e}");
+                    }
+                }
+            }
+            let ortho = Camera::orbit(&info, 30.0, 20.0, 1.0, None, 64, 64);
+            let c = FrameContext::for_volume(&info, &ortho, &opts, Set::PAPER, &|_| 0.0).unwrap();
+            assert!(c.tile_shape([1, 1, 1], 1.0).is_none());
+        }
+        let exact = SplatOptions { exact_shapes: true, ..SplatOptions::default() };
+        let c = FrameContext::for_volume(&info, &cams[0], &exact, Set::PAPER, &|_| 0.0).unwrap();
+        assert!(c.tile_shape([1, 1, 1], 1.0).is_none());
+        assert!(shared > 1000 && own > 100, "shared {shared}, own {own}");
+        eprintln!("worst relative difference {worst:.4} (spread {SHAPE_TILE_SPREAD})");
     }
 }

@@ -9,10 +9,10 @@
 //! brick.
 
 use super::camera::Camera;
-use super::freevoxel::{Block, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION};
+use super::freevoxel::{tile_of, Block, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION, SHAPE_TILE};
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
-use super::splat::{splat, splat_footprint, Film};
+use super::splat::{splat, splat_footprint, Film, Shape};
 use crate::store::cache::{BrickCache, Buffers, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
 use glam::DVec3;
@@ -367,6 +367,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     // directions' entries are written, and only they are read.
                     let mut taus = vec![0f32; file.header.directions.count()];
                     let mut active_taus: Vec<f32> = Vec::new();
+                    // Perspective: the footprint shapes of the brick's shape tiles, taken when
+                    // first needed (None inside: the tile's blocks take their own).
+                    let tiles_per_side = (b / SHAPE_TILE).max(1);
+                    let mut tile_shapes: Vec<Option<Option<Shape>>> = Vec::new();
                     for mut item in rx.iter() {
                         if cancel.load(Ordering::SeqCst) {
                             continue; // drain, so that no loader waits on a full channel
@@ -403,15 +407,23 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                             // stall on its own.
                             let active = voxels.active();
                             field.gather(active.iter().map(|&i| place(i as usize).0), &mut active_taus);
+                            tile_shapes.clear();
+                            tile_shapes.resize(if perspective { tiles_per_side.pow(3) } else { 0 }, None);
                             for (&i, &tau) in active.iter().zip(&active_taus) {
                                 let i = i as usize;
-                                let (_, centre, world) = place(i);
+                                let (g, centre, world) = place(i);
                                 let tau = tau as f64;
                                 if tau > occluded_tau {
                                     occluded_blocks += 1;
                                     continue;
                                 }
-                                let (kernel, area) = match ctx.fast_splat(&level, world) {
+                                let tile_shape = if perspective {
+                                    let t = [i & mask, (i >> shift) & mask, i >> (2 * shift)].map(|x| x / SHAPE_TILE);
+                                    *tile_shapes[t[0] + tiles_per_side * (t[1] + tiles_per_side * t[2])].get_or_insert_with(|| ctx.tile_shape(tile_of(g), scale))
+                                } else {
+                                    None
+                                };
+                                let (kernel, area) = match ctx.fast_splat(&level, world, tile_shape) {
                                     FastSplat::Off => continue,
                                     FastSplat::Screen(footprint, area) => (Some(footprint), area),
                                     FastSplat::General => (None, 0.0),

@@ -359,6 +359,30 @@ fn refined_attenuation_removes_most_of_the_angular_error() {
 }
 
 #[test]
+fn shared_perspective_footprint_shapes_keep_every_block_s_energy_and_stay_close_to_exact_ones() {
+    // Far off (8 degrees), blocks share their tile's footprint shape; each keeps its own
+    // centre and area, so the image's total is the exact shapes' to rounding, and the image
+    // differs from theirs far below the splatting's error against the reference.
+    let vol = blobs(48);
+    let (fv, ctf) = build(&vol, &smooth_tf(0.3));
+    for (az, el) in [(30.0, 20.0), (-140.0, -35.0)] {
+        let cam = Camera::orbit(&vol.info, az, el, 0.8, Some(8.0), 96, 96);
+        let refined = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
+        let shared = render(&fv, &cam, &refined, None).unwrap();
+        let exact = render(&fv, &cam, &SplatOptions { exact_shapes: true, ..refined.clone() }, None).unwrap();
+        assert!(shared != exact, "the tiles' shapes were not shared");
+        let total = |f: &freevoxel::render::splat::Film| f.counts.iter().map(|&c| c as f64).sum::<f64>();
+        let (ts, te) = (total(&shared), total(&exact));
+        assert!((ts / te - 1.0).abs() < 1e-9, "energy {ts} against {te}");
+        let (s, e) = (shared.to_rgb(), exact.to_rgb());
+        let reference = reference::render(&vol, &ctf, &cam, &reference::ReferenceOptions::default());
+        let (between, to_ref) = (psnr(&e, &s), psnr(&reference, &e));
+        eprintln!("view {az},{el}: shared against exact {between:.1} dB; exact against the reference {to_ref:.1} dB");
+        assert!(between > to_ref + 20.0, "shared against exact {between:.1} dB, exact against the reference {to_ref:.1} dB");
+    }
+}
+
+#[test]
 fn classifying_over_each_voxel_s_box_brings_a_thin_shell_closer_to_the_ray_caster() {
     // A ball whose scalar is its radius, under a TF that makes a shell of it, 0.6 voxels thick
     // at radius 9.3: classified at their centres, only the voxels whose centres fall in the

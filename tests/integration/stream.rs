@@ -78,7 +78,8 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
 fn the_fast_path_gives_the_general_path_s_bytes() {
     // Refined, unlit: each block is splatted by the fast path; its twin is the general
     // per-block path. Orthographic (one footprint shape a level), zoomed with blocks off the
-    // image, perspective from outside and with the eye inside the volume (blocks near it take
+    // image, perspective from outside (near, and far enough off for shape tiles to be shared)
+    // and with the eye inside the volume (blocks near it take
     // the ray-space kernel, some lie behind it); level 0 and coarser, with and without
     // occlusion culling, several workers: the same films and counts.
     use freevoxel::render::camera::Projection;
@@ -89,6 +90,8 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
         Camera::orbit(&vol.info, -130.0, -35.0, 2.5, None, 64, 64),
         Camera::orbit(&vol.info, 90.0, 0.0, 1.0, None, 48, 48),
         Camera::orbit(&vol.info, 40.0, 15.0, 1.3, Some(45.0), 64, 64),
+        // Far enough off for blocks to share their tile's footprint shape.
+        Camera::orbit(&vol.info, -25.0, 35.0, 1.0, Some(8.0), 64, 64),
         inside,
     ];
     let mut fast_blocks = 0;

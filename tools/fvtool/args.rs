@@ -479,6 +479,11 @@ pub struct RenderArgs {
     /// Splat kernel standard deviation, in voxel spacings.
     #[arg(long, default_value_t = DEFAULT_KERNEL_SIGMA)]
     pub kernel_sigma: f64,
+    /// Perspective: every block's footprint from its own centre's Jacobian, instead of one per
+    /// tile of 4^3 blocks far from the eye (slower; the images differ by well under the
+    /// splatting's own error).
+    #[arg(long)]
+    pub exact_footprints: bool,
     /// Volume input, splatting methods: transfer-function samples per axis over each voxel's
     /// box, as `fvtool pack --classify-samples` (default 2; a .fv file keeps its pack's).
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
@@ -544,6 +549,7 @@ pub struct RenderJob {
     pub orbit: Option<usize>,
     pub repeat: Option<usize>,
     pub kernel_sigma: f64,
+    pub exact_footprints: bool,
     pub classify_samples: usize,
     pub step: f64,
     pub float_out: Option<PathBuf>,
@@ -721,6 +727,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         orbit: a.orbit,
         repeat: a.repeat,
         kernel_sigma: a.kernel_sigma,
+        exact_footprints: a.exact_footprints,
         classify_samples: a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from),
         step: a.step,
         float_out: a.float_out.clone(),
@@ -770,6 +777,7 @@ impl RenderJob {
             kernel_sigma: self.kernel_sigma,
             lighting: self.lighting.clone(),
             threads: self.threads,
+            exact_shapes: self.exact_footprints,
         }
     }
 }
