@@ -276,7 +276,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         seconds_refine_sweep = ts.elapsed().as_secs_f64();
     }
     let seconds_select = t0.elapsed().as_secs_f64();
+    // Heaviest first (by the voxel frame's size, ties in index order), so that the frame
+    // ends on small bricks: the workers then finish within a small brick of each other,
+    // instead of one splatting a dense brick alone at the end.
     let mut order = selection.bricks.clone();
+    order.sort_by_key(|&b| (std::cmp::Reverse(file.entries[b as usize].frames[0].len), b));
     if let Some(seed) = opts.shuffle {
         let mut s = seed | 1;
         for i in (1..order.len()).rev() {

@@ -68,19 +68,29 @@ impl Film {
         }
     }
 
-    /// [`Film::merge`], leaving `other` zeroed for reuse (in the same pass over it).
+    /// [`Film::merge`], leaving `other` zeroed for reuse (in the same pass over it), on the
+    /// threads of the pool: a frame's films are summed between its parallel stages, where a
+    /// serial pass over a 512^2 film would leave the other cores idle.
     pub fn merge_clearing(&mut self, other: &mut Film) {
+        use rayon::prelude::*;
         debug_assert_eq!((self.width, self.height), (other.width, other.height));
-        for (a, b) in self.counts.iter_mut().zip(other.counts.iter_mut()) {
-            *a = a.wrapping_add(std::mem::take(b));
-        }
+        self.counts.par_chunks_mut(PAR_CHUNK).zip(other.counts.par_chunks_mut(PAR_CHUNK)).for_each(|(a, b)| {
+            for (a, b) in a.iter_mut().zip(b.iter_mut()) {
+                *a = a.wrapping_add(std::mem::take(b));
+            }
+        });
     }
 
-    /// Linear RGB floats.
+    /// Linear RGB floats (in parallel, as [`Film::merge_clearing`]).
     pub fn to_rgb(&self) -> Vec<f32> {
-        self.counts.iter().map(|&c| (c as f64 / FIXED_SCALE) as f32).collect()
+        use rayon::prelude::*;
+        self.counts.par_iter().with_min_len(PAR_CHUNK).map(|&c| (c as f64 / FIXED_SCALE) as f32).collect()
     }
 }
+
+/// Counts per parallel task of the film-wide passes (the parallel split of an element-wise
+/// pass changes no value).
+const PAR_CHUNK: usize = 1 << 15;
 
 #[inline]
 pub fn to_fixed(v: f64) -> u64 {
