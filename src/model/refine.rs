@@ -1416,51 +1416,58 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                     });
                 }
                 let steps_needed = slices.len().saturating_sub(near_max);
+                // A group's steps (their taps: a tenth of the work, in small tasks) are built
+                // while the group before runs, filling the gaps its uneven bands leave.
+                let build = |g0: usize| -> Vec<FanStep> { (g0..steps_needed.min(g0 + group)).into_par_iter().map(|t| step_of(t, t + near_max)).collect() };
+                let mut next = build(0);
                 for g0 in (0..steps_needed).step_by(group) {
-                    let steps: Vec<FanStep> = (g0..steps_needed.min(g0 + group)).into_par_iter().map(|t| step_of(t, t + near_max)).collect();
-                    let us: Vec<usize> = steps.iter().map(|st| ia_of[st.u]).collect();
-                    let bands = rc.div_ceil(BAND);
-                    let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
-                    for (st, rows) in steps.iter().zip(ax.slice_rows(&mut out, &us)) {
-                        let (_, tc) = st.far.as_ref().expect("a finishing step has a far field");
-                        let mut rows = rows.into_iter();
-                        let mut from = 0;
-                        for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
-                            p.push((from, rows.by_ref().take(to - from).collect()));
-                            from = to;
-                        }
-                    }
-                    let ghosts = band_ghosts(&rays, rb, rc);
-                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
-                        let r0 = m * BAND;
-                        for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
-                            let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
-                            let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
-                            for (i, row) in rows.iter_mut().enumerate() {
-                                let ic = *ic0 + i;
-                                if let Some((lo, hi)) = pyramid_row(st.u, ic) {
-                                    let (t, dc2) = (tc[ic], dc2_of(st.u, ic));
-                                    far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2, ray_steps, scratch);
-                                    fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2, |j, y| plane_at(st.u - j - 1, y));
-                                }
+                    let steps = std::mem::take(&mut next);
+                    let (built, ()) = rayon::join(|| build(g0 + group), || {
+                        let us: Vec<usize> = steps.iter().map(|st| ia_of[st.u]).collect();
+                        let bands = rc.div_ceil(BAND);
+                        let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
+                        for (st, rows) in steps.iter().zip(ax.slice_rows(&mut out, &us)) {
+                            let (_, tc) = st.far.as_ref().expect("a finishing step has a far field");
+                            let mut rows = rows.into_iter();
+                            let mut from = 0;
+                            for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
+                                p.push((from, rows.by_ref().take(to - from).collect()));
+                                from = to;
                             }
-                            // The rays need slice t only for the far fields of later slices.
-                            if st.u + 1 < slices.len() {
-                                let gather = |row: &mut [f32], j: usize| {
-                                    if st.jc.contains(&j) {
-                                        let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
-                                        fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
+                        }
+                        let ghosts = band_ghosts(&rays, rb, rc);
+                        rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
+                            let r0 = m * BAND;
+                            for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
+                                let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
+                                let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                                for (i, row) in rows.iter_mut().enumerate() {
+                                    let ic = *ic0 + i;
+                                    if let Some((lo, hi)) = pyramid_row(st.u, ic) {
+                                        let (t, dc2) = (tc[ic], dc2_of(st.u, ic));
+                                        far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2, ray_steps, scratch);
+                                        fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2, |j, y| plane_at(st.u - j - 1, y));
                                     }
-                                };
-                                for (j, row) in band.chunks_mut(rb).enumerate() {
-                                    gather(row, r0 + j);
                                 }
-                                if let Some(g) = &mut ghost {
-                                    gather(g, r0 + BAND);
+                                // The rays need slice t only for the far fields of later slices.
+                                if st.u + 1 < slices.len() {
+                                    let gather = |row: &mut [f32], j: usize| {
+                                        if st.jc.contains(&j) {
+                                            let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
+                                            fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
+                                        }
+                                    };
+                                    for (j, row) in band.chunks_mut(rb).enumerate() {
+                                        gather(row, r0 + j);
+                                    }
+                                    if let Some(g) = &mut ghost {
+                                        gather(g, r0 + BAND);
+                                    }
                                 }
                             }
-                        }
+                        });
                     });
+                    next = built;
                 }
             }
             for (bi, ias) in ia_of.chunks(BATCH).enumerate().filter(|_| !in_place) {
