@@ -512,7 +512,32 @@ impl SliceAxes {
             0 => {
                 // c = z, b = y: each x-run holds all the batch's slices.
                 let (lo, hi) = ias.iter().map(|&ia| cols(ia, ic)).filter(|(l, h)| l < h).fold((nb, 0), |(l, h), (l2, h2)| (l.min(l2), h.max(h2)));
-                for y in lo..hi {
+                let n = ias.len();
+                // A pyramid's slices are consecutive, rising or falling: then the batch is one
+                // run of x per y, and eight y at a time are transposed through a block (eight
+                // contiguous reads, n writes of eight), not scattered a value at a time.
+                let first = ias.first().copied().unwrap_or(0);
+                let rising = ias.iter().enumerate().all(|(k, &ia)| ia == first + k);
+                let falling = ias.iter().enumerate().all(|(k, &ia)| first >= k && ia == first - k);
+                let mut y = lo;
+                if n == BATCH && (rising || falling) && lo < hi {
+                    let x0 = if rising { first } else { first + 1 - BATCH };
+                    let mut blk = [[0f32; BATCH]; 8];
+                    while y + 8 <= hi {
+                        for (j, b) in blk.iter_mut().enumerate() {
+                            b.copy_from_slice(&grid[d0 * (y + j + d1 * ic) + x0..][..BATCH]);
+                        }
+                        for k in 0..BATCH {
+                            let kk = if rising { k } else { BATCH - 1 - k };
+                            let out = &mut rows[k * nb + y..][..8];
+                            for (o, b) in out.iter_mut().zip(&blk) {
+                                *o = b[kk] * scale;
+                            }
+                        }
+                        y += 8;
+                    }
+                }
+                for y in y..hi {
                     let base = d0 * (y + d1 * ic);
                     for (k, &ia) in ias.iter().enumerate() {
                         rows[k * nb + y] = grid[base + ia] * scale;
