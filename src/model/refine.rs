@@ -627,8 +627,10 @@ impl RowsOut<'_> {
         let d0 = ax.dims[0];
         match self {
             RowsOut::Plane(plane) if ax.a == 0 => {
-                for (y, &v) in row.iter().enumerate().take(hi).skip(lo) {
-                    plane[d0 * y + ia] = v;
+                if lo < hi {
+                    for (cell, &v) in plane[d0 * lo + ia..].iter_mut().step_by(d0).zip(&row[lo..hi]) {
+                        *cell = v;
+                    }
                 }
             }
             RowsOut::Plane(plane) => plane[d0 * ia + lo..d0 * ia + hi].copy_from_slice(&row[lo..hi]),
@@ -1338,8 +1340,35 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                     d[c] = dc;
                     d[b].abs() <= delta && pyramid_of(d) == Some((a, positive))
                 };
-                let lo = (lo..hi).find(|&ib| mine(ib))?;
-                let hi = (lo..hi).rev().find(|&ib| mine(ib)).unwrap() + 1;
+                // The cells with |db| <= delta, from their closed form (within a cell of it
+                // when rounded), then walked to the exact ends of the pyramid's own.
+                let (lo0, hi0) = (lo, hi);
+                if lo0 >= hi0 {
+                    return None;
+                }
+                let at = |x: f64| (x.max(lo0 as f64) as usize).min(hi0);
+                let mut lo = at((e[b] - delta - 0.5).ceil() - 2.0);
+                while lo > lo0 && mine(lo - 1) {
+                    lo -= 1;
+                }
+                while lo < hi0 && !mine(lo) {
+                    lo += 1;
+                }
+                if lo == hi0 {
+                    return None;
+                }
+                let mut hi = at((e[b] + delta - 0.5).floor() + 3.0).max(lo + 1);
+                while hi > lo + 1 && !mine(hi - 1) {
+                    hi -= 1;
+                }
+                while hi < hi0 && mine(hi) {
+                    hi += 1;
+                }
+                if cfg!(test) {
+                    // The twin: a walk over the whole row.
+                    let l = (lo0..hi0).find(|&ib| mine(ib)).expect("a cell of the pyramid");
+                    assert_eq!((lo, hi), (l, (l..hi0).rev().find(|&ib| mine(ib)).unwrap() + 1), "pyramid row {ic} of step {t}");
+                }
                 Some((lo, hi))
             };
             // What a step needs besides the planes: its near field's taps per slice in front
