@@ -1409,8 +1409,9 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 let ratio = |j: usize| slices[u - j].1 / delta;
                 let nears = (1..=u.min(near_max))
                     .map(|j| {
-                        let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * ratio(j), nb)).collect(), nb);
-                        let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * ratio(j), nc)).collect();
+                        let r = ratio(j);
+                        let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * r, nb)).collect(), nb);
+                        let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * r, nc)).collect();
                         (tb, tc)
                     })
                     .collect();
