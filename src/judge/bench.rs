@@ -389,6 +389,77 @@ impl Results {
         s
     }
 
+    /// The rows and error sources back from [`Results::csv`] and [`Results::sources_csv`] (no
+    /// packs or views: what the charts need), to chart a run again from its files. An error
+    /// names the file's line and what is wrong with it.
+    pub fn from_csv(results: &str, sources: &str) -> Result<Results, String> {
+        fn fields<'a>(line: &'a str, n: usize, what: &str, at: usize) -> Result<Vec<&'a str>, String> {
+            let f: Vec<&str> = line.split(',').collect();
+            if f.len() != n {
+                return Err(format!("{what} line {at}: {} fields, expected {n}", f.len()));
+            }
+            Ok(f)
+        }
+        fn num<T: std::str::FromStr>(v: &str, what: &str, at: usize, col: &str) -> Result<T, String> {
+            v.parse().map_err(|_| format!("{what} line {at}: {col} {v:?} is not a number"))
+        }
+        let mut lines = results.lines().enumerate();
+        let head = "dataset,view,variant,knob,value,seconds,bytes_read,bricks,blocks,rmse,psnr,ssim,flip";
+        if lines.next().map(|l| l.1) != Some(head) {
+            return Err(format!("results.csv: the first line is not {head:?}"));
+        }
+        let mut rows = Vec::new();
+        for (i, line) in lines.filter(|l| !l.1.is_empty()) {
+            let (at, w) = (i + 1, "results.csv");
+            let f = fields(line, 13, w, at)?;
+            rows.push(Row {
+                dataset: f[0].into(),
+                view: f[1].into(),
+                variant: f[2].into(),
+                knob: f[3].into(),
+                value: num(f[4], w, at, "value")?,
+                seconds: num(f[5], w, at, "seconds")?,
+                bytes_read: num(f[6], w, at, "bytes_read")?,
+                bricks: num(f[7], w, at, "bricks")?,
+                blocks: num(f[8], w, at, "blocks")?,
+                rmse: num(f[9], w, at, "rmse")?,
+                psnr: num(f[10], w, at, "psnr")?,
+                ssim: num(f[11], w, at, "ssim")?,
+                flip: num(f[12], w, at, "flip")?,
+            });
+        }
+        let mut lines = sources.lines().enumerate();
+        let head = "dataset,view,total,total_interpolate,reconstruction,angular,angular_refined,quantisation_u8,quantisation_u16,lod_pixels,lod";
+        if lines.next().map(|l| l.1) != Some(head) {
+            return Err(format!("sources.csv: the first line is not {head:?}"));
+        }
+        let mut out: Vec<Sources> = Vec::new();
+        for (i, line) in lines.filter(|l| !l.1.is_empty()) {
+            let (at, w) = (i + 1, "sources.csv");
+            let f = fields(line, 11, w, at)?;
+            let lod = if f[9] == "-" { None } else { Some((num(f[9], w, at, "lod_pixels")?, num(f[10], w, at, "lod")?)) };
+            // A view's sources take a line per level-of-detail knob, one after the other.
+            if let Some(last) = out.last_mut().filter(|s| s.dataset == f[0] && s.view == f[1]) {
+                last.lod.extend(lod);
+                continue;
+            }
+            let col = |k: usize, name: &str| num::<f64>(f[k], w, at, name);
+            out.push(Sources {
+                dataset: f[0].into(),
+                view: f[1].into(),
+                total: col(2, "total")?,
+                total_interpolate: col(3, "total_interpolate")?,
+                reconstruction: col(4, "reconstruction")?,
+                angular: col(5, "angular")?,
+                angular_refined: col(6, "angular_refined")?,
+                quantisation_u8: col(7, "quantisation_u8")?,
+                quantisation_u16: col(8, "quantisation_u16")?,
+                lod: lod.into_iter().collect(),
+            });
+        }
+        Ok(Results { rows, sources: out, packs: Vec::new(), views: Vec::new() })
+    }
+
     fn datasets(&self) -> Vec<String> {
         let mut v: Vec<String> = Vec::new();
         for r in &self.rows {
@@ -633,6 +704,11 @@ mod tests {
         assert!(lattice.quantisation_u16 > lattice.quantisation_u8, "{lattice:?}");
         assert!(res.rows.iter().all(|r| r.psnr > 10.0 && r.flip < 0.5), "{:?}", res.rows);
         assert!(res.csv().lines().count() == res.rows.len() + 1);
+        // The files read back give the same files (and so the same charts).
+        let back = Results::from_csv(&res.csv(), &res.sources_csv()).unwrap();
+        assert_eq!((back.csv(), back.sources_csv()), (res.csv(), res.sources_csv()));
+        assert!(Results::from_csv(&res.csv().replace(",lattice,", ",lattice,x,"), &res.sources_csv()).unwrap_err().contains("fields, expected 13"));
+        assert!(Results::from_csv(&res.csv(), "nope\n").unwrap_err().contains("sources.csv: the first line"));
         let md = res.markdown(&cfg);
         assert!(md.contains("### blobs") && md.contains("interpolate minus nearest") && md.contains("interpolate 218 stored directions minus the 26"), "{md}");
         for (name, chart) in res.charts() {

@@ -181,6 +181,10 @@ pub struct BenchArgs {
     /// Output directory.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Render nothing: draw the charts again from the results.csv and sources.csv an earlier
+    /// run left in the output directory.
+    #[arg(long)]
+    pub replot: bool,
     /// Where the real volumes are (engine, cranium, mni152, vhf_pelvis; bonsai is built in).
     #[arg(long, default_value = "../shared/data")]
     pub data: PathBuf,

@@ -304,6 +304,15 @@ const BENCH_DATASETS: [(&str, Option<&str>, &str); 6] = [
 fn bench_cmd(a: args::BenchArgs) -> Result<()> {
     use freevoxel::judge::bench;
     use freevoxel::model::tf::TransferFunction;
+    if a.replot {
+        let read = |name: &str| std::fs::read_to_string(a.output.join(name)).with_context(|| format!("--replot: reading {}", a.output.join(name).display()));
+        let results = bench::Results::from_csv(&read("results.csv")?, &read("sources.csv")?).map_err(anyhow::Error::msg)?;
+        for (name, chart) in results.charts() {
+            chart.write(&a.output.join(&name)).map_err(anyhow::Error::msg)?;
+            eprintln!("wrote {}", a.output.join(&name).display());
+        }
+        return Ok(());
+    }
     let names: Vec<String> = match &a.datasets {
         Some(list) => list.split(',').map(|s| s.trim().to_string()).collect(),
         None if a.quick => vec!["synthetic".into(), "bonsai".into()],
