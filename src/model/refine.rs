@@ -1343,33 +1343,37 @@ fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], e
                 // The cells with |db| <= delta, from their closed form (within a cell of it
                 // when rounded), then walked to the exact ends of the pyramid's own.
                 let (lo0, hi0) = (lo, hi);
-                if lo0 >= hi0 {
-                    return None;
-                }
-                let at = |x: f64| (x.max(lo0 as f64) as usize).min(hi0);
-                let mut lo = at((e[b] - delta - 0.5).ceil() - 2.0);
-                while lo > lo0 && mine(lo - 1) {
-                    lo -= 1;
-                }
-                while lo < hi0 && !mine(lo) {
-                    lo += 1;
-                }
-                if lo == hi0 {
-                    return None;
-                }
-                let mut hi = at((e[b] + delta - 0.5).floor() + 3.0).max(lo + 1);
-                while hi > lo + 1 && !mine(hi - 1) {
-                    hi -= 1;
-                }
-                while hi < hi0 && mine(hi) {
-                    hi += 1;
-                }
+                let walked = || -> Option<(usize, usize)> {
+                    if lo0 >= hi0 {
+                        return None;
+                    }
+                    let at = |x: f64| (x.max(lo0 as f64) as usize).min(hi0);
+                    let mut lo = at((e[b] - delta - 0.5).ceil() - 2.0);
+                    while lo > lo0 && mine(lo - 1) {
+                        lo -= 1;
+                    }
+                    while lo < hi0 && !mine(lo) {
+                        lo += 1;
+                    }
+                    if lo == hi0 {
+                        return None;
+                    }
+                    let mut hi = at((e[b] + delta - 0.5).floor() + 3.0).max(lo + 1);
+                    while hi > lo + 1 && !mine(hi - 1) {
+                        hi -= 1;
+                    }
+                    while hi < hi0 && mine(hi) {
+                        hi += 1;
+                    }
+                    Some((lo, hi))
+                };
+                let row = walked();
                 if cfg!(test) {
                     // The twin: a walk over the whole row.
-                    let l = (lo0..hi0).find(|&ib| mine(ib)).expect("a cell of the pyramid");
-                    assert_eq!((lo, hi), (l, (l..hi0).rev().find(|&ib| mine(ib)).unwrap() + 1), "pyramid row {ic} of step {t}");
+                    let twin = (lo0..hi0).find(|&ib| mine(ib)).map(|l| (l, (l..hi0).rev().find(|&ib| mine(ib)).unwrap() + 1));
+                    assert_eq!(row, twin, "pyramid row {ic} of step {t}");
                 }
-                Some((lo, hi))
+                row
             };
             // What a step needs besides the planes: its near field's taps per slice in front
             // (column taps, row taps), the fan's taps for the far field of slice t + near_max,

@@ -1093,8 +1093,8 @@ mod tests {
     fn a_shape_tile_stands_for_its_blocks_within_its_stated_spread_and_only_far_from_the_eye() {
         // Anisotropic spacing, cameras far off, close by and with the eye inside; levels 0 to 2.
         // Every block of a tile that shares a shape has its own footprint's standard
-        // deviations within a few SHAPE_TILE_SPREADs of the tile's (the scale and the skew
-        // each move by at most the spread), and its shape's orientation too; tiles near the
+        // deviations within 1.5 SHAPE_TILE_SPREADs of the tile's (the scale and the skew each
+        // move by at most about the spread), and its shape's orientation too; tiles near the
         // eye do not share, and nothing shares orthographic views or with exact shapes asked.
         use crate::render::camera::Projection;
         let info = VolumeInfo { dims: [96, 80, 64], spacing: [1.0, 0.8, 1.5], origin: [3.0, -2.0, 5.0] };
