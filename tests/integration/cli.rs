@@ -101,6 +101,18 @@ fn bad_input_gives_clear_errors_and_no_output() {
     fails_with(&["render", nrrd.to_str().unwrap(), "-o", o], "encoding", &out);
     // Images of different sizes.
     fails_with(&["compare", "/no/a.png", "/no/b.png"], "a.png", &out);
+    // Charts drawn again: from a folder without a run, from a damaged results file, and with
+    // flags that would be ignored. No chart is written.
+    let run = dir.path().join("run");
+    std::fs::create_dir(&run).unwrap();
+    let r = run.to_str().unwrap();
+    let chart = run.join("pareto_x.png");
+    fails_with(&["bench", "--replot", "-o", r], "results.csv", &chart);
+    let head = "dataset,view,variant,knob,value,seconds,bytes_read,bricks,blocks,rmse,psnr,ssim,flip";
+    std::fs::write(run.join("results.csv"), format!("{head}\nx,lattice,oracle,-,0,fast,0,0,0,0.1,20,0.9,0.1\n")).unwrap();
+    std::fs::write(run.join("sources.csv"), "dataset,view,total,total_interpolate,reconstruction,angular,angular_refined,quantisation_u8,quantisation_u16,lod_pixels,lod\n").unwrap();
+    fails_with(&["bench", "--replot", "-o", r], "line 2: seconds \"fast\" is not a number", &chart);
+    fails_with(&["bench", "--replot", "--quick", "-o", r], "--quick would be ignored", &chart);
 }
 
 #[test]

@@ -305,6 +305,10 @@ fn bench_cmd(a: args::BenchArgs) -> Result<()> {
     use freevoxel::judge::bench;
     use freevoxel::model::tf::TransferFunction;
     if a.replot {
+        let given: Vec<&str> = [("--quick", a.quick), ("--datasets", a.datasets.is_some()), ("--size", a.size.is_some()), ("--runs", a.runs.is_some()), ("--direction-orders", a.direction_orders.is_some())].into_iter().filter(|f| f.1).map(|f| f.0).collect();
+        if !given.is_empty() {
+            bail!("--replot renders nothing, so {} would be ignored: leave {} out", given.join(", "), if given.len() > 1 { "them" } else { "it" });
+        }
         let read = |name: &str| std::fs::read_to_string(a.output.join(name)).with_context(|| format!("--replot: reading {}", a.output.join(name).display()));
         let results = bench::Results::from_csv(&read("results.csv")?, &read("sources.csv")?).map_err(anyhow::Error::msg)?;
         for (name, chart) in results.charts() {
