@@ -8,6 +8,7 @@ use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{Volume, VolumeInfo};
 use freevoxel::render::camera::Camera;
 use freevoxel::render::freevoxel::{render, SplatOptions};
+use freevoxel::render::splat::{splat_footprint, Film, Footprint, Scratch, Shape};
 
 fn blobs(n: usize) -> Volume {
     let c = n as f64;
@@ -69,5 +70,41 @@ fn splatting(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, attenuation, splatting);
+/// One footprint splat alone, as a brick's blocks give them: 32^3 centres on a rotated lattice
+/// (neighbours `spacing` pixels apart), one shape for all (an orthographic level), at the
+/// kernel widths of a 256^3 volume's blocks in a 512^2 and a 1024^2 image.
+fn footprints(c: &mut Criterion) {
+    let mut g = c.benchmark_group("footprint");
+    g.sample_size(20);
+    let n = 32usize;
+    g.throughput(Throughput::Elements((n * n * n) as u64));
+    for (name, spacing) in [("512", 1.15), ("1024", 2.3)] {
+        let sigma = 0.6 * spacing;
+        let (ca, sa, cb, sb) = (0.866f64, 0.5f64, 0.94f64, 0.342f64);
+        let (ax, ay) = (spacing * ca, spacing * sa * sb);
+        let (bx, by) = (0.0, spacing * cb);
+        let (cx, cy) = (-spacing * sa, spacing * ca * sb);
+        let shape = Shape::of([sigma * sigma * 1.1, 0.05 * sigma * sigma, sigma * sigma * 0.9]);
+        let size = (spacing * n as f64 * 2.2) as usize + 16;
+        let mut film = Film::new(size, size);
+        let mut scratch = Scratch::default();
+        let centres: Vec<(f64, f64)> = (0..n * n * n)
+            .map(|i| {
+                let (x, y, z) = ((i % n) as f64, ((i / n) % n) as f64, (i / (n * n)) as f64);
+                (size as f64 * 0.5 + (x - 16.0) * ax + (y - 16.0) * bx + (z - 16.0) * cx + 0.123, size as f64 * 0.5 + (x - 16.0) * ay + (y - 16.0) * by + (z - 16.0) * cy + 0.377)
+            })
+            .collect();
+        g.bench_function(BenchmarkId::new("splat_footprint", name), |b| {
+            b.iter(|| {
+                for &(x, y) in &centres {
+                    splat_footprint(&mut film, &Footprint::at(x, y, shape), 1.3, [0.3, 0.2, 0.1], &mut scratch);
+                }
+                film.counts[size * size + size / 2]
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, attenuation, splatting, footprints);
 criterion_main!(benches);

@@ -331,18 +331,109 @@ pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64;
         if lo >= hi {
             return;
         }
-        for y in y0.max(0)..y1.min(height as i64) {
-            let row = &scratch.weights[(y - y0) as usize * cols..][(lo - x0) as usize..(hi - x0) as usize];
-            let base = 3 * (width * y as usize + lo as usize);
-            let px = &mut film.counts[base..base + 3 * row.len()];
-            for (c, &w) in px.chunks_exact_mut(3).zip(row) {
-                c[0] = c[0].wrapping_add(round_counts(w * e[0]));
-                c[1] = c[1].wrapping_add(round_counts(w * e[1]));
-                c[2] = c[2].wrapping_add(round_counts(w * e[2]));
-            }
+        let (ya, yb) = (y0.max(0), y1.min(height as i64));
+        if ya >= yb {
+            return;
         }
+        // The box's rows within the image, from the first weight of the first: `rows` rows of
+        // `hi - lo` weights, `cols` apart, onto the film's rows from pixel (lo, ya).
+        let block = Block {
+            weights: &scratch.weights[(ya - y0) as usize * cols + (lo - x0) as usize..],
+            cols,
+            len: (hi - lo) as usize,
+            rows: (yb - ya) as usize,
+            first: 3 * (width * ya as usize + lo as usize),
+            stride: 3 * width,
+        };
+        accumulate(&mut film.counts, &block, e);
     } else if let Some(i) = fp.nearest_in(width, height) {
         film.add(i, [energy[0] * area, energy[1] * area, energy[2] * area]);
+    }
+}
+
+/// A footprint's weights within the image, as [`accumulate`] adds them: `rows` rows of `len`
+/// weights, `cols` apart in `weights`, onto film rows `stride` counts apart from count `first`.
+struct Block<'w> {
+    weights: &'w [f64],
+    cols: usize,
+    len: usize,
+    rows: usize,
+    first: usize,
+    stride: usize,
+}
+
+/// Adds `round_counts(w * e[c])` to channel `c` of each pixel of `block`, `w` its weight: with
+/// AVX2 where the processor has it, four pixels (twelve counts) an iteration, the same
+/// operations in the same order (no fused multiply-add), so the same counts as
+/// [`accumulate_scalar`], its twin in the tests.
+#[inline]
+fn accumulate(counts: &mut [u64], block: &Block, e: [f64; 3]) {
+    assert!(block.rows > 0 && block.weights.len() >= (block.rows - 1) * block.cols + block.len);
+    assert!(counts.len() >= block.first + (block.rows - 1) * block.stride + 3 * block.len);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the processor has AVX2; the bounds were asserted above.
+            return unsafe { accumulate_avx2(counts, block, e) };
+        }
+    }
+    accumulate_scalar(counts, block, e)
+}
+
+#[inline(always)]
+fn accumulate_scalar(counts: &mut [u64], block: &Block, e: [f64; 3]) {
+    for r in 0..block.rows {
+        let row = &block.weights[r * block.cols..][..block.len];
+        let px = &mut counts[block.first + r * block.stride..][..3 * block.len];
+        for (c, &w) in px.chunks_exact_mut(3).zip(row) {
+            c[0] = c[0].wrapping_add(round_counts(w * e[0]));
+            c[1] = c[1].wrapping_add(round_counts(w * e[1]));
+            c[2] = c[2].wrapping_add(round_counts(w * e[2]));
+        }
+    }
+}
+
+/// [`accumulate_scalar`] four pixels at a time: the weights `[w0, w1, w2, w3]` spread over the
+/// twelve interleaved counts as `[w0 w0 w0 w1] [w1 w1 w2 w2] [w2 w3 w3 w3]`, times the energies
+/// in the matching order.
+///
+/// # Safety
+/// The processor must have AVX2, and `block` must lie within `counts` and its own weights (as
+/// [`accumulate`] asserts).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn accumulate_avx2(counts: &mut [u64], block: &Block, e: [f64; 3]) {
+    use std::arch::x86_64::*;
+    let ea = _mm256_setr_pd(e[0], e[1], e[2], e[0]);
+    let eb = _mm256_setr_pd(e[1], e[2], e[0], e[1]);
+    let ec = _mm256_setr_pd(e[2], e[0], e[1], e[2]);
+    let bias = _mm256_set1_pd(ROUNDING_BIAS);
+    let bias_bits = _mm256_set1_epi64x(ROUNDING_BIAS.to_bits() as i64);
+    for r in 0..block.rows {
+        let w = block.weights.as_ptr().add(r * block.cols);
+        let c = counts.as_mut_ptr().add(block.first + r * block.stride);
+        let quads = block.len / 4;
+        for q in 0..quads {
+            let wv = _mm256_loadu_pd(w.add(4 * q));
+            let pc = c.add(12 * q) as *mut __m256i;
+            let parts = [
+                _mm256_mul_pd(_mm256_permute4x64_pd::<0b01_00_00_00>(wv), ea),
+                _mm256_mul_pd(_mm256_permute4x64_pd::<0b10_10_01_01>(wv), eb),
+                _mm256_mul_pd(_mm256_permute4x64_pd::<0b11_11_11_10>(wv), ec),
+            ];
+            for (k, v) in parts.into_iter().enumerate() {
+                let rounded = _mm256_sub_epi64(_mm256_castpd_si256(_mm256_add_pd(v, bias)), bias_bits);
+                let at = pc.add(k);
+                _mm256_storeu_si256(at, _mm256_add_epi64(_mm256_loadu_si256(at), rounded));
+            }
+        }
+        for i in 4 * quads..block.len {
+            let wt = *w.add(i);
+            for (k, &ek) in e.iter().enumerate() {
+                let at = c.add(3 * i + k);
+                *at = (*at).wrapping_add(round_counts(wt * ek));
+            }
+        }
     }
 }
 
@@ -500,6 +591,25 @@ mod tests {
                     let g = if (0..256).contains(&x) && (0..256).contains(&y) { got.get(&(x as usize + 256 * y as usize)).copied().unwrap_or(0.0) } else { continue };
                     assert!((g - want).abs() <= 1e-12 * want.max(1e-300) + 1e-300, "{cov:?} at ({x}, {y}): {g} vs {want}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_vector_accumulation_adds_the_scalar_counts() {
+        // Rows of 1 to 11 pixels (tails of every length), weights at the edges of rounding,
+        // counts near wrapping: the dispatched path (AVX2 where present) against the scalar.
+        let weights: Vec<f64> = (0..13 * 11).map(|i| [0.25, 1e-9, 0.0, 0.5, 0.99, 1.0, 0.123456789, 3.5e-3][i % 8] * (1.0 + i as f64 * 1e-3)).collect();
+        for len in 1..=11 {
+            for rows in [1, 2, 5] {
+                let block = Block { weights: &weights, cols: 13, len, rows, first: 3 * 2, stride: 3 * 17 };
+                let e = [FIXED_SCALE * 0.7, FIXED_SCALE * 1e-6, FIXED_SCALE * 2.5];
+                let start: Vec<u64> = (0..3 * 17 * 6).map(|i| if i % 5 == 0 { u64::MAX - i as u64 } else { i as u64 * 977 }).collect();
+                let (mut fast, mut twin) = (start.clone(), start.clone());
+                accumulate(&mut fast, &block, e);
+                accumulate_scalar(&mut twin, &block, e);
+                assert_eq!(fast, twin, "{len} pixels, {rows} rows");
+                assert!(fast != start, "{len} pixels, {rows} rows: nothing added");
             }
         }
     }
