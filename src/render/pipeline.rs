@@ -362,7 +362,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                 s.spawn(move || {
                     let reused = spare_films.lock().expect("film lock").pop();
                     let mut film = match reused {
-                        Some(counts) => Film::reusing(camera.width, camera.height, counts),
+                        Some((counts, zeroed)) => Film::reusing(camera.width, camera.height, counts, zeroed),
                         None => Film::new(camera.width, camera.height),
                     };
                     let mut scratch = crate::render::splat::Scratch::default();
@@ -538,7 +538,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let mut kept = Buffers::default();
     for mut f in films {
         film.merge_clearing(&mut f);
-        kept.films.push(f.counts);
+        kept.films.push((f.counts, true));
     }
     let stats = StreamStats {
         bricks_considered: selection.considered,

@@ -36,15 +36,18 @@ impl Film {
         Film { width, height, counts: vec![0; width * height * 3] }
     }
 
-    /// A zeroed film in the memory of `counts`, zeros left by [`Film::merge_clearing`]
-    /// (any other contents are cleared here, which costs a pass; reused when large enough).
-    pub fn reusing(width: usize, height: usize, mut counts: Vec<u64>) -> Self {
+    /// A zeroed film in the memory of `counts` (reused when large enough): `zeroed` says that
+    /// they are all zero already, as [`Film::merge_clearing`] and [`Film::to_rgb_clearing`]
+    /// leave them; other contents are cleared here, which costs a pass.
+    pub fn reusing(width: usize, height: usize, mut counts: Vec<u64>, zeroed: bool) -> Self {
         let n = width * height * 3;
         if counts.capacity() < n {
             return Film::new(width, height);
         }
         counts.truncate(n);
-        if counts.iter().any(|&c| c != 0) {
+        if zeroed {
+            debug_assert!(counts.iter().all(|&c| c == 0), "a film said to be zeroed is not");
+        } else {
             counts.fill(0);
         }
         counts.resize(n, 0);
@@ -84,8 +87,27 @@ impl Film {
     /// Linear RGB floats (in parallel, as [`Film::merge_clearing`]).
     pub fn to_rgb(&self) -> Vec<f32> {
         use rayon::prelude::*;
-        self.counts.par_iter().with_min_len(PAR_CHUNK).map(|&c| (c as f64 / FIXED_SCALE) as f32).collect()
+        self.counts.par_iter().with_min_len(PAR_CHUNK).map(|&c| to_float(c)).collect()
     }
+
+    /// [`Film::to_rgb`], leaving the film zeroed (in the same pass) for the next frame to
+    /// splat into without clearing it first.
+    pub fn to_rgb_clearing(&mut self) -> Vec<f32> {
+        use rayon::prelude::*;
+        let mut out = vec![0f32; self.counts.len()];
+        out.par_chunks_mut(PAR_CHUNK).zip(self.counts.par_chunks_mut(PAR_CHUNK)).for_each(|(o, c)| {
+            for (o, c) in o.iter_mut().zip(c.iter_mut()) {
+                *o = to_float(std::mem::take(c));
+            }
+        });
+        out
+    }
+}
+
+/// A count as a linear intensity.
+#[inline]
+fn to_float(c: u64) -> f32 {
+    (c as f64 / FIXED_SCALE) as f32
 }
 
 /// Counts per parallel task of the film-wide passes (the parallel split of an element-wise
@@ -657,6 +679,24 @@ mod tests {
         for (x, want) in [(0.0, 1.0), (0.5, 0.4795001221869535), (-1.0, 1.8427007929497148), (2.0, 0.004677734981047266)] {
             assert!((erfc(x) - want).abs() < 2e-7, "erfc({x})");
         }
+    }
+
+    #[test]
+    fn a_film_read_while_clearing_reads_as_it_does_and_is_left_zeroed() {
+        let mut f = Film::new(300, 200);
+        let mut scratch = Scratch::default();
+        for k in 0..40 {
+            let fp = Footprint::new(7.3 * k as f64, 4.9 * k as f64, [2.0, 0.3, 1.5]);
+            splat(&mut f, &Kernel::Screen { footprint: fp, area: 1.0 }, [0.5, 0.25, 1.0], &mut scratch);
+        }
+        let want = f.to_rgb();
+        assert!(want.iter().any(|&v| v > 0.0));
+        assert_eq!(f.to_rgb_clearing(), want);
+        assert!(f.counts.iter().all(|&c| c == 0));
+        // A zeroed film is reused as it is; any other is cleared.
+        let dirty = Film { counts: vec![7; 300 * 200 * 3], ..f.clone() };
+        assert_eq!(Film::reusing(300, 200, dirty.counts, false), Film::new(300, 200));
+        assert_eq!(Film::reusing(300, 200, f.counts, true), Film::new(300, 200));
     }
 
     #[test]

@@ -65,9 +65,9 @@ pub struct Buffers {
     pub fields_grid: Option<Arc<Vec<f32>>>,
     /// That grid's spans along each slice axis, built by the first sweep that asked.
     pub spans: crate::model::refine::GridSpans,
-    /// Films: the workers' zeroed by the merge, the result handed back as it was
-    /// (`Film::reusing` zeroes what is not).
-    pub films: Vec<Vec<u64>>,
+    /// Films' counts, each with whether it is known to be all zero (the workers' are, after
+    /// the merge; `Film::reusing` zeroes what is not).
+    pub films: Vec<(Vec<u64>, bool)>,
 }
 
 impl BrickCache {
@@ -85,13 +85,13 @@ impl BrickCache {
         *self.spare.lock().expect("buffer lock") = buffers;
     }
 
-    /// Takes back a finished frame's film (its counts, as they are: `Film::reusing` zeroes
-    /// them) for the next frame to splat into, as the frame's other films are. At most 16
-    /// are kept.
-    pub fn keep_film(&self, counts: Vec<u64>) {
+    /// Takes back a finished frame's film (its counts, `zeroed` if known to be all zero, as
+    /// `Film::to_rgb_clearing` leaves them; else `Film::reusing` zeroes them) for the next
+    /// frame to splat into, as the frame's other films are. At most 16 are kept.
+    pub fn keep_film(&self, counts: Vec<u64>, zeroed: bool) {
         let mut spare = self.spare.lock().expect("buffer lock");
         if spare.films.len() < 16 {
-            spare.films.push(counts);
+            spare.films.push((counts, zeroed));
         }
     }
 

@@ -161,12 +161,18 @@ fn frames_through_one_cache_equal_frames_through_fresh_ones() {
         (Camera::orbit(&vol.info, 18.0, 33.0, 1.0, None, 64, 64), &lit_opts),
     ];
     let kept = BrickCache::new(f.clone(), 1 << 30);
-    for (cam, opts) in &views {
-        let (warm, _) = render_stream(&kept, cam, opts).unwrap();
+    for (k, (cam, opts)) in views.iter().enumerate() {
+        let (mut warm, _) = render_stream(&kept, cam, opts).unwrap();
         let (cold, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, opts).unwrap();
         assert!(warm == cold, "a frame through a used cache differs from a cold one");
-        // As fvtool does: the finished film, counts and all, back for the next frame.
-        kept.keep_film(warm.counts);
+        // The finished film back for the next frame: counts and all (cleared there), or
+        // cleared as it is read, as fvtool does.
+        if k % 2 == 0 {
+            kept.keep_film(warm.counts, false);
+        } else {
+            assert_eq!(warm.to_rgb_clearing(), cold.to_rgb());
+            kept.keep_film(warm.counts, true);
+        }
     }
 }
 

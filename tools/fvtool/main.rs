@@ -223,8 +223,9 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
             last = Some(st);
             continue;
         }
-        let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb() };
-        cache.keep_film(film.counts);
+        let mut film = film;
+        let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb_clearing() };
+        cache.keep_film(film.counts, true);
         frame_seconds.push(t.elapsed().as_secs_f64());
         if job.repeat.is_some() && i + 1 < frames {
             // Only the last of the repeated frames is written.
