@@ -4,7 +4,7 @@ transfer function, camera and image size, timed in the same run; both scored aga
 FreeVoxel reference ray caster.
 
 usage: python tools/vtk_compare.py VOLUME --tf TF [--size 512] [--view AZ,EL] [--perspective]
-       [--lod 0,2,4,8] [--runs 5] [--vtk-downsample 2,4] [--out DIR]
+       [--lod 0,2,4,8] [--runs 5] [--rounds 1] [--vtk-downsample 2,4] [--out DIR]
 
 Needs the PyPI packages vtk and numpy (e.g. in a virtual environment). The volume is handed to
 VTK as the float32 NRRD that `fvtool convert` writes, so both read the same samples; the
@@ -12,7 +12,8 @@ transfer function is the one stored in the packed file (relative presets resolve
 is the median of `runs` calls of Render() after a first one (which builds its tables); ours is
 the median over `runs` whole `fvtool render X.fv` commands (open, select, read, decode, splat,
 write), with the render stage alone beside it, and the warm-frame median of `fvtool render
---repeat` (the same view again, brick cache kept: what VTK's repeated calls measure)."""
+--repeat` (the same view again, brick cache kept: what VTK's repeated calls measure), with
+`--rounds R` timed R times alternately with VTK's calls, the ratio the median of the rounds'."""
 import argparse, json, math, os, statistics, subprocess, sys, time
 
 import numpy as np
@@ -52,7 +53,8 @@ def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs,
     """VTK's fixed-point ray caster on the volume `data` (x fastest) with the camera of DESIGN 8
     framed on `extent` (the full-resolution volume's (origin, size), so that a downsampled
     volume is seen from the same camera), the opacity's unit distance in `unit_spacing` (the
-    full-resolution volume's smallest spacing): (first call s, the later calls' times, RGB floats)."""
+    full-resolution volume's smallest spacing): (first call s, the later calls' times, RGB
+    floats, and a function timing n more calls, for later rounds)."""
     img = vtk.vtkImageData()
     img.SetDimensions(*dims)
     img.SetSpacing(*spacing)
@@ -109,12 +111,16 @@ def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs,
     t = time.perf_counter()
     win.Render()
     vtk_first = time.perf_counter() - t
-    vtk_times = []
-    for _ in range(runs):
-        volume.Modified()
-        t = time.perf_counter()
-        win.Render()
-        vtk_times.append(time.perf_counter() - t)
+    def timed(n):
+        times = []
+        for _ in range(n):
+            volume.Modified()
+            t = time.perf_counter()
+            win.Render()
+            times.append(time.perf_counter() - t)
+        return times
+
+    vtk_times = timed(runs)
     grab = vtk.vtkWindowToImageFilter()
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()
@@ -123,7 +129,7 @@ def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs,
     out = grab.GetOutput()
     w, h, _ = out.GetDimensions()
     rgb = numpy_support.vtk_to_numpy(out.GetPointData().GetScalars()).reshape(h, w, 3)[::-1].astype(np.float32) / 255.0
-    return vtk_first, vtk_times, rgb
+    return vtk_first, vtk_times, rgb, timed
 
 
 def main():
@@ -135,6 +141,7 @@ def main():
     p.add_argument("--perspective", action="store_true")
     p.add_argument("--lod", default="0,2,4,8")
     p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=1, help="warm frames: this many rounds, each timing VTK's runs then ours, one after the other; the ratio is the median of the rounds' ratios (a shared machine's speed drifts between the two)")
     p.add_argument("--sample-distance", type=float, default=1.0, help="VTK sample distance, in units of the smallest spacing")
     p.add_argument("--out", default="target/vtk_compare")
     p.add_argument("--fvtool", default="target/release/fvtool")
@@ -162,7 +169,7 @@ def main():
     dims, spacing, origin, data = read_nhdr(nhdr)
     az_el = (az, el)
     extent = (origin, [d * s for d, s in zip(dims, spacing)])
-    vtk_first, vtk_times, rgb = render_vtk(dims, spacing, origin, data, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
+    vtk_first, vtk_times, rgb, vtk_timed = render_vtk(dims, spacing, origin, data, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
     vtk_pfm = os.path.join(a.out, "vtk.pfm")
     write_pfm(vtk_pfm, rgb)
     # VTK on the volume averaged over k^3 blocks (the scalars, as a ray caster's own
@@ -173,7 +180,7 @@ def main():
         nd = [d // k for d in dims]
         v = data.reshape(dims[2], dims[1], dims[0])[: nd[2] * k, : nd[1] * k, : nd[0] * k]
         v = v.reshape(nd[2], k, nd[1], k, nd[0], k).mean(axis=(1, 3, 5), dtype=np.float64).astype(np.float32).ravel()
-        first_k, times_k, rgb_k = render_vtk(nd, [s * k for s in spacing], origin, v, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
+        first_k, times_k, rgb_k, _ = render_vtk(nd, [s * k for s in spacing], origin, v, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
         pfm_k = os.path.join(a.out, f"vtk-down{k}.pfm")
         write_pfm(pfm_k, rgb_k)
         coarse.append((k, nd, statistics.median(times_k), json.loads(sh([fv, "compare", ref, pfm_k, "--json"]))))
@@ -199,10 +206,19 @@ def main():
         m = json.loads(sh([fv, "compare", ref, pfm, "--json"]))
         ws, ss = statistics.median(whole), statistics.median(stage)
         # Warm frames: the same view again with the brick cache kept, as VTK's repeated
-        # Render() calls are (the first call, which builds VTK's tables, is not counted).
-        sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"c{k}-lod{lp}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + view)
-        warm = json.load(open(stats))["seconds_warm_frame_median"]
-        print(f"| FreeVoxel .fv, {k} TF sample(s) an axis, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f} | {vtk_med / warm:.2f} |")
+        # Render() calls are (the first call, which builds VTK's tables, is not counted). In
+        # rounds: VTK's runs, then ours, so that both see the machine at about the same speed.
+        warms, ratios, vtks = [], [], []
+        for r in range(a.rounds):
+            v = vtk_med if r == 0 else statistics.median(vtk_timed(a.runs))
+            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"c{k}-lod{lp}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + view)
+            w = json.load(open(stats))["seconds_warm_frame_median"]
+            warms.append(w)
+            vtks.append(v)
+            ratios.append(v / w)
+        warm, ratio = statistics.median(warms), statistics.median(ratios)
+        rounds = f" ({a.rounds} rounds: VTK {statistics.median(vtks):.3f} s, ratios {min(ratios):.2f} to {max(ratios):.2f})" if a.rounds > 1 else ""
+        print(f"| FreeVoxel .fv, {k} TF sample(s) an axis, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f}{rounds} | {ratio:.2f} |")
 
 
 if __name__ == "__main__":

@@ -392,15 +392,21 @@ struct Block<'w> {
 fn accumulate(counts: &mut [u64], block: &Block, e: [f64; 3]) {
     assert!(block.rows > 0 && block.weights.len() >= (block.rows - 1) * block.cols + block.len);
     assert!(counts.len() >= block.first + (block.rows - 1) * block.stride + 3 * block.len);
+    // Rows of a few pixels stay in the inlined loop: there the call costs more than the
+    // vector saves (criterion `footprint`: 512^2 kernels 6% slower through the call, 1024^2
+    // ones 12% faster).
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if block.len >= AVX2_MIN_LEN && std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the processor has AVX2; the bounds were asserted above.
             return unsafe { accumulate_avx2(counts, block, e) };
         }
     }
     accumulate_scalar(counts, block, e)
 }
+
+/// Rows at least this long take the AVX2 loop (see [`accumulate`]).
+const AVX2_MIN_LEN: usize = 6;
 
 #[inline(always)]
 fn accumulate_scalar(counts: &mut [u64], block: &Block, e: [f64; 3]) {
@@ -620,7 +626,8 @@ mod tests {
     #[test]
     fn the_vector_accumulation_adds_the_scalar_counts() {
         // Rows of 1 to 11 pixels (tails of every length), weights at the edges of rounding,
-        // counts near wrapping: the dispatched path (AVX2 where present) against the scalar.
+        // counts near wrapping: the dispatched path (AVX2 for long rows where present) and the
+        // AVX2 loop at every length against the scalar.
         let weights: Vec<f64> = (0..13 * 11).map(|i| [0.25, 1e-9, 0.0, 0.5, 0.99, 1.0, 0.123456789, 3.5e-3][i % 8] * (1.0 + i as f64 * 1e-3)).collect();
         for len in 1..=11 {
             for rows in [1, 2, 5] {
@@ -632,6 +639,14 @@ mod tests {
                 accumulate_scalar(&mut twin, &block, e);
                 assert_eq!(fast, twin, "{len} pixels, {rows} rows");
                 assert!(fast != start, "{len} pixels, {rows} rows: nothing added");
+                // The vector loop itself at every length, short rows included.
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    let mut vector = start.clone();
+                    // SAFETY: the processor has AVX2; the block lies within both buffers.
+                    unsafe { accumulate_avx2(&mut vector, &block, e) };
+                    assert_eq!(vector, twin, "AVX2, {len} pixels, {rows} rows");
+                }
             }
         }
     }
