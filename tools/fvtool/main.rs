@@ -201,7 +201,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         let camera = if job.orbit.is_some() { job.orbit_camera(&info, i, frames)? } else { job.camera(&info)? };
         bar.set_message(if frames > 1 { format!("frame {}/{frames}", i + 1) } else { "render".into() });
         let rendered = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()));
-        let (film, st) = match cluster {
+        let (mut film, st) = match cluster {
             Some(c) => {
                 // Every rank reaches this point, so no rank is left waiting on one that failed.
                 let (film, st) = c.settle(rendered)?;
@@ -223,7 +223,6 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
             last = Some(st);
             continue;
         }
-        let mut film = film;
         let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb_clearing() };
         cache.keep_film(film.counts, true);
         frame_seconds.push(t.elapsed().as_secs_f64());
