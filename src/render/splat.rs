@@ -359,7 +359,7 @@ pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64;
         }
         // The box's rows within the image, from the first weight of the first: `rows` rows of
         // `hi - lo` weights, `cols` apart, onto the film's rows from pixel (lo, ya).
-        let block = Block {
+        let rows = FootprintRows {
             weights: &scratch.weights[(ya - y0) as usize * cols + (lo - x0) as usize..],
             cols,
             len: (hi - lo) as usize,
@@ -367,7 +367,7 @@ pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64;
             first: 3 * (width * ya as usize + lo as usize),
             stride: 3 * width,
         };
-        accumulate(&mut film.counts, &block, e);
+        accumulate(&mut film.counts, &rows, e);
     } else if let Some(i) = fp.nearest_in(width, height) {
         film.add(i, [energy[0] * area, energy[1] * area, energy[2] * area]);
     }
@@ -375,7 +375,7 @@ pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64;
 
 /// A footprint's weights within the image, as [`accumulate`] adds them: `rows` rows of `len`
 /// weights, `cols` apart in `weights`, onto film rows `stride` counts apart from count `first`.
-struct Block<'w> {
+struct FootprintRows<'w> {
     weights: &'w [f64],
     cols: usize,
     len: usize,
@@ -384,35 +384,35 @@ struct Block<'w> {
     stride: usize,
 }
 
-/// Adds `round_counts(w * e[c])` to channel `c` of each pixel of `block`, `w` its weight: with
+/// Adds `round_counts(w * e[c])` to channel `c` of each pixel of `rows`, `w` its weight: with
 /// AVX2 where the processor has it, four pixels (twelve counts) an iteration, the same
 /// operations in the same order (no fused multiply-add), so the same counts as
 /// [`accumulate_scalar`], its twin in the tests.
 #[inline]
-fn accumulate(counts: &mut [u64], block: &Block, e: [f64; 3]) {
-    assert!(block.rows > 0 && block.weights.len() >= (block.rows - 1) * block.cols + block.len);
-    assert!(counts.len() >= block.first + (block.rows - 1) * block.stride + 3 * block.len);
+fn accumulate(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
+    assert!(rows.rows > 0 && rows.weights.len() >= (rows.rows - 1) * rows.cols + rows.len);
+    assert!(counts.len() >= rows.first + (rows.rows - 1) * rows.stride + 3 * rows.len);
     // Rows of a few pixels stay in the inlined loop: there the call costs more than the
-    // vector saves (criterion `footprint`: 512^2 kernels 6% slower through the call, 1024^2
+    // vector saves (criterion `footprint`: 512^2 kernels 6.5% slower through the call, 1024^2
     // ones 12% faster).
     #[cfg(target_arch = "x86_64")]
     {
-        if block.len >= AVX2_MIN_LEN && std::arch::is_x86_feature_detected!("avx2") {
+        if rows.len >= AVX2_MIN_LEN && std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the processor has AVX2; the bounds were asserted above.
-            return unsafe { accumulate_avx2(counts, block, e) };
+            return unsafe { accumulate_avx2(counts, rows, e) };
         }
     }
-    accumulate_scalar(counts, block, e)
+    accumulate_scalar(counts, rows, e)
 }
 
 /// Rows at least this long take the AVX2 loop (see [`accumulate`]).
 const AVX2_MIN_LEN: usize = 6;
 
 #[inline(always)]
-fn accumulate_scalar(counts: &mut [u64], block: &Block, e: [f64; 3]) {
-    for r in 0..block.rows {
-        let row = &block.weights[r * block.cols..][..block.len];
-        let px = &mut counts[block.first + r * block.stride..][..3 * block.len];
+fn accumulate_scalar(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
+    for r in 0..rows.rows {
+        let row = &rows.weights[r * rows.cols..][..rows.len];
+        let px = &mut counts[rows.first + r * rows.stride..][..3 * rows.len];
         for (c, &w) in px.chunks_exact_mut(3).zip(row) {
             c[0] = c[0].wrapping_add(round_counts(w * e[0]));
             c[1] = c[1].wrapping_add(round_counts(w * e[1]));
@@ -426,21 +426,21 @@ fn accumulate_scalar(counts: &mut [u64], block: &Block, e: [f64; 3]) {
 /// in the matching order.
 ///
 /// # Safety
-/// The processor must have AVX2, and `block` must lie within `counts` and its own weights (as
+/// The processor must have AVX2, and `rows` must lie within `counts` and its own weights (as
 /// [`accumulate`] asserts).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn accumulate_avx2(counts: &mut [u64], block: &Block, e: [f64; 3]) {
+unsafe fn accumulate_avx2(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
     use std::arch::x86_64::*;
     let ea = _mm256_setr_pd(e[0], e[1], e[2], e[0]);
     let eb = _mm256_setr_pd(e[1], e[2], e[0], e[1]);
     let ec = _mm256_setr_pd(e[2], e[0], e[1], e[2]);
     let bias = _mm256_set1_pd(ROUNDING_BIAS);
     let bias_bits = _mm256_set1_epi64x(ROUNDING_BIAS.to_bits() as i64);
-    for r in 0..block.rows {
-        let w = block.weights.as_ptr().add(r * block.cols);
-        let c = counts.as_mut_ptr().add(block.first + r * block.stride);
-        let quads = block.len / 4;
+    for r in 0..rows.rows {
+        let w = rows.weights.as_ptr().add(r * rows.cols);
+        let c = counts.as_mut_ptr().add(rows.first + r * rows.stride);
+        let quads = rows.len / 4;
         for q in 0..quads {
             let wv = _mm256_loadu_pd(w.add(4 * q));
             let pc = c.add(12 * q) as *mut __m256i;
@@ -455,7 +455,7 @@ unsafe fn accumulate_avx2(counts: &mut [u64], block: &Block, e: [f64; 3]) {
                 _mm256_storeu_si256(at, _mm256_add_epi64(_mm256_loadu_si256(at), rounded));
             }
         }
-        for i in 4 * quads..block.len {
+        for i in 4 * quads..rows.len {
             let wt = *w.add(i);
             for (k, &ek) in e.iter().enumerate() {
                 let at = c.add(3 * i + k);
@@ -631,20 +631,20 @@ mod tests {
         let weights: Vec<f64> = (0..13 * 11).map(|i| [0.25, 1e-9, 0.0, 0.5, 0.99, 1.0, 0.123456789, 3.5e-3][i % 8] * (1.0 + i as f64 * 1e-3)).collect();
         for len in 1..=11 {
             for rows in [1, 2, 5] {
-                let block = Block { weights: &weights, cols: 13, len, rows, first: 3 * 2, stride: 3 * 17 };
+                let box_rows = FootprintRows { weights: &weights, cols: 13, len, rows, first: 3 * 2, stride: 3 * 17 };
                 let e = [FIXED_SCALE * 0.7, FIXED_SCALE * 1e-6, FIXED_SCALE * 2.5];
                 let start: Vec<u64> = (0..3 * 17 * 6).map(|i| if i % 5 == 0 { u64::MAX - i as u64 } else { i as u64 * 977 }).collect();
                 let (mut fast, mut twin) = (start.clone(), start.clone());
-                accumulate(&mut fast, &block, e);
-                accumulate_scalar(&mut twin, &block, e);
+                accumulate(&mut fast, &box_rows, e);
+                accumulate_scalar(&mut twin, &box_rows, e);
                 assert_eq!(fast, twin, "{len} pixels, {rows} rows");
                 assert!(fast != start, "{len} pixels, {rows} rows: nothing added");
                 // The vector loop itself at every length, short rows included.
                 #[cfg(target_arch = "x86_64")]
                 if std::arch::is_x86_feature_detected!("avx2") {
                     let mut vector = start.clone();
-                    // SAFETY: the processor has AVX2; the block lies within both buffers.
-                    unsafe { accumulate_avx2(&mut vector, &block, e) };
+                    // SAFETY: the processor has AVX2; the rows lie within both buffers.
+                    unsafe { accumulate_avx2(&mut vector, &box_rows, e) };
                     assert_eq!(vector, twin, "AVX2, {len} pixels, {rows} rows");
                 }
             }
