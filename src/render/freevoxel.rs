@@ -45,12 +45,65 @@ pub struct SplatOptions {
     /// instead of sharing its shape tile's (see [`SHAPE_TILE`]). The twin that bounds the
     /// shared shapes' error.
     pub exact_shapes: bool,
+    /// How much light a block emits for the attenuation it is given (see [`Emission`]).
+    pub emission: Emission,
 }
 
 impl Default for SplatOptions {
     fn default() -> Self {
-        SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), kernel_sigma: DEFAULT_KERNEL_SIGMA, lighting: Lighting::default(), threads: 0, exact_shapes: false }
+        SplatOptions { attenuation: Attenuation::Lattice(Lookup::Interpolate), kernel_sigma: DEFAULT_KERNEL_SIGMA, lighting: Lighting::default(), threads: 0, exact_shapes: false, emission: Emission::Voxel }
     }
+}
+
+/// A block's emission toward the viewer, for the attenuation computed along the true ray
+/// (refined and oracle; stored lattice directions always take the paper's).
+///
+/// DESIGN 2 gives a voxel `c (1 - exp(-sigma s))`, its opacity over one edge, attenuated by the
+/// optical depth of what lies in front of it. The true-ray depths count extinction one step
+/// of the dominant axis at a time, of world length `l = s / max|d|` for a cubic voxel (longer
+/// than `s` off the axes), and a pixel's ray meets a layer of voxels `s` thick every such
+/// step. Per unit of image area a layer holds `l / s^3` voxels of footprint `s^2`: it adds
+/// `(l / s) E exp(-sigma l k)` behind `k` layers, and a uniform medium sums to
+/// `(l / s) E / (1 - exp(-sigma l))`, the ray-cast `1` only if `E = (s / l) (1 - exp(-sigma
+/// l))`. The paper's `E` is that only along an axis (`l = s`) or for thin media; elsewhere it
+/// is too bright by `(l / s) (1 - exp(-sigma s)) / (1 - exp(-sigma l))`: for `sigma s = 0.92`
+/// (opacity 0.6 a voxel), 9% at azimuth 30, elevation 20, 16% at 45 degrees about an axis and
+/// 30% along a diagonal (a uniform cube, measured against the reference ray caster).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Emission {
+    /// The paper's: `c (1 - exp(-sigma s))` a voxel, the same for every view.
+    Voxel,
+    /// Scaled by [`chord_gain`] to `c (s / l) (1 - exp(-sigma l))`: a uniform medium seen
+    /// through the faces across the dominant axis equals the ray-cast image from every
+    /// direction. It is darker than the paper's where the light leaves through other faces,
+    /// whose layers the ray crosses over longer steps than `l`: a uniform cube at 30,20 is
+    /// right on its face across the dominant axis (9% too bright before) and 8 to 9% darker
+    /// than before on the other two (already 7 and 18% too dark). A coarser block takes the
+    /// gain of a voxel of its mean extinction: its depths, read from the coarser field, already
+    /// hold its voxels' shading of each other.
+    Chord,
+}
+
+/// The factor [`Emission::Chord`] applies to the stored emission of a block of extinction
+/// `sigma` (per world length; a coarser block's mean), for voxels of edge `edge` and a
+/// true-ray step of world length `step` per voxel of the dominant axis:
+/// `(s / l) (1 - exp(-sigma l)) / (1 - exp(-sigma s))`, 1 along an axis and in the thin limit.
+#[inline]
+pub fn chord_gain(sigma: f64, edge: f64, step: f64) -> f64 {
+    let x = sigma * edge;
+    if !(x > 0.0) {
+        return 1.0;
+    }
+    edge / step * (-sigma * step).exp_m1() / (-x).exp_m1()
+}
+
+/// The world length of a true-ray step (one voxel of its dominant index axis) along world
+/// direction `w`, for a volume of voxel spacing `spacing`.
+#[inline]
+pub fn ray_step_length(spacing: [f64; 3], w: DVec3) -> f64 {
+    let r = [w.x.abs() / spacing[0], w.y.abs() / spacing[1], w.z.abs() / spacing[2]];
+    let m = r[0].max(r[1]).max(r[2]);
+    w.length() / m
 }
 
 /// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
@@ -205,6 +258,22 @@ pub struct FastLevel {
     cross: f64,
     /// The footprint shape when it is the same for every block (orthographic).
     shape: Option<Shape>,
+    /// [`Emission::Chord`]: the true-ray step when it is the same for every block
+    /// (orthographic); None for [`Emission::Voxel`].
+    chord: Option<Option<f64>>,
+}
+
+impl FastLevel {
+    /// The emission gain of a block with extinction `sigma` at world point `centre`, as
+    /// [`FrameContext::emission_gain`] gives it.
+    #[inline]
+    pub fn gain(&self, ctx: &FrameContext, sigma: f64, centre: DVec3) -> f64 {
+        match self.chord {
+            None => 1.0,
+            Some(Some(step)) => chord_gain(sigma, ctx.edge, step),
+            Some(None) => chord_gain(sigma, ctx.edge, ray_step_length(ctx.info.spacing, ctx.camera.toward_viewer(centre))),
+        }
+    }
 }
 
 /// What the fast path does with a block.
@@ -593,6 +662,22 @@ impl<'a> FrameContext<'a> {
         Some(BlockField { data: &level.data, dims: level.dims })
     }
 
+    /// Whether blocks' emission takes [`chord_gain`] ([`Emission::Chord`], with attenuation
+    /// along true rays).
+    fn chords(&self) -> bool {
+        self.opts.emission == Emission::Chord && matches!(self.opts.attenuation, Attenuation::Refined | Attenuation::Oracle)
+    }
+
+    /// The factor on the stored emission of a block with (mean) extinction `sigma` at world
+    /// point `centre` ([`Emission`]).
+    #[inline]
+    pub fn emission_gain(&self, sigma: f64, centre: DVec3) -> f64 {
+        if !self.chords() {
+            return 1.0;
+        }
+        chord_gain(sigma, self.edge, ray_step_length(self.info.spacing, self.camera.toward_viewer(centre)))
+    }
+
     /// What every block of `scale` voxels shares on the fast path: refined attenuation with
     /// the eye plane outside the volume, no lights (else None). There
     /// [`FrameContext::prepare_block`] reduces to a projection and a footprint, which
@@ -607,7 +692,8 @@ impl<'a> FrameContext<'a> {
         if shape.is_none() && !self.camera.is_perspective() {
             return None;
         }
-        Some(FastLevel { v, reach: CUTOFF * v[0].max(v[1]).max(v[2]).sqrt(), cross: edge * edge, shape })
+        let chord = self.chords().then(|| (!self.camera.is_perspective()).then(|| ray_step_length(self.info.spacing, -self.camera.forward)));
+        Some(FastLevel { v, reach: CUTOFF * v[0].max(v[1]).max(v[2]).sqrt(), cross: edge * edge, shape, chord })
     }
 
     /// A block of `level`'s at world point `centre`, as [`FrameContext::prepare_block`] would
@@ -672,6 +758,7 @@ impl<'a> FrameContext<'a> {
             scale: 1.0,
             colour: [col[0] as f64, col[1] as f64, col[2] as f64],
             alpha: -(-(fv.sigma[r] as f64) * self.edge).exp_m1(),
+            sigma: fv.sigma[r] as f64,
             normal: DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64),
             view_tau: None,
         };
@@ -796,7 +883,8 @@ impl<'a> FrameContext<'a> {
         } else {
             b.colour
         };
-        Some(VoxelSplat { kernel, colour, alpha: b.alpha, tau_view, depth: z })
+        let gain = self.emission_gain(b.sigma, centre);
+        Some(VoxelSplat { kernel, colour, alpha: b.alpha, gain, tau_view, depth: z })
     }
 
     /// The lattice directions the view looks up for a block at world point `p`.
@@ -832,7 +920,7 @@ impl<'a> FrameContext<'a> {
     #[inline]
     pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut crate::render::splat::Scratch) {
         if let Some(v) = self.prepare(fv, r) {
-            let e = v.alpha * (-v.tau_view).exp();
+            let e = v.alpha * v.gain * (-v.tau_view).exp();
             let c = [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e];
             if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
                 splat(film, &v.kernel, c, scratch);
@@ -857,6 +945,8 @@ pub struct Block {
     pub scale: f64,
     pub colour: [f64; 3],
     pub alpha: f64,
+    /// Extinction (per world length; for a coarser block the mean of its voxels').
+    pub sigma: f64,
     pub normal: DVec3,
     /// The refined optical depth toward the viewer, when the caller already has it (the value
     /// [`FrameContext::refined_view_tau`] gives).
@@ -872,6 +962,8 @@ pub struct VoxelSplat {
     pub colour: [f64; 3],
     /// Opacity over the voxel's length along the view.
     pub alpha: f64,
+    /// The factor on the block's emission, `alpha` included ([`Emission`]).
+    pub gain: f64,
     /// Optical depth toward the eye.
     pub tau_view: f64,
     /// Distance along the viewing direction.
@@ -983,6 +1075,29 @@ mod tests {
         assert_eq!(fine_sample_point(p, 2.0, 2.0, DVec3::X), p);
         assert_eq!(fine_sample_point(p, 4.0, 2.0, DVec3::X), p);
         assert_eq!(fine_sample_point(p, 1.0, 2.0, DVec3::ZERO), p);
+    }
+
+    #[test]
+    fn the_chord_gain_is_one_along_an_axis_and_for_thin_media_and_is_the_step_s_opacity() {
+        // Steps: an axis, a face diagonal, the body diagonal; anisotropic spacing takes the
+        // dominant axis in index space.
+        let iso = [1.0; 3];
+        assert!((ray_step_length(iso, DVec3::Z) - 1.0).abs() < 1e-12);
+        assert!((ray_step_length(iso, DVec3::new(1.0, 0.0, -1.0)) - 2f64.sqrt()).abs() < 1e-12);
+        assert!((ray_step_length(iso, DVec3::new(2.0, 2.0, 2.0)) - 3f64.sqrt()).abs() < 1e-12);
+        // World (1, 1, 0) with x spacing 2: index (0.5, 1, 0), a step of one y voxel.
+        assert!((ray_step_length([2.0, 1.0, 1.0], DVec3::new(1.0, 1.0, 0.0)) - 2f64.sqrt()).abs() < 1e-12);
+        for edge in [0.5, 1.0, 2.0] {
+            assert_eq!(chord_gain(1.3 / edge, edge, edge), 1.0);
+            assert_eq!(chord_gain(0.0, edge, 1.7 * edge), 1.0);
+            assert!((chord_gain(1e-9, edge, 1.7 * edge) - 1.0).abs() < 1e-8);
+            for sigma_s in [0.1, 0.9, 4.0] {
+                let (sigma, l) = (sigma_s / edge, 1.4 * edge);
+                let g = chord_gain(sigma, edge, l);
+                let want = (edge / l) * (1.0 - (-sigma * l).exp()) / (1.0 - (-sigma * edge).exp());
+                assert!((g - want).abs() < 1e-12 && g < 1.0, "{g} vs {want}");
+            }
+        }
     }
 
     #[test]

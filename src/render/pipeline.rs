@@ -434,7 +434,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 };
                                 let e = voxels.emission(i);
                                 let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
-                                let k = (-tau).exp();
+                                let sigma = voxels.sigma(i) as f64;
+                                let k = (-tau).exp() * level.gain(&ctx, sigma, world);
                                 let c = [colour[0] * k, colour[1] * k, colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
                                     continue;
@@ -443,7 +444,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                     Some(footprint) => splat_footprint(&mut film, &footprint, area, c, &mut scratch),
                                     None => {
                                         // Refined and unlit: no stored direction is looked up.
-                                        let block = Block { centre, scale, colour, alpha: 1.0, normal: DVec3::ZERO, view_tau: Some(tau) };
+                                        let block = Block { centre, scale, colour, alpha: 1.0, sigma, normal: DVec3::ZERO, view_tau: Some(tau) };
                                         let Some(v) = ctx.prepare_block(&block, &|_| 0.0, None) else { continue };
                                         splat(&mut film, &v.kernel, c, &mut scratch);
                                     }
@@ -503,11 +504,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 scale,
                                 colour: [e[0] as f64, e[1] as f64, e[2] as f64],
                                 alpha: 1.0,
+                                sigma: voxels.sigma(i) as f64,
                                 normal: DVec3::new(nn[0] as f64, nn[1] as f64, nn[2] as f64),
                                 view_tau,
                             };
                             if let Some(v) = ctx.prepare_block(&block, &|d| taus[d] as f64, None) {
-                                let k = (-v.tau_view).exp();
+                                let k = v.gain * (-v.tau_view).exp();
                                 let c = [v.colour[0] * k, v.colour[1] * k, v.colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) >= MIN_CONTRIBUTION {
                                     splat(&mut film, &v.kernel, c, &mut scratch);

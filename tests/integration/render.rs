@@ -7,7 +7,7 @@ use freevoxel::model::attenuation::{step_length, tau_direct, FreeVoxels};
 use freevoxel::model::directions::{self, Lookup};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::render::camera::{Camera, Projection};
-use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
+use freevoxel::render::freevoxel::{render, Attenuation, Emission, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::splat::CUTOFF;
 use glam::DVec3;
@@ -403,4 +403,48 @@ fn classifying_over_each_voxel_s_box_brings_a_thin_shell_closer_to_the_ray_caste
     // Measured 25.87, 28.53 and 28.54 dB.
     assert!(boxed > centre + 2.0, "centre {centre:.2} dB, 2 samples an axis {boxed:.2} dB");
     assert!(finer > centre + 2.0, "centre {centre:.2} dB, 4 samples an axis {finer:.2} dB");
+}
+
+/// DESIGN 2 asks that a uniform medium splat as it ray-casts from every view. With the paper's
+/// emission (opacity over one voxel edge) that holds along the axes and for thin media only:
+/// off the axes the true-ray depths step `l = s / max|d|` at a time, a layer of voxels every
+/// step, and a dense medium comes out too bright. Chord emission (opacity over the step) is
+/// exact where the light leaves through the faces across the dominant axis, as at the image
+/// centre here (a cube with sharp faces, so that classification over each voxel's box and the
+/// ray caster's transfer function after interpolation see the same medium).
+#[test]
+fn chord_emission_renders_a_dense_uniform_cube_as_the_ray_caster_does_off_the_axes() {
+    let (n, pad) = (48usize, 4.0);
+    let inside = |c: f64| c > pad && c < n as f64 - pad;
+    let vol = volume([n, n, n], [1.0; 3], |x, y, z| if inside(x) && inside(y) && inside(z) { 1.0 } else { 0.0 });
+    // Opacity 0.6 a voxel (sigma s = 0.92) in the cube.
+    let tf = TransferFunction { colour: vec![[0.0, 1.0, 1.0, 1.0]], opacity: vec![[0.0, 0.0], [0.5, 0.0], [0.5001, 0.6], [1.0, 0.6]], unit: 1.0, relative: false };
+    let (fv, ctf) = build(&vol, &tf);
+    let size = 64;
+    // The mean of the central 8x8 pixels (red).
+    let centre = |img: &[f32]| {
+        let mut t = 0.0;
+        for y in size / 2 - 4..size / 2 + 4 {
+            for x in size / 2 - 4..size / 2 + 4 {
+                t += img[3 * (y * size + x)] as f64;
+            }
+        }
+        t / 64.0
+    };
+    // The paper's emission is too bright by the layer model's (l / s) a / (1 - e^{-sigma l}),
+    // a = 1 - e^{-sigma s}: 9% at 30,20, 16% at 45 degrees about y, 30% along the diagonal.
+    for (az, el) in [(30.0, 20.0), (45.0, 0.0), (45.0, 35.264)] {
+        let cam = Camera::orbit(&vol.info, az, el, 1.0, None, size, size);
+        let want = centre(&reference::render(&vol, &ctf, &cam, &reference::ReferenceOptions::default()));
+        let with = |emission| centre(&render(&fv, &cam, &SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() }, None).unwrap().to_rgb());
+        let (voxel, chord) = (with(Emission::Voxel) / want, with(Emission::Chord) / want);
+        let d = cam.forward.abs();
+        let l = 1.0 / d.x.max(d.y).max(d.z);
+        let sigma = ctf.sigma(1.0);
+        let excess = l * (1.0 - (-sigma).exp()) / (1.0 - (-sigma * l).exp());
+        assert!(want > 0.99, "{az},{el}: the cube is all but opaque at the centre ({want})");
+        assert!((voxel / excess - 1.0).abs() < 0.015, "{az},{el}: paper's emission {voxel:.4} of the reference, the layer model says {excess:.4}");
+        assert!(excess > 1.08, "{az},{el}: {excess}");
+        assert!((chord - 1.0).abs() < 0.012, "{az},{el}: chord emission {chord:.4} of the reference");
+    }
 }

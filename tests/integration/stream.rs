@@ -6,7 +6,7 @@ use crate::util::*;
 use freevoxel::model::directions::{Lookup, Set};
 use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::render::camera::Camera;
-use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
+use freevoxel::render::freevoxel::{render, Attenuation, Emission, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::lod::LodOptions;
 use freevoxel::render::partition::{Assignment, Distribution, Part};
@@ -48,10 +48,13 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
     // Stored directions, and refined attenuation (its fields are swept before any splat, cell
     // by cell in a fixed order, and it reads no direction plane).
     let refined = SplatOptions { attenuation: Attenuation::Refined, ..lit() };
+    // Chord emission: a gain per block from its own extinction and ray.
+    let chord = SplatOptions { emission: Emission::Chord, lighting: Lighting::default(), ..refined.clone() };
     for (f, cam, splat) in [
         (&f, Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), lit()),
         (&f, Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
         (&f, Camera::orbit(&vol.info, -35.0, 12.0, 1.4, Some(40.0), 64, 48), refined),
+        (&f, Camera::orbit(&vol.info, 35.0, -22.0, 1.2, Some(40.0), 64, 48), chord),
         (&f3, Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
     ] {
         let mut reference = None;
@@ -95,13 +98,14 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
         inside,
     ];
     let mut fast_blocks = 0;
-    for cam in &views {
+    // Both emissions (chord: a gain per block, the ray's own under perspective).
+    for (cam, emission) in views.iter().flat_map(|c| [(c, Emission::Voxel), (c, Emission::Chord)]) {
         for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01)] {
-            let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };
+            let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };
             let cache = BrickCache::new(f.clone(), 1 << 30);
             let (fast, fs) = render_stream(&cache, cam, &opts).unwrap();
             let (general, gs) = render_stream(&cache, cam, &StreamOptions { general_path: true, ..opts.clone() }).unwrap();
-            assert!(fast == general, "lod {lod_pixels} occlusion {occlusion}: the fast path changed the image");
+            assert!(fast == general, "{emission:?} lod {lod_pixels} occlusion {occlusion}: the fast path changed the image");
             assert_eq!((fs.blocks_splatted, fs.blocks_occluded), (gs.blocks_splatted, gs.blocks_occluded));
             fast_blocks += fs.blocks_splatted;
         }
@@ -430,13 +434,15 @@ fn refined_attenuation_from_the_file_matches_the_in_memory_one() {
     let (_d, f, vol) = packed(40, Quant::U16, 8);
     let (fv, _) = build(&vol, &smooth_tf(0.3));
     let cam = Camera::orbit(&vol.info, 28.0, 17.0, 1.0, None, 80, 80);
-    let splat = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
-    let mem = render(&fv, &cam, &splat, None).unwrap().to_rgb();
-    let cache = BrickCache::new(f.clone(), 1 << 30);
-    let opts = StreamOptions { splat, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
-    let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
-    let p = psnr(&mem, &film.to_rgb());
-    assert!(p > 50.0, "{p:.1} dB");
+    for emission in [Emission::Voxel, Emission::Chord] {
+        let splat = SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() };
+        let mem = render(&fv, &cam, &splat, None).unwrap().to_rgb();
+        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let opts = StreamOptions { splat, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
+        let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
+        let p = psnr(&mem, &film.to_rgb());
+        assert!(p > 50.0, "{emission:?}: {p:.1} dB");
+    }
 }
 
 #[test]

@@ -263,6 +263,17 @@ pub enum DirectionsArg {
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EmissionArg {
+    /// The paper's: each voxel's opacity over one voxel edge, for every view.
+    Voxel,
+    /// Each voxel's opacity over its step along the true ray (refined and oracle attenuation):
+    /// exact for a uniform medium seen through the faces across the view's dominant axis,
+    /// where the paper's is too bright off the axes (9% at 30,20 for opacity 0.6 a voxel),
+    /// darker through the other faces.
+    Chord,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum DtypeArg {
     U8,
     U16,
@@ -488,6 +499,10 @@ pub struct RenderArgs {
     /// splatting's own error).
     #[arg(long)]
     pub exact_footprints: bool,
+    /// A block's emission for attenuation along true rays (refined and oracle): its opacity
+    /// over one voxel edge (voxel, the paper's), or over its step along the ray (chord).
+    #[arg(long, value_enum, default_value_t = EmissionArg::Voxel)]
+    pub emission: EmissionArg,
     /// Volume input, splatting methods: transfer-function samples per axis over each voxel's
     /// box, as `fvtool pack --classify-samples` (default 2; a .fv file keeps its pack's).
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
@@ -554,6 +569,7 @@ pub struct RenderJob {
     pub repeat: Option<usize>,
     pub kernel_sigma: f64,
     pub exact_footprints: bool,
+    pub emission: freevoxel::render::freevoxel::Emission,
     pub classify_samples: usize,
     pub step: f64,
     pub float_out: Option<PathBuf>,
@@ -732,6 +748,10 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         repeat: a.repeat,
         kernel_sigma: a.kernel_sigma,
         exact_footprints: a.exact_footprints,
+        emission: match a.emission {
+            EmissionArg::Chord => freevoxel::render::freevoxel::Emission::Chord,
+            EmissionArg::Voxel => freevoxel::render::freevoxel::Emission::Voxel,
+        },
         classify_samples: a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from),
         step: a.step,
         float_out: a.float_out.clone(),
@@ -782,6 +802,7 @@ impl RenderJob {
             lighting: self.lighting.clone(),
             threads: self.threads,
             exact_shapes: self.exact_footprints,
+            emission: self.emission,
         }
     }
 }
