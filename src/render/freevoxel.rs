@@ -82,6 +82,51 @@ pub enum Emission {
     /// gain of a voxel of its mean extinction: its depths, read from the coarser field, already
     /// hold its voxels' shading of each other.
     Chord,
+    /// The light of a block leaves through its three faces toward the viewer: each face's
+    /// share (its projected area) with the transmittance from its centre (three depths a
+    /// block, sampled from the refined field or marched by the oracle), and the block's
+    /// opacity over its mean chord `V / P` (`P` its projected area), scaled by `P / s^2`.
+    /// With exact depths, an opaque uniform medium comes out exact through any face and a
+    /// translucent one within 2% through the faces across the dominant axis (the layer model
+    /// of [`Emission`]); the oracle's depths, marched through trilinear extinction, blur sharp
+    /// faces by half a voxel. A diagnostic of the oracle (`--method oracle`) alone: depths
+    /// sampled between the refined field's cells blur shadow edges, and cost bonsai 3 dB
+    /// against the paper's emission where the oracle's marched ones gain 4 (see BENCHMARKS).
+    Faces,
+}
+
+/// [`Emission::Faces`] for a block at index point `centre` of `scale` voxels, looking along
+/// unit index direction `view` (`step`: one step of the block's field along it) and unit
+/// world direction `toward`: the optical depth standing for the block's transmittance (that
+/// of its faces' mean transmittance) and its level-0 voxel's projected area (world), from
+/// `depth_ahead(p)`, a depth counted from half a step ahead of `p` (as the oracle marches).
+pub fn front_faces(info: &VolumeInfo, centre: DVec3, scale: f64, view: DVec3, step: DVec3, toward: DVec3, depth_ahead: impl Fn(DVec3) -> f64) -> Option<(f64, f64)> {
+    let volume = info.spacing[0] * info.spacing[1] * info.spacing[2];
+    let (mut projected, mut light) = (0.0, 0.0);
+    for f in 0..3 {
+        let area = volume / info.spacing[f] * toward[f].abs();
+        if area <= 0.0 {
+            continue;
+        }
+        let mut y = centre;
+        y[f] += 0.5 * scale * view[f].signum();
+        projected += area;
+        light += area * (-depth_ahead(y - step * 0.5)).exp();
+    }
+    (projected > 0.0).then(|| (-(light / projected).ln(), projected))
+}
+
+/// [`Emission::Faces`]' factor on the stored emission (`c (1 - exp(-sigma s))` a voxel) of a
+/// block of (mean) extinction `sigma`, voxels of edge `edge` and projected area `projected`:
+/// `(P / s^2) (1 - exp(-sigma V / P)) / (1 - exp(-sigma s))`.
+#[inline]
+pub fn face_gain(sigma: f64, edge: f64, projected: f64) -> f64 {
+    let x = sigma * edge;
+    if x.is_nan() || x <= 0.0 {
+        return 1.0;
+    }
+    let chord = edge * edge * edge / projected;
+    projected / (edge * edge) * (-sigma * chord).exp_m1() / (-x).exp_m1()
 }
 
 /// The factor [`Emission::Chord`] applies to the stored emission of a block of extinction
@@ -91,7 +136,7 @@ pub enum Emission {
 #[inline]
 pub fn chord_gain(sigma: f64, edge: f64, step: f64) -> f64 {
     let x = sigma * edge;
-    if !(x > 0.0) {
+    if x.is_nan() || x <= 0.0 {
         return 1.0;
     }
     edge / step * (-sigma * step).exp_m1() / (-x).exp_m1()
@@ -536,6 +581,9 @@ impl<'a> FrameContext<'a> {
         if !(opts.kernel_sigma.is_finite() && opts.kernel_sigma > 0.0) {
             return Err(RenderError::Invalid(format!("kernel sigma {}", opts.kernel_sigma)));
         }
+        if opts.emission == Emission::Faces && opts.attenuation != Attenuation::Oracle {
+            return Err(RenderError::Invalid("faces emission needs the oracle's marched depths (--method oracle)".into()));
+        }
         let inside = eye_inside(info, camera);
         let lookup = match opts.attenuation {
             Attenuation::Lattice(l) => l,
@@ -853,6 +901,17 @@ impl<'a> FrameContext<'a> {
                 march(b.centre, view_dir, max_len)
             }
         };
+        // Faces: the light leaves through the three faces toward the viewer, each with the
+        // transmittance from its centre.
+        let faces = match oracle {
+            Some(march) if self.opts.emission == Emission::Faces => {
+                let step = view_dir / view_dir.x.abs().max(view_dir.y.abs()).max(view_dir.z.abs()) * b.scale;
+                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { z };
+                front_faces(info, b.centre, b.scale, view_dir, step, cam.toward_viewer(centre).normalize(), |p| march(p, view_dir, max_len))
+            }
+            _ => None,
+        };
+        let tau_view = faces.map_or(tau_view, |(t, _)| t);
         let edge = self.edge * b.scale;
         let cross = edge * edge;
         let kernel = match (screen_kernel, rect) {
@@ -883,7 +942,10 @@ impl<'a> FrameContext<'a> {
         } else {
             b.colour
         };
-        let gain = self.emission_gain(b.sigma, centre);
+        let gain = match faces {
+            Some((_, projected)) => face_gain(b.sigma, self.edge, projected),
+            None => self.emission_gain(b.sigma, centre),
+        };
         Some(VoxelSplat { kernel, colour, alpha: b.alpha, gain, tau_view, depth: z })
     }
 

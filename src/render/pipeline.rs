@@ -435,7 +435,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 let e = voxels.emission(i);
                                 let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
                                 let sigma = voxels.sigma(i) as f64;
-                                let k = (-tau).exp() * level.gain(&ctx, sigma, world);
+                                let k = (-tau).exp() * level.gain(ctx, sigma, world);
                                 let c = [colour[0] * k, colour[1] * k, colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
                                     continue;

@@ -446,5 +446,16 @@ fn chord_emission_renders_a_dense_uniform_cube_as_the_ray_caster_does_off_the_ax
         assert!((voxel / excess - 1.0).abs() < 0.015, "{az},{el}: paper's emission {voxel:.4} of the reference, the layer model says {excess:.4}");
         assert!(excess > 1.08, "{az},{el}: {excess}");
         assert!((chord - 1.0).abs() < 0.012, "{az},{el}: chord emission {chord:.4} of the reference");
+        // The oracle's faces diagnostic: each front face's light with its own marched depth
+        // (off the lattice: along it the faces' marched rays meet voxel boundaries head on, and
+        // it is over by up to 9% at 45,0 and along the diagonal).
+        if (az, el) == (30.0, 20.0) {
+            let faces = centre(&render(&fv, &cam, &SplatOptions { attenuation: Attenuation::Oracle, emission: Emission::Faces, ..SplatOptions::default() }, None).unwrap().to_rgb()) / want;
+            assert!((faces - 1.0).abs() < 0.012, "{az},{el}: faces emission {faces:.4} of the reference");
+        }
     }
+    // Faces needs marched depths.
+    let cam = Camera::orbit(&vol.info, 30.0, 20.0, 1.0, None, 16, 16);
+    let err = render(&fv, &cam, &SplatOptions { attenuation: Attenuation::Refined, emission: Emission::Faces, ..SplatOptions::default() }, None).unwrap_err();
+    assert!(err.to_string().contains("--method oracle"), "{err}");
 }
