@@ -8,7 +8,9 @@
 //! cube of edge `s = V^(1/3)`, so `alpha_v = 1 - exp(-sigma_v s)` and its footprint integrates
 //! to `s^2` (for cubic voxels exactly DESIGN 2). This keeps the thin-medium limit exact
 //! (`sigma V` per voxel, whatever the view), is continuous in the view direction, and is the
-//! same for every view, so a packed file can store it.
+//! same for every view, so a packed file can store it. For dense media off the axes that
+//! emission does not match the true-ray depths' steps: [`Emission`] gives the measured bias
+//! and the chord alternative.
 
 use super::camera::Camera;
 use super::light::Lighting;
