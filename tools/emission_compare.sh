@@ -1,7 +1,7 @@
 #!/bin/bash
-# Paper's (voxel) against chord emission at level 0 and coarser, against the reference ray
-# caster: PSNR, mean FLIP and the image's total light over the reference's (energy), as a
-# Markdown table (BENCHMARKS.md, "Emission off the axes").
+# The paper's (voxel) emission against chord and facing, at level 0 and coarser, against the
+# reference ray caster: PSNR, mean FLIP and the image's total light over the reference's
+# (energy), as a Markdown table (BENCHMARKS.md, "Emission off the axes").
 #
 # usage: tools/emission_compare.sh OUT_DIR NAME VOLUME TF FILE.fv [SPEC...]
 #   SPEC is SIZE,AZIMUTH,ELEVATION,o|p,LOD_PIXELS (default: the views of BENCHMARKS.md)
@@ -24,15 +24,15 @@ def total(p):
 print('%.3f' % (total(sys.argv[1]) / total(sys.argv[2])))
 PY
 }
-echo "| volume | view | size | lod-pixels | voxel PSNR | chord PSNR | voxel energy | chord energy | voxel FLIP | chord FLIP |"
-echo "|---|---|---|---|---|---|---|---|---|---|"
+echo "| volume | view | size | lod-pixels | PSNR voxel | chord | facing | energy voxel | chord | facing | FLIP voxel | chord | facing |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for spec in "${SPECS[@]}"; do
   IFS=, read -r size az el proj lp <<<"$spec"
   P=(); [ "$proj" = p ] && P=(--perspective)
   ref="$OUT/ref-$NAME-$size-$az-$el-$proj.pfm"
   [ -f "$ref" ] || "$F" render "$SRC" --tf "$TF" --method reference --size "$size" --azimuth "$az" --elevation "$el" "${P[@]}" -o "$ref" 2>/dev/null
   ps=""; es=""; fl=""
-  for em in voxel chord; do
+  for em in voxel chord facing; do
     img="$OUT/$NAME-$spec-$em.pfm"
     "$F" render "$FV" --size "$size" --azimuth "$az" --elevation "$el" "${P[@]}" --lod-pixels "$lp" --emission $em -o "$OUT/x.png" --float-out "$img" 2>/dev/null
     c=$("$F" compare "$img" "$ref" 2>&1 | tr '\n' ' ')

@@ -95,6 +95,68 @@ pub enum Emission {
     /// sampled between the refined field's cells blur shadow edges, and cost bonsai 3 dB
     /// against the paper's emission where the oracle's marched ones gain 4 (see BENCHMARKS).
     Faces,
+    /// The layer model's exact emission for the faces the block's surface faces, held at the
+    /// paper's: the light of a surface with unit normal `n` leaves by the faces of its voxels'
+    /// staircase, those across axis `f` a share `w_f = |n_f| |d_f|` of its projected area.
+    /// Through faces across `f`, whose layers are `l_f = s_f / |d_f|` apart along the ray, a
+    /// uniform medium is exact for `E_f = (s / l_f) (1 - exp(-sigma l_f)) exp(sigma (l_f - l)
+    /// / 2)` (`l` the dominant axis's step, so `E_a` is chord's). `E_f` grows with `l_f`, past
+    /// the paper's `1 - exp(-sigma s)` off the dominant axis, and there it overshoots on thin
+    /// structures (bonsai at 90,20: -2.3 dB), so each face takes `min(E_f, paper's)`. The gain
+    /// is the `w_f`-weighted mean of `min(E_f / (1 - exp(-sigma s)), 1)`; chord's where the
+    /// block is flat (zero normal). It reads the blocks' normals.
+    Facing,
+}
+
+/// The true ray of a block toward the viewer, as the emission gains use it.
+#[derive(Clone, Copy, Debug)]
+pub struct RayGeometry {
+    /// Unit world direction toward the viewer.
+    pub toward: DVec3,
+    /// The dominant index axis (the refined sweep's slice axis).
+    pub axis: usize,
+    /// World length of one step of it (one voxel along the axis).
+    pub step: f64,
+    /// Per axis, the world length along the ray between planes of voxels across it (infinite
+    /// where the ray runs along them).
+    pub layers: [f64; 3],
+}
+
+impl RayGeometry {
+    /// Along world direction `w` (any length), for voxel spacing `spacing`.
+    #[inline]
+    pub fn along(spacing: [f64; 3], w: DVec3) -> RayGeometry {
+        let r = [w.x.abs() / spacing[0], w.y.abs() / spacing[1], w.z.abs() / spacing[2]];
+        let axis = if r[0] >= r[1] && r[0] >= r[2] { 0 } else if r[1] >= r[2] { 1 } else { 2 };
+        let len = w.length();
+        RayGeometry { toward: w / len, axis, step: len / r[axis], layers: r.map(|r| len / r) }
+    }
+}
+
+/// The factor `emission` ([`Emission::Chord`] or [`Emission::Facing`]; 1 for the others)
+/// applies to the stored emission of a block of (mean) extinction `sigma` and unit normal
+/// `normal` (world; zero if flat), voxels of edge `edge`, seen along `ray`.
+#[inline]
+pub fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometry, normal: impl FnOnce() -> DVec3) -> f64 {
+    match emission {
+        Emission::Voxel | Emission::Faces => 1.0,
+        Emission::Chord => chord_gain(sigma, edge, ray.step),
+        Emission::Facing => {
+            let (n, t) = (normal(), ray.toward);
+            let w = [n.x.abs() * t.x.abs(), n.y.abs() * t.y.abs(), n.z.abs() * t.z.abs()];
+            let sum = w[0] + w[1] + w[2];
+            if !(sum > 0.0) {
+                return chord_gain(sigma, edge, ray.step);
+            }
+            let mut g = 0.0;
+            for f in 0..3 {
+                if w[f] > 0.0 {
+                    g += w[f] * layer_gain(sigma, edge, ray.layers[f], ray.step).min(1.0);
+                }
+            }
+            g / sum
+        }
+    }
 }
 
 /// [`Emission::Faces`] for a block at index point `centre` of `scale` voxels, looking along
@@ -144,13 +206,26 @@ pub fn chord_gain(sigma: f64, edge: f64, step: f64) -> f64 {
     edge / step * (-sigma * step).exp_m1() / (-x).exp_m1()
 }
 
+/// `E_f / (1 - exp(-sigma s))` of [`Emission::Facing`]: the layer model's exact emission
+/// through faces whose layers lie `layer` apart along the ray (`step` the dominant axis's),
+/// for voxels of edge `edge` and extinction `sigma`; [`chord_gain`] when `layer == step`.
+#[inline]
+pub fn layer_gain(sigma: f64, edge: f64, layer: f64, step: f64) -> f64 {
+    let x = sigma * edge;
+    if x.is_nan() || x <= 0.0 {
+        return 1.0;
+    }
+    if layer.is_infinite() {
+        return f64::INFINITY;
+    }
+    edge / layer * (-sigma * layer).exp_m1() / (-x).exp_m1() * (0.5 * sigma * (layer - step)).exp()
+}
+
 /// The world length of a true-ray step (one voxel of its dominant index axis) along world
 /// direction `w`, for a volume of voxel spacing `spacing`.
 #[inline]
 pub fn ray_step_length(spacing: [f64; 3], w: DVec3) -> f64 {
-    let r = [w.x.abs() / spacing[0], w.y.abs() / spacing[1], w.z.abs() / spacing[2]];
-    let m = r[0].max(r[1]).max(r[2]);
-    w.length() / m
+    RayGeometry::along(spacing, w).step
 }
 
 /// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
@@ -305,20 +380,20 @@ pub struct FastLevel {
     cross: f64,
     /// The footprint shape when it is the same for every block (orthographic).
     shape: Option<Shape>,
-    /// [`Emission::Chord`]: the true-ray step when it is the same for every block
-    /// (orthographic); None for [`Emission::Voxel`].
-    chord: Option<Option<f64>>,
+    /// The emission gain's mode ([`FrameContext::gain_mode`]) and, when the same for every
+    /// block (orthographic), the ray it looks along.
+    gain: (Emission, Option<RayGeometry>),
 }
 
 impl FastLevel {
-    /// The emission gain of a block with extinction `sigma` at world point `centre`, as
-    /// [`FrameContext::emission_gain`] gives it.
+    /// The emission gain of a block with extinction `sigma` and normal `normal()` at world
+    /// point `centre`, as [`FrameContext::emission_gain`] gives it.
     #[inline]
-    pub fn gain(&self, ctx: &FrameContext, sigma: f64, centre: DVec3) -> f64 {
-        match self.chord {
-            None => 1.0,
-            Some(Some(step)) => chord_gain(sigma, ctx.edge, step),
-            Some(None) => chord_gain(sigma, ctx.edge, ray_step_length(ctx.info.spacing, ctx.camera.toward_viewer(centre))),
+    pub fn gain(&self, ctx: &FrameContext, sigma: f64, centre: DVec3, normal: impl FnOnce() -> DVec3) -> f64 {
+        match self.gain {
+            (Emission::Voxel, _) => 1.0,
+            (mode, Some(ray)) => emission_gain(mode, sigma, ctx.edge, &ray, normal),
+            (mode, None) => emission_gain(mode, sigma, ctx.edge, &ctx.ray_at(centre), normal),
         }
     }
 }
@@ -712,20 +787,29 @@ impl<'a> FrameContext<'a> {
         Some(BlockField { data: &level.data, dims: level.dims })
     }
 
-    /// Whether blocks' emission takes [`chord_gain`] ([`Emission::Chord`], with attenuation
-    /// along true rays).
-    fn chords(&self) -> bool {
-        self.opts.emission == Emission::Chord && matches!(self.opts.attenuation, Attenuation::Refined | Attenuation::Oracle)
+    /// The emission whose gain blocks take: the chosen one with attenuation along true rays,
+    /// the paper's ([`Emission::Voxel`], no gain) with stored directions.
+    pub fn gain_mode(&self) -> Emission {
+        match (self.opts.emission, self.opts.attenuation) {
+            (Emission::Chord | Emission::Facing, Attenuation::Refined | Attenuation::Oracle) => self.opts.emission,
+            _ => Emission::Voxel,
+        }
     }
 
-    /// The factor on the stored emission of a block with (mean) extinction `sigma` at world
-    /// point `centre` ([`Emission`]).
+    /// The true ray toward the viewer of a block at world point `centre`.
     #[inline]
-    pub fn emission_gain(&self, sigma: f64, centre: DVec3) -> f64 {
-        if !self.chords() {
-            return 1.0;
+    pub fn ray_at(&self, centre: DVec3) -> RayGeometry {
+        RayGeometry::along(self.info.spacing, self.camera.toward_viewer(centre))
+    }
+
+    /// The factor on the stored emission of a block with (mean) extinction `sigma` and unit
+    /// normal `normal` at world point `centre` ([`Emission`]).
+    #[inline]
+    pub fn emission_gain(&self, sigma: f64, centre: DVec3, normal: DVec3) -> f64 {
+        match self.gain_mode() {
+            Emission::Voxel | Emission::Faces => 1.0,
+            mode => emission_gain(mode, sigma, self.edge, &self.ray_at(centre), || normal),
         }
-        chord_gain(sigma, self.edge, ray_step_length(self.info.spacing, self.camera.toward_viewer(centre)))
     }
 
     /// What every block of `scale` voxels shares on the fast path: refined attenuation with
@@ -742,8 +826,8 @@ impl<'a> FrameContext<'a> {
         if shape.is_none() && !self.camera.is_perspective() {
             return None;
         }
-        let chord = self.chords().then(|| (!self.camera.is_perspective()).then(|| ray_step_length(self.info.spacing, -self.camera.forward)));
-        Some(FastLevel { v, reach: CUTOFF * v[0].max(v[1]).max(v[2]).sqrt(), cross: edge * edge, shape, chord })
+        let fixed = (!self.camera.is_perspective()).then(|| RayGeometry::along(self.info.spacing, -self.camera.forward));
+        Some(FastLevel { v, reach: CUTOFF * v[0].max(v[1]).max(v[2]).sqrt(), cross: edge * edge, shape, gain: (self.gain_mode(), fixed) })
     }
 
     /// A block of `level`'s at world point `centre`, as [`FrameContext::prepare_block`] would
@@ -946,7 +1030,7 @@ impl<'a> FrameContext<'a> {
         };
         let gain = match faces {
             Some((_, projected)) => face_gain(b.sigma, self.edge, projected),
-            None => self.emission_gain(b.sigma, centre),
+            None => self.emission_gain(b.sigma, centre, b.normal),
         };
         Some(VoxelSplat { kernel, colour, alpha: b.alpha, gain, tau_view, depth: z })
     }
@@ -1161,6 +1245,42 @@ mod tests {
                 let want = (edge / l) * (1.0 - (-sigma * l).exp()) / (1.0 - (-sigma * edge).exp());
                 assert!((g - want).abs() < 1e-12 && g < 1.0, "{g} vs {want}");
             }
+        }
+    }
+
+    #[test]
+    fn the_facing_gain_is_chord_s_through_the_dominant_faces_and_none_through_the_others() {
+        let spacing = [1.0; 3];
+        // Toward the viewer mostly along z: z dominant.
+        let ray = RayGeometry::along(spacing, DVec3::new(0.5, 0.3, 0.8));
+        assert_eq!(ray.axis, 2);
+        assert!((ray.toward.length() - 1.0).abs() < 1e-12 && (ray.step - DVec3::new(0.5, 0.3, 0.8).length() / 0.8).abs() < 1e-12);
+        // Dense (sigma s = 2): across x the layer model's value passes the paper's.
+        let (sigma, edge) = (2.0, 1.0);
+        let chord = emission_gain(Emission::Chord, sigma, edge, &ray, || DVec3::ZERO);
+        assert!(chord < 0.97 && chord == chord_gain(sigma, edge, ray.step));
+        let facing = |n: DVec3| emission_gain(Emission::Facing, sigma, edge, &ray, || n);
+        assert!((facing(DVec3::Z) - chord).abs() < 1e-15);
+        assert!((facing(-DVec3::Z) - chord).abs() < 1e-15);
+        assert_eq!(facing(DVec3::ZERO), chord);
+        // Across x the layers lie 1.6 steps apart: the layer model's value is over the
+        // paper's, which it keeps; thinner, it is under it, and taken.
+        assert!(layer_gain(sigma, edge, ray.layers[0], ray.step) > 1.0);
+        let thin = layer_gain(0.9, edge, ray.layers[0], ray.step);
+        assert!(thin < 1.0 && (emission_gain(Emission::Facing, 0.9, edge, &ray, || DVec3::X) - thin).abs() < 1e-15);
+        assert_eq!(facing(DVec3::X), 1.0);
+        // Half the projected staircase across z: halfway.
+        let n = DVec3::new(0.8 / 0.5, 0.0, 1.0).normalize();
+        assert!((facing(n) - (1.0 + chord) / 2.0).abs() < 1e-12);
+        // A tie (45 degrees about y): both faces are the dominant axis's.
+        let tie = RayGeometry::along(spacing, DVec3::new(1.0, 0.0, 1.0));
+        let chord = chord_gain(sigma, edge, tie.step);
+        for n in [DVec3::X, DVec3::Z, DVec3::new(1.0, 0.0, 1.0).normalize()] {
+            assert!((emission_gain(Emission::Facing, sigma, edge, &tie, || n) - chord).abs() < 1e-12);
+        }
+        assert_eq!(layer_gain(sigma, edge, f64::INFINITY, 1.0), f64::INFINITY);
+        for mode in [Emission::Voxel, Emission::Faces] {
+            assert_eq!(emission_gain(mode, sigma, edge, &ray, || DVec3::Z), 1.0);
         }
     }
 

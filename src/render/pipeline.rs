@@ -9,7 +9,7 @@
 //! brick.
 
 use super::camera::Camera;
-use super::freevoxel::{tile_of, Block, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION, SHAPE_TILE};
+use super::freevoxel::{tile_of, Block, Emission, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION, SHAPE_TILE};
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, splat_footprint, Film, Shape};
@@ -309,6 +309,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let (tx, rx) = crossbeam_channel::bounded::<Loaded>(2 * workers);
     let perspective = camera.is_perspective();
     let lit = opts.splat.lighting.is_lit();
+    // Facing emission reads the blocks' normals, lit or not.
+    let facing = ctx.gain_mode() == Emission::Facing;
     let spare_films = Mutex::new(std::mem::take(&mut spare.films));
     let films: Vec<Film> = std::thread::scope(|s| {
         for _ in 0..loaders {
@@ -435,7 +437,10 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 let e = voxels.emission(i);
                                 let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
                                 let sigma = voxels.sigma(i) as f64;
-                                let k = (-tau).exp() * level.gain(ctx, sigma, world);
+                                let k = (-tau).exp() * level.gain(ctx, sigma, world, || {
+                                    let n = voxels.normal(i);
+                                    DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64)
+                                });
                                 let c = [colour[0] * k, colour[1] * k, colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
                                     continue;
@@ -498,7 +503,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 occluded_blocks += 1;
                                 continue;
                             }
-                            let nn = if lit { voxels.normal(i) } else { [0.0; 3] };
+                            let nn = if lit || facing { voxels.normal(i) } else { [0.0; 3] };
                             let block = Block {
                                 centre,
                                 scale,

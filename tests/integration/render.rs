@@ -446,6 +446,9 @@ fn chord_emission_renders_a_dense_uniform_cube_as_the_ray_caster_does_off_the_ax
         assert!((voxel / excess - 1.0).abs() < 0.015, "{az},{el}: paper's emission {voxel:.4} of the reference, the layer model says {excess:.4}");
         assert!(excess > 1.08, "{az},{el}: {excess}");
         assert!((chord - 1.0).abs() < 0.012, "{az},{el}: chord emission {chord:.4} of the reference");
+        // Facing: chord where the cube's faces (and its flat inside) face the dominant axis.
+        let facing = with(Emission::Facing) / want;
+        assert!((facing - 1.0).abs() < 0.012, "{az},{el}: facing emission {facing:.4} of the reference");
         // The oracle's faces diagnostic: each front face's light with its own marched depth
         // (off the lattice: along it the faces' marched rays meet voxel boundaries head on, and
         // it is over by up to 9% at 45,0 and along the diagonal).

@@ -50,11 +50,14 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
     let refined = SplatOptions { attenuation: Attenuation::Refined, ..lit() };
     // Chord emission: a gain per block from its own extinction and ray.
     let chord = SplatOptions { emission: Emission::Chord, lighting: Lighting::default(), ..refined.clone() };
+    // Facing, lit: the normals read for the gain and the shading.
+    let facing = SplatOptions { emission: Emission::Facing, ..refined.clone() };
     for (f, cam, splat) in [
         (&f, Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), lit()),
         (&f, Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
         (&f, Camera::orbit(&vol.info, -35.0, 12.0, 1.4, Some(40.0), 64, 48), refined),
         (&f, Camera::orbit(&vol.info, 35.0, -22.0, 1.2, Some(40.0), 64, 48), chord),
+        (&f, Camera::orbit(&vol.info, 62.0, 38.0, 1.0, None, 64, 64), facing),
         (&f3, Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48), lit()),
     ] {
         let mut reference = None;
@@ -99,7 +102,7 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
     ];
     let mut fast_blocks = 0;
     // Both emissions (chord: a gain per block, the ray's own under perspective).
-    for (cam, emission) in views.iter().flat_map(|c| [(c, Emission::Voxel), (c, Emission::Chord)]) {
+    for (cam, emission) in views.iter().flat_map(|c| [(c, Emission::Voxel), (c, Emission::Chord), (c, Emission::Facing)]) {
         for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01)] {
             let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };
             let cache = BrickCache::new(f.clone(), 1 << 30);
@@ -434,7 +437,7 @@ fn refined_attenuation_from_the_file_matches_the_in_memory_one() {
     let (_d, f, vol) = packed(40, Quant::U16, 8);
     let (fv, _) = build(&vol, &smooth_tf(0.3));
     let cam = Camera::orbit(&vol.info, 28.0, 17.0, 1.0, None, 80, 80);
-    for emission in [Emission::Voxel, Emission::Chord] {
+    for emission in [Emission::Voxel, Emission::Chord, Emission::Facing] {
         let splat = SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() };
         let mem = render(&fv, &cam, &splat, None).unwrap().to_rgb();
         let cache = BrickCache::new(f.clone(), 1 << 30);

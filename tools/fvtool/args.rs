@@ -271,6 +271,9 @@ pub enum EmissionArg {
     /// where the paper's is too bright off the axes (9% at 30,20 for opacity 0.6 a voxel),
     /// darker through the other faces.
     Chord,
+    /// Chord where the block's surface (its normal) faces the view's dominant axis, the
+    /// paper's elsewhere (refined and oracle attenuation).
+    Facing,
     /// The light leaves through the three faces toward the viewer, each with the
     /// transmittance from its centre, marched (`--method oracle` only, a diagnostic): exact
     /// for opaque media through any face.
@@ -504,8 +507,9 @@ pub struct RenderArgs {
     #[arg(long)]
     pub exact_footprints: bool,
     /// A block's emission for attenuation along true rays (refined and oracle): its opacity
-    /// over one voxel edge (voxel, the paper's), over its step along the ray (chord), or its
-    /// light through its three front faces (faces: the oracle's diagnostic).
+    /// over one voxel edge (voxel, the paper's), over its step along the ray (chord), chord
+    /// where its surface faces the view's dominant axis (facing), or its light through its
+    /// three front faces (faces: the oracle's diagnostic).
     #[arg(long, value_enum, default_value_t = EmissionArg::Voxel)]
     pub emission: EmissionArg,
     /// Volume input, splatting methods: transfer-function samples per axis over each voxel's
@@ -757,6 +761,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
             EmissionArg::Chord => freevoxel::render::freevoxel::Emission::Chord,
             EmissionArg::Voxel => freevoxel::render::freevoxel::Emission::Voxel,
             EmissionArg::Faces => freevoxel::render::freevoxel::Emission::Faces,
+            EmissionArg::Facing => freevoxel::render::freevoxel::Emission::Facing,
         },
         classify_samples: a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from),
         step: a.step,
