@@ -145,13 +145,13 @@ pub fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometr
             let (n, t) = (normal(), ray.toward);
             let w = [n.x.abs() * t.x.abs(), n.y.abs() * t.y.abs(), n.z.abs() * t.z.abs()];
             let sum = w[0] + w[1] + w[2];
-            if !(sum > 0.0) {
+            if sum.is_nan() || sum <= 0.0 {
                 return chord_gain(sigma, edge, ray.step);
             }
             let mut g = 0.0;
-            for f in 0..3 {
-                if w[f] > 0.0 {
-                    g += w[f] * layer_gain(sigma, edge, ray.layers[f], ray.step).min(1.0);
+            for (&w, &layer) in w.iter().zip(&ray.layers) {
+                if w > 0.0 {
+                    g += w * layer_gain(sigma, edge, layer, ray.step).min(1.0);
                 }
             }
             g / sum
