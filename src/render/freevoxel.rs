@@ -10,7 +10,7 @@
 //! (`sigma V` per voxel, whatever the view), is continuous in the view direction, and is the
 //! same for every view, so a packed file can store it. For dense media off the axes that
 //! emission does not match the true-ray depths' steps: [`Emission`] gives the measured bias
-//! and the chord alternative.
+//! and the chord and facing alternatives.
 
 use super::camera::Camera;
 use super::light::Lighting;
