@@ -102,9 +102,10 @@ pub enum Emission {
     /// uniform medium is exact for `E_f = (s / l_f) (1 - exp(-sigma l_f)) exp(sigma (l_f - l)
     /// / 2)` (`l` the dominant axis's step, so `E_a` is chord's). `E_f` grows with `l_f`, past
     /// the paper's `1 - exp(-sigma s)` off the dominant axis, and there it overshoots on thin
-    /// structures (bonsai at 90,20: -2.3 dB), so each face takes `min(E_f, paper's)`. The gain
-    /// is the `w_f`-weighted mean of `min(E_f / (1 - exp(-sigma s)), 1)`; chord's where the
-    /// block is flat (zero normal). It reads the blocks' normals.
+    /// structures (bonsai at 90,20: -2.3 dB), so each face but the dominant axis's takes
+    /// `min(E_f, paper's)`. The gain is the `w_f`-weighted mean of `E_a / (1 - exp(-sigma s))`
+    /// and the others' `min(E_f / (1 - exp(-sigma s)), 1)`; chord's where the block is flat
+    /// (zero normal). It reads the blocks' normals.
     Facing,
 }
 
@@ -149,9 +150,10 @@ pub fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometr
                 return chord_gain(sigma, edge, ray.step);
             }
             let mut g = 0.0;
-            for (&w, &layer) in w.iter().zip(&ray.layers) {
+            for (f, (&w, &layer)) in w.iter().zip(&ray.layers).enumerate() {
                 if w > 0.0 {
-                    g += w * layer_gain(sigma, edge, layer, ray.step).min(1.0);
+                    let gain = layer_gain(sigma, edge, layer, ray.step);
+                    g += w * if f == ray.axis { gain } else { gain.min(1.0) };
                 }
             }
             g / sum
@@ -1279,6 +1281,13 @@ mod tests {
             assert!((emission_gain(Emission::Facing, sigma, edge, &tie, || n) - chord).abs() < 1e-12);
         }
         assert_eq!(layer_gain(sigma, edge, f64::INFINITY, 1.0), f64::INFINITY);
+        // Thin slices along the view (anisotropic): the dominant axis's step is shorter than
+        // the voxel's edge and chord brightens; facing keeps it unheld there.
+        let thin = RayGeometry::along([1.0, 1.0, 0.25], DVec3::new(0.3, 0.2, 1.0));
+        let edge = 0.25f64.cbrt();
+        assert!(thin.axis == 2 && thin.step < edge);
+        let chord = chord_gain(sigma, edge, thin.step);
+        assert!(chord > 1.0 && (emission_gain(Emission::Facing, sigma, edge, &thin, || DVec3::Z) - chord).abs() < 1e-12);
         for mode in [Emission::Voxel, Emission::Faces] {
             assert_eq!(emission_gain(mode, sigma, edge, &ray, || DVec3::Z), 1.0);
         }
