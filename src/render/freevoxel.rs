@@ -142,22 +142,57 @@ pub fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometr
     match emission {
         Emission::Voxel | Emission::Faces => 1.0,
         Emission::Chord => chord_gain(sigma, edge, ray.step),
-        Emission::Facing => {
-            let (n, t) = (normal(), ray.toward);
-            let w = [n.x.abs() * t.x.abs(), n.y.abs() * t.y.abs(), n.z.abs() * t.z.abs()];
-            let sum = w[0] + w[1] + w[2];
-            if sum.is_nan() || sum <= 0.0 {
-                return chord_gain(sigma, edge, ray.step);
-            }
-            let mut g = 0.0;
-            for (f, (&w, &layer)) in w.iter().zip(&ray.layers).enumerate() {
-                if w > 0.0 {
-                    let gain = layer_gain(sigma, edge, layer, ray.step);
-                    g += w * if f == ray.axis { gain } else { gain.min(1.0) };
-                }
-            }
-            g / sum
+        Emission::Facing => facing_gain(&face_gains(sigma, edge, ray), ray, normal()),
+    }
+}
+
+/// [`Emission::Facing`]'s gain per face axis for extinction `sigma`: the dominant axis's
+/// [`chord_gain`], the others' [`layer_gain`] held at 1 (the paper's).
+#[inline]
+pub fn face_gains(sigma: f64, edge: f64, ray: &RayGeometry) -> [f64; 3] {
+    let mut g = [0.0; 3];
+    for (f, g) in g.iter_mut().enumerate() {
+        let gain = layer_gain(sigma, edge, ray.layers[f], ray.step);
+        *g = if f == ray.axis { gain } else { gain.min(1.0) };
+    }
+    g
+}
+
+/// [`Emission::Facing`]'s gain from the faces' `gains` ([`face_gains`]) for a block of unit
+/// normal `normal` (zero if flat: the dominant axis's, chord's).
+#[inline]
+pub fn facing_gain(gains: &[f64; 3], ray: &RayGeometry, normal: DVec3) -> f64 {
+    let t = ray.toward;
+    let w = [normal.x.abs() * t.x.abs(), normal.y.abs() * t.y.abs(), normal.z.abs() * t.z.abs()];
+    let sum = w[0] + w[1] + w[2];
+    if sum.is_nan() || sum <= 0.0 {
+        return gains[ray.axis];
+    }
+    (w[0] * gains[0] + w[1] * gains[1] + w[2] * gains[2]) / sum
+}
+
+/// [`face_gains`] of the blocks of one frame's fixed ray (orthographic), kept by their
+/// extinction's stored bits (a half, non-negative: 2^15 values) as first asked for: a gain
+/// costs up to seven exponentials, and blocks share extinctions. The same values as computed
+/// afresh.
+#[derive(Default)]
+pub struct GainMemo {
+    gains: Vec<[f64; 3]>,
+}
+
+impl GainMemo {
+    #[inline]
+    fn get(&mut self, bits: u16, sigma: f64, edge: f64, ray: &RayGeometry) -> &[f64; 3] {
+        if self.gains.is_empty() {
+            // NaN: not computed yet (a gain never is NaN: the extinction is finite).
+            self.gains = vec![[f64::NAN; 3]; 1 << 15];
         }
+        // The sign bit is set only on -0, whose gains are 0's.
+        let k = (bits & 0x7fff) as usize;
+        if self.gains[k][0].is_nan() {
+            self.gains[k] = face_gains(sigma, edge, ray);
+        }
+        &self.gains[k]
     }
 }
 
@@ -388,13 +423,20 @@ pub struct FastLevel {
 }
 
 impl FastLevel {
-    /// The emission gain of a block with extinction `sigma` and normal `normal()` at world
-    /// point `centre`, as [`FrameContext::emission_gain`] gives it.
+    /// The emission gain of a block with extinction `sigma` (stored as the half `bits`) and
+    /// normal `normal()` at world point `centre`, as [`FrameContext::emission_gain`] gives it
+    /// (through `memo` where the ray is the frame's).
     #[inline]
-    pub fn gain(&self, ctx: &FrameContext, sigma: f64, centre: DVec3, normal: impl FnOnce() -> DVec3) -> f64 {
+    pub fn gain(&self, ctx: &FrameContext, bits: u16, sigma: f64, centre: DVec3, normal: impl FnOnce() -> DVec3, memo: &mut GainMemo) -> f64 {
         match self.gain {
             (Emission::Voxel, _) => 1.0,
-            (mode, Some(ray)) => emission_gain(mode, sigma, ctx.edge, &ray, normal),
+            (mode, Some(ray)) => {
+                let gains = memo.get(bits, sigma, ctx.edge, &ray);
+                match mode {
+                    Emission::Facing => facing_gain(gains, &ray, normal()),
+                    _ => gains[ray.axis],
+                }
+            }
             (mode, None) => emission_gain(mode, sigma, ctx.edge, &ctx.ray_at(centre), normal),
         }
     }

@@ -368,6 +368,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         None => Film::new(camera.width, camera.height),
                     };
                     let mut scratch = crate::render::splat::Scratch::default();
+                    let mut gain_memo = crate::render::freevoxel::GainMemo::default();
                     let mut needed = Vec::with_capacity(8);
                     // Optical depth of the current block per direction: only the needed
                     // directions' entries are written, and only they are read.
@@ -437,10 +438,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 let e = voxels.emission(i);
                                 let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
                                 let sigma = voxels.sigma(i) as f64;
-                                let k = (-tau).exp() * level.gain(ctx, sigma, world, || {
+                                let normal = || {
                                     let n = voxels.normal(i);
                                     DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64)
-                                });
+                                };
+                                let k = (-tau).exp() * level.gain(ctx, voxels.sigma_bits(i), sigma, world, normal, &mut gain_memo);
                                 let c = [colour[0] * k, colour[1] * k, colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
                                     continue;

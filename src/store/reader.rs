@@ -123,6 +123,12 @@ impl BrickVoxels {
         f16_table()[self.half(3, i) as usize]
     }
 
+    /// The stored bits of block `i`'s extinction (a half; [`BrickVoxels::sigma`] is its value).
+    #[inline]
+    pub fn sigma_bits(&self, i: usize) -> u16 {
+        self.half(3, i)
+    }
+
     /// Unit normal of block `i` (zero if flat).
     #[inline]
     pub fn normal(&self, i: usize) -> [f32; 3] {
