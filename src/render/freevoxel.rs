@@ -86,14 +86,14 @@ pub enum Emission {
     Chord,
     /// The light of a block leaves through its three faces toward the viewer: each face's
     /// share (its projected area) with the transmittance from its centre (three depths a
-    /// block, sampled from the refined field or marched by the oracle), and the block's
+    /// block, marched by the oracle), and the block's
     /// opacity over its mean chord `V / P` (`P` its projected area), scaled by `P / s^2`.
     /// With exact depths, an opaque uniform medium comes out exact through any face and a
     /// translucent one within 2% through the faces across the dominant axis (the layer model
     /// of [`Emission`]); the oracle's depths, marched through trilinear extinction, blur sharp
     /// faces by half a voxel. A diagnostic of the oracle (`--method oracle`) alone: depths
-    /// sampled between the refined field's cells blur shadow edges, and cost bonsai 3 dB
-    /// against the paper's emission where the oracle's marched ones gain 4 (see BENCHMARKS).
+    /// sampled between the refined field's cells blur shadow edges, and cost the pelvis 3.4
+    /// dB against the paper's emission where the oracle's marched ones cost 0.4 (BENCHMARKS).
     Faces,
     /// The layer model's exact emission for the faces the block's surface faces, held at the
     /// paper's: the light of a surface with unit normal `n` leaves by the faces of its voxels'
@@ -187,7 +187,7 @@ impl GainMemo {
             // NaN: not computed yet (a gain never is NaN: the extinction is finite).
             self.gains = vec![[f64::NAN; 3]; 1 << 15];
         }
-        // The sign bit is set only on -0, whose gains are 0's.
+        // The sign bit is set only on -0, whose gains are +0's (no extinction: 1).
         let k = (bits & 0x7fff) as usize;
         if self.gains[k][0].is_nan() {
             self.gains[k] = face_gains(sigma, edge, ray);
@@ -221,7 +221,7 @@ pub fn front_faces(info: &VolumeInfo, centre: DVec3, scale: f64, view: DVec3, st
 /// block of (mean) extinction `sigma`, voxels of edge `edge` and projected area `projected`:
 /// `(P / s^2) (1 - exp(-sigma V / P)) / (1 - exp(-sigma s))`.
 #[inline]
-pub fn face_gain(sigma: f64, edge: f64, projected: f64) -> f64 {
+pub fn faces_gain(sigma: f64, edge: f64, projected: f64) -> f64 {
     let x = sigma * edge;
     if x.is_nan() || x <= 0.0 {
         return 1.0;
@@ -1073,7 +1073,7 @@ impl<'a> FrameContext<'a> {
             b.colour
         };
         let gain = match faces {
-            Some((_, projected)) => face_gain(b.sigma, self.edge, projected),
+            Some((_, projected)) => faces_gain(b.sigma, self.edge, projected),
             None => self.emission_gain(b.sigma, centre, b.normal),
         };
         Some(VoxelSplat { kernel, colour, alpha: b.alpha, gain, tau_view, depth: z })

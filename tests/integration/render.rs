@@ -411,9 +411,10 @@ fn classifying_over_each_voxel_s_box_brings_a_thin_shell_closer_to_the_ray_caste
 /// step, and a dense medium comes out too bright. Chord emission (opacity over the step) is
 /// exact where the light leaves through the faces across the dominant axis, as at the image
 /// centre here (a cube with sharp faces, so that classification over each voxel's box and the
-/// ray caster's transfer function after interpolation see the same medium).
+/// ray caster's transfer function after interpolation see the same medium), and so is facing
+/// there.
 #[test]
-fn chord_emission_renders_a_dense_uniform_cube_as_the_ray_caster_does_off_the_axes() {
+fn chord_and_facing_emission_render_a_dense_uniform_cube_as_the_ray_caster_does_off_the_axes() {
     let (n, pad) = (48usize, 4.0);
     let inside = |c: f64| c > pad && c < n as f64 - pad;
     let vol = volume([n, n, n], [1.0; 3], |x, y, z| if inside(x) && inside(y) && inside(z) { 1.0 } else { 0.0 });

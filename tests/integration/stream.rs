@@ -101,7 +101,8 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
         inside,
     ];
     let mut fast_blocks = 0;
-    // Both emissions (chord: a gain per block, the ray's own under perspective).
+    // Every emission with a gain (chord and facing: a gain per block, from the block's own ray
+    // under perspective, from the frame's table orthographic).
     for (cam, emission) in views.iter().flat_map(|c| [(c, Emission::Voxel), (c, Emission::Chord), (c, Emission::Facing)]) {
         for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01)] {
             let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };

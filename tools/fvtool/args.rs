@@ -275,8 +275,8 @@ pub enum EmissionArg {
     /// paper's elsewhere (refined and oracle attenuation).
     Facing,
     /// The light leaves through the three faces toward the viewer, each with the
-    /// transmittance from its centre, marched (`--method oracle` only, a diagnostic): exact
-    /// for opaque media through any face.
+    /// transmittance from its centre, marched (`--method oracle` only, a diagnostic; with
+    /// exact depths, exact for opaque media through any face).
     Faces,
 }
 
