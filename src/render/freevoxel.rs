@@ -128,7 +128,8 @@ impl RayGeometry {
     #[inline]
     pub fn along(spacing: [f64; 3], w: DVec3) -> RayGeometry {
         let r = [w.x.abs() / spacing[0], w.y.abs() / spacing[1], w.z.abs() / spacing[2]];
-        let axis = if r[0] >= r[1] && r[0] >= r[2] { 0 } else if r[1] >= r[2] { 1 } else { 2 };
+        // The sweep's own choice of axis, ties included.
+        let axis = crate::model::refine::slice_axis(DVec3::from_array(r));
         let len = w.length();
         RayGeometry { toward: w / len, axis, step: len / r[axis], layers: r.map(|r| len / r) }
     }
