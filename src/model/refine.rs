@@ -714,7 +714,7 @@ fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
 }
 
 /// The slice axis of an orthographic sweep toward `toward` (its largest component, ties to the
-/// lower axis).
+/// higher axis: `max_by` returns the last of equal maxima).
 pub fn slice_axis(toward: DVec3) -> usize {
     let d = toward.to_array();
     (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap()
