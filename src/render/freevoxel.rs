@@ -259,13 +259,6 @@ pub fn layer_gain(sigma: f64, edge: f64, layer: f64, step: f64) -> f64 {
     edge / layer * (-sigma * layer).exp_m1() / (-x).exp_m1() * (0.5 * sigma * (layer - step)).exp()
 }
 
-/// The world length of a true-ray step (one voxel of its dominant index axis) along world
-/// direction `w`, for a volume of voxel spacing `spacing`.
-#[inline]
-pub fn ray_step_length(spacing: [f64; 3], w: DVec3) -> f64 {
-    RayGeometry::along(spacing, w).step
-}
-
 /// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
 pub const DEFAULT_KERNEL_SIGMA: f64 = 0.6;
 
@@ -424,13 +417,17 @@ pub struct FastLevel {
 }
 
 impl FastLevel {
-    /// The emission gain of a block with extinction `sigma` (stored as the half `bits`) and
-    /// normal `normal()` at world point `centre`, as [`FrameContext::emission_gain`] gives it
-    /// (through `memo` where the ray is the frame's).
+    /// The emission gain of a block with extinction `stored()` (the half's bits, and its
+    /// value) and normal `normal()` at world point `centre`, as
+    /// [`FrameContext::emission_gain`] gives it (through `memo` where the ray is the frame's);
+    /// with the paper's emission neither is read.
     #[inline]
-    pub fn gain(&self, ctx: &FrameContext, bits: u16, sigma: f64, centre: DVec3, normal: impl FnOnce() -> DVec3, memo: &mut GainMemo) -> f64 {
+    pub fn gain(&self, ctx: &FrameContext, stored: impl FnOnce() -> (u16, f64), centre: DVec3, normal: impl FnOnce() -> DVec3, memo: &mut GainMemo) -> f64 {
+        if self.gain.0 == Emission::Voxel {
+            return 1.0;
+        }
+        let (bits, sigma) = stored();
         match self.gain {
-            (Emission::Voxel, _) => 1.0,
             (mode, Some(ray)) => {
                 let gains = memo.get(bits, sigma, ctx.edge, &ray);
                 match mode {
@@ -1005,6 +1002,16 @@ impl<'a> FrameContext<'a> {
                 self.set.lookup(view_dir, lookup)
             })
         };
+        // Faces: the light leaves through the three faces toward the viewer, each with the
+        // transmittance from its centre.
+        let faces = match oracle {
+            Some(march) if self.opts.emission == Emission::Faces => {
+                let step = view_dir / view_dir.x.abs().max(view_dir.y.abs()).max(view_dir.z.abs()) * b.scale;
+                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { z };
+                front_faces(info, b.centre, b.scale, view_dir, step, cam.toward_viewer(centre).normalize(), |p| march(p, view_dir, max_len))
+            }
+            _ => None,
+        };
         let tau_view = match (oracle, &self.refined) {
             (None, Some((field, cell))) => {
                 let t = b.view_tau.unwrap_or_else(|| field.sample(fine_sample_point(b.centre, b.scale, *cell, view_dir), b.scale, *cell));
@@ -1026,23 +1033,16 @@ impl<'a> FrameContext<'a> {
                     (None, None) => t,
                 }
             }
-            (Some(march), _) => {
-                // To the eye (perspective) or the eye plane (orthographic).
-                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { z };
-                march(b.centre, view_dir, max_len)
-            }
+            (Some(march), _) => match faces {
+                // Faces: their mean transmittance's depth, marched already.
+                Some((t, _)) => t,
+                None => {
+                    // To the eye (perspective) or the eye plane (orthographic).
+                    let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { z };
+                    march(b.centre, view_dir, max_len)
+                }
+            },
         };
-        // Faces: the light leaves through the three faces toward the viewer, each with the
-        // transmittance from its centre.
-        let faces = match oracle {
-            Some(march) if self.opts.emission == Emission::Faces => {
-                let step = view_dir / view_dir.x.abs().max(view_dir.y.abs()).max(view_dir.z.abs()) * b.scale;
-                let max_len = if cam.is_perspective() { (cam.eye - centre).length() } else { z };
-                front_faces(info, b.centre, b.scale, view_dir, step, cam.toward_viewer(centre).normalize(), |p| march(p, view_dir, max_len))
-            }
-            _ => None,
-        };
-        let tau_view = faces.map_or(tau_view, |(t, _)| t);
         let edge = self.edge * b.scale;
         let cross = edge * edge;
         let kernel = match (screen_kernel, rect) {
@@ -1274,12 +1274,13 @@ mod tests {
     fn the_chord_gain_is_one_along_an_axis_and_for_thin_media_and_is_the_step_s_opacity() {
         // Steps: an axis, a face diagonal, the body diagonal; anisotropic spacing takes the
         // dominant axis in index space.
+        let step = |spacing, w| RayGeometry::along(spacing, w).step;
         let iso = [1.0; 3];
-        assert!((ray_step_length(iso, DVec3::Z) - 1.0).abs() < 1e-12);
-        assert!((ray_step_length(iso, DVec3::new(1.0, 0.0, -1.0)) - 2f64.sqrt()).abs() < 1e-12);
-        assert!((ray_step_length(iso, DVec3::new(2.0, 2.0, 2.0)) - 3f64.sqrt()).abs() < 1e-12);
+        assert!((step(iso, DVec3::Z) - 1.0).abs() < 1e-12);
+        assert!((step(iso, DVec3::new(1.0, 0.0, -1.0)) - 2f64.sqrt()).abs() < 1e-12);
+        assert!((step(iso, DVec3::new(2.0, 2.0, 2.0)) - 3f64.sqrt()).abs() < 1e-12);
         // World (1, 1, 0) with x spacing 2: index (0.5, 1, 0), a step of one y voxel.
-        assert!((ray_step_length([2.0, 1.0, 1.0], DVec3::new(1.0, 1.0, 0.0)) - 2f64.sqrt()).abs() < 1e-12);
+        assert!((step([2.0, 1.0, 1.0], DVec3::new(1.0, 1.0, 0.0)) - 2f64.sqrt()).abs() < 1e-12);
         for edge in [0.5, 1.0, 2.0] {
             assert_eq!(chord_gain(1.3 / edge, edge, edge), 1.0);
             assert_eq!(chord_gain(0.0, edge, 1.7 * edge), 1.0);

@@ -437,12 +437,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                 };
                                 let e = voxels.emission(i);
                                 let colour = [e[0] as f64, e[1] as f64, e[2] as f64];
-                                let sigma = voxels.sigma(i) as f64;
+                                let stored = || (voxels.sigma_bits(i), voxels.sigma(i) as f64);
                                 let normal = || {
                                     let n = voxels.normal(i);
                                     DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64)
                                 };
-                                let k = (-tau).exp() * level.gain(ctx, voxels.sigma_bits(i), sigma, world, normal, &mut gain_memo);
+                                let k = (-tau).exp() * level.gain(ctx, stored, world, normal, &mut gain_memo);
                                 let c = [colour[0] * k, colour[1] * k, colour[2] * k];
                                 if c[0].max(c[1]).max(c[2]) < MIN_CONTRIBUTION {
                                     continue;
@@ -451,7 +451,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                     Some(footprint) => splat_footprint(&mut film, &footprint, area, c, &mut scratch),
                                     None => {
                                         // Refined and unlit: no stored direction is looked up.
-                                        let block = Block { centre, scale, colour, alpha: 1.0, sigma, normal: DVec3::ZERO, view_tau: Some(tau) };
+                                        let block = Block { centre, scale, colour, alpha: 1.0, sigma: voxels.sigma(i) as f64, normal: DVec3::ZERO, view_tau: Some(tau) };
                                         let Some(v) = ctx.prepare_block(&block, &|_| 0.0, None) else { continue };
                                         splat(&mut film, &v.kernel, c, &mut scratch);
                                     }
