@@ -8,7 +8,7 @@ use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{Volume, VolumeInfo};
 use freevoxel::render::camera::Camera;
 use freevoxel::render::freevoxel::{render, SplatOptions};
-use freevoxel::render::splat::{splat_footprint, Film, Footprint, Scratch, Shape};
+use freevoxel::render::splat::{splat_footprint, splat_footprint_cached, Film, Footprint, PhaseWeights, Scratch, Shape};
 
 fn blobs(n: usize) -> Volume {
     let c = n as f64;
@@ -72,7 +72,8 @@ fn splatting(c: &mut Criterion) {
 
 /// One footprint splat alone, as a brick's blocks give them: 32^3 centres on a rotated lattice
 /// (neighbours `spacing` pixels apart), one shape for all (an orthographic level), at the
-/// kernel widths of a 256^3 volume's blocks in a 512^2 and a 1024^2 image.
+/// kernel widths of a 256^3 volume's blocks in a 512^2 and a 1024^2 image; weights computed
+/// for each splat, and taken from the table of the shape's phases.
 fn footprints(c: &mut Criterion) {
     let mut g = c.benchmark_group("footprint");
     g.sample_size(20);
@@ -98,6 +99,17 @@ fn footprints(c: &mut Criterion) {
             b.iter(|| {
                 for &(x, y) in &centres {
                     splat_footprint(&mut film, &Footprint::at(x, y, shape), 1.3, [0.3, 0.2, 0.1], &mut scratch);
+                }
+                film.counts[size * size + size / 2]
+            })
+        });
+        // The orthographic fast path's: weights per phase from the table (filled in the
+        // first pass).
+        let mut table = PhaseWeights::default();
+        g.bench_function(BenchmarkId::new("splat_footprint_cached", name), |b| {
+            b.iter(|| {
+                for &(x, y) in &centres {
+                    splat_footprint_cached(&mut film, &Footprint::at(x, y, shape), 1.3, [0.3, 0.2, 0.1], &mut table, &mut scratch);
                 }
                 film.counts[size * size + size / 2]
             })

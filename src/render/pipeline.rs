@@ -12,7 +12,7 @@ use super::camera::Camera;
 use super::freevoxel::{tile_of, Block, Emission, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION, SHAPE_TILE};
 use super::lod::{select, Culled, LodOptions};
 use super::partition::{Assignment, Distribution, Part};
-use super::splat::{splat, splat_footprint, Film, Shape};
+use super::splat::{splat, splat_footprint, splat_footprint_cached, Film, PhaseWeights, Shape};
 use crate::store::cache::{BrickCache, Buffers, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
 use glam::DVec3;
@@ -368,6 +368,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         None => Film::new(camera.width, camera.height),
                     };
                     let mut scratch = crate::render::splat::Scratch::default();
+                    // Orthographic: the weights of each level's footprints, per phase.
+                    let mut phase_weights: Vec<PhaseWeights> = Vec::new();
                     let mut gain_memo = crate::render::freevoxel::GainMemo::default();
                     let mut needed = Vec::with_capacity(8);
                     // Optical depth of the current block per direction: only the needed
@@ -448,6 +450,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                     continue;
                                 }
                                 match kernel {
+                                    Some(footprint) if !perspective => {
+                                        if phase_weights.len() <= l {
+                                            phase_weights.resize(l + 1, PhaseWeights::default());
+                                        }
+                                        splat_footprint_cached(&mut film, &footprint, area, c, &mut phase_weights[l], &mut scratch)
+                                    }
                                     Some(footprint) => splat_footprint(&mut film, &footprint, area, c, &mut scratch),
                                     None => {
                                         // Refined and unlit: no stored direction is looked up.

@@ -188,6 +188,14 @@ impl Shape {
     }
 }
 
+/// Footprint centres are held to the nearest multiple of `1 / PHASES` pixel (at most 1/128
+/// pixel away): the footprints of one shape then take `PHASES^2` sets of weights, which
+/// [`PhaseWeights`] computes once each. The weights are still normalised to sum to one, so a
+/// splat's energy is unchanged; only where it lands moves, by at most 1/128 pixel. Against the
+/// reference that moved PSNR by -0.05 to +0.01 dB (bonsai and vhf_pelvis, 512^2, azimuths 30
+/// and 90); 1/32 pixel (16 phases) cost up to 0.49 dB, along the pelvis's regular slices.
+pub const PHASES: i64 = 64;
+
 /// A projected footprint: centre in continuous pixel coordinates and its shape, with the pixel
 /// rectangle of its cutoff box computed once (every use of a splat asks for it); built by
 /// [`Footprint::at`] or [`Footprint::new`], read-only after.
@@ -197,6 +205,8 @@ pub struct Footprint {
     pub cy: f64,
     pub shape: Shape,
     ext: (i64, i64, i64, i64),
+    /// The centre's phase within its pixel, in `1 / PHASES` pixel (x, y).
+    phase: (u8, u8),
 }
 
 impl Footprint {
@@ -205,16 +215,25 @@ impl Footprint {
         Footprint::at(cx, cy, Shape::of(cov))
     }
 
-    /// At `(cx, cy)` with a shape computed before (shared by many footprints).
+    /// At `(cx, cy)`, held to the nearest multiple of `1 / PHASES` pixel ([`PHASES`]), with a
+    /// shape computed before (shared by many footprints). The cutoff box is found from the
+    /// centre's phase within its pixel alone, so that two footprints of one shape and phase
+    /// have the same box relative to their pixels and the same weights, wherever they are
+    /// ([`PhaseWeights`]).
     #[inline]
     pub fn at(cx: f64, cy: f64, shape: Shape) -> Footprint {
         let (ex, ey) = (shape.ex, shape.ey);
+        let p = PHASES as f64;
+        let (nx, ny) = (floor_i64(cx * p + 0.5), floor_i64(cy * p + 0.5));
+        let (bx, by) = (nx.div_euclid(PHASES), ny.div_euclid(PHASES));
+        let phase = (nx.rem_euclid(PHASES) as u8, ny.rem_euclid(PHASES) as u8);
+        let (fx, fy) = (phase.0 as f64 / p, phase.1 as f64 / p);
         // Pixel i has its centre at i + 0.5.
-        let x0 = ceil_i64(cx - ex - 0.5);
-        let x1 = floor_i64(cx + ex - 0.5) + 1;
-        let y0 = ceil_i64(cy - ey - 0.5);
-        let y1 = floor_i64(cy + ey - 0.5) + 1;
-        Footprint { cx, cy, shape, ext: (x0, x1, y0, y1) }
+        let x0 = bx + ceil_i64(fx - ex - 0.5);
+        let x1 = bx + floor_i64(fx + ex - 0.5) + 1;
+        let y0 = by + ceil_i64(fy - ey - 0.5);
+        let y1 = by + floor_i64(fy + ey - 0.5) + 1;
+        Footprint { cx: nx as f64 / p, cy: ny as f64 / p, shape, ext: (x0, x1, y0, y1), phase }
     }
 
     /// Pixel rectangle `[x0, x1) x [y0, y1)` of centres within the cutoff (may lie partly
@@ -341,8 +360,24 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
 /// channel (a weight of zero adds zero counts).
 #[inline]
 pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64; 3], scratch: &mut Scratch) {
-    let (width, height) = (film.width, film.height);
     let total = weights(fp, scratch);
+    deposit(film, fp, &scratch.weights, total, area, energy);
+}
+
+/// [`splat_footprint`] with the weights of `fp`'s phase taken from `table` (computed there
+/// the first time, by the same arithmetic: the same counts).
+#[inline]
+pub fn splat_footprint_cached(film: &mut Film, fp: &Footprint, area: f64, energy: [f64; 3], table: &mut PhaseWeights, scratch: &mut Scratch) {
+    match table.get(fp, scratch) {
+        Some((w, total)) => deposit(film, fp, w, total, area, energy),
+        None => splat_footprint(film, fp, area, energy, scratch),
+    }
+}
+
+/// [`splat_footprint`]'s deposit of `fp`'s box `weights` (row by row, summing to `total`).
+#[inline]
+fn deposit(film: &mut Film, fp: &Footprint, weights: &[f64], total: f64, area: f64, energy: [f64; 3]) {
+    let (width, height) = (film.width, film.height);
     if total > 0.0 {
         let k = area / total * FIXED_SCALE;
         let e = [energy[0] * k, energy[1] * k, energy[2] * k];
@@ -360,7 +395,7 @@ pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64;
         // The box's rows within the image, from the first weight of the first: `rows` rows of
         // `hi - lo` weights, `cols` apart, onto the film's rows from pixel (lo, ya).
         let rows = FootprintRows {
-            weights: &scratch.weights[(ya - y0) as usize * cols + (lo - x0) as usize..],
+            weights: &weights[(ya - y0) as usize * cols + (lo - x0) as usize..],
             cols,
             len: (hi - lo) as usize,
             rows: (yb - ya) as usize,
@@ -370,6 +405,48 @@ pub fn splat_footprint(film: &mut Film, fp: &Footprint, area: f64, energy: [f64;
         accumulate(&mut film.counts, &rows, e);
     } else if let Some(i) = fp.nearest_in(width, height) {
         film.add(i, [energy[0] * area, energy[1] * area, energy[2] * area]);
+    }
+}
+
+/// The weights of the footprints of one shape, per phase of their centres ([`PHASES`]),
+/// computed when first asked for: footprints of one shape and phase have the same box
+/// relative to their pixel and, computed by [`weights`], the same weights (the offsets of the
+/// box's pixels from the centre are exact, wherever the pixel). For the orthographic fast path,
+/// where every block of a level shares a shape; a new shape clears it.
+#[derive(Clone, Debug, Default)]
+pub struct PhaseWeights {
+    /// The shape held (its covariance's bits).
+    shape: Option<[u64; 3]>,
+    /// Per phase (x + PHASES y): the box's weights and their sum.
+    entries: Vec<Option<(Box<[f64]>, f64)>>,
+}
+
+impl PhaseWeights {
+    /// Largest box kept (weights): a larger footprint is computed each time.
+    pub const MAX_WEIGHTS: usize = 144;
+
+    /// `fp`'s weights and their sum, or None where its box is larger than [`Self::MAX_WEIGHTS`].
+    #[inline]
+    pub fn get(&mut self, fp: &Footprint, scratch: &mut Scratch) -> Option<(&[f64], f64)> {
+        let (x0, x1, y0, y1) = fp.extent();
+        let n = ((x1 - x0).max(0) * (y1 - y0).max(0)) as usize;
+        if n > Self::MAX_WEIGHTS {
+            return None;
+        }
+        let key = fp.shape.cov.map(f64::to_bits);
+        if self.shape != Some(key) {
+            self.shape = Some(key);
+            self.entries.clear();
+            self.entries.resize((PHASES * PHASES) as usize, None);
+        }
+        let (px, py) = fp.phase;
+        let entry = self.entries[px as usize + PHASES as usize * py as usize].get_or_insert_with(|| {
+            let at = Footprint::at(px as f64 / PHASES as f64, py as f64 / PHASES as f64, fp.shape);
+            debug_assert_eq!(at.phase, fp.phase);
+            let total = weights(&at, scratch);
+            (scratch.weights[..n].into(), total)
+        });
+        Some((&entry.0, entry.1))
     }
 }
 
@@ -649,6 +726,56 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn footprint_centres_are_held_to_phases_and_a_phase_fixes_the_box() {
+        let shape = Shape::of([1.7, 0.4, 0.9]);
+        let half = 0.5 / PHASES as f64;
+        for k in 0..2000 {
+            // Centres inside, beside and far outside the image, both signs, ties at half a phase.
+            let (cx, cy) = ((k as f64 * 0.7371).sin() * 40.0 + 0.013 * k as f64, (k as f64 * 0.3119).cos() * 35.0 - 7.0);
+            let fp = Footprint::at(cx, cy, shape);
+            assert!((fp.cx - cx).abs() <= half && (fp.cy - cy).abs() <= half, "{cx} {cy} -> {} {}", fp.cx, fp.cy);
+            assert_eq!((fp.cx * PHASES as f64).fract(), 0.0);
+            // The same phase a whole number of pixels away: the same box, moved by as many.
+            let (dx, dy) = ((k % 13) as i64 - 6, (k % 7) as i64 - 3);
+            let moved = Footprint::at(fp.cx + dx as f64, fp.cy + dy as f64, shape);
+            assert_eq!(moved.phase, fp.phase);
+            let (a, b) = (fp.extent(), moved.extent());
+            assert_eq!((b.0 - a.0, b.1 - a.1, b.2 - a.2, b.3 - a.3), (dx, dx, dy, dy));
+        }
+        let tie = Footprint::at(3.0 + half, 2.0 - half, shape);
+        assert_eq!((tie.cx, tie.cy), (3.0 + 2.0 * half, 2.0));
+    }
+
+    #[test]
+    fn phase_weights_add_the_counts_of_weights_computed_each_time() {
+        // Shapes of the fast path's sizes (512^2 and 1024^2 kernels, tilted), one too large for
+        // the table (computed each time), shapes changing under one table, centres on and off
+        // the image: the same counts, pixel for pixel.
+        let shapes = [[0.6, 0.1, 0.5], [2.3, -0.7, 1.9], [0.35, 0.0, 0.35], [40.0, 3.0, 30.0], [2.3, -0.7, 1.9]];
+        let (mut direct, mut cached) = (Film::new(61, 47), Film::new(61, 47));
+        let (mut s1, mut s2) = (Scratch::default(), Scratch::default());
+        let mut table = PhaseWeights::default();
+        for (n, cov) in shapes.iter().enumerate() {
+            let shape = Shape::of(*cov);
+            for k in 0..3000 {
+                let (cx, cy) = ((k as f64 * 0.61803).fract() * 75.0 - 7.0, (k as f64 * 0.41421 + n as f64 * 0.1).fract() * 60.0 - 6.0);
+                let fp = Footprint::at(cx, cy, shape);
+                let e = [0.3 + 1e-3 * (k % 17) as f64, 0.2, 0.7];
+                splat_footprint(&mut direct, &fp, 1.3, e, &mut s1);
+                splat_footprint_cached(&mut cached, &fp, 1.3, e, &mut table, &mut s2);
+            }
+            assert_eq!(direct.counts, cached.counts, "shape {n}");
+        }
+        assert!(direct.counts.iter().any(|&c| c > 0));
+        // The large shape's box is over the table's limit; the others are within it.
+        let box_of = |cov| {
+            let (x0, x1, y0, y1) = Footprint::at(10.0, 10.0, Shape::of(cov)).extent();
+            ((x1 - x0) * (y1 - y0)) as usize
+        };
+        assert!(box_of(shapes[3]) > PhaseWeights::MAX_WEIGHTS && box_of(shapes[1]) <= PhaseWeights::MAX_WEIGHTS);
     }
 
     #[test]

@@ -116,6 +116,9 @@ fn discrete_model(vol: &freevoxel::model::volume::Volume, fv: &FreeVoxels, cam: 
                 }
                 let centre = DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5);
                 let (cx, cy, _) = cam.project(centre);
+                // Footprint centres are held to the nearest 1 / PHASES of a pixel.
+                let p = freevoxel::render::splat::PHASES as f64;
+                let (cx, cy) = ((cx * p + 0.5).floor() / p, (cy * p + 0.5).floor() / p);
                 let j = cam.jacobian(centre);
                 let var = kernel * kernel;
                 let (a, b, c) = (j[0].length_squared() * var, j[0].dot(j[1]) * var, j[1].length_squared() * var);
@@ -199,8 +202,11 @@ fn leakage_alpha_blending_is_worse_than_freevoxel_on_a_uniform_cube() {
     let (p_fv, p_blend) = (psnr(&inner(&reference), &inner(&fv_img)), psnr(&inner(&reference), &inner(&blend)));
     assert!(p_fv > 40.0 && p_fv > p_blend + 10.0, "freevoxel {p_fv:.1} dB, blend {p_blend:.1} dB");
     // At the centre, where the silhouette is far, the leak is plain: blending is too transparent.
+    // FreeVoxel's own error there is the ripple of the kernels' sum over the lattice: 0.0013
+    // with exact footprint centres, 0.0040 with centres held to 1/64 pixel (splat::PHASES; every
+    // voxel of a column rounds the same way along an axis, the worst case), 0.0021 at 1/256.
     let centre = 3 * (24 * 48 + 24);
-    assert!((fv_img[centre] - reference[centre]).abs() < 0.002, "freevoxel {} reference {}", fv_img[centre], reference[centre]);
+    assert!((fv_img[centre] - reference[centre]).abs() < 0.005, "freevoxel {} reference {}", fv_img[centre], reference[centre]);
     assert!(blend[centre] < reference[centre] * 0.99, "blend {} reference {}", blend[centre], reference[centre]);
 }
 
