@@ -193,7 +193,8 @@ impl Shape {
 /// [`PhaseWeights`] computes once each. The weights are still normalised to sum to one, so a
 /// splat's energy is unchanged; only where it lands moves, by at most 1/128 pixel. Against the
 /// reference that moved PSNR by -0.05 to +0.01 dB (bonsai and vhf_pelvis, 512^2, azimuths 30
-/// and 90); 1/32 pixel (16 phases) cost up to 0.49 dB, along the pelvis's regular slices.
+/// and 90); 16 phases (centres up to 1/32 pixel away) cost up to 0.49 dB, along the pelvis's
+/// regular slices.
 pub const PHASES: i64 = 64;
 
 /// A projected footprint: centre in continuous pixel coordinates and its shape, with the pixel
@@ -412,7 +413,8 @@ fn deposit(film: &mut Film, fp: &Footprint, weights: &[f64], total: f64, area: f
 /// computed when first asked for: footprints of one shape and phase have the same box
 /// relative to their pixel and, computed by [`weights`], the same weights (the offsets of the
 /// box's pixels from the centre are exact, wherever the pixel). For the orthographic fast path,
-/// where every block of a level shares a shape; a new shape clears it.
+/// where every block of a level shares a shape; a new shape clears it. At most
+/// `PHASES^2 * MAX_WEIGHTS` weights (4.7 MB) a table: the splat workers keep one a level.
 #[derive(Clone, Debug, Default)]
 pub struct PhaseWeights {
     /// The shape held (its covariance's bits).
