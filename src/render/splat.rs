@@ -471,9 +471,10 @@ struct FootprintRows<'w> {
 fn accumulate(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
     assert!(rows.rows > 0 && rows.weights.len() >= (rows.rows - 1) * rows.cols + rows.len);
     assert!(counts.len() >= rows.first + (rows.rows - 1) * rows.stride + 3 * rows.len);
-    // Rows of a few pixels stay in the inlined loop: there the call costs more than the
-    // vector saves (criterion `footprint`: 512^2 kernels 6.5% slower through the call, 1024^2
-    // ones 12% faster).
+    // Rows shorter than one vector stay in the inlined loop. Session 14 kept rows under 6
+    // pixels there too (criterion `footprint`: 512^2 kernels 6.5% slower through the call);
+    // since the deposit is its own function (session 16) rows of 4 and 5 are quicker through
+    // the vector loop (512^2 kernels 6% quicker computed each time, 10% from the phase table).
     #[cfg(target_arch = "x86_64")]
     {
         if rows.len >= AVX2_MIN_LEN && std::arch::is_x86_feature_detected!("avx2") {
@@ -485,7 +486,7 @@ fn accumulate(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
 }
 
 /// Rows at least this long take the AVX2 loop (see [`accumulate`]).
-const AVX2_MIN_LEN: usize = 6;
+const AVX2_MIN_LEN: usize = 4;
 
 #[inline(always)]
 fn accumulate_scalar(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
