@@ -93,14 +93,27 @@ impl Film {
     /// [`Film::to_rgb`], leaving the film zeroed (in the same pass) for the next frame to
     /// splat into without clearing it first.
     pub fn to_rgb_clearing(&mut self) -> Vec<f32> {
-        use rayon::prelude::*;
         let mut out = vec![0f32; self.counts.len()];
+        self.convert_clearing(&mut out);
+        out
+    }
+
+    /// [`Film::to_rgb_clearing`] into `out` (resized to the film's counts), whose memory an
+    /// earlier frame's image may lend: a fresh image-sized buffer costs a page fault every 4 KiB
+    /// (at 1024^2, 12 MB: 3.4 to 3.6 ms fresh against 2.1 ms lent, on two cores).
+    pub fn to_rgb_clearing_into(&mut self, out: &mut Vec<f32>) {
+        // Every value is written below: only a buffer that grows is filled first.
+        out.resize(self.counts.len(), 0.0);
+        self.convert_clearing(out);
+    }
+
+    fn convert_clearing(&mut self, out: &mut [f32]) {
+        use rayon::prelude::*;
         out.par_chunks_mut(PAR_CHUNK).zip(self.counts.par_chunks_mut(PAR_CHUNK)).for_each(|(o, c)| {
             for (o, c) in o.iter_mut().zip(c.iter_mut()) {
                 *o = to_float(std::mem::take(c));
             }
         });
-        out
     }
 }
 
@@ -836,8 +849,16 @@ mod tests {
         }
         let want = f.to_rgb();
         assert!(want.iter().any(|&v| v > 0.0));
+        let again = f.clone();
         assert_eq!(f.to_rgb_clearing(), want);
         assert!(f.counts.iter().all(|&c| c == 0));
+        // Into a lent buffer of another frame's values, shorter and longer: the same values.
+        for len in [17, 300 * 200 * 3 + 99] {
+            let (mut g, mut out) = (again.clone(), vec![9.5f32; len]);
+            g.to_rgb_clearing_into(&mut out);
+            assert_eq!(out, want);
+            assert!(g.counts.iter().all(|&c| c == 0));
+        }
         // A zeroed film is reused as it is; any other is cleared.
         let dirty = Film { counts: vec![7; 300 * 200 * 3], ..f.clone() };
         assert_eq!(Film::reusing(300, 200, dirty.counts, false), Film::new(300, 200));

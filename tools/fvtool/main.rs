@@ -196,6 +196,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
     let mut frame_seconds = Vec::new();
     let mut last = None;
     let mut rank_stats = None;
+    let mut spare_rgb: Vec<f32> = Vec::new();
     for i in 0..frames {
         let t = Instant::now();
         let camera = if job.orbit.is_some() { job.orbit_camera(&info, i, frames)? } else { job.camera(&info)? };
@@ -223,11 +224,15 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
             last = Some(st);
             continue;
         }
-        let img = RgbImage { width: camera.width, height: camera.height, data: film.to_rgb_clearing() };
+        // Into the last frame's image memory, when that was not kept.
+        let mut data = std::mem::take(&mut spare_rgb);
+        film.to_rgb_clearing_into(&mut data);
+        let img = RgbImage { width: camera.width, height: camera.height, data };
         cache.keep_film(film.counts, true);
         frame_seconds.push(t.elapsed().as_secs_f64());
         if job.repeat.is_some() && i + 1 < frames {
             // Only the last of the repeated frames is written.
+            spare_rgb = img.data;
         } else if frames == 1 || job.repeat.is_some() {
             write_image(&job.output, &img, job.png_depth)?;
             if let Some(f) = &job.float_out {
@@ -237,6 +242,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
             images.push(img);
         } else {
             write_image(&numbered(&job.output, i, frames), &img, job.png_depth)?;
+            spare_rgb = img.data;
         }
         last = Some(st);
     }
