@@ -417,6 +417,13 @@ pub struct FastLevel {
 }
 
 impl FastLevel {
+    /// Whether every block of the level has the same footprint shape (orthographic), so that
+    /// their weights can be kept per phase ([`crate::render::splat::PhaseWeights`]).
+    #[inline]
+    pub fn shares_shape(&self) -> bool {
+        self.shape.is_some()
+    }
+
     /// The emission gain of a block with extinction `stored()` (the half's bits, and its
     /// value) and normal `normal()` at world point `centre`, as
     /// [`FrameContext::emission_gain`] gives it (through `memo` where the ray is the frame's);

@@ -368,7 +368,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                         None => Film::new(camera.width, camera.height),
                     };
                     let mut scratch = crate::render::splat::Scratch::default();
-                    // Orthographic: the weights of each level's footprints, per phase.
+                    // Levels whose blocks share a shape (orthographic): their weights per phase.
                     let mut phase_weights: Vec<PhaseWeights> = Vec::new();
                     let mut gain_memo = crate::render::freevoxel::GainMemo::default();
                     let mut needed = Vec::with_capacity(8);
@@ -450,7 +450,8 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                                     continue;
                                 }
                                 match kernel {
-                                    Some(footprint) if !perspective => {
+                                    // One shape for the whole level: its weights per phase.
+                                    Some(footprint) if level.shares_shape() => {
                                         if phase_weights.len() <= l {
                                             phase_weights.resize(l + 1, PhaseWeights::default());
                                         }
