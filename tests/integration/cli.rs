@@ -84,6 +84,9 @@ fn bad_input_gives_clear_errors_and_no_output() {
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--method", "magic"], "invalid value", &out);
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--light", "10,abc"], "not a number", &out);
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--grid-cells", "0"], "--grid-cells", &out);
+    // A view angle that is not a number (it once rendered a black image).
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--azimuth", "inf"], "--azimuth", &out);
+    fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--elevation", "NaN"], "--elevation", &out);
     // The faces emission is the oracle's diagnostic; a misspelt emission is named.
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--emission", "faces"], "--method oracle", &out);
     fails_with(&["render", raw, "-o", o, "--dims", "64x64x64", "--dtype", "u8", "--emission", "chords"], "invalid value", &out);

@@ -660,6 +660,11 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
             bail!("--{flag} {v}: must be a positive number");
         }
     }
+    for (flag, v) in [("azimuth", a.azimuth), ("elevation", a.elevation)] {
+        if !v.is_finite() {
+            bail!("--{flag} {v}: must be a finite angle in degrees");
+        }
+    }
     if !(a.fov > 0.0 && a.fov < 180.0) {
         bail!("--fov {}: must lie strictly between 0 and 180 degrees", a.fov);
     }
