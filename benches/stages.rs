@@ -72,14 +72,15 @@ fn splatting(c: &mut Criterion) {
 
 /// One footprint splat alone, as a brick's blocks give them: 32^3 centres on a rotated lattice
 /// (neighbours `spacing` pixels apart), one shape for all (an orthographic level), at the
-/// kernel widths of a 256^3 volume's blocks in a 512^2 and a 1024^2 image; weights computed
+/// kernel widths of a 256^3 volume's blocks in a 512^2, a 1024^2 and a 2048^2 image; weights computed
 /// for each splat, and taken from the table of the shape's phases.
 fn footprints(c: &mut Criterion) {
     let mut g = c.benchmark_group("footprint");
     g.sample_size(20);
     let n = 32usize;
     g.throughput(Throughput::Elements((n * n * n) as u64));
-    for (name, spacing) in [("512", 1.15), ("1024", 2.3)] {
+    // 2048: a level-1 block's kernel at 1024^2 (boxes past 144 weights: 32 phases a pixel).
+    for (name, spacing) in [("512", 1.15), ("1024", 2.3), ("2048", 4.6)] {
         let sigma = 0.6 * spacing;
         let (ca, sa, cb, sb) = (0.866f64, 0.5f64, 0.94f64, 0.342f64);
         let (ax, ay) = (spacing * ca, spacing * sa * sb);

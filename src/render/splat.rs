@@ -190,6 +190,8 @@ pub struct Shape {
     step: f64,
     col_step: f64,
     ratio_step: f64,
+    /// Centres are held to `1 / 2^phase_bits` pixel ([`Shape::phases`]).
+    phase_bits: u32,
 }
 
 impl Shape {
@@ -197,9 +199,39 @@ impl Shape {
         let [a, b, c] = cov;
         let det = a * c - b * b;
         let inv = [c / det, -b / det, a / det];
-        Shape { cov, det, inv, ex: CUTOFF * a.sqrt(), ey: CUTOFF * c.sqrt(), step: (-inv[0]).exp(), col_step: (-inv[2]).exp(), ratio_step: (-inv[1]).exp() }
+        let (ex, ey) = (CUTOFF * a.sqrt(), CUTOFF * c.sqrt());
+        // The phases per pixel: PHASES while the table of a shape's phases stays within the
+        // budget, then halved until it does. The box grows with the footprint's standard
+        // deviations, so a centre's hold stays the same share of them: 1/128 pixel for a box
+        // of 144 weights (a deviation of about 2 pixels), 1/64 for 576, and so on.
+        // (Held within 2^40 columns: a degenerate shape's infinite extent must not overflow.)
+        let side = |e: f64| (floor_i64(2.0 * e).clamp(0, 1 << 40) + 1) as f64;
+        let most = side(ex) * side(ey);
+        let mut phase_bits = PHASES.trailing_zeros();
+        while phase_bits > 0 && (1u64 << (2 * phase_bits)) as f64 * most > TABLE_WEIGHTS as f64 {
+            phase_bits -= 1;
+        }
+        Shape { cov, det, inv, ex, ey, step: (-inv[0]).exp(), col_step: (-inv[2]).exp(), ratio_step: (-inv[1]).exp(), phase_bits }
+    }
+
+    /// Positions a pixel its footprints' centres are held to: [`PHASES`] for a box of up to
+    /// 144 weights (a standard deviation up to about 2 pixels), fewer for larger ones, so that
+    /// [`PhaseWeights`] holds every phase of a shape within [`TABLE_WEIGHTS`].
+    #[inline]
+    pub fn phases(&self) -> i64 {
+        1 << self.phase_bits
     }
 }
+
+/// `2^k` for `|k| < 1023`, from its exponent's bits (no conversion, no division).
+#[inline(always)]
+fn power_of_two(k: i64) -> f64 {
+    f64::from_bits(((1023 + k) as u64) << 52)
+}
+
+/// The most weights a table of one shape's phases holds (4.7 MB in `f64`): `PHASES^2` boxes of
+/// 144 weights. A shape whose box needs more at a single phase a pixel is computed each time.
+pub const TABLE_WEIGHTS: usize = (PHASES * PHASES) as usize * 144;
 
 /// Footprint centres are held to the nearest multiple of `1 / PHASES` pixel (at most 1/128
 /// pixel away): the footprints of one shape then take `PHASES^2` sets of weights, which
@@ -207,7 +239,8 @@ impl Shape {
 /// splat's energy is unchanged; only where it lands moves, by at most 1/128 pixel. Against the
 /// reference that moved PSNR by -0.05 to +0.01 dB (bonsai and vhf_pelvis, 512^2, azimuths 30
 /// and 90); 16 phases (centres up to 1/32 pixel away) cost up to 0.49 dB, along the pelvis's
-/// regular slices.
+/// regular slices. Footprints larger than a standard deviation of about 2 pixels take fewer
+/// phases, in proportion ([`Shape::phases`]).
 pub const PHASES: i64 = 64;
 
 /// A projected footprint: centre in continuous pixel coordinates and its shape, with the pixel
@@ -219,7 +252,7 @@ pub struct Footprint {
     pub cy: f64,
     pub shape: Shape,
     ext: (i64, i64, i64, i64),
-    /// The centre's phase within its pixel, in `1 / PHASES` pixel (x, y).
+    /// The centre's phase within its pixel, in `1 / shape.phases()` pixel (x, y).
     phase: (u8, u8),
 }
 
@@ -229,25 +262,41 @@ impl Footprint {
         Footprint::at(cx, cy, Shape::of(cov))
     }
 
-    /// At `(cx, cy)`, held to the nearest multiple of `1 / PHASES` pixel ([`PHASES`]), with a
-    /// shape computed before (shared by many footprints). The cutoff box is found from the
-    /// centre's phase within its pixel alone, so that two footprints of one shape and phase
-    /// have the same box relative to their pixels and the same weights, wherever they are
-    /// ([`PhaseWeights`]).
+    /// At `(cx, cy)`, held to the nearest multiple of `1 / shape.phases()` pixel ([`PHASES`],
+    /// [`Shape::phases`]), with a shape computed before (shared by many footprints). The cutoff
+    /// box is found from the centre's phase within its pixel alone, so that two footprints of
+    /// one shape and phase have the same box relative to their pixels and the same weights,
+    /// wherever they are ([`PhaseWeights`]).
     #[inline]
     pub fn at(cx: f64, cy: f64, shape: Shape) -> Footprint {
+        // The usual phases (every box of up to 144 weights) with constants for the shifts and
+        // scales; larger shapes with their own.
+        if shape.phase_bits == PHASES.trailing_zeros() {
+            Footprint::held(cx, cy, shape, PHASES.trailing_zeros())
+        } else {
+            Footprint::held(cx, cy, shape, shape.phase_bits)
+        }
+    }
+
+    /// [`Footprint::at`] with `2^bits` phases a pixel.
+    #[inline(always)]
+    fn held(cx: f64, cy: f64, shape: Shape, bits: u32) -> Footprint {
         let (ex, ey) = (shape.ex, shape.ey);
-        let p = PHASES as f64;
+        // p and its unit 1 / p are powers of two, built from their exponents' bits: multiplying
+        // by the unit is dividing by p, exactly.
+        let mask = (1i64 << bits) - 1;
+        let (p, unit) = (power_of_two(bits as i64), power_of_two(-(bits as i64)));
         let (nx, ny) = (floor_i64(cx * p + 0.5), floor_i64(cy * p + 0.5));
-        let (bx, by) = (nx.div_euclid(PHASES), ny.div_euclid(PHASES));
-        let phase = (nx.rem_euclid(PHASES) as u8, ny.rem_euclid(PHASES) as u8);
-        let (fx, fy) = (phase.0 as f64 / p, phase.1 as f64 / p);
+        // Phases are a power of two: a shift floors, a mask is the remainder (both signs).
+        let (bx, by) = (nx >> bits, ny >> bits);
+        let phase = ((nx & mask) as u8, (ny & mask) as u8);
+        let (fx, fy) = (phase.0 as f64 * unit, phase.1 as f64 * unit);
         // Pixel i has its centre at i + 0.5.
         let x0 = bx + ceil_i64(fx - ex - 0.5);
         let x1 = bx + floor_i64(fx + ex - 0.5) + 1;
         let y0 = by + ceil_i64(fy - ey - 0.5);
         let y1 = by + floor_i64(fy + ey - 0.5) + 1;
-        Footprint { cx: nx as f64 / p, cy: ny as f64 / p, shape, ext: (x0, x1, y0, y1), phase }
+        Footprint { cx: nx as f64 * unit, cy: ny as f64 * unit, shape, ext: (x0, x1, y0, y1), phase }
     }
 
     /// Pixel rectangle `[x0, x1) x [y0, y1)` of centres within the cutoff (may lie partly
@@ -422,41 +471,41 @@ fn deposit(film: &mut Film, fp: &Footprint, weights: &[f64], total: f64, area: f
     }
 }
 
-/// The weights of the footprints of one shape, per phase of their centres ([`PHASES`]),
-/// computed when first asked for: footprints of one shape and phase have the same box
-/// relative to their pixel and, computed by [`weights`], the same weights (the offsets of the
-/// box's pixels from the centre are exact, wherever the pixel). For the orthographic fast path,
-/// where every block of a level shares a shape; a new shape clears it. At most
-/// `PHASES^2 * MAX_WEIGHTS` weights (4.7 MB) a table: the splat workers keep one a level.
+/// The weights of the footprints of one shape, per phase of their centres ([`PHASES`],
+/// [`Shape::phases`]), computed when first asked for: footprints of one shape and phase have
+/// the same box relative to their pixel and, computed by [`weights`], the same weights (the
+/// offsets of the box's pixels from the centre are exact, wherever the pixel). For the
+/// orthographic fast path, where every block of a level shares a shape; a new shape clears it.
+/// At most [`TABLE_WEIGHTS`] weights (4.7 MB) a table: the splat workers keep one a level.
 #[derive(Clone, Debug, Default)]
 pub struct PhaseWeights {
     /// The shape held (its covariance's bits).
     shape: Option<[u64; 3]>,
-    /// Per phase (x + PHASES y): the box's weights and their sum.
+    /// Per phase (x + phases y): the box's weights and their sum.
     entries: Vec<Option<(Box<[f64]>, f64)>>,
 }
 
 impl PhaseWeights {
-    /// Largest box kept (weights): a larger footprint is computed each time.
-    pub const MAX_WEIGHTS: usize = 144;
-
-    /// `fp`'s weights and their sum, or None where its box is larger than [`Self::MAX_WEIGHTS`].
+    /// `fp`'s weights and their sum, or None where its shape's phases would hold more than
+    /// [`TABLE_WEIGHTS`] (a footprint too large even at one phase a pixel).
     #[inline]
     pub fn get(&mut self, fp: &Footprint, scratch: &mut Scratch) -> Option<(&[f64], f64)> {
         let (x0, x1, y0, y1) = fp.extent();
         let n = ((x1 - x0).max(0) * (y1 - y0).max(0)) as usize;
-        if n > Self::MAX_WEIGHTS {
+        if n > TABLE_WEIGHTS >> (2 * fp.shape.phase_bits) {
             return None;
         }
         let key = fp.shape.cov.map(f64::to_bits);
+        let bits = fp.shape.phase_bits;
         if self.shape != Some(key) {
             self.shape = Some(key);
             self.entries.clear();
-            self.entries.resize((PHASES * PHASES) as usize, None);
+            self.entries.resize(1 << (2 * bits), None);
         }
         let (px, py) = fp.phase;
-        let entry = self.entries[px as usize + PHASES as usize * py as usize].get_or_insert_with(|| {
-            let at = Footprint::at(px as f64 / PHASES as f64, py as f64 / PHASES as f64, fp.shape);
+        let entry = self.entries[px as usize + ((py as usize) << bits)].get_or_insert_with(|| {
+            let u = power_of_two(-(bits as i64));
+            let at = Footprint::at(px as f64 * u, py as f64 * u, fp.shape);
             debug_assert_eq!(at.phase, fp.phase);
             let total = weights(&at, scratch);
             (scratch.weights[..n].into(), total)
@@ -763,20 +812,39 @@ mod tests {
         }
         let tie = Footprint::at(3.0 + half, 2.0 - half, shape);
         assert_eq!((tie.cx, tie.cy), (3.0 + 2.0 * half, 2.0));
+        // Larger footprints take fewer phases, in proportion to their deviations, so that a
+        // table of a shape's phases stays within TABLE_WEIGHTS; the phase still fixes the box.
+        for (cov, want) in [([1.7, 0.4, 0.9], 64), ([3.0, 0.2, 2.5], 64), ([4.0, 0.0, 4.0], 32), ([9.0, 1.0, 8.0], 32), ([40.0, 3.0, 30.0], 16), ([400.0, 0.0, 300.0], 4)] {
+            let shape = Shape::of(cov);
+            assert_eq!(shape.phases(), want, "{cov:?}");
+            let p = want as f64;
+            for k in 0..500 {
+                let (cx, cy) = ((k as f64 * 0.7371).sin() * 40.0, (k as f64 * 0.3119).cos() * 35.0 - 7.0);
+                let fp = Footprint::at(cx, cy, shape);
+                assert!((fp.cx - cx).abs() <= 0.5 / p && (fp.cy - cy).abs() <= 0.5 / p, "{cov:?}: {cx} {cy} -> {} {}", fp.cx, fp.cy);
+                assert_eq!((fp.cx * p).fract(), 0.0);
+                let (x0, x1, y0, y1) = fp.extent();
+                assert!(((x1 - x0) * (y1 - y0)) as usize * want as usize * want as usize <= TABLE_WEIGHTS, "{cov:?}");
+                let moved = Footprint::at(fp.cx - 3.0, fp.cy + 2.0, shape);
+                let (a, b) = (fp.extent(), moved.extent());
+                assert_eq!((moved.phase, b.0 - a.0, b.2 - a.2), (fp.phase, -3, 2));
+            }
+        }
     }
 
     #[test]
     fn phase_weights_add_the_counts_of_weights_computed_each_time() {
-        // Shapes of the fast path's sizes (512^2 and 1024^2 kernels, tilted), one too large for
-        // the table (computed each time), shapes changing under one table, centres on and off
-        // the image: the same counts, pixel for pixel.
-        let shapes = [[0.6, 0.1, 0.5], [2.3, -0.7, 1.9], [0.35, 0.0, 0.35], [40.0, 3.0, 30.0], [2.3, -0.7, 1.9]];
+        // Shapes of the fast path's sizes (512^2 and 1024^2 kernels, tilted), coarser levels'
+        // (fewer phases), one too large for the table even at one phase a pixel (computed each
+        // time), shapes changing under one table, centres on and off the image: the same
+        // counts, pixel for pixel.
+        let shapes = [[0.6, 0.1, 0.5], [2.3, -0.7, 1.9], [0.35, 0.0, 0.35], [40.0, 3.0, 30.0], [9.0, 1.0, 8.0], [24000.0, 0.0, 21000.0], [2.3, -0.7, 1.9]];
         let (mut direct, mut cached) = (Film::new(61, 47), Film::new(61, 47));
         let (mut s1, mut s2) = (Scratch::default(), Scratch::default());
         let mut table = PhaseWeights::default();
         for (n, cov) in shapes.iter().enumerate() {
             let shape = Shape::of(*cov);
-            for k in 0..3000 {
+            for k in 0..if cov[0] > 1e4 { 3 } else { 3000 } {
                 let (cx, cy) = ((k as f64 * 0.61803).fract() * 75.0 - 7.0, (k as f64 * 0.41421 + n as f64 * 0.1).fract() * 60.0 - 6.0);
                 let fp = Footprint::at(cx, cy, shape);
                 let e = [0.3 + 1e-3 * (k % 17) as f64, 0.2, 0.7];
@@ -786,12 +854,14 @@ mod tests {
             assert_eq!(direct.counts, cached.counts, "shape {n}");
         }
         assert!(direct.counts.iter().any(|&c| c > 0));
-        // The large shape's box is over the table's limit; the others are within it.
-        let box_of = |cov| {
-            let (x0, x1, y0, y1) = Footprint::at(10.0, 10.0, Shape::of(cov)).extent();
-            ((x1 - x0) * (y1 - y0)) as usize
+        // The largest shape's box is over the table's limit at one phase; the others' phases fit.
+        let table_of = |cov| {
+            let shape = Shape::of(cov);
+            let (x0, x1, y0, y1) = Footprint::at(10.0, 10.0, shape).extent();
+            ((x1 - x0) * (y1 - y0)) as usize * (shape.phases() * shape.phases()) as usize
         };
-        assert!(box_of(shapes[3]) > PhaseWeights::MAX_WEIGHTS && box_of(shapes[1]) <= PhaseWeights::MAX_WEIGHTS);
+        assert!(table_of(shapes[5]) > TABLE_WEIGHTS && Shape::of(shapes[5]).phases() == 1);
+        assert!(shapes[..5].iter().all(|&cov| table_of(cov) <= TABLE_WEIGHTS));
     }
 
     #[test]
