@@ -225,7 +225,7 @@ impl Shape {
 
 /// `2^k` for `|k| < 1023`, from its exponent's bits (no conversion, no division).
 #[inline(always)]
-fn power_of_two(k: i64) -> f64 {
+fn exp2_exact(k: i64) -> f64 {
     f64::from_bits(((1023 + k) as u64) << 52)
 }
 
@@ -285,7 +285,7 @@ impl Footprint {
         // p and its unit 1 / p are powers of two, built from their exponents' bits: multiplying
         // by the unit is dividing by p, exactly.
         let mask = (1i64 << bits) - 1;
-        let (p, unit) = (power_of_two(bits as i64), power_of_two(-(bits as i64)));
+        let (p, unit) = (exp2_exact(bits as i64), exp2_exact(-(bits as i64)));
         let (nx, ny) = (floor_i64(cx * p + 0.5), floor_i64(cy * p + 0.5));
         // Phases are a power of two: a shift floors, a mask is the remainder (both signs).
         let (bx, by) = (nx >> bits, ny >> bits);
@@ -504,7 +504,7 @@ impl PhaseWeights {
         }
         let (px, py) = fp.phase;
         let entry = self.entries[px as usize + ((py as usize) << bits)].get_or_insert_with(|| {
-            let u = power_of_two(-(bits as i64));
+            let u = exp2_exact(-(bits as i64));
             let at = Footprint::at(px as f64 * u, py as f64 * u, fp.shape);
             debug_assert_eq!(at.phase, fp.phase);
             let total = weights(&at, scratch);
