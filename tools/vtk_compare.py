@@ -4,21 +4,42 @@ transfer function, camera and image size, timed in the same run; both scored aga
 FreeVoxel reference ray caster.
 
 usage: python tools/vtk_compare.py VOLUME --tf TF [--size 512] [--view AZ,EL] [--perspective]
-       [--lod 0,2,4,8] [--runs 5] [--rounds 1] [--vtk-downsample 2,4] [--out DIR]
+       [--lod 0,2,4,8] [--runs 5] [--rounds 1] [--vtk-downsample 2,4] [--occlusion 0.0077822]
+       [--out DIR]
 
 Needs the PyPI packages vtk and numpy (e.g. in a virtual environment). The volume is handed to
 VTK as the float32 NRRD that `fvtool convert` writes, so both read the same samples; the
 transfer function is the one stored in the packed file (relative presets resolved). VTK's time
 is the median of `runs` calls of Render() after a first one (which builds its tables); ours is
 the median over `runs` whole `fvtool render X.fv` commands (open, select, read, decode, splat,
-write), with the render stage alone beside it, and the warm-frame median of `fvtool render
---repeat` (the same view again, brick cache kept: what VTK's repeated calls measure), with
-`--rounds R` timed R times alternately with VTK's calls, the ratio the median of the rounds'."""
+write), each a cold start (the packed file evicted from the page cache first, where the
+platform has posix_fadvise; a fresh process, so an empty brick cache), with the render stage
+alone beside it, and the warm-frame median of `fvtool render --repeat` (the same view again,
+brick cache kept: what VTK's repeated calls measure), with `--rounds R` timed R times
+alternately with VTK's calls, the ratio the median of the rounds'."""
 import argparse, json, math, os, statistics, subprocess, sys, time
 
 import numpy as np
 import vtk
 from vtk.util import numpy_support
+
+
+# Whether a file can be evicted from the page cache here (POSIX; not on macOS or Windows).
+CAN_EVICT = hasattr(os, "posix_fadvise")
+
+
+def evict(path):
+    """Drops `path`'s pages from the page cache (POSIX_FADV_DONTNEED: clean pages of a file
+    are dropped for any user, no privilege needed), so that the next command reads it from the
+    disk: a cold start. Does nothing where the platform cannot (`CAN_EVICT`)."""
+    if not CAN_EVICT:
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
 
 
 def sh(args):
@@ -146,6 +167,7 @@ def main():
     p.add_argument("--out", default="target/vtk_compare")
     p.add_argument("--fvtool", default="target/release/fvtool")
     p.add_argument("--classify-samples", default="2", help="fvtool pack --classify-samples: one packed file per value of this comma-separated list (e.g. 1,2)")
+    p.add_argument("--occlusion", default="", help="fvtool render --occlusion: FreeVoxel rows for each value of this comma-separated list besides the default (e.g. 0.0077822, the transmittance 255/32767 at which VTK's fixed-point caster ends a ray)")
     p.add_argument("--vtk-downsample", default="", help="also VTK on the volume averaged over k^3 blocks, for each k of this comma-separated list (e.g. 2,4)")
     a = p.parse_args()
     os.makedirs(a.out, exist_ok=True)
@@ -188,18 +210,25 @@ def main():
     m = json.loads(sh([fv, "compare", ref, vtk_pfm, "--json"]))
     proj = "perspective" if a.perspective else "orthographic"
     print(f"`{os.path.basename(a.volume)}`, tf `{a.tf}`, {a.size}^2, {proj}, azimuth {az}, elevation {el}; VTK {vtk.vtkVersion.GetVTKVersion()}, sample distance {a.sample_distance}\n")
-    print("| renderer | PSNR dB | FLIP | bytes read | median s (render stage) | median s (whole command) | VTK / this (whole) | warm frame s | VTK / this (warm) |")
+    whole_label = "whole command, cold" if CAN_EVICT else "whole command"
+    print(f"| renderer | PSNR dB | FLIP | bytes read | median s (render stage) | median s ({whole_label}) | VTK / this (whole) | warm frame s | VTK / this (warm) |")
     print("|---|---|---|---|---|---|---|---|---|")
     print(f"| VTK fixed-point ray caster (first call {vtk_first:.2f} s) | {m['psnr']:.2f} | {m['flip']:.4f} | - | {vtk_med:.3f} | - | 1.00 | {vtk_med:.3f} | 1.00 |")
     for k, nd, med, mk in coarse:
         print(f"| VTK, the volume averaged over {k}^3 blocks ({nd[0]}x{nd[1]}x{nd[2]}) | {mk['psnr']:.2f} | {mk['flip']:.4f} | - | {med:.3f} | - | {vtk_med / med:.2f} | {med:.3f} | {vtk_med / med:.2f} |")
-    for k, lp in [(k, lp) for k in samples for lp in a.lod.split(",")]:
+    occlusions = [None] + [x for x in a.occlusion.split(",") if x]
+    for k, lp, occ in [(k, lp, occ) for k in samples for lp in a.lod.split(",") for occ in occlusions]:
         packed = packs[k]
-        stats = os.path.join(a.out, f"c{k}-lod{lp}.json")
-        pfm = os.path.join(a.out, f"c{k}-lod{lp}.pfm")
+        tag = f"c{k}-lod{lp}" + (f"-occ{occ}" if occ else "")
+        render = view + (["--occlusion", occ] if occ else [])
+        stats = os.path.join(a.out, f"{tag}.json")
+        pfm = os.path.join(a.out, f"{tag}.pfm")
         whole, stage = [], []
         for _ in range(a.runs):
-            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"c{k}-lod{lp}.png"), "--float-out", pfm, "--stats-json", stats] + view)
+            # A cold start: the packed file out of the page cache, a fresh process (empty
+            # brick cache).
+            evict(packed)
+            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"{tag}.png"), "--float-out", pfm, "--stats-json", stats] + render)
             s = json.load(open(stats))
             whole.append(s["seconds"])
             stage.append(s["seconds_render"] + s["seconds_select"])
@@ -211,14 +240,15 @@ def main():
         warms, ratios, vtks = [], [], []
         for r in range(a.rounds):
             v = vtk_med if r == 0 else statistics.median(vtk_timed(a.runs))
-            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"c{k}-lod{lp}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + view)
+            sh([fv, "render", packed, "--lod-pixels", lp, "-o", os.path.join(a.out, f"{tag}-warm.png"), "--repeat", str(a.runs + 1), "--stats-json", stats] + render)
             w = json.load(open(stats))["seconds_warm_frame_median"]
             warms.append(w)
             vtks.append(v)
             ratios.append(v / w)
         warm, ratio = statistics.median(warms), statistics.median(ratios)
         rounds = f" ({a.rounds} rounds: VTK {statistics.median(vtks):.3f} s, ratios {min(ratios):.2f} to {max(ratios):.2f})" if a.rounds > 1 else ""
-        print(f"| FreeVoxel .fv, {k} TF sample(s) an axis, --lod-pixels {lp} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f}{rounds} | {ratio:.2f} |")
+        occ_label = f" --occlusion {occ}" if occ else ""
+        print(f"| FreeVoxel .fv, {k} TF sample(s) an axis, --lod-pixels {lp}{occ_label} {s['bricks_per_level']} | {m['psnr']:.2f} | {m['flip']:.4f} | {s['bytes_read'] / 1e6:.1f} MB | {ss:.3f} | {ws:.3f} | {vtk_med / ws:.2f} | {warm:.3f}{rounds} | {ratio:.2f} |")
 
 
 if __name__ == "__main__":
