@@ -485,6 +485,7 @@ pub struct RenderArgs {
     pub grid_cells: u64,
     /// .fv input: attenuation toward the viewer below which a brick (stored lookup) or a
     /// block (refined attenuation) counts as occluded and is skipped (0: no occlusion culling).
+    /// VTK's fixed-point ray caster ends its rays at 255/32767 (0.0077822).
     #[arg(long, default_value_t = 1.0 / 1024.0)]
     pub occlusion: f64,
     /// Render a turntable of N frames (azimuth stepping by 360/N): numbered PNGs, or an
