@@ -4,7 +4,7 @@ transfer function, camera and image size, timed in the same run; both scored aga
 FreeVoxel reference ray caster.
 
 usage: python tools/vtk_compare.py VOLUME --tf TF [--size 512] [--view AZ,EL] [--perspective]
-       [--lod 0,2,4,8] [--runs 5] [--rounds 1] [--vtk-downsample 2,4] [--occlusion 0.0077822]
+       [--zoom 1] [--lod 0,2,4,8] [--runs 5] [--rounds 1] [--vtk-downsample 2,4] [--occlusion 0.0077822]
        [--out DIR]
 
 Needs the PyPI packages vtk and numpy (e.g. in a virtual environment). The volume is handed to
@@ -70,7 +70,7 @@ def write_pfm(path, rgb):
         f.write(np.ascontiguousarray(rgb[::-1].astype("<f4")).tobytes())
 
 
-def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs, sample_distance, extent, unit_spacing):
+def render_vtk(dims, spacing, origin, data, tf, size, az, el, zoom, perspective, runs, sample_distance, extent, unit_spacing):
     """VTK's fixed-point ray caster on the volume `data` (x fastest) with the camera of DESIGN 8
     framed on `extent` (the full-resolution volume's (origin, size), so that a downsampled
     volume is seen from the same camera), the opacity's unit distance in `unit_spacing` (the
@@ -117,7 +117,9 @@ def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs,
     azr, elr = math.radians(az), math.radians(el)
     toward = [math.sin(azr) * math.cos(elr), math.sin(elr), math.cos(azr) * math.cos(elr)]
     up = [-math.sin(azr) * math.sin(elr), math.cos(elr), -math.cos(azr) * math.sin(elr)]
-    dist = radius / math.sin(math.radians(15.0))
+    # Zoom 1 fits the bounding sphere to the image height (orthographic) or to the field of
+    # view (perspective, the eye's distance divided by the zoom), as `fvtool render --zoom` does.
+    dist = radius / math.sin(math.radians(15.0)) / (zoom if perspective else 1.0)
     cam = ren.GetActiveCamera()
     cam.SetFocalPoint(*centre)
     cam.SetPosition(*[c + t * dist for c, t in zip(centre, toward)])
@@ -127,7 +129,7 @@ def render_vtk(dims, spacing, origin, data, tf, size, az, el, perspective, runs,
         cam.ParallelProjectionOff()
     else:
         cam.ParallelProjectionOn()
-        cam.SetParallelScale(radius)
+        cam.SetParallelScale(radius / zoom)
     ren.ResetCameraClippingRange()
     t = time.perf_counter()
     win.Render()
@@ -160,6 +162,7 @@ def main():
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--view", default="30,20")
     p.add_argument("--perspective", action="store_true")
+    p.add_argument("--zoom", type=float, default=1.0, help="fvtool render --zoom: 1 fits the bounding sphere to the image; below 1 the volume covers fewer pixels (where coarse levels of detail are meant to serve)")
     p.add_argument("--lod", default="0,2,4,8")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--rounds", type=int, default=1, help="warm frames: this many rounds, each timing VTK's runs then ours, one after the other; the ratio is the median of the rounds' ratios (a shared machine's speed drifts between the two)")
@@ -173,7 +176,7 @@ def main():
     os.makedirs(a.out, exist_ok=True)
     fv = a.fvtool
     az, el = [float(x) for x in a.view.split(",")]
-    view = ["--azimuth", str(az), "--elevation", str(el), "--size", str(a.size)] + (["--perspective"] if a.perspective else [])
+    view = ["--azimuth", str(az), "--elevation", str(el), "--size", str(a.size), "--zoom", str(a.zoom)] + (["--perspective"] if a.perspective else [])
 
     nhdr = os.path.join(a.out, "volume.nhdr")
     sh([fv, "convert", a.volume, "-o", nhdr])
@@ -191,7 +194,7 @@ def main():
     dims, spacing, origin, data = read_nhdr(nhdr)
     az_el = (az, el)
     extent = (origin, [d * s for d, s in zip(dims, spacing)])
-    vtk_first, vtk_times, rgb, vtk_timed = render_vtk(dims, spacing, origin, data, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
+    vtk_first, vtk_times, rgb, vtk_timed = render_vtk(dims, spacing, origin, data, tf, a.size, *az_el, a.zoom, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
     vtk_pfm = os.path.join(a.out, "vtk.pfm")
     write_pfm(vtk_pfm, rgb)
     # VTK on the volume averaged over k^3 blocks (the scalars, as a ray caster's own
@@ -202,14 +205,14 @@ def main():
         nd = [d // k for d in dims]
         v = data.reshape(dims[2], dims[1], dims[0])[: nd[2] * k, : nd[1] * k, : nd[0] * k]
         v = v.reshape(nd[2], k, nd[1], k, nd[0], k).mean(axis=(1, 3, 5), dtype=np.float64).astype(np.float32).ravel()
-        first_k, times_k, rgb_k, _ = render_vtk(nd, [s * k for s in spacing], origin, v, tf, a.size, *az_el, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
+        first_k, times_k, rgb_k, _ = render_vtk(nd, [s * k for s in spacing], origin, v, tf, a.size, *az_el, a.zoom, a.perspective, a.runs, a.sample_distance, extent, min(spacing))
         pfm_k = os.path.join(a.out, f"vtk-down{k}.pfm")
         write_pfm(pfm_k, rgb_k)
         coarse.append((k, nd, statistics.median(times_k), json.loads(sh([fv, "compare", ref, pfm_k, "--json"]))))
     vtk_med = statistics.median(vtk_times)
     m = json.loads(sh([fv, "compare", ref, vtk_pfm, "--json"]))
     proj = "perspective" if a.perspective else "orthographic"
-    print(f"`{os.path.basename(a.volume)}`, tf `{a.tf}`, {a.size}^2, {proj}, azimuth {az}, elevation {el}; VTK {vtk.vtkVersion.GetVTKVersion()}, sample distance {a.sample_distance}\n")
+    print(f"`{os.path.basename(a.volume)}`, tf `{a.tf}`, {a.size}^2, {proj}, azimuth {az}, elevation {el}{f', zoom {a.zoom:g}' if a.zoom != 1.0 else ''}; VTK {vtk.vtkVersion.GetVTKVersion()}, sample distance {a.sample_distance}\n")
     whole_label = "whole command, cold" if CAN_EVICT else "whole command"
     print(f"| renderer | PSNR dB | FLIP | bytes read | median s (render stage) | median s ({whole_label}) | VTK / this (whole) | warm frame s | VTK / this (warm) |")
     print("|---|---|---|---|---|---|---|---|---|")
