@@ -173,6 +173,8 @@ def main():
     p.add_argument("--occlusion", default="", help="fvtool render --occlusion: FreeVoxel rows for each value of this comma-separated list besides the default (e.g. 0.0077822, the transmittance 255/32767 at which VTK's fixed-point caster ends a ray)")
     p.add_argument("--vtk-downsample", default="", help="also VTK on the volume averaged over k^3 blocks, for each k of this comma-separated list (e.g. 2,4)")
     a = p.parse_args()
+    if not (math.isfinite(a.zoom) and a.zoom > 0):
+        p.error(f"--zoom {a.zoom}: must be a positive number")
     os.makedirs(a.out, exist_ok=True)
     fv = a.fvtool
     az, el = [float(x) for x in a.view.split(",")]

@@ -51,7 +51,10 @@ def main():
     ap.add_argument("tables")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    sections = parse(a.tables)
+    try:
+        sections = parse(a.tables)
+    except OSError as e:
+        sys.exit(f"{a.tables}: cannot read: {e.strerror}")
     if not sections:
         sys.exit(f"{a.tables}: no FreeVoxel rows under '## TITLE' headings")
     import matplotlib

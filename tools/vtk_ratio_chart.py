@@ -35,7 +35,10 @@ def main():
     ap.add_argument("tables")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    data = parse(a.tables)
+    try:
+        data = parse(a.tables)
+    except OSError as e:
+        sys.exit(f"{a.tables}: cannot read: {e.strerror}")
     if not data:
         sys.exit(f"{a.tables}: no level-0 rows under '## VOLUME SIZE ortho|persp AZ,EL' headings")
     import matplotlib
