@@ -3,11 +3,11 @@
 //! the voxels non-empty) so the numbers do not depend on files.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use freevoxel::model::attenuation::{sweep_direction, FreeVoxels};
+use freevoxel::model::attenuation::{lattice::sweep_direction, FreeVoxels};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{Volume, VolumeInfo};
 use freevoxel::render::camera::Camera;
-use freevoxel::render::freevoxel::{render, SplatOptions};
+use freevoxel::render::{render, SplatOptions};
 use freevoxel::render::splat::{splat_footprint, splat_footprint_cached, Film, Footprint, PhaseWeights, Scratch, Shape};
 
 fn blobs(n: usize) -> Volume {

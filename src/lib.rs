@@ -8,7 +8,7 @@
 //!
 //! ```
 //! use freevoxel::model::{attenuation::FreeVoxels, tf::TransferFunction, volume::{Volume, VolumeInfo}};
-//! use freevoxel::render::{camera::Camera, freevoxel::{render, SplatOptions}};
+//! use freevoxel::render::{camera::Camera, render, SplatOptions};
 //!
 //! // A 16^3 ball of translucent material.
 //! let info = VolumeInfo { dims: [16; 3], spacing: [1.0; 3], origin: [0.0; 3] };
@@ -36,15 +36,21 @@
 //! # Current state
 //! Built: level 0 in memory with the reference ray caster and baselines; the `.fv` file and
 //! streaming pack ([`store::pack`], [`store::reader`]); the streaming renderer with levels of
-//! detail, culling, a brick cache and workers ([`render::pipeline`]); view-refined attenuation
+//! detail, culling, a brick cache and workers ([`render::stream`]); view-refined attenuation
 //! for any view and light ([`model::refine`]); the LOD-quality benchmark ([`judge::bench`]);
-//! the static distribution of bricks among cluster ranks ([`render::partition`]) and partial
-//! images ([`store::partial`]); MPI lives in the `fvtool` binary behind the `mpi` feature.
+//! the static distribution of bricks among cluster ranks ([`cluster::partition`]) and partial
+//! images ([`cluster::partial`]); MPI lives in the `fvtool` binary behind the `mpi` feature.
 //! Known limits: the 26 stored directions are exact only along themselves (17 to 22 dB off
-//! them; refined attenuation, [`render::freevoxel::Attenuation::Refined`], is within 1 dB of
+//! them; refined attenuation, [`render::Attenuation::Refined`], is within 1 dB of
 //! marching the true ray, at 2 to 3.5 times the cost). Opaque media overshoot at silhouettes,
 //! where the kernels of two unoccluded faces overlap. See the README and BENCHMARKS.md.
 
+#![deny(unsafe_code)]
+
+#[macro_use]
+mod simd;
+
+pub mod cluster;
 pub mod judge;
 pub mod model;
 pub mod render;

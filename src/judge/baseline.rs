@@ -11,7 +11,7 @@
 
 use crate::model::attenuation::FreeVoxels;
 use crate::render::camera::Camera;
-use crate::render::freevoxel::{FrameContext, RenderError, SplatOptions, VoxelSplat};
+use crate::render::{FrameContext, RenderError, SplatOptions, VoxelSplat};
 use crate::render::splat::for_each_coverage;
 
 fn prepared(fv: &FreeVoxels, ctx: &FrameContext) -> Vec<VoxelSplat> {

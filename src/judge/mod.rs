@@ -3,5 +3,6 @@
 
 pub mod baseline;
 pub mod bench;
+pub mod chart;
 pub mod metrics;
 pub mod reference;

@@ -4,7 +4,7 @@
 pub mod attenuation;
 pub mod classify;
 pub mod directions;
+pub mod octree;
 pub mod synth;
-pub mod refine;
 pub mod tf;
 pub mod volume;

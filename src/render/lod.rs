@@ -27,7 +27,8 @@
 //! volume, where the depth is a difference, not a bound.
 
 use super::camera::Camera;
-use super::freevoxel::{eye_inside, Attenuation, FrameContext};
+use super::geometry::eye_inside;
+use super::{Attenuation, FrameContext};
 use crate::store::format::Layout;
 use crate::store::reader::FvFile;
 use glam::DVec3;

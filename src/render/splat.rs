@@ -139,7 +139,7 @@ pub fn to_fixed(v: f64) -> u64 {
 
 /// 2^52: adding it to a value in [0, 2^52) leaves the value rounded to an integer (half to
 /// even) in the low mantissa bits.
-const ROUNDING_BIAS: f64 = 4503599627370496.0;
+pub(crate) const ROUNDING_BIAS: f64 = 4503599627370496.0;
 
 /// `x` (counts, `0 <= x < 2^52`) rounded to the nearest integer, ties to even, by one addition
 /// and one integer subtraction: no conversion instruction, no saturation test (three
@@ -516,13 +516,13 @@ impl PhaseWeights {
 
 /// A footprint's weights within the image, as [`accumulate`] adds them: `rows` rows of `len`
 /// weights, `cols` apart in `weights`, onto film rows `stride` counts apart from count `first`.
-struct FootprintRows<'w> {
-    weights: &'w [f64],
-    cols: usize,
-    len: usize,
-    rows: usize,
-    first: usize,
-    stride: usize,
+pub(crate) struct FootprintRows<'w> {
+    pub(crate) weights: &'w [f64],
+    pub(crate) cols: usize,
+    pub(crate) len: usize,
+    pub(crate) rows: usize,
+    pub(crate) first: usize,
+    pub(crate) stride: usize,
 }
 
 /// Adds `round_counts(w * e[c])` to channel `c` of each pixel of `rows`, `w` its weight: with
@@ -533,16 +533,10 @@ struct FootprintRows<'w> {
 fn accumulate(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
     assert!(rows.rows > 0 && rows.weights.len() >= (rows.rows - 1) * rows.cols + rows.len);
     assert!(counts.len() >= rows.first + (rows.rows - 1) * rows.stride + 3 * rows.len);
-    // Rows shorter than one vector stay in the inlined loop. Session 14 kept rows under 6
-    // pixels there too (criterion `footprint`: 512^2 kernels 6.5% slower through the call);
-    // since the deposit is its own function (session 16) rows of 4 and 5 are quicker through
-    // the vector loop (512^2 kernels 6% quicker computed each time, 10% from the phase table).
-    #[cfg(target_arch = "x86_64")]
-    {
-        if rows.len >= AVX2_MIN_LEN && std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the processor has AVX2; the bounds were asserted above.
-            return unsafe { accumulate_avx2(counts, rows, e) };
-        }
+    // Rows shorter than one vector stay in the inlined loop; from 4 pixels on the vector loop
+    // is quicker (BENCHMARKS.md, criterion `footprint`).
+    if rows.len >= AVX2_MIN_LEN && crate::simd::accumulate_avx2(counts, rows, e) {
+        return;
     }
     accumulate_scalar(counts, rows, e)
 }
@@ -559,50 +553,6 @@ fn accumulate_scalar(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
             c[0] = c[0].wrapping_add(round_counts(w * e[0]));
             c[1] = c[1].wrapping_add(round_counts(w * e[1]));
             c[2] = c[2].wrapping_add(round_counts(w * e[2]));
-        }
-    }
-}
-
-/// [`accumulate_scalar`] four pixels at a time: the weights `[w0, w1, w2, w3]` spread over the
-/// twelve interleaved counts as `[w0 w0 w0 w1] [w1 w1 w2 w2] [w2 w3 w3 w3]`, times the energies
-/// in the matching order.
-///
-/// # Safety
-/// The processor must have AVX2, and `rows` must lie within `counts` and its own weights (as
-/// [`accumulate`] asserts).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn accumulate_avx2(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
-    use std::arch::x86_64::*;
-    let ea = _mm256_setr_pd(e[0], e[1], e[2], e[0]);
-    let eb = _mm256_setr_pd(e[1], e[2], e[0], e[1]);
-    let ec = _mm256_setr_pd(e[2], e[0], e[1], e[2]);
-    let bias = _mm256_set1_pd(ROUNDING_BIAS);
-    let bias_bits = _mm256_set1_epi64x(ROUNDING_BIAS.to_bits() as i64);
-    for r in 0..rows.rows {
-        let w = rows.weights.as_ptr().add(r * rows.cols);
-        let c = counts.as_mut_ptr().add(rows.first + r * rows.stride);
-        let quads = rows.len / 4;
-        for q in 0..quads {
-            let wv = _mm256_loadu_pd(w.add(4 * q));
-            let pc = c.add(12 * q) as *mut __m256i;
-            let parts = [
-                _mm256_mul_pd(_mm256_permute4x64_pd::<0b01_00_00_00>(wv), ea),
-                _mm256_mul_pd(_mm256_permute4x64_pd::<0b10_10_01_01>(wv), eb),
-                _mm256_mul_pd(_mm256_permute4x64_pd::<0b11_11_11_10>(wv), ec),
-            ];
-            for (k, v) in parts.into_iter().enumerate() {
-                let rounded = _mm256_sub_epi64(_mm256_castpd_si256(_mm256_add_pd(v, bias)), bias_bits);
-                let at = pc.add(k);
-                _mm256_storeu_si256(at, _mm256_add_epi64(_mm256_loadu_si256(at), rounded));
-            }
-        }
-        for i in 4 * quads..rows.len {
-            let wt = *w.add(i);
-            for (k, &ek) in e.iter().enumerate() {
-                let at = c.add(3 * i + k);
-                *at = (*at).wrapping_add(round_counts(wt * ek));
-            }
         }
     }
 }
@@ -782,11 +732,8 @@ mod tests {
                 assert_eq!(fast, twin, "{len} pixels, {rows} rows");
                 assert!(fast != start, "{len} pixels, {rows} rows: nothing added");
                 // The vector loop itself at every length, short rows included.
-                #[cfg(target_arch = "x86_64")]
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    let mut vector = start.clone();
-                    // SAFETY: the processor has AVX2; the rows lie within both buffers.
-                    unsafe { accumulate_avx2(&mut vector, &box_rows, e) };
+                let mut vector = start.clone();
+                if crate::simd::accumulate_avx2(&mut vector, &box_rows, e) {
                     assert_eq!(vector, twin, "AVX2, {len} pixels, {rows} rows");
                 }
             }

@@ -61,10 +61,10 @@ pub struct BrickCache {
 pub struct Buffers {
     /// Depth fields, each with how it was swept, and the grid they were swept from (held, so
     /// that no other grid can take its place in memory while the tags refer to it).
-    pub fields: Vec<crate::render::freevoxel::SpareField>,
+    pub fields: Vec<crate::render::frame::SpareField>,
     pub fields_grid: Option<Arc<Vec<f32>>>,
     /// That grid's spans along each slice axis, built by the first sweep that asked.
-    pub spans: crate::model::refine::GridSpans,
+    pub spans: crate::model::attenuation::refined::GridSpans,
     /// Films' counts, each with whether it is known to be all zero (the workers' are, after
     /// the merge; `Film::reusing` zeroes what is not).
     pub films: Vec<(Vec<u64>, bool)>,

@@ -105,16 +105,7 @@ pub enum Codec {
     Zstd = 1,
 }
 
-/// The hierarchy filter for attenuation (DESIGN 2).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u32)]
-pub enum Filter {
-    /// The paper's: geometric mean of the children's attenuation (mean optical depth).
-    Geometric = 1,
-    /// Emission-weighted arithmetic mean of the children's attenuation: keeps each block's
-    /// contribution `e * A` equal to the scaled sum of its children's.
-    EnergyPreserving = 2,
-}
+pub use crate::model::octree::Filter;
 
 /// A file that lies, or that this version cannot read.
 #[derive(Debug, thiserror::Error)]

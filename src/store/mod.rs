@@ -3,12 +3,10 @@
 //! half-written output under the target name.
 
 pub mod cache;
-pub mod chart;
 pub mod codec;
 pub mod format;
 pub mod image;
 pub mod pack;
-pub mod partial;
 pub mod reader;
 
 use std::io::Write;

@@ -21,8 +21,9 @@
 //! count. The output is written under a temporary name and renamed when complete.
 
 use super::format::*;
-use crate::model::attenuation::{DirectionSweep, ShearedSweep};
+use crate::model::attenuation::lattice::{z_order, DirectionSweep, ShearedSweep};
 use crate::model::classify::Classifier;
+use crate::model::octree::{AttAcc, AttFilter, AttRec, Hierarchy, VoxelFilter, VoxelRec};
 use crate::model::directions::Set;
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{SlabReader, VolumeError, VolumeInfo};
@@ -197,23 +198,13 @@ struct Level<A: Copy + Default> {
     rows: Option<(usize, usize)>,
 }
 
-/// Combines child records into parents (the hierarchy filter) and encodes records for
-/// storage, for one kind of record.
-trait Filtering: Sync {
-    type Rec: Copy + Default + Send + Sync;
-    type Acc: Copy + Default + Send + Sync;
+/// Encodes records for storage, for one kind of record of the hierarchy filter.
+trait Filtering: Hierarchy {
     /// Bytes of one stored record.
     fn stored_len(&self) -> usize;
     fn store(&self, r: &Self::Rec, out: &mut [u8]);
     /// Whether a record stores anything but zeros (the slab starts zeroed).
     fn stores(&self, r: &Self::Rec) -> bool;
-    fn add(&self, acc: &mut Self::Acc, child: &Self::Rec);
-    fn finish(&self, acc: &Self::Acc) -> Self::Rec;
-    /// Whether a record that stores nothing also counts for nothing in its parent, so that
-    /// levels can be fed only their records that store something.
-    fn sparse(&self) -> bool;
-    /// Whether an accumulator has had nothing but such records (its parent stores nothing).
-    fn blank(&self, acc: &Self::Acc) -> bool;
 }
 
 /// A pyramid of levels fed with level-0 slices in either z order; completed slabs come out
@@ -391,25 +382,8 @@ impl<F: Filtering> Pyramid<F> {
     }
 }
 
-/// Voxel record: premultiplied emission, extinction, unit normal.
-#[derive(Clone, Copy, Default)]
-struct VoxelRec {
-    e: [f32; 3],
-    sigma: f32,
-    n: [f32; 3],
-}
-
-#[derive(Clone, Copy, Default)]
-struct VoxelAcc {
-    e: [f64; 3],
-    sigma: f64,
-    nw: [f64; 3],
-}
-
-struct VoxelFilter;
+/// Stores a level's records (the slab starts zeroed).
 impl Filtering for VoxelFilter {
-    type Rec = VoxelRec;
-    type Acc = VoxelAcc;
     fn stored_len(&self) -> usize {
         VOXEL_RECORD_LEN
     }
@@ -423,51 +397,27 @@ impl Filtering for VoxelFilter {
     fn stores(&self, r: &VoxelRec) -> bool {
         r.sigma > 0.0
     }
-    fn add(&self, acc: &mut VoxelAcc, c: &VoxelRec) {
-        let w = (c.e[0] + c.e[1] + c.e[2]) as f64;
-        for k in 0..3 {
-            acc.e[k] += c.e[k] as f64;
-            acc.nw[k] += c.n[k] as f64 * w;
-        }
-        acc.sigma += c.sigma as f64;
-    }
-    fn finish(&self, a: &VoxelAcc) -> VoxelRec {
-        // A block's splat is 2x wider, so its emission is a quarter of its children's sum.
-        let len = (a.nw[0] * a.nw[0] + a.nw[1] * a.nw[1] + a.nw[2] * a.nw[2]).sqrt();
-        let n = if len > 1e-12 { [(a.nw[0] / len) as f32, (a.nw[1] / len) as f32, (a.nw[2] / len) as f32] } else { [0.0; 3] };
-        // Extinction: the mean over the block's 8 child cells (outside the volume counts as 0).
-        VoxelRec { e: [(a.e[0] / 4.0) as f32, (a.e[1] / 4.0) as f32, (a.e[2] / 4.0) as f32], sigma: (a.sigma / 8.0) as f32, n }
-    }
-    fn sparse(&self) -> bool {
-        // A record without extinction has no emission and adds zeros.
-        true
-    }
-    fn blank(&self, a: &VoxelAcc) -> bool {
-        a.sigma == 0.0 && a.e == [0.0; 3] && a.nw == [0.0; 3]
-    }
 }
 
-/// Attenuation record for one direction: optical depth, attenuation (computed only where the
-/// block emits: elsewhere it is never stored nor weighted), and the block's emission weight.
-#[derive(Clone, Copy, Default)]
-struct AttRec {
-    tau: f64,
-    a: f64,
-    w: f64,
-}
-
-#[derive(Clone, Copy, Default)]
-struct AttAcc {
-    tau_sum: f64,
-    count: f64,
-    wa: f64,
-    w: f64,
-}
-
-struct AttFilter(Filter, Quant);
-impl Filtering for AttFilter {
+/// One direction's attenuation filter and how its values are quantised.
+struct AttStore(AttFilter, Quant);
+impl Hierarchy for AttStore {
     type Rec = AttRec;
     type Acc = AttAcc;
+    fn add(&self, acc: &mut AttAcc, child: &AttRec) {
+        self.0.add(acc, child)
+    }
+    fn finish(&self, acc: &AttAcc) -> AttRec {
+        self.0.finish(acc)
+    }
+    fn sparse(&self) -> bool {
+        self.0.sparse()
+    }
+    fn blank(&self, acc: &AttAcc) -> bool {
+        self.0.blank(acc)
+    }
+}
+impl Filtering for AttStore {
     fn stored_len(&self) -> usize {
         self.1.bytes()
     }
@@ -481,38 +431,6 @@ impl Filtering for AttFilter {
     }
     fn stores(&self, r: &AttRec) -> bool {
         r.w > 0.0
-    }
-    fn add(&self, acc: &mut AttAcc, c: &AttRec) {
-        if self.0 == Filter::EnergyPreserving {
-            // Only emitting children count; a parent with none is empty and never stored.
-            if c.w > 0.0 {
-                acc.wa += c.w * c.a;
-                acc.w += c.w;
-            }
-            return;
-        }
-        acc.tau_sum += c.tau;
-        acc.count += 1.0;
-        acc.w += c.w;
-    }
-    fn finish(&self, a: &AttAcc) -> AttRec {
-        let w = a.w / 4.0;
-        let mean_tau = if a.count > 0.0 { a.tau_sum / a.count } else { 0.0 };
-        match self.0 {
-            Filter::EnergyPreserving if a.w > 0.0 => {
-                // The optical depth is only counted by the geometric mean: not computed here.
-                AttRec { tau: 0.0, a: a.wa / a.w, w }
-            }
-            Filter::EnergyPreserving => AttRec::default(),
-            Filter::Geometric => AttRec { tau: mean_tau, a: if w > 0.0 { (-mean_tau).exp() } else { 0.0 }, w },
-        }
-    }
-    fn sparse(&self) -> bool {
-        // The geometric mean counts every child, emitting or not.
-        self.0 == Filter::EnergyPreserving
-    }
-    fn blank(&self, a: &AttAcc) -> bool {
-        a.w == 0.0 && a.wa == 0.0
     }
 }
 
@@ -620,7 +538,7 @@ impl Topology {
 /// attenuation of level 0's blocks that emit and replaying the group's `Topology` for which
 /// parents exist and their weights: per record it stores the quantised value and adds its
 /// weighted attenuation to its parent. The same records, sums and bits as the generic
-/// `Pyramid<AttFilter>` fed sparse (test `the_shared_topology_gives_the_generic_pyramid_s_slabs`),
+/// `Pyramid<AttStore>` fed sparse (test `the_shared_topology_gives_the_generic_pyramid_s_slabs`),
 /// which scans for the parents and sums the weights in every direction.
 struct AttPyramid {
     quant: Quant,
@@ -800,7 +718,7 @@ struct Dir {
 /// A direction's pyramid: the geometric filter counts every block, the energy-preserving one
 /// only the blocks that emit, replaying the group's topology.
 enum AttPyramids {
-    Geometric(Pyramid<AttFilter>),
+    Geometric(Pyramid<AttStore>),
     EnergyPreserving(AttPyramid),
 }
 
@@ -908,7 +826,7 @@ impl<'a> Stream<'a> {
                 let pyramid = if sparse_filter {
                     AttPyramids::EnergyPreserving(AttPyramid::new(ctx.opts.quant, ctx.layout))
                 } else {
-                    AttPyramids::Geometric(Pyramid::new(AttFilter(ctx.opts.filter, ctx.opts.quant), ctx.layout))
+                    AttPyramids::Geometric(Pyramid::new(AttStore(AttFilter(ctx.opts.filter), ctx.opts.quant), ctx.layout))
                 };
                 Dir { d, sweep, pyramid, frames: Vec::new(), recs: Vec::new(), a: Vec::new(), failed: None }
             })
@@ -1489,7 +1407,7 @@ pub fn pack(
         let results: Vec<Result<Swept, PackError>> = wave_streams
             .into_par_iter()
             .map(|(mut stream, descending)| {
-                let zs: Vec<usize> = crate::model::attenuation::z_order(if descending { 1 } else { -1 }, nz).collect();
+                let zs: Vec<usize> = z_order(if descending { 1 } else { -1 }, nz).collect();
                 for chunk in zs.chunks(batch) {
                     let batch: Vec<(usize, Material)> = chunk
                         .iter()
@@ -1586,7 +1504,7 @@ mod tests {
             let layout = Layout::new(dims, brick).unwrap();
             let [nx, ny, nz] = dims.map(|d| d as usize);
             let pnx = layout.level_dims.get(1).map_or(0, |d| d[0] as usize);
-            let mut generic = Pyramid::new(AttFilter(Filter::EnergyPreserving, quant), &layout);
+            let mut generic = Pyramid::new(AttStore(AttFilter(Filter::EnergyPreserving), quant), &layout);
             let mut topology = Topology::new(&layout);
             let mut direction = AttPyramid::new(quant, &layout);
             type Slabs = Vec<(usize, usize, Vec<u8>)>;

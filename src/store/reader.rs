@@ -153,6 +153,7 @@ impl FvFile {
         // SAFETY: the map is read-only and private to this process. If another process
         // truncates the file while it is mapped, reads fault; that is the documented limit of
         // memory-mapped readers and why pack writes under a temporary name and renames.
+        #[allow(unsafe_code, reason = "the file mapping: the one unsafe call outside crate::simd")]
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
         Self::from_bytes(path, Box::new(map))
     }

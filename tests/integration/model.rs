@@ -1,7 +1,7 @@
 //! Attenuation and transfer functions on whole volumes.
 
 use crate::util::*;
-use freevoxel::model::attenuation::{step_length, tau_direct};
+use freevoxel::model::attenuation::{lattice::step_length, oracle::tau_direct};
 use freevoxel::model::directions;
 
 #[test]

@@ -3,11 +3,11 @@
 
 use crate::util::*;
 use freevoxel::judge::{baseline, reference};
-use freevoxel::model::attenuation::{step_length, tau_direct, FreeVoxels};
+use freevoxel::model::attenuation::{lattice::step_length, oracle::tau_direct, FreeVoxels};
 use freevoxel::model::directions::{self, Lookup};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::render::camera::{Camera, Projection};
-use freevoxel::render::freevoxel::{render, Attenuation, Emission, SplatOptions};
+use freevoxel::render::{render, Attenuation, Emission, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::splat::CUTOFF;
 use glam::DVec3;
@@ -279,7 +279,7 @@ fn eye_inside_the_volume_agrees_with_the_reference() {
     assert!(p_oracle > 40.0, "eye inside: oracle {p_oracle:.1} dB against the reference");
     // Without the division by A_eye the material behind the eye would darken everything.
     let o = opts(Lookup::Interpolate);
-    let ctx = freevoxel::render::freevoxel::FrameContext::new(&fv, &cam, &o).unwrap();
+    let ctx = freevoxel::render::FrameContext::new(&fv, &cam, &o).unwrap();
     assert!(ctx.eye_tau.unwrap().iter().any(|&t| t > 0.05));
 }
 

@@ -8,7 +8,7 @@ use freevoxel::model::directions::{self, Lookup};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{Volume, VolumeInfo};
 use freevoxel::render::camera::{Camera, Projection};
-use freevoxel::render::freevoxel::{render, Attenuation, SplatOptions};
+use freevoxel::render::{render, Attenuation, SplatOptions};
 use freevoxel::render::splat::{Film, FIXED_SCALE};
 use glam::DVec3;
 use proptest::prelude::*;
@@ -154,7 +154,7 @@ fn the_fixed_point_film_is_exact_up_to_its_stated_bound() {
 #[test]
 #[ignore]
 fn a_16384_squared_image_keeps_its_energy() {
-    use freevoxel::render::pipeline::{render_stream, StreamOptions};
+    use freevoxel::render::stream::{render_stream, StreamOptions};
     use freevoxel::store::cache::BrickCache;
     use freevoxel::store::pack::{pack, PackOptions};
     use freevoxel::store::reader::FvFile;

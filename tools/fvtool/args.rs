@@ -8,7 +8,7 @@ use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
 use freevoxel::render::camera::{bounds, Camera, Projection, DEFAULT_FOV_DEG};
-use freevoxel::render::freevoxel::{Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
+use freevoxel::render::{Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::store::image::PngDepth;
 use glam::DVec3;
@@ -481,7 +481,7 @@ pub struct RenderArgs {
     /// .fv input, refined attenuation: the most cells the extinction grid may have; it is the
     /// finest level within this (8 bytes a cell while a frame is swept). A volume over it is
     /// swept on a coarser level, with less accurate shadows of thin structures.
-    #[arg(long, default_value_t = freevoxel::render::pipeline::REFINE_MAX_CELLS)]
+    #[arg(long, default_value_t = freevoxel::render::stream::REFINE_MAX_CELLS)]
     pub grid_cells: u64,
     /// .fv input: attenuation toward the viewer below which a brick (stored lookup) or a
     /// block (refined attenuation) counts as occluded and is skipped (0: no occlusion culling).
@@ -549,7 +549,7 @@ pub enum DistributionArg {
     RoundRobin,
 }
 
-impl From<DistributionArg> for freevoxel::render::partition::Distribution {
+impl From<DistributionArg> for freevoxel::cluster::partition::Distribution {
     fn from(d: DistributionArg) -> Self {
         match d {
             DistributionArg::Weighted => Self::Weighted,
@@ -579,15 +579,15 @@ pub struct RenderJob {
     pub repeat: Option<usize>,
     pub kernel_sigma: f64,
     pub exact_footprints: bool,
-    pub emission: freevoxel::render::freevoxel::Emission,
+    pub emission: freevoxel::render::Emission,
     pub classify_samples: usize,
     pub step: f64,
     pub float_out: Option<PathBuf>,
     pub png_depth: PngDepth,
     pub stats: bool,
     pub stats_json: Option<PathBuf>,
-    pub part: Option<freevoxel::render::partition::Part>,
-    pub distribution: freevoxel::render::partition::Distribution,
+    pub part: Option<freevoxel::cluster::partition::Part>,
+    pub distribution: freevoxel::cluster::partition::Distribution,
 }
 
 pub enum View {
@@ -728,7 +728,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     if a.classify_samples.is_some() && input.is_fv() {
         bail!("--classify-samples: a .fv file was classified when it was packed (fvtool pack --classify-samples)");
     }
-    let part = a.part.as_deref().map(|s| freevoxel::render::partition::Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
+    let part = a.part.as_deref().map(|s| freevoxel::cluster::partition::Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
     if part.is_some() {
         if !input.is_fv() {
             bail!("--part shares out the bricks of a .fv file (fvtool pack the volume first)");
@@ -764,10 +764,10 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
         kernel_sigma: a.kernel_sigma,
         exact_footprints: a.exact_footprints,
         emission: match a.emission {
-            EmissionArg::Chord => freevoxel::render::freevoxel::Emission::Chord,
-            EmissionArg::Voxel => freevoxel::render::freevoxel::Emission::Voxel,
-            EmissionArg::Faces => freevoxel::render::freevoxel::Emission::Faces,
-            EmissionArg::Facing => freevoxel::render::freevoxel::Emission::Facing,
+            EmissionArg::Chord => freevoxel::render::Emission::Chord,
+            EmissionArg::Voxel => freevoxel::render::Emission::Voxel,
+            EmissionArg::Faces => freevoxel::render::Emission::Faces,
+            EmissionArg::Facing => freevoxel::render::Emission::Facing,
         },
         classify_samples: a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from),
         step: a.step,

@@ -7,10 +7,10 @@
 use crate::args::BalanceArgs;
 use anyhow::{bail, Context, Result};
 use freevoxel::render::camera::Camera;
-use freevoxel::render::freevoxel::{FrameContext, SplatOptions};
+use freevoxel::render::{FrameContext, SplatOptions};
 use freevoxel::render::lod::{select, LodOptions};
-use freevoxel::render::partition::{Assignment, Distribution};
-use freevoxel::store::chart::{Chart, Mark};
+use freevoxel::cluster::partition::{Assignment, Distribution};
+use freevoxel::judge::chart::{Chart, Mark};
 use freevoxel::store::reader::FvFile;
 use glam::DVec3;
 use rayon::prelude::*;

@@ -5,8 +5,8 @@
 //! the whole image), and `--part` with `fvtool composite` does the same job by files.
 
 use anyhow::Result;
-use freevoxel::render::partition::Part;
-use freevoxel::render::pipeline::StreamStats;
+use freevoxel::cluster::partition::Part;
+use freevoxel::render::stream::StreamStats;
 use freevoxel::render::splat::Film;
 use freevoxel::store::cache::CacheStats;
 

@@ -12,12 +12,12 @@ use clap::Parser;
 use freevoxel::judge::{baseline, metrics, reference};
 use freevoxel::model::attenuation::FreeVoxels;
 use freevoxel::model::volume::{self, Volume};
-use freevoxel::render::freevoxel as fvr;
+use freevoxel::render as fvr;
 use freevoxel::render::camera::Camera;
-use freevoxel::render::partition::Part;
-use freevoxel::render::pipeline::StreamOptions;
+use freevoxel::cluster::partition::Part;
+use freevoxel::render::stream::StreamOptions;
 use freevoxel::store::image::{read_image, write_image, PngDepth, RgbImage};
-use freevoxel::store::partial::{composite, Partial};
+use freevoxel::cluster::partial::{composite, Partial};
 use freevoxel::store::reader::FvFile;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -165,7 +165,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
 }
 
 fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) -> Result<()> {
-    use freevoxel::render::pipeline::render_stream;
+    use freevoxel::render::stream::render_stream;
     use freevoxel::store::cache::BrickCache;
     let t_all = Instant::now();
     let path = job.input.path.as_ref().context("no input")?;
@@ -187,7 +187,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
     let frames = job.orbit.or(job.repeat).unwrap_or(1);
     let bar = if root { progress_bar(0, "render") } else { ProgressBar::hidden() };
     let b2 = bar.clone();
-    let progress = freevoxel::render::pipeline::Progress(std::sync::Arc::new(move |done, total| {
+    let progress = freevoxel::render::stream::Progress(std::sync::Arc::new(move |done, total| {
         b2.set_length(total);
         b2.set_position(done);
     }));

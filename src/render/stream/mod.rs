@@ -9,9 +9,12 @@
 //! brick.
 
 use super::camera::Camera;
-use super::freevoxel::{tile_of, Block, Emission, FastSplat, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION, SHAPE_TILE};
+use super::fast::FastSplat;
+use super::geometry::tile_of;
+use super::{Block, Emission, FrameContext, RenderError, SplatOptions, MIN_CONTRIBUTION, SHAPE_TILE};
+use super::emission::GainMemo;
 use super::lod::{select, Culled, LodOptions};
-use super::partition::{Assignment, Distribution, Part};
+use crate::cluster::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, splat_footprint, splat_footprint_cached, Film, PhaseWeights, Shape};
 use crate::store::cache::{BrickCache, Buffers, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
@@ -198,7 +201,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let (mut grid_bricks, mut grid_bricks_left_out, mut grid_level) = (0, 0, None);
     let mut spare = source.take_buffers();
     let mut swept_from = None;
-    if opts.splat.attenuation == super::freevoxel::Attenuation::Refined {
+    if opts.splat.attenuation == super::Attenuation::Refined {
         let tr = Instant::now();
         // The finest level whose grid fits the budget, read whole (extinction only) and swept
         // along the true direction. Even when coarser levels are splatted: a coarse field
@@ -370,7 +373,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     let mut scratch = crate::render::splat::Scratch::default();
                     // Levels whose blocks share a shape (orthographic): their weights per phase.
                     let mut phase_weights: Vec<PhaseWeights> = Vec::new();
-                    let mut gain_memo = crate::render::freevoxel::GainMemo::default();
+                    let mut gain_memo = GainMemo::default();
                     let mut needed = Vec::with_capacity(8);
                     // Optical depth of the current block per direction: only the needed
                     // directions' entries are written, and only they are read.

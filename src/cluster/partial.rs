@@ -6,9 +6,10 @@
 //! partials of different jobs are never summed); `3 * width * height` u64 counts, row-major
 //! from the top-left; the xxh3-64 of all preceding bytes (u64).
 
-use crate::render::partition::Part;
+use crate::cluster::partition::Part;
 use crate::render::splat::Film;
 use std::path::{Path, PathBuf};
+use crate::store::write_atomic;
 
 const MAGIC: &[u8; 8] = b"FVPART01";
 const HEADER_LEN: usize = 32;
@@ -86,7 +87,7 @@ impl Partial {
     }
 
     pub fn write(&self, path: &Path) -> Result<(), PartialError> {
-        super::write_atomic(path, &self.encode()).map_err(|source| PartialError::Io { path: path.to_path_buf(), source })
+        write_atomic(path, &self.encode()).map_err(|source| PartialError::Io { path: path.to_path_buf(), source })
     }
 
     pub fn read(path: &Path) -> Result<Partial, PartialError> {

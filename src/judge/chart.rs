@@ -4,6 +4,7 @@
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::Once;
+use crate::store::write_atomic;
 
 /// How a series is drawn.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -61,7 +62,7 @@ impl Chart {
 
     pub fn write(&self, path: &Path) -> Result<(), String> {
         let png = self.to_png()?;
-        super::write_atomic(path, &png).map_err(|e| format!("{}: {e}", path.display()))
+        write_atomic(path, &png).map_err(|e| format!("{}: {e}", path.display()))
     }
 
     fn draw(&self, rgb: &mut [u8]) -> Result<(), Box<dyn std::error::Error>> {

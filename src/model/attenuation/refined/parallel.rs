@@ -1,0 +1,282 @@
+//! The orthographic sweep: parallel rays, crossed slice by slice in batches of slices, in
+//! parallel over bands of rows.
+
+use glam::DVec3;
+use rayon::prelude::*;
+use crate::model::attenuation::refined::BAND;
+use crate::model::attenuation::refined::BATCH;
+use crate::model::attenuation::refined::Cells;
+use crate::model::attenuation::refined::GridSpans;
+use crate::model::attenuation::refined::TauField;
+use crate::model::attenuation::refined::axes::SliceAxes;
+use crate::model::attenuation::refined::fan::band_ghosts;
+use crate::model::attenuation::refined::fan::band_row;
+use crate::model::attenuation::refined::fan::shifted_band_ends;
+use crate::model::attenuation::refined::near_slices;
+use crate::model::attenuation::refined::recycle;
+use crate::model::attenuation::refined::rows::Shift;
+use crate::model::attenuation::refined::rows::add_row;
+use crate::model::attenuation::refined::rows::add_row_scaled;
+use crate::model::attenuation::refined::rows::far_row_shifted;
+use crate::model::attenuation::refined::rows::reach_of;
+use crate::model::attenuation::refined::rows::shift_weights;
+use crate::model::attenuation::refined::scratch;
+use crate::model::attenuation::refined::scratch_any;
+use crate::model::attenuation::refined::slice_axis;
+use crate::model::attenuation::refined::zeroed;
+
+/// [`sweep_true_direction_reusing`] with groups of steps of the size that keeps at most
+/// `ring_bytes` of far-field slots (at least the near field's depth and one more: a group of
+/// one step; slots are kept only for x-slices). The group's size changes the order in which
+/// rows are visited, never a cell's arithmetic.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans, ring_bytes: usize) -> TauField {
+    let d = toward.to_array();
+    let a = slice_axis(toward);
+    let ax = SliceAxes::new(a, dims);
+    let (b, c) = (ax.b, ax.c);
+    let s = [d[0] / d[a].abs(), d[1] / d[a].abs(), d[2] / d[a].abs()];
+    let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
+    let (na, nb, nc) = (dims[a], dims[b], dims[c]);
+    let (sb, sc) = (s[b], s[c]);
+    let mut out = if clean && out.len() == sigma.len() { out } else { zeroed(out, sigma.len()) };
+    if sigma.is_empty() {
+        return TauField { dims, data: out };
+    }
+    let order: Vec<usize> = if s[a] > 0.0 { (0..na).rev().collect() } else { (0..na).collect() };
+    let span = (na as f64 - 1.0).max(0.0);
+    let (ub0, ub1) = ((span * sb).min(0.0).floor() as i64 - 1, (nb as f64 - 1.0 + (span * sb).max(0.0)).ceil() as i64 + 1);
+    let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
+    let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
+    let spans = spans.along(&ax, sigma);
+    let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
+    let near = near_slices(sb.abs().max(sc.abs()));
+    let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
+    // The ray depths, updated in place as the sweep goes; for the slices `near` steps ahead,
+    // the far field their cells take from the rays as they are before step t - near, computed
+    // at that step (so no copy of the rays is kept); two batches of extinction planes (the
+    // near field reaches back into the previous one); output rows go straight into `out`.
+    let mut rays = scratch(rb * rc);
+    // Steps are taken `group` at a time (fewer when a slot is large); the far fields wait in a
+    // ring of slots, each written at step t - near and read at step t.
+    let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near).clamp(1, BATCH);
+    let ring = group + near;
+    let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * sb, j as f64 * sc)).collect();
+    let in_place = a != 0;
+    let mut pending: Vec<Vec<f32>> = (0..if in_place { 0 } else { ring }).map(|_| scratch_any(nb * nc)).collect();
+    let plane_len = if in_place { 0 } else { nc * BATCH * nb };
+    let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
+    if in_place {
+        // Slices whose rows are contiguous in `sigma` (a is not x) are read where they are (a
+        // step reads only columns within one of a row's material, as from a gathered copy),
+        // each sample scaled by the step length as it is read, and a cell is finished in the
+        // step that gives its far field, by the band of rays that owns its row, straight into
+        // the grid (as in the sweep toward a point); the first `near` slices have no far field.
+        let plane_row = |u: usize, y: usize| -> &[f32] {
+            let ia = order[u];
+            let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
+            &sigma[at..][..nb]
+        };
+        // `dst += (wl, wr)` taps of row `y` of slice `u` at column shift `ox`, over the part of
+        // `lo..hi` that reaches its material.
+        let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, u: usize, y: i64, (ox, wl, wr): (i64, f32, f32)| {
+            if y >= 0 && y < nc as i64 {
+                let (l2, h2) = reach_of(span_of(order[u], y as usize), ox, lo, hi);
+                if l2 < h2 {
+                    add_row_scaled::<true>(dst, l2, h2, plane_row(u, y as usize), ox, wl, wr, l as f32);
+                }
+            }
+        };
+        let near_field = |row: &mut [f32], lo: usize, hi: usize, u: usize, ic: usize| {
+            for (j, &(ox, oy, w)) in nears.iter().enumerate().take(u.min(near)) {
+                for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                    add_plane_row(row, lo, hi, u - j - 1, ic as i64 + oy + dy, (ox, wl, wr));
+                }
+            }
+        };
+        for u in 0..near.min(na) {
+            ax.slice_rows(&mut out, &[order[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
+                let (lo, hi) = wanted(order[u], ic);
+                if lo < hi {
+                    row[lo..hi].fill(0.0);
+                    near_field(row, lo, hi, u, ic);
+                }
+            });
+        }
+        let steps_needed = na.saturating_sub(near);
+        for g0 in (0..steps_needed).step_by(group) {
+            let ts = g0..steps_needed.min(g0 + group);
+            let fars: Vec<Shift> = ts.clone().map(|t| shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)).collect();
+            let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
+            let bands = rc.div_ceil(BAND);
+            let us: Vec<usize> = ts.clone().map(|t| order[t + near]).collect();
+            let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(ts.len())).collect();
+            for (&(_, oy, _), rows) in fars.iter().zip(ax.slice_rows(&mut out, &us)) {
+                let mut rows = rows.into_iter();
+                let mut from = 0;
+                for (p, to) in per_band.iter_mut().zip(shifted_band_ends(oy, bands, nc)) {
+                    p.push((from, rows.by_ref().take(to - from).collect()));
+                    from = to;
+                }
+            }
+            let ghosts = band_ghosts(&rays, rb, rc);
+            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
+                let r0 = m * BAND;
+                for (s, (ic0, rows)) in pieces.iter_mut().enumerate() {
+                    let (t, (ox, oy, w)) = (ts.start + s, fars[s]);
+                    let u = t + near;
+                    let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                    for (i, row) in rows.iter_mut().enumerate() {
+                        let ic = *ic0 + i;
+                        let (lo, hi) = wanted(order[u], ic);
+                        if lo >= hi {
+                            continue;
+                        }
+                        let ray_row = |dy: i64| Some(ic as i64 + oy + dy).filter(|&y| y >= 0 && y < rc as i64).map(|y| row_at(y as usize));
+                        far_row_shifted(row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
+                        near_field(row, lo, hi, u, ic);
+                    }
+                    // The rays need slice t only for the far fields of later slices.
+                    if u + 1 < na {
+                        let (gx, gy, gw) = gathers[s];
+                        let gather = |row: &mut [f32], j: usize| {
+                            for (dy, wl, wr) in [(0, gw[0], gw[1]), (1, gw[2], gw[3])] {
+                                add_plane_row(row, 0, rb, t, j as i64 + gy + dy, (gx, wl, wr));
+                            }
+                        };
+                        for (j, row) in band.chunks_mut(rb).enumerate() {
+                            gather(row, r0 + j);
+                        }
+                        if let Some(g) = &mut ghost {
+                            gather(g, r0 + BAND);
+                        }
+                    }
+                }
+            });
+        }
+    }
+    let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
+    for (bi, ias) in batches.iter().enumerate().filter(|_| !in_place) {
+        let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
+        // Only the columns a sweep step reads: a row's material and one cell either side
+        // (`reach_of`); the rest of the buffer is stale and never read.
+        ax.gather_cols(sigma, ias, l as f32, cur, &|ia, ic| {
+            let (lo, hi) = span_of(ia, ic);
+            if lo >= hi {
+                (0, 0)
+            } else {
+                ((lo as usize).saturating_sub(1), (hi as usize + 1).min(nb))
+            }
+        });
+        let cur: &[f32] = cur;
+        // `dst += wl * plane[i + ox] + wr * plane[i + ox + 1]` over `lo..hi` for row `ic` of
+        // the plane of step `t` (within this batch or the one before), scaled by the step
+        // length when gathered.
+        let t0 = bi * BATCH;
+        let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, t: usize, ic: usize, ox: i64, wl: f32, wr: f32| {
+            let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
+            add_row(dst, lo, hi, &buf[(ic * BATCH + k) * nb..][..nb], ox, wl, wr);
+        };
+        // Ray `j` gathers step `t`'s slice (`ia`) at its shift.
+        let gather_ray = |row: &mut [f32], j: usize, t: usize, ia: usize, (ox, oy, w): Shift| {
+            for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                let y = j as i64 + oy + dy;
+                if y >= 0 && y < nc as i64 {
+                    let (l2, h2) = reach_of(span_of(ia, y as usize), ox, 0, rb);
+                    if l2 < h2 {
+                        add_plane_row(row, l2, h2, t, y as usize, ox, wl, wr);
+                    }
+                }
+            }
+        };
+        for g0 in (0..ias.len()).step_by(group) {
+            let ts = t0 + g0..t0 + ias.len().min(g0 + group);
+            // Per step: the far field of slice t + near (its slice and shift), from the rays
+            // before step t; the shift at which the rays gather slice t.
+            let fars: Vec<Option<(usize, Shift)>> = ts.clone().map(|t| (t + near < na).then(|| (order[t + near], shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)))).collect();
+            let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
+            // The rays a band of rows at a time through the group's steps, as in the sweep
+            // toward a point: a cell row belongs to the band of its first ray row, and the
+            // row after the band is carried along as a copy.
+            let bands = rc.div_ceil(BAND);
+            let mut slots: Vec<Option<&mut Vec<f32>>> = pending.iter_mut().map(Some).collect();
+            let mut per_band: Vec<Vec<Option<(usize, &mut [f32])>>> = (0..bands).map(|_| Vec::with_capacity(ts.len())).collect();
+            for (t, far) in ts.clone().zip(&fars) {
+                let Some((_, (_, oy, _))) = far else {
+                    per_band.iter_mut().for_each(|p| p.push(None));
+                    continue;
+                };
+                let slot = slots[(t + near) % ring].take().expect("a group's far fields go to distinct slots");
+                let mut rest: &mut [f32] = &mut slot[..nb * nc];
+                let mut from = 0;
+                for (p, to) in per_band.iter_mut().zip(shifted_band_ends(*oy, bands, nc)) {
+                    let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
+                    rest = r;
+                    p.push(Some((from, piece)));
+                    from = to;
+                }
+            }
+            let ghosts = band_ghosts(&rays, rb, rc);
+            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
+                let r0 = m * BAND;
+                for (s, piece) in pieces.iter_mut().enumerate() {
+                    let t = ts.start + s;
+                    if let (Some((ia_n, (ox, oy, w))), Some((ic0, piece))) = (fars[s], piece) {
+                        let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                        for (i, far_row) in piece.chunks_mut(nb).enumerate() {
+                            let ic = *ic0 + i;
+                            // Only the cells asked for are read back from the slot (at step
+                            // t + near, the same slice's cells): clear those, not the row.
+                            let (lo, hi) = wanted(ia_n, ic);
+                            if lo >= hi {
+                                continue;
+                            }
+                            let ray_row = |dy: i64| Some(ic as i64 + oy + dy).filter(|&y| y >= 0 && y < rc as i64).map(|y| row_at(y as usize));
+                            far_row_shifted(far_row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
+                        }
+                    }
+                    for (j, row) in band.chunks_mut(rb).enumerate() {
+                        gather_ray(row, r0 + j, t, order[t], gathers[s]);
+                    }
+                    if let Some(g) = &mut ghost {
+                        gather_ray(g, r0 + BAND, t, order[t], gathers[s]);
+                    }
+                }
+            });
+            // The output of each slice: its far field (computed at step t - near) and the near
+            // field from the planes of the steps in between, the cells asked for of each row
+            // (zeros included: see `clean`) straight into the grid.
+            let pending: &[Vec<f32>] = &pending;
+            ax.out_rows(&mut out, &order[ts.clone()]).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
+                for (k, t) in ts.clone().enumerate() {
+                    let ia = order[t];
+                    let (lo, hi) = wanted(ia, ic);
+                    if lo >= hi {
+                        continue;
+                    }
+                    if t >= near {
+                        row[lo..hi].copy_from_slice(&pending[t % ring][ic * nb + lo..ic * nb + hi]);
+                    } else {
+                        row[lo..hi].fill(0.0);
+                    }
+                    for (j, &(ox, oy, w)) in nears.iter().enumerate().take(t.min(near)) {
+                        let tj = t - j - 1;
+                        for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                            let y = ic as i64 + oy + dy;
+                            if y >= 0 && y < nc as i64 {
+                                let (l2, h2) = reach_of(span_of(order[tj], y as usize), ox, lo, hi);
+                                if l2 < h2 {
+                                    add_plane_row(row, l2, h2, tj, y as usize, ox, wl, wr);
+                                }
+                            }
+                        }
+                    }
+                    target.put(&ax, k, ia, lo, hi, row);
+                }
+            });
+        }
+    }
+    let [p0, p1] = planes;
+    recycle(pending.into_iter().chain([rays, p0, p1]));
+    TauField { dims, data: out }
+}
