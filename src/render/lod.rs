@@ -192,7 +192,7 @@ impl Walk<'_> {
 
 /// Selects the bricks to render for `cam`.
 pub fn select(file: &FvFile, cam: &Camera, ctx: &FrameContext, opts: &LodOptions) -> Selection {
-    let info = crate::store::pack::volume_info(&file.header);
+    let info = crate::store::format::volume_info(&file.header);
     let levels = file.layout.levels();
     let mut w = Walk {
         file,

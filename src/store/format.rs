@@ -604,3 +604,8 @@ mod tests {
         assert_eq!(decode_normal(encode_normal([0.0; 3])), [0.0; 3]);
     }
 }
+
+/// The volume geometry of a packed file.
+pub fn volume_info(h: &Header) -> crate::model::volume::VolumeInfo {
+    crate::model::volume::VolumeInfo { dims: h.dims.map(|d| d as usize), spacing: h.spacing, origin: h.origin }
+}

@@ -315,7 +315,7 @@ fn coarser_levels_keep_the_energy_of_a_translucent_medium() {
     let mut s = Synth::new(SynthKind::MarschnerLobb, 48).unwrap();
     pack(&mut s, &tf, &path, &PackOptions { brick: 8, quant: Quant::U16, ..PackOptions::default() }, &|_, _| {}).unwrap();
     let f = Arc::new(FvFile::open(&path).unwrap());
-    let info = freevoxel::store::pack::volume_info(&f.header);
+    let info = freevoxel::store::format::volume_info(&f.header);
     let cam = Camera::orbit(&info, 15.0, 25.0, 0.8, None, 96, 96);
     let energy = |lod_pixels: f64| -> (f64, Vec<u64>) {
         let cache = BrickCache::new(f.clone(), 1 << 30);

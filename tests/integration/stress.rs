@@ -164,7 +164,7 @@ fn a_16384_squared_image_keeps_its_energy() {
     let mut s = freevoxel::model::synth::Synth::new(freevoxel::model::synth::SynthKind::Blobs, 32).unwrap();
     pack(&mut s, &tf, &path, &PackOptions { brick: 8, ..PackOptions::default() }, &|_, _| {}).unwrap();
     let f = std::sync::Arc::new(FvFile::open(&path).unwrap());
-    let info = freevoxel::store::pack::volume_info(&f.header);
+    let info = freevoxel::store::format::volume_info(&f.header);
     let opts = StreamOptions { workers: 1, lod: freevoxel::render::lod::LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
     let mean = |n: usize| {
         let cam = Camera::orbit(&info, 25.0, 15.0, 1.0, None, n, n);

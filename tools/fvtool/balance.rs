@@ -32,7 +32,7 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
         bail!("--zoom {}: must be a positive number", a.zoom);
     }
     let file = FvFile::open(&a.input)?;
-    let info = freevoxel::store::pack::volume_info(&file.header);
+    let info = freevoxel::store::format::volume_info(&file.header);
     // Work per brick: its non-empty blocks (what the workers splat).
     let bar = crate::progress_bar(file.entries.len() as u64, "count");
     let blocks: Vec<u64> = (0..file.entries.len() as u64)

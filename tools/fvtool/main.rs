@@ -176,7 +176,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         bail!("{}: a .fv file carries its own geometry; drop --dims, --dtype and --spacing", path.display());
     }
     let file = std::sync::Arc::new(FvFile::open(path)?);
-    let info = freevoxel::store::pack::volume_info(&file.header);
+    let info = freevoxel::store::format::volume_info(&file.header);
     let cache = BrickCache::new(file.clone(), job.cache_bytes);
     let part = match (cluster, job.part) {
         (Some(_), Some(_)) => bail!("--part and mpirun both share out the bricks: use one"),

@@ -163,7 +163,7 @@ struct Loaded {
 /// Renders a packed file.
 pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions) -> Result<(Film, StreamStats), StreamError> {
     let file = source.file();
-    let info = crate::store::pack::volume_info(&file.header);
+    let info = crate::store::format::volume_info(&file.header);
     let layout = &file.layout;
     let b = layout.brick as usize;
     let t0 = Instant::now();
