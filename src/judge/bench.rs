@@ -29,7 +29,7 @@ use crate::render::{render, Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
 use crate::render::light::{Light, Lighting};
 use crate::render::lod::LodOptions;
 use crate::render::stream::{render_stream, StreamOptions, StreamStats};
-use crate::store::cache::BrickCache;
+use crate::render::stream::CachedFile;
 use crate::judge::chart::{Chart, Mark};
 use crate::store::format::{Filter, Quant};
 use crate::store::pack::{pack, PackOptions};
@@ -219,7 +219,7 @@ fn timed<T>(runs: usize, mut f: impl FnMut() -> Result<T, String>) -> Result<(T,
 
 /// Renders a packed file with a fresh cache (the page cache may be warm).
 fn stream(file: &Arc<FvFile>, cam: &Camera, splat: &SplatOptions, lod_pixels: f64) -> Result<(Vec<f32>, StreamStats), String> {
-    let cache = BrickCache::new(file.clone(), 4 << 30);
+    let cache = CachedFile::new(file.clone(), 4 << 30);
     let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels, ..LodOptions::default() }, ..StreamOptions::default() };
     let (film, mut st) = render_stream(&cache, cam, &opts).map_err(|e| e.to_string())?;
     st.cache = cache.stats();

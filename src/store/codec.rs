@@ -15,12 +15,6 @@
 
 use super::format::{Quant, VOXEL_RECORD_LEN};
 
-/// Largest stored (decompressed) voxel frame of `n` blocks: the palette count, a palette of
-/// `n` entries, 2-byte indices and the normals.
-pub const fn voxel_frame_capacity(n: usize) -> usize {
-    4 + 8 * n + 2 * n + 2 * n
-}
-
 /// Bytes per palette index for a palette of `k` entries.
 fn index_width(k: usize) -> usize {
     if k <= 256 {

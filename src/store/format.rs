@@ -255,10 +255,10 @@ impl Header {
 
     /// Largest decompressed length of frame `f` as stored: a direction frame at most its
     /// decoded length (a value per block), a palette-coded voxel frame at most
-    /// [`super::codec::voxel_frame_capacity`].
+    /// [`voxel_frame_capacity`].
     pub fn stored_frame_capacity(&self, f: usize) -> usize {
         if f == 0 {
-            super::codec::voxel_frame_capacity((self.brick as usize).pow(3))
+            voxel_frame_capacity((self.brick as usize).pow(3))
         } else {
             self.frame_len(f)
         }
@@ -608,4 +608,10 @@ mod tests {
 /// The volume geometry of a packed file.
 pub fn volume_info(h: &Header) -> crate::model::volume::VolumeInfo {
     crate::model::volume::VolumeInfo { dims: h.dims.map(|d| d as usize), spacing: h.spacing, origin: h.origin }
+}
+
+/// Largest stored (decompressed) voxel frame of `n` blocks: the palette count, a palette of
+/// `n` entries, 2-byte indices and the normals.
+pub const fn voxel_frame_capacity(n: usize) -> usize {
+    4 + 8 * n + 2 * n + 2 * n
 }

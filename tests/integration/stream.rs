@@ -11,7 +11,7 @@ use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::lod::LodOptions;
 use freevoxel::cluster::partition::{Assignment, Distribution, Part};
 use freevoxel::render::stream::{render_stream, BrickSource, StreamOptions};
-use freevoxel::store::cache::BrickCache;
+use freevoxel::render::stream::CachedFile;
 use freevoxel::store::format::Quant;
 use freevoxel::store::pack::{pack, PackOptions};
 use freevoxel::store::reader::{BrickVoxels, FvFile, ReadError};
@@ -62,7 +62,7 @@ fn same_bytes_for_any_workers_loaders_cache_budget_and_order() {
     ] {
         let mut reference = None;
         for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 1 << 30, None), (2, 1, 0, Some(7)), (2, 3, 200_000, Some(99)), (1, 2, 50_000, Some(3))] {
-            let cache = BrickCache::new(f.clone(), budget);
+            let cache = CachedFile::new(f.clone(), budget);
             let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders, workers, shuffle, progress: None, ..StreamOptions::default() };
             let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
             assert!(st.bricks_rendered > 10);
@@ -106,7 +106,7 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
     for (cam, emission) in views.iter().flat_map(|c| [(c, Emission::Voxel), (c, Emission::Chord), (c, Emission::Facing)]) {
         for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01)] {
             let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };
-            let cache = BrickCache::new(f.clone(), 1 << 30);
+            let cache = CachedFile::new(f.clone(), 1 << 30);
             let (fast, fs) = render_stream(&cache, cam, &opts).unwrap();
             let (general, gs) = render_stream(&cache, cam, &StreamOptions { general_path: true, ..opts.clone() }).unwrap();
             assert!(fast == general, "{emission:?} lod {lod_pixels} occlusion {occlusion}: the fast path changed the image");
@@ -128,7 +128,7 @@ fn the_refined_grid_leaves_out_bricks_no_visible_ray_meets_and_the_image_is_the_
     let views = [Camera::orbit(&vol.info, 20.0, 30.0, 8.0, None, 64, 64), Camera::orbit(&vol.info, -60.0, 10.0, 8.0, Some(40.0), 64, 48), Camera::orbit(&vol.info, 0.0, 0.0, 6.0, None, 48, 48)];
     for (k, cam) in views.iter().enumerate() {
         for (opts, lights) in [(&unlit, false), (&lit_opts, true)] {
-            let render = |full_grid: bool| render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, &StreamOptions { full_grid, ..opts.clone() }).unwrap();
+            let render = |full_grid: bool| render_stream(&CachedFile::new(f.clone(), 1 << 30), cam, &StreamOptions { full_grid, ..opts.clone() }).unwrap();
             let ((part, ps), (full, fs)) = (render(false), render(true));
             assert!(part == full, "view {k}, lights {lights}: the partial grid changed the image");
             assert!(ps.blocks_splatted > 100, "view {k}: {}", ps.blocks_splatted);
@@ -168,10 +168,10 @@ fn frames_through_one_cache_equal_frames_through_fresh_ones() {
         (Camera::orbit(&vol.info, 22.0, 31.0, 1.0, None, 64, 64), &lit_opts),
         (Camera::orbit(&vol.info, 18.0, 33.0, 1.0, None, 64, 64), &lit_opts),
     ];
-    let kept = BrickCache::new(f.clone(), 1 << 30);
+    let kept = CachedFile::new(f.clone(), 1 << 30);
     for (k, (cam, opts)) in views.iter().enumerate() {
         let (mut warm, _) = render_stream(&kept, cam, opts).unwrap();
-        let (cold, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), cam, opts).unwrap();
+        let (cold, _) = render_stream(&CachedFile::new(f.clone(), 1 << 30), cam, opts).unwrap();
         assert!(warm == cold, "a frame through a used cache differs from a cold one");
         // The finished film back for the next frame: counts and all (cleared there), or
         // cleared as it is read, as fvtool does.
@@ -200,7 +200,7 @@ fn refined_occlusion_culls_blocks_within_its_bound() {
     let splat = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
     let render_with = |occlusion: f64| {
         let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion }, progress: None, ..StreamOptions::default() };
-        render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &opts).unwrap()
+        render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap()
     };
     let (all, st0) = render_with(0.0);
     assert_eq!(st0.blocks_occluded, 0);
@@ -217,7 +217,7 @@ fn refined_occlusion_culls_blocks_within_its_bound() {
     let mut reference = None;
     for (workers, loaders, budget, shuffle) in [(1, 1, 1u64 << 30, None), (3, 2, 0, Some(5)), (2, 3, 100_000, Some(11))] {
         let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 1.0 / 1024.0 }, loaders, workers, shuffle, progress: None, ..StreamOptions::default() };
-        let (film, st) = render_stream(&BrickCache::new(f.clone(), budget), &cam, &opts).unwrap();
+        let (film, st) = render_stream(&CachedFile::new(f.clone(), budget), &cam, &opts).unwrap();
         assert!(st.blocks_occluded > 0);
         match &reference {
             None => reference = Some(film),
@@ -230,7 +230,7 @@ fn refined_occlusion_culls_blocks_within_its_bound() {
     let on_axis = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64);
     let bricks_occluded = |splat: &SplatOptions| {
         let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.01 }, progress: None, ..StreamOptions::default() };
-        render_stream(&BrickCache::new(f.clone(), 1 << 30), &on_axis, &opts).unwrap().1.bricks_culled.occluded
+        render_stream(&CachedFile::new(f.clone(), 1 << 30), &on_axis, &opts).unwrap().1.bricks_culled.occluded
     };
     assert!(bricks_occluded(&lattice) > 0);
     assert_eq!(bricks_occluded(&splat), 0);
@@ -239,7 +239,7 @@ fn refined_occlusion_culls_blocks_within_its_bound() {
 #[test]
 fn the_cache_builds_a_level_s_grid_once_and_keeps_no_failed_one() {
     let (_d, f, _) = packed(24, Quant::U8, 8);
-    let cache = BrickCache::new(f, 1 << 30);
+    let cache = CachedFile::new(f, 1 << 30);
     let builds = std::sync::atomic::AtomicUsize::new(0);
     let build = |v: f32| {
         let builds = &builds;
@@ -248,14 +248,14 @@ fn the_cache_builds_a_level_s_grid_once_and_keeps_no_failed_one() {
             Ok(vec![v; 8])
         }
     };
-    assert_eq!(*cache.grid((0, None), &build(1.0)).unwrap(), vec![1.0; 8]);
-    assert_eq!(*cache.grid((0, None), &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
+    assert_eq!(*cache.memory().grid((0, None), &build(1.0)).unwrap(), vec![1.0; 8]);
+    assert_eq!(*cache.memory().grid((0, None), &build(2.0)).unwrap(), vec![1.0; 8], "kept, not rebuilt");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 1);
-    assert_eq!(*cache.grid((1, None), &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
-    assert!(cache.grid((2, None), &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
-    assert_eq!(*cache.grid((1, None), &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
+    assert_eq!(*cache.memory().grid((1, None), &build(3.0)).unwrap(), vec![3.0; 8], "another level replaces it");
+    assert!(cache.memory().grid((2, None), &|| -> Result<Vec<f32>, String> { Err("no".into()) }).is_err());
+    assert_eq!(*cache.memory().grid((1, None), &build(4.0)).unwrap(), vec![3.0; 8], "a failed build changes nothing");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 2);
-    assert_eq!(*cache.grid((1, Some(vec![7])), &build(5.0)).unwrap(), vec![5.0; 8], "another set of bricks replaces it");
+    assert_eq!(*cache.memory().grid((1, Some(vec![7])), &build(5.0)).unwrap(), vec![5.0; 8], "another set of bricks replaces it");
     assert_eq!(builds.load(std::sync::atomic::Ordering::SeqCst), 3);
 }
 
@@ -267,7 +267,7 @@ fn the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
     for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 10.0, 1.6, Some(40.0), 64, 48)] {
         let lod = LodOptions { lod_pixels: 2.5, occlusion: 1.0 / 1024.0 };
         let whole_opts = StreamOptions { splat: lit(), lod: lod.clone(), ..StreamOptions::default() };
-        let (whole, whole_stats) = render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &whole_opts).unwrap();
+        let (whole, whole_stats) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &whole_opts).unwrap();
         assert!(whole_stats.bricks_per_level[1..].iter().sum::<u64>() > 0, "no level of detail: {whole_stats:?}");
         for (ranks, distribution) in [(2u32, Distribution::Weighted), (3, Distribution::RoundRobin), (5, Distribution::Weighted), (5, Distribution::RoundRobin)] {
             let deal = Assignment::new(&f.layout, &f.entries, ranks, distribution);
@@ -275,7 +275,7 @@ fn the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
             let mut rendered = 0;
             for rank in (0..ranks).rev() {
                 let opts = StreamOptions { part: Part::new(rank, ranks).unwrap(), distribution, workers: 1 + rank as usize % 2, shuffle: Some(rank as u64), ..whole_opts.clone() };
-                let source = Recording { inner: BrickCache::new(f.clone(), 1 << 30), read: Default::default() };
+                let source = Recording { inner: CachedFile::new(f.clone(), 1 << 30), read: Default::default() };
                 let (film, st) = render_stream(&source, &cam, &opts).unwrap();
                 assert!(film != whole, "rank {rank}/{ranks} rendered everything");
                 // A rank reads its own bricks only (here no eye inside, no refined field).
@@ -296,7 +296,7 @@ fn level_zero_from_the_file_matches_the_in_memory_renderer() {
     let (fv, _) = build(&vol, &smooth_tf(0.3));
     for cam in [Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 80, 80), Camera::orbit(&vol.info, -50.0, 10.0, 1.3, Some(40.0), 80, 64)] {
         let mem = render(&fv, &cam, &lit(), None).unwrap().to_rgb();
-        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let cache = CachedFile::new(f.clone(), 1 << 30);
         let opts = StreamOptions { splat: lit(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
         let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
         let p = psnr(&mem, &film.to_rgb());
@@ -318,7 +318,7 @@ fn coarser_levels_keep_the_energy_of_a_translucent_medium() {
     let info = freevoxel::store::format::volume_info(&f.header);
     let cam = Camera::orbit(&info, 15.0, 25.0, 0.8, None, 96, 96);
     let energy = |lod_pixels: f64| -> (f64, Vec<u64>) {
-        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let cache = CachedFile::new(f.clone(), 1 << 30);
         let opts = StreamOptions { lod: LodOptions { lod_pixels, occlusion: 0.0 }, ..StreamOptions::default() };
         let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
         (film.to_rgb().iter().map(|&v| v as f64).sum(), st.bricks_per_level)
@@ -335,7 +335,7 @@ fn coarser_levels_keep_the_energy_of_a_translucent_medium() {
 #[test]
 fn culling_skips_what_the_view_does_not_need() {
     let (_d, f, vol) = packed(40, Quant::U8, 8);
-    let cache = BrickCache::new(f.clone(), 1 << 30);
+    let cache = CachedFile::new(f.clone(), 1 << 30);
     let opts = StreamOptions { lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
     // Zoomed in on one corner: bricks outside the view are not read.
     let cam = Camera::orbit(&vol.info, 0.0, 0.0, 4.0, None, 48, 48);
@@ -365,7 +365,7 @@ fn occlusion_culling_stays_within_its_bound() {
     let f = Arc::new(FvFile::open(&path).unwrap());
     let cam = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64);
     let run = |occlusion: f64| {
-        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let cache = CachedFile::new(f.clone(), 1 << 30);
         render_stream(&cache, &cam, &StreamOptions { lod: LodOptions { lod_pixels: 0.0, occlusion }, ..StreamOptions::default() }).unwrap()
     };
     let (all, _) = run(0.0);
@@ -381,7 +381,7 @@ fn occlusion_culling_stays_within_its_bound() {
 /// A source that fails on one brick.
 /// Records the bricks read through it.
 struct Recording {
-    inner: BrickCache,
+    inner: CachedFile,
     read: std::sync::Mutex<Vec<u64>>,
 }
 
@@ -400,7 +400,7 @@ impl BrickSource for Recording {
 }
 
 struct Faulty {
-    inner: BrickCache,
+    inner: CachedFile,
     bad: u64,
 }
 
@@ -424,11 +424,11 @@ fn a_failing_brick_stops_the_render_and_is_named() {
     let (_d, f, vol) = packed(40, Quant::U8, 8);
     let cam = Camera::orbit(&vol.info, 20.0, 30.0, 1.0, None, 64, 64);
     let opts = StreamOptions { lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, loaders: 2, workers: 2, ..StreamOptions::default() };
-    let cache = BrickCache::new(f.clone(), 1 << 30);
+    let cache = CachedFile::new(f.clone(), 1 << 30);
     let (_, st) = render_stream(&cache, &cam, &opts).unwrap();
     assert!(st.bricks_rendered > 5);
     let bad = f.entries.iter().enumerate().filter(|(_, e)| !e.is_empty() && e.level == 0).nth(3).unwrap().0 as u64;
-    let faulty = Faulty { inner: BrickCache::new(f.clone(), 1 << 30), bad };
+    let faulty = Faulty { inner: CachedFile::new(f.clone(), 1 << 30), bad };
     let e = render_stream(&faulty, &cam, &opts).unwrap_err();
     assert!(e.to_string().contains(&format!("brick {bad}")) && e.to_string().contains("injected"), "{e}");
 }
@@ -441,7 +441,7 @@ fn refined_attenuation_from_the_file_matches_the_in_memory_one() {
     for emission in [Emission::Voxel, Emission::Chord, Emission::Facing] {
         let splat = SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() };
         let mem = render(&fv, &cam, &splat, None).unwrap().to_rgb();
-        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let cache = CachedFile::new(f.clone(), 1 << 30);
         let opts = StreamOptions { splat, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
         let (film, _) = render_stream(&cache, &cam, &opts).unwrap();
         let p = psnr(&mem, &film.to_rgb());
@@ -465,7 +465,7 @@ fn a_denser_direction_set_is_exact_along_its_own_directions() {
     for order in [1, 2] {
         let (_d, f, _) = packed_with(40, PackOptions { brick: 8, quant: Quant::U16, directions: Set::of_order(order).unwrap(), ..PackOptions::default() });
         assert_eq!(f.header.directions.count(), [26, 98][order - 1]);
-        let cache = BrickCache::new(f.clone(), 1 << 30);
+        let cache = CachedFile::new(f.clone(), 1 << 30);
         let opts = StreamOptions { splat: stored.clone(), lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
         let (film, st) = render_stream(&cache, &cam, &opts).unwrap();
         // Orthographic: one plane per brick along a stored direction, else the two it lies
@@ -484,7 +484,7 @@ fn a_grid_over_its_cap_is_swept_on_a_coarser_level_and_still_shadows() {
     let (_d, f, vol) = packed(48, Quant::U8, 8);
     let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, workers: 2, ..StreamOptions::default() };
     for cam in [Camera::orbit(&vol.info, 25.0, 20.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 30.0, 1.2, Some(40.0), 64, 64)] {
-        let render = |cells: u64| render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &StreamOptions { grid_max_cells: cells, ..opts.clone() }).unwrap();
+        let render = |cells: u64| render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &StreamOptions { grid_max_cells: cells, ..opts.clone() }).unwrap();
         let ((fine, fs), (coarse, cs)) = (render(48 * 48 * 48), render(48 * 48 * 48 - 1));
         assert_eq!((fs.grid_level, cs.grid_level), (Some(0), Some(1)));
         let (fine, coarse) = (fine.to_rgb(), coarse.to_rgb());

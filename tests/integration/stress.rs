@@ -155,7 +155,7 @@ fn the_fixed_point_film_is_exact_up_to_its_stated_bound() {
 #[ignore]
 fn a_16384_squared_image_keeps_its_energy() {
     use freevoxel::render::stream::{render_stream, StreamOptions};
-    use freevoxel::store::cache::BrickCache;
+    use freevoxel::render::stream::CachedFile;
     use freevoxel::store::pack::{pack, PackOptions};
     use freevoxel::store::reader::FvFile;
     let dir = tempfile::tempdir().unwrap();
@@ -168,7 +168,7 @@ fn a_16384_squared_image_keeps_its_energy() {
     let opts = StreamOptions { workers: 1, lod: freevoxel::render::lod::LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, ..StreamOptions::default() };
     let mean = |n: usize| {
         let cam = Camera::orbit(&info, 25.0, 15.0, 1.0, None, n, n);
-        let (film, _) = render_stream(&BrickCache::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
+        let (film, _) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
         let mut sum = [0f64; 3];
         for (i, &c) in film.counts.iter().enumerate() {
             let v = c as f64 / FIXED_SCALE;

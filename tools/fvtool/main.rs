@@ -166,7 +166,7 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
 
 fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) -> Result<()> {
     use freevoxel::render::stream::render_stream;
-    use freevoxel::store::cache::BrickCache;
+    use freevoxel::render::stream::CachedFile;
     let t_all = Instant::now();
     let path = job.input.path.as_ref().context("no input")?;
     if job.method != args::Method::Freevoxel {
@@ -177,7 +177,7 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
     }
     let file = std::sync::Arc::new(FvFile::open(path)?);
     let info = freevoxel::store::format::volume_info(&file.header);
-    let cache = BrickCache::new(file.clone(), job.cache_bytes);
+    let cache = CachedFile::new(file.clone(), job.cache_bytes);
     let part = match (cluster, job.part) {
         (Some(_), Some(_)) => bail!("--part and mpirun both share out the bricks: use one"),
         (Some(c), None) => c.part(),

@@ -16,7 +16,8 @@ mod stream;
 
 pub use nifti::{nifti_from_bytes, open_nifti};
 pub use nrrd::open_nrrd;
-pub use raw::{open_raw, Endian, RawOptions, SampleType};
+pub use raw::{open_raw, RawOptions};
+pub use stream::{Endian, SampleType};
 
 use std::path::{Path, PathBuf};
 

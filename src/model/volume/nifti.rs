@@ -2,7 +2,7 @@
 //! applied. Orientation (qform/sform) is not applied: index space is the on-disk order, and the
 //! origin is the qform offset, so images look as they do in tools that show voxel order.
 
-use super::raw::{Endian, SampleType};
+use super::stream::{Endian, SampleType};
 use super::stream::SampleStream;
 use super::{VolumeError, VolumeInfo};
 use std::io::Read;

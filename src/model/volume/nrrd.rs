@@ -2,7 +2,7 @@
 //! raw and gzip encodings, either byte order. Fields that would change the meaning of the data
 //! and that we do not implement are refused by name rather than ignored.
 
-use super::raw::{Endian, SampleType};
+use super::stream::{Endian, SampleType};
 use super::stream::{open_payload, SampleStream};
 use super::{VolumeError, VolumeInfo};
 use std::io::{BufRead, BufReader, Read};

@@ -1,10 +1,75 @@
 //! The one sample decoder behind every format: a byte stream of fixed-size samples, in a
 //! given type and byte order, turned into f32 slices as they are asked for.
 
-use super::raw::{Endian, SampleType};
 use super::{SlabReader, VolumeError, VolumeInfo};
 use std::io::Read;
 use std::path::{Path, PathBuf};
+
+/// Sample types that inputs may hold. Conversion to f32 is exact for all but 32-bit integers
+/// and f64 beyond 2^24, which volume data does not reach in practice.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SampleType {
+    U8,
+    I8,
+    U16,
+    I16,
+    U32,
+    I32,
+    F32,
+    F64,
+}
+
+impl SampleType {
+    pub fn size(self) -> usize {
+        match self {
+            SampleType::U8 | SampleType::I8 => 1,
+            SampleType::U16 | SampleType::I16 => 2,
+            SampleType::U32 | SampleType::I32 | SampleType::F32 => 4,
+            SampleType::F64 => 8,
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "u8" | "uint8" => SampleType::U8,
+            "i8" | "int8" => SampleType::I8,
+            "u16" | "uint16" => SampleType::U16,
+            "i16" | "int16" => SampleType::I16,
+            "u32" | "uint32" => SampleType::U32,
+            "i32" | "int32" => SampleType::I32,
+            "f32" | "float32" | "float" => SampleType::F32,
+            "f64" | "float64" | "double" => SampleType::F64,
+            _ => return None,
+        })
+    }
+
+    /// Decodes one sample from exactly `size()` bytes.
+    #[inline]
+    pub fn decode(self, b: &[u8], big: bool) -> f64 {
+        macro_rules! num {
+            ($t:ty, $n:literal) => {{
+                let a: [u8; $n] = b[..$n].try_into().unwrap();
+                (if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
+            }};
+        }
+        match self {
+            SampleType::U8 => b[0] as f64,
+            SampleType::I8 => b[0] as i8 as f64,
+            SampleType::U16 => num!(u16, 2),
+            SampleType::I16 => num!(i16, 2),
+            SampleType::U32 => num!(u32, 4),
+            SampleType::I32 => num!(i32, 4),
+            SampleType::F32 => num!(f32, 4),
+            SampleType::F64 => num!(f64, 8),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Endian {
+    Little,
+    Big,
+}
 
 /// A volume being read sample by sample: what every reader returns.
 pub struct SampleStream {

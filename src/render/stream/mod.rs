@@ -8,6 +8,13 @@
 //! flag; workers keep draining the channel so no loader blocks) and is returned naming the
 //! brick.
 
+
+mod reuse;
+mod source;
+
+pub use reuse::{Buffers, FrameMemory};
+pub use source::{BrickSource, CachedFile};
+
 use super::camera::Camera;
 use super::fast::FastSplat;
 use super::geometry::tile_of;
@@ -16,8 +23,8 @@ use super::emission::GainMemo;
 use super::lod::{select, Culled, LodOptions};
 use crate::cluster::partition::{Assignment, Distribution, Part};
 use super::splat::{splat, splat_footprint, splat_footprint_cached, Film, PhaseWeights, Shape};
-use crate::store::cache::{BrickCache, Buffers, CacheStats};
-use crate::store::reader::{BrickVoxels, FvFile, ReadError};
+use crate::store::cache::CacheStats;
+use crate::store::reader::{BrickVoxels, ReadError};
 use glam::DVec3;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -26,55 +33,6 @@ use std::time::Instant;
 /// Largest grid (cells) that view-refined attenuation sweeps each frame: the finest level that
 /// fits is used (level 0 up to a 400^3 volume; 8 bytes a cell, 512 MiB at most).
 pub const REFINE_MAX_CELLS: u64 = 1 << 26;
-
-/// Where decoded bricks come from: the cache, or (in tests) something that fails on purpose.
-pub trait BrickSource: Sync {
-    fn file(&self) -> &FvFile;
-    fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError>;
-    fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError>;
-    fn cache_stats(&self) -> Option<CacheStats> {
-        None
-    }
-    /// The extinction grid of level `level` for view-refined attenuation, from the bricks
-    /// that `bricks` lists (None: every brick with material): `build` makes it; a source may
-    /// keep it for the next frames (it depends on the file and the bricks alone).
-    fn refine_grid(&self, level: usize, bricks: Option<&[u64]>, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
-        let _ = (level, bricks);
-        build().map(Arc::new)
-    }
-    /// Buffers a finished frame hands back; a source may keep them for the next frame.
-    fn keep_buffers(&self, buffers: Buffers) {
-        let _ = buffers;
-    }
-    /// What the last frame handed back (nothing, unless the source keeps them).
-    fn take_buffers(&self) -> Buffers {
-        Buffers::default()
-    }
-}
-
-impl BrickSource for BrickCache {
-    fn file(&self) -> &FvFile {
-        BrickCache::file(self)
-    }
-    fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError> {
-        BrickCache::voxels(self, brick)
-    }
-    fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError> {
-        BrickCache::tau(self, brick, d)
-    }
-    fn cache_stats(&self) -> Option<CacheStats> {
-        Some(self.stats())
-    }
-    fn refine_grid(&self, level: usize, bricks: Option<&[u64]>, build: &dyn Fn() -> Result<Vec<f32>, ReadError>) -> Result<Arc<Vec<f32>>, ReadError> {
-        BrickCache::grid(self, (level, bricks.map(|b| b.to_vec())), build)
-    }
-    fn keep_buffers(&self, buffers: Buffers) {
-        BrickCache::keep_buffers(self, buffers)
-    }
-    fn take_buffers(&self) -> Buffers {
-        BrickCache::take_buffers(self)
-    }
-}
 
 /// Called with (bricks splatted, bricks selected) as a frame goes.
 #[derive(Clone)]
