@@ -51,7 +51,10 @@
 mod simd;
 
 pub mod cluster;
+pub mod job;
 pub mod judge;
 pub mod model;
 pub mod render;
 pub mod store;
+
+pub use job::{JobError, Method, RenderJob, RenderJobBuilder, View};

@@ -1,5 +1,5 @@
 //! Flags in two steps (as ripgrep does): clap parses raw flags, [`parse_render`] validates them
-//! into a plain [`RenderJob`] with ready objects, so nothing downstream sees a string.
+//! into the library's [`RenderJob`] and the command's own settings ([`RenderCmd`]), so nothing downstream sees a string.
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -7,8 +7,11 @@ use freevoxel::model::directions::Lookup;
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
-use freevoxel::render::camera::{bounds, Camera, Projection, DEFAULT_FOV_DEG};
-use freevoxel::render::{Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
+use freevoxel::cluster::partition::Part;
+use freevoxel::render::camera::DEFAULT_FOV_DEG;
+use freevoxel::render::Emission;
+use freevoxel::{Method, RenderJob};
+use freevoxel::render::DEFAULT_KERNEL_SIGMA;
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::store::image::PngDepth;
 use glam::DVec3;
@@ -239,7 +242,7 @@ pub struct BalanceArgs {
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Method {
+pub enum MethodArg {
     /// FreeVoxel splatting with stored lattice attenuation.
     Freevoxel,
     /// The reference ray caster (f64, trilinear, TF after interpolation).
@@ -456,7 +459,7 @@ pub struct RenderArgs {
     pub up: Option<String>,
     /// Rendering method.
     #[arg(long, value_enum, default_value = "freevoxel")]
-    pub method: Method,
+    pub method: MethodArg,
     /// Where a block's attenuation toward the eye and the lights comes from: refined (swept
     /// along each true ray every frame: accurate at any angle, the default), or the 26 stored
     /// directions, interpolated or nearest (the paper's; faster, exact only along them).
@@ -558,41 +561,33 @@ impl From<DistributionArg> for freevoxel::cluster::partition::Distribution {
     }
 }
 
-/// A validated render job: everything is a ready object.
-pub struct RenderJob {
+/// A validated `fvtool render`: the library's render job, and what the command reads and
+/// writes around it.
+pub struct RenderCmd {
     pub input: Input,
     pub output: PathBuf,
     pub tf: TransferFunction,
-    pub width: usize,
-    pub height: usize,
-    pub view: View,
-    pub method: Method,
-    pub lookup: Lookup,
-    pub refined: bool,
-    pub lighting: Lighting,
-    pub threads: usize,
-    pub lod: freevoxel::render::lod::LodOptions,
-    pub cache_bytes: u64,
-    pub grid_cells: u64,
-    pub loaders: usize,
+    pub job: RenderJob,
     pub orbit: Option<usize>,
     pub repeat: Option<usize>,
-    pub kernel_sigma: f64,
-    pub exact_footprints: bool,
-    pub emission: freevoxel::render::Emission,
-    pub classify_samples: usize,
-    pub step: f64,
     pub float_out: Option<PathBuf>,
     pub png_depth: PngDepth,
     pub stats: bool,
     pub stats_json: Option<PathBuf>,
-    pub part: Option<freevoxel::cluster::partition::Part>,
-    pub distribution: freevoxel::cluster::partition::Distribution,
+    /// `--part`: write this rank's partial image.
+    pub part: Option<Part>,
 }
 
-pub enum View {
-    Orbit { azimuth: f64, elevation: f64, zoom: f64, perspective: Option<f64> },
-    Explicit { eye: DVec3, look_at: Option<DVec3>, up: DVec3, zoom: f64, perspective: Option<f64> },
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Freevoxel => Method::Freevoxel,
+            MethodArg::Reference => Method::Reference,
+            MethodArg::Blend => Method::Blend,
+            MethodArg::Wboit => Method::Wboit,
+            MethodArg::Oracle => Method::Oracle,
+        }
+    }
 }
 
 /// The arguments `fvtool demo` renders with.
@@ -652,31 +647,12 @@ fn parse_dims(s: &str) -> Result<[usize; 3]> {
     Ok([v[0], v[1], v[2]])
 }
 
-pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
+pub fn parse_render(a: &RenderArgs) -> Result<RenderCmd> {
     let (width, height) = parse_size(&a.size)?;
     let input = parse_input(&a.input)?;
     let tf = TransferFunction::from_arg(&a.tf).with_context(|| format!("--tf {}", a.tf))?;
-    for (flag, v) in [("zoom", a.zoom), ("kernel-sigma", a.kernel_sigma), ("step", a.step)] {
-        if !(v.is_finite() && v > 0.0) {
-            bail!("--{flag} {v}: must be a positive number");
-        }
-    }
-    for (flag, v) in [("azimuth", a.azimuth), ("elevation", a.elevation)] {
-        if !v.is_finite() {
-            bail!("--{flag} {v}: must be a finite angle in degrees");
-        }
-    }
     if !(a.fov > 0.0 && a.fov < 180.0) {
         bail!("--fov {}: must lie strictly between 0 and 180 degrees", a.fov);
-    }
-    if a.grid_cells == 0 {
-        bail!("--grid-cells 0: must be at least 1");
-    }
-    if !(a.lod_pixels.is_finite() && a.lod_pixels >= 0.0) {
-        bail!("--lod-pixels {}: must be a non-negative number", a.lod_pixels);
-    }
-    if !(a.occlusion.is_finite() && (0.0..1.0).contains(&a.occlusion)) {
-        bail!("--occlusion {}: must lie in [0, 1)", a.occlusion);
     }
     if let Some(n) = a.orbit {
         if n == 0 || n > 3600 {
@@ -694,26 +670,21 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
             bail!("--repeat renders one view again and again; it does not combine with --orbit");
         }
     }
-    if a.loaders == 0 || a.loaders > 64 {
-        bail!("--loaders {}: must be between 1 and 64", a.loaders);
+    let mut b = RenderJob::builder().size(width, height).zoom(a.zoom);
+    if a.perspective {
+        b = b.perspective(a.fov);
     }
-    if !(a.ambient.is_finite() && a.ambient >= 0.0) {
-        bail!("--ambient {}: must be a non-negative number", a.ambient);
-    }
-    let perspective = a.perspective.then_some(a.fov);
-    let view = match &a.eye {
-        Some(e) => View::Explicit {
-            eye: DVec3::from_array(triple("eye", e)?),
-            look_at: a.look_at.as_deref().map(|s| triple("look-at", s)).transpose()?.map(DVec3::from_array),
-            up: DVec3::from_array(a.up.as_deref().map(|s| triple("up", s)).transpose()?.unwrap_or([0.0, 1.0, 0.0])),
-            zoom: a.zoom,
-            perspective,
-        },
+    b = match &a.eye {
+        Some(e) => b.look_from(
+            DVec3::from_array(triple("eye", e)?),
+            a.look_at.as_deref().map(|s| triple("look-at", s)).transpose()?.map(DVec3::from_array),
+            DVec3::from_array(a.up.as_deref().map(|s| triple("up", s)).transpose()?.unwrap_or([0.0, 1.0, 0.0])),
+        ),
         None => {
             if a.look_at.is_some() || a.up.is_some() {
                 bail!("--look-at and --up need --eye");
             }
-            View::Orbit { azimuth: a.azimuth, elevation: a.elevation, zoom: a.zoom, perspective }
+            b.orbit(a.azimuth, a.elevation)
         }
     };
     let lights = a.light.iter().map(|s| Light::parse(s).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
@@ -728,7 +699,7 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
     if a.classify_samples.is_some() && input.is_fv() {
         bail!("--classify-samples: a .fv file was classified when it was packed (fvtool pack --classify-samples)");
     }
-    let part = a.part.as_deref().map(|s| freevoxel::cluster::partition::Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
+    let part = a.part.as_deref().map(|s| Part::parse(s).map_err(|e| anyhow!("--part {e}"))).transpose()?;
     if part.is_some() {
         if !input.is_fv() {
             bail!("--part shares out the bricks of a .fv file (fvtool pack the volume first)");
@@ -740,86 +711,44 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderJob> {
             bail!("--part writes a partial image; give --float-out and --png16 to fvtool composite");
         }
     }
-    Ok(RenderJob {
+    b = match a.directions {
+        DirectionsArg::Nearest => b.stored_directions(Lookup::Nearest),
+        DirectionsArg::Interpolate => b.stored_directions(Lookup::Interpolate),
+        DirectionsArg::Refined => b,
+    };
+    let job = b
+        .method(a.method.into())
+        .lighting(Lighting { lights, ambient: a.ambient })
+        .threads(a.threads)
+        .lod_pixels(a.lod_pixels)
+        .occlusion(a.occlusion)
+        .cache_bytes(a.cache_mb << 20)
+        .grid_cells(a.grid_cells)
+        .loaders(a.loaders)
+        .kernel_sigma(a.kernel_sigma)
+        .exact_footprints(a.exact_footprints)
+        .emission(match a.emission {
+            EmissionArg::Chord => Emission::Chord,
+            EmissionArg::Voxel => Emission::Voxel,
+            EmissionArg::Faces => Emission::Faces,
+            EmissionArg::Facing => Emission::Facing,
+        })
+        .classify_samples(a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from))
+        .step(a.step)
+        .part(part.unwrap_or(Part::WHOLE), a.distribution.into())
+        .build()?;
+    Ok(RenderCmd {
         input,
         output: a.output.clone(),
         tf,
-        width,
-        height,
-        view,
-        method: a.method,
-        lookup: match a.directions {
-            DirectionsArg::Nearest => Lookup::Nearest,
-            DirectionsArg::Interpolate | DirectionsArg::Refined => Lookup::Interpolate,
-        },
-        refined: a.directions == DirectionsArg::Refined,
-        lighting: Lighting { lights, ambient: a.ambient },
-        threads: a.threads,
-        lod: freevoxel::render::lod::LodOptions { lod_pixels: a.lod_pixels, occlusion: a.occlusion },
-        cache_bytes: a.cache_mb << 20,
-        grid_cells: a.grid_cells,
-        loaders: a.loaders,
+        job,
         orbit: a.orbit,
         repeat: a.repeat,
-        kernel_sigma: a.kernel_sigma,
-        exact_footprints: a.exact_footprints,
-        emission: match a.emission {
-            EmissionArg::Chord => freevoxel::render::Emission::Chord,
-            EmissionArg::Voxel => freevoxel::render::Emission::Voxel,
-            EmissionArg::Faces => freevoxel::render::Emission::Faces,
-            EmissionArg::Facing => freevoxel::render::Emission::Facing,
-        },
-        classify_samples: a.classify_samples.map_or(freevoxel::model::classify::DEFAULT_SAMPLES, usize::from),
-        step: a.step,
         float_out: a.float_out.clone(),
         png_depth: if a.png16 { PngDepth::Sixteen } else { PngDepth::Eight },
         stats: a.stats,
         stats_json: a.stats_json.clone(),
         part,
-        distribution: a.distribution.into(),
     })
 }
 
-impl RenderJob {
-    /// The camera of turntable frame `i` of `n`.
-    pub fn orbit_camera(&self, info: &VolumeInfo, i: usize, n: usize) -> Result<Camera> {
-        match &self.view {
-            View::Orbit { azimuth, elevation, zoom, perspective } => {
-                Ok(Camera::orbit(info, azimuth + 360.0 * i as f64 / n as f64, *elevation, *zoom, *perspective, self.width, self.height))
-            }
-            View::Explicit { .. } => bail!("--orbit needs the orbit camera"),
-        }
-    }
-
-    pub fn camera(&self, info: &VolumeInfo) -> Result<Camera> {
-        let (w, h) = (self.width, self.height);
-        Ok(match &self.view {
-            View::Orbit { azimuth, elevation, zoom, perspective } => Camera::orbit(info, *azimuth, *elevation, *zoom, *perspective, w, h),
-            View::Explicit { eye, look_at, up, zoom, perspective } => {
-                let to_world = |p: DVec3| DVec3::from_array(info.origin) + p * DVec3::from_array(info.spacing);
-                let (centre, radius) = bounds(info);
-                let target = look_at.map(to_world).unwrap_or(centre);
-                let projection = match perspective {
-                    Some(fov) => Projection::Perspective { fov_y: fov.to_radians() },
-                    None => Projection::Orthographic { half_height: radius / zoom },
-                };
-                Camera::look_at(to_world(*eye), target, *up, projection, w, h).map_err(|e| anyhow!("camera: {e}"))?
-            }
-        })
-    }
-
-    pub fn splat_options(&self) -> SplatOptions {
-        SplatOptions {
-            attenuation: match (self.method, self.refined) {
-                (Method::Oracle, _) => Attenuation::Oracle,
-                (Method::Freevoxel, true) => Attenuation::Refined,
-                _ => Attenuation::Lattice(self.lookup),
-            },
-            kernel_sigma: self.kernel_sigma,
-            lighting: self.lighting.clone(),
-            threads: self.threads,
-            exact_shapes: self.exact_footprints,
-            emission: self.emission,
-        }
-    }
-}

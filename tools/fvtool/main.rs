@@ -9,10 +9,9 @@ mod pack;
 use anyhow::{bail, Context, Result};
 use args::{Cli, Command, CompareArgs, RenderArgs};
 use clap::Parser;
-use freevoxel::judge::{baseline, metrics, reference};
-use freevoxel::model::attenuation::FreeVoxels;
+use freevoxel::judge::metrics;
+use freevoxel::Method;
 use freevoxel::model::volume::{self, Volume};
-use freevoxel::render as fvr;
 use freevoxel::render::camera::Camera;
 use freevoxel::cluster::partition::Part;
 use freevoxel::render::stream::StreamOptions;
@@ -93,57 +92,38 @@ fn render_cmd(a: RenderArgs) -> Result<()> {
     run_render(&vol, &job)
 }
 
-fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
+fn run_render(vol: &Volume, cmd: &args::RenderCmd) -> Result<()> {
     let t_all = Instant::now();
+    let job = &cmd.job;
     let (lo, hi) = vol.range();
-    let tf = job.tf.resolve(lo as f64, hi as f64).compile(vol.info.min_spacing())?;
+    let tf = cmd.tf.resolve(lo as f64, hi as f64).compile(vol.info.min_spacing())?;
     let camera = job.camera(&vol.info)?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(job.threads).build()?;
     let mut stats = serde_json::Map::new();
     let rgb = pool.install(|| -> Result<Vec<f32>> {
-        match job.method {
-            args::Method::Reference => {
-                let t = Instant::now();
-                let opts = reference::ReferenceOptions { step: job.step, lighting: job.lighting.clone() };
-                let img = reference::render(vol, &tf, &camera, &opts);
-                stats.insert("seconds_render".into(), t.elapsed().as_secs_f64().into());
-                Ok(img)
-            }
-            method => {
-                let t = Instant::now();
-                let bar = progress_bar(26, "attenuation");
-                let fv = FreeVoxels::build_classified(vol, &tf, job.classify_samples, &|done, _| bar.set_position(done)).map_err(anyhow::Error::msg)?;
-                bar.finish_and_clear();
-                stats.insert("seconds_attenuation".into(), t.elapsed().as_secs_f64().into());
-                stats.insert("voxels".into(), vol.info.voxel_count().into());
-                stats.insert("voxels_active".into(), fv.len().into());
-                let opts = job.splat_options();
-                let t = Instant::now();
-                let img = match method {
-                    args::Method::Blend => baseline::render_blend(&fv, &camera, &opts)?,
-                    args::Method::Wboit => baseline::render_wboit(&fv, &camera, &opts)?,
-                    _ => fvr::render(&fv, &camera, &opts, None)?.to_rgb(),
-                };
-                stats.insert("seconds_render".into(), t.elapsed().as_secs_f64().into());
-                Ok(img)
-            }
-        }
+        let t = Instant::now();
+        let bar = if job.method == Method::Reference { ProgressBar::hidden() } else { progress_bar(26, "attenuation") };
+        let img = job.render_volume(vol, &tf, &|done, _| bar.set_position(done))?;
+        bar.finish_and_clear();
+        stats.insert("seconds_render".into(), t.elapsed().as_secs_f64().into());
+        stats.insert("voxels".into(), vol.info.voxel_count().into());
+        Ok(img)
     })?;
     let img = RgbImage { width: camera.width, height: camera.height, data: rgb };
-    write_image(&job.output, &img, job.png_depth)?;
-    if let Some(f) = &job.float_out {
+    write_image(&cmd.output, &img, cmd.png_depth)?;
+    if let Some(f) = &cmd.float_out {
         write_float(f, &img)?;
     }
     stats.insert("seconds".into(), t_all.elapsed().as_secs_f64().into());
     stats.insert("peak_rss_bytes".into(), peak_rss_bytes().into());
     stats.insert("rss_anon_bytes".into(), rss_anon_bytes().into());
-    stats.insert("method".into(), format!("{:?}", job.method).to_lowercase().into());
-    stats.insert("input".into(), job.input.label.clone().into());
+    stats.insert("method".into(), job.method.name().into());
+    stats.insert("input".into(), cmd.input.label.clone().into());
     let json = serde_json::Value::Object(stats);
-    if job.stats {
+    if cmd.stats {
         eprintln!("{}", serde_json::to_string_pretty(&json)?);
     }
-    if let Some(p) = &job.stats_json {
+    if let Some(p) = &cmd.stats_json {
         freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes())
             .with_context(|| format!("writing {}", p.display()))?;
     }
@@ -151,7 +131,7 @@ fn run_render(vol: &Volume, job: &args::RenderJob) -> Result<()> {
 }
 
 /// Streams a packed file: level of detail, culling, the brick cache, loaders and workers.
-fn render_fv(job: &args::RenderJob) -> Result<()> {
+fn render_fv(job: &args::RenderCmd) -> Result<()> {
     // Under mpirun the ranks come from MPI; otherwise --part, or the whole job.
     let cluster = cluster::Cluster::join()?;
     let result = render_fv_ranks(job, cluster.as_ref());
@@ -164,34 +144,34 @@ fn render_fv(job: &args::RenderJob) -> Result<()> {
     result
 }
 
-fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) -> Result<()> {
-    use freevoxel::render::stream::render_stream;
+fn render_fv_ranks(cmd: &args::RenderCmd, cluster: Option<&cluster::Cluster>) -> Result<()> {
     use freevoxel::render::stream::CachedFile;
     let t_all = Instant::now();
-    let path = job.input.path.as_ref().context("no input")?;
-    if job.method != args::Method::Freevoxel {
-        bail!("--method {}: a .fv file renders with freevoxel only (render the source volume for the others)", format!("{:?}", job.method).to_lowercase());
+    let path = cmd.input.path.as_ref().context("no input")?;
+    if cmd.job.method != Method::Freevoxel {
+        return Err(freevoxel::JobError::MethodNeedsVolume(cmd.job.method.name()).into());
     }
-    if job.input.raw.is_some() || job.input.spacing_override.is_some() {
+    if cmd.input.raw.is_some() || cmd.input.spacing_override.is_some() {
         bail!("{}: a .fv file carries its own geometry; drop --dims, --dtype and --spacing", path.display());
     }
     let file = std::sync::Arc::new(FvFile::open(path)?);
     let info = freevoxel::store::format::volume_info(&file.header);
-    let cache = CachedFile::new(file.clone(), job.cache_bytes);
-    let part = match (cluster, job.part) {
+    let cache = CachedFile::new(file.clone(), cmd.job.cache_bytes);
+    let part = match (cluster, cmd.part) {
         (Some(_), Some(_)) => bail!("--part and mpirun both share out the bricks: use one"),
         (Some(c), None) => c.part(),
         (None, p) => p.unwrap_or(Part::WHOLE),
     };
+    let job = freevoxel::RenderJob { part, ..cmd.job.clone() };
     let root = cluster.is_none_or(|c| c.is_root());
-    let frames = job.orbit.or(job.repeat).unwrap_or(1);
+    let frames = cmd.orbit.or(cmd.repeat).unwrap_or(1);
     let bar = if root { progress_bar(0, "render") } else { ProgressBar::hidden() };
     let b2 = bar.clone();
     let progress = freevoxel::render::stream::Progress(std::sync::Arc::new(move |done, total| {
         b2.set_length(total);
         b2.set_position(done);
     }));
-    let opts = StreamOptions { splat: job.splat_options(), lod: job.lod.clone(), loaders: job.loaders, workers: job.threads, shuffle: None, progress: Some(progress), part, distribution: job.distribution, general_path: false, full_grid: false, grid_max_cells: job.grid_cells };
+    let opts = job.stream_options(Some(progress));
     let mut images = Vec::new();
     let mut frame_seconds = Vec::new();
     let mut last = None;
@@ -199,9 +179,9 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
     let mut spare_rgb: Vec<f32> = Vec::new();
     for i in 0..frames {
         let t = Instant::now();
-        let camera = if job.orbit.is_some() { job.orbit_camera(&info, i, frames)? } else { job.camera(&info)? };
+        let camera = if cmd.orbit.is_some() { job.turntable_camera(&info, i, frames)? } else { job.camera(&info)? };
         bar.set_message(if frames > 1 { format!("frame {}/{frames}", i + 1) } else { "render".into() });
-        let rendered = render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()));
+        let rendered = freevoxel::render::stream::render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()));
         let (mut film, st) = match cluster {
             Some(c) => {
                 // Every rank reaches this point, so no rank is left waiting on one that failed.
@@ -217,9 +197,9 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
             }
             None => rendered?,
         };
-        if job.part.is_some() {
+        if cmd.part.is_some() {
             let key = job_key(&file, &camera, &opts);
-            Partial { part, job: key, film }.write(&job.output)?;
+            Partial { part, job: key, film }.write(&cmd.output)?;
             frame_seconds.push(t.elapsed().as_secs_f64());
             last = Some(st);
             continue;
@@ -230,18 +210,18 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         let img = RgbImage { width: camera.width, height: camera.height, data };
         cache.keep_film(film.counts, true);
         frame_seconds.push(t.elapsed().as_secs_f64());
-        if job.repeat.is_some() && i + 1 < frames {
+        if cmd.repeat.is_some() && i + 1 < frames {
             // Only the last of the repeated frames is written.
             spare_rgb = img.data;
-        } else if frames == 1 || job.repeat.is_some() {
-            write_image(&job.output, &img, job.png_depth)?;
-            if let Some(f) = &job.float_out {
+        } else if frames == 1 || cmd.repeat.is_some() {
+            write_image(&cmd.output, &img, cmd.png_depth)?;
+            if let Some(f) = &cmd.float_out {
                 write_float(f, &img)?;
             }
-        } else if is_gif(&job.output) {
+        } else if is_gif(&cmd.output) {
             images.push(img);
         } else {
-            write_image(&numbered(&job.output, i, frames), &img, job.png_depth)?;
+            write_image(&numbered(&cmd.output, i, frames), &img, cmd.png_depth)?;
             spare_rgb = img.data;
         }
         last = Some(st);
@@ -250,15 +230,15 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
     if !root {
         return Ok(());
     }
-    if frames > 1 && is_gif(&job.output) {
-        write_gif(&job.output, &images)?;
+    if frames > 1 && is_gif(&cmd.output) {
+        write_gif(&cmd.output, &images)?;
     }
     let st = last.expect("at least one frame");
     let cache_stats = cache.stats();
     let mut warm: Vec<f64> = frame_seconds.iter().skip(1).copied().collect();
     warm.sort_by(f64::total_cmp);
     let json = serde_json::json!({
-        "input": job.input.label,
+        "input": cmd.input.label,
         "frames": frames,
         "bricks_considered": st.bricks_considered,
         "bricks_rendered": st.bricks_rendered,
@@ -288,10 +268,10 @@ fn render_fv_ranks(job: &args::RenderJob, cluster: Option<&cluster::Cluster>) ->
         "part": part,
         "ranks": rank_stats,
     });
-    if job.stats {
+    if cmd.stats {
         eprintln!("{}", serde_json::to_string_pretty(&json)?);
     }
-    if let Some(p) = &job.stats_json {
+    if let Some(p) = &cmd.stats_json {
         freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
