@@ -269,3 +269,31 @@ fn repeat_renders_one_view_warm_and_writes_the_last_frame() {
     let input = data_file("neghip_64x64x64_uint8.raw");
     fails_with(&["render", input.to_str().unwrap(), "--dims", "64x64x64", "--dtype", "u8", "--tf", "ramp", "-o", &out, "--repeat", "2"], "--repeat renders .fv files", Path::new(&out));
 }
+
+/// `docs/cli.md` as `--help` gives it, command by command (`FV_BLESS=1 cargo test` writes it).
+fn cli_reference() -> String {
+    let help = |args: &[&str]| {
+        let o = fvtool(args);
+        assert!(o.status.success(), "{args:?}");
+        String::from_utf8(o.stdout).unwrap().trim_end().to_string()
+    };
+    let mut doc = String::from(
+        "# `fvtool` command-line reference\n\nEvery subcommand's `--help`, as the current build prints it (a test checks that this page\nand the program agree; `FV_BLESS=1 cargo test --release the_cli_reference` rewrites it).\n",
+    );
+    doc += &format!("\n## `fvtool`\n\n```text\n{}\n```\n", help(&["--help"]));
+    for sub in ["demo", "render", "pack", "info", "verify", "compare", "composite", "bench", "balance", "synth", "convert"] {
+        doc += &format!("\n## `fvtool {sub}`\n\n```text\n{}\n```\n", help(&[sub, "--help"]));
+    }
+    doc
+}
+
+#[test]
+fn the_cli_reference_is_what_help_prints() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/cli.md");
+    let want = cli_reference();
+    if std::env::var_os("FV_BLESS").is_some() {
+        std::fs::write(&path, &want).unwrap();
+    }
+    let have = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(have == want, "docs/cli.md differs from --help: run FV_BLESS=1 cargo test --release the_cli_reference");
+}
