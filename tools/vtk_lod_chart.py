@@ -5,7 +5,7 @@ tables of tools/vtk_compare.py.
 usage: python tools/vtk_lod_chart.py TABLES.md --out CHART.png
 
 TABLES.md holds sections headed `## TITLE`, each with the markdown table vtk_compare.py prints
-(docs/bench/issue4/vtk-2026-12-22-session19-zoom.md is one). The chart has a panel per section:
+(bench/runs/2026-12-22-history/docs-bench/issue4/vtk-2026-12-22-session19-zoom.md is one). The chart has a panel per section:
 warm-frame seconds across (log scale), PSNR against the reference up, VTK's fixed-point ray
 caster as a star, FreeVoxel's `--lod-pixels` settings as a line of points labelled by setting,
 and the band 1 dB below level 0's PSNR shaded (the LOD target's accuracy condition). Needs

@@ -4,7 +4,7 @@
 usage: python tools/vtk_ratio_chart.py TABLES.md --out CHART.png
 
 TABLES.md holds sections headed `## VOLUME SIZE ortho|persp AZ,EL`, each with the markdown table
-vtk_compare.py prints (docs/bench/issue4/vtk-2026-12-15-session13.md is one). The chart has one
+vtk_compare.py prints (bench/runs/2026-12-22-history/docs-bench/issue4/vtk-2026-12-15-session13.md is one). The chart has one
 panel per image size: azimuth across, VTK / FreeVoxel (level 0, warm frames) up, a line per
 volume and projection, and the line at 1 where the two are equally fast. Needs matplotlib.
 """
