@@ -25,25 +25,41 @@
 //! assert!(rgb[3 * (16 * 32 + 16)] > 0.1); // the centre pixel sees the ball
 //! ```
 //!
+//! A render job says how to render; it renders a volume in memory or streams a packed file:
+//!
+//! ```
+//! # use freevoxel::model::{tf::TransferFunction, volume::{Volume, VolumeInfo}};
+//! # let info = VolumeInfo { dims: [16; 3], spacing: [1.0; 3], origin: [0.0; 3] };
+//! # let data = (0..16 * 16 * 16).map(|i| ((i % 16) as f32 - 7.5).abs().min(1.0)).collect();
+//! # let vol = Volume::new(info, data).unwrap();
+//! # let tf = TransferFunction::preset("ramp").unwrap().resolve(0.0, 1.0).compile(1.0).unwrap();
+//! let job = freevoxel::RenderJob::builder().size(32, 32).orbit(30.0, 20.0).build().unwrap();
+//! let rgb = job.render_volume(&vol, &tf, &|_, _| {}).unwrap();
+//! assert_eq!(rgb.len(), 32 * 32 * 3);
+//! ```
+//!
 //! # Layout
-//! - [`model`]: volumes and readers, transfer functions, lattice directions, attenuation.
-//! - [`render`]: cameras, the splat kernel and fixed-point film, the FreeVoxel renderer.
+//! Dependencies run one way, each layer using only those above it in this list
+//! (`docs/architecture.md` has the data path and a glossary):
+//! - [`model`]: volumes and readers, transfer functions, lattice directions, attenuation (stored,
+//!   refined, marched), the octree's hierarchy filter.
+//! - [`store`]: the `.fv` format, pack, the reader and the brick cache; images.
+//! - [`render`]: cameras, lights, LOD, the splat kernel and fixed-point film, a frame's shared
+//!   terms, and the two renderers: in memory and streaming.
+//! - [`cluster`]: the static distribution of bricks among ranks, and partial images.
 //! - [`judge`]: the reference ray caster, the alpha-blended and WBOIT baselines, metrics, the
-//!   LOD-quality benchmark.
-//! - [`store`]: the `.fv` format, pack, reader and cache; images, partial images, charts (the
-//!   only module that writes).
+//!   LOD-quality benchmark, charts.
+//! - [`job`]: [`RenderJob`], the plain object a program or `fvtool render` builds.
 //!
 //! # Current state
 //! Built: level 0 in memory with the reference ray caster and baselines; the `.fv` file and
 //! streaming pack ([`store::pack`], [`store::reader`]); the streaming renderer with levels of
-//! detail, culling, a brick cache and workers ([`render::stream`]); view-refined attenuation
-//! for any view and light ([`model::refine`]); the LOD-quality benchmark ([`judge::bench`]);
-//! the static distribution of bricks among cluster ranks ([`cluster::partition`]) and partial
-//! images ([`cluster::partial`]); MPI lives in the `fvtool` binary behind the `mpi` feature.
-//! Known limits: the 26 stored directions are exact only along themselves (17 to 22 dB off
-//! them; refined attenuation, [`render::Attenuation::Refined`], is within 1 dB of
-//! marching the true ray, at 2 to 3.5 times the cost). Opaque media overshoot at silhouettes,
-//! where the kernels of two unoccluded faces overlap. See the README and BENCHMARKS.md.
+//! detail, culling, a brick cache and workers ([`render::stream`]); view-refined attenuation for
+//! any view and light ([`model::attenuation::refined`]); the LOD-quality benchmark
+//! ([`judge::bench`]); cluster rendering ([`cluster`]; MPI lives in the `fvtool` binary behind
+//! the `mpi` feature). Known limits (the README lists them): volumes over 2^26 voxels render
+//! their refined attenuation on a coarser field; coarse levels still sweep the finest field;
+//! opaque media overshoot at silhouettes, where the kernels of two unoccluded faces overlap.
 
 #![deny(unsafe_code)]
 
@@ -58,3 +74,8 @@ pub mod render;
 pub mod store;
 
 pub use job::{JobError, Method, RenderJob, RenderJobBuilder, View};
+
+/// The README's code, compiled and run as a test.
+#[doc = include_str!("../README.md")]
+#[cfg(doctest)]
+pub struct ReadmeDoctests;

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """How much smaller would a .fv file's frames compress with a filter before zstd? A probe for
-issue 3's size target, not part of the format.
+the file-size target (bytes per voxel), not part of the format.
 
 usage: python tools/frame_codec_probe.py FILE.fv [--level 3]
 

@@ -606,7 +606,7 @@ impl Results {
         say(&mut md, "u16 minus u8 attenuation (every LOD)", self.delta("u16", "interpolate", "lod_pixels", &|_| true));
         say(&mut md, "refined minus interpolate (views off the lattice, every LOD)", self.delta("refined", "interpolate", "lod_pixels", &off));
         say(&mut md, "refined minus interpolate (level 0, views off the lattice)", self.delta("refined", "interpolate", "lod_pixels", &|r| off(r) && r.value == 0.0));
-        // Against the oracle (the target of issue 7): refined at level 0.
+        // Against the oracle (refined attenuation should come within 1 dB of it): refined at level 0.
         let mut worst: Option<(f64, f64, String)> = None;
         for r in self.rows.iter().filter(|r| r.variant == "refined" && r.knob == "lod_pixels" && r.value == 0.0) {
             if let Some(o) = self.rows.iter().find(|o| o.variant == "oracle (memory)" && o.dataset == r.dataset && o.view == r.view) {

@@ -7,9 +7,9 @@
 //! just past it is solid throughout: surfaces come out in voxel steps. With `k` samples per
 //! axis the voxel takes the mean extinction of `k^3` trilinear samples spread evenly over its
 //! box, and their extinction-weighted mean colour: what a ray through the box meets, on
-//! average. Measured on the shipped volumes at 512^2 against the reference ray caster
-//! (BENCHMARKS.md): vhf_pelvis under ct-bone 33.15 -> 35.36 dB with 2 samples per axis (35.47
-//! with 4), bonsai under ct8 37.14 -> 38.18 dB. Two per axis is the default.
+//! average. Two per axis is the default: it gains 1 to 2 dB against the reference on the CT
+//! volumes, and 4 adds little more (BENCHMARKS.md's archive, "Classification over each voxel's
+//! box").
 //!
 //! The samples interpolate between the voxel's centre and its neighbours (clamped at the
 //! volume's faces, as the reference clamps), so the classification of a voxel needs only the
@@ -17,8 +17,7 @@
 //! neighbours all lie where the TF is empty is skipped on their extremes alone (taken a row at
 //! a time, [`Classifier::row`]); the TF at a sample comes from a table where the samples of
 //! integer scalars fall on its grid (`k` a power of two), else from the TF itself, the same
-//! values either way. Pack cost of the default on 2 cores: bonsai 0.82 -> 1.06 s, vhf_pelvis
-//! 1.04 -> 1.25 s (BENCHMARKS.md).
+//! values either way.
 
 use super::tf::CompiledTf;
 

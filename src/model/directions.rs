@@ -77,7 +77,7 @@ impl DirectionWeights {
 /// Largest order of a direction set (386 directions).
 pub const MAX_ORDER: usize = 4;
 
-/// The cube-face lattice of order `m` (issue 7): the integer vectors whose largest component
+/// The cube-face lattice of order `m`: the integer vectors whose largest component
 /// magnitude is exactly `m`, i.e. the lattice points on the surface of the cube `[-m, m]^3`.
 /// Order 1 is the paper's 26 directions ([`DIRECTIONS`], same indices); order 2 has 98,
 /// order 3 218, order 4 386. Vectors are indexed with x varying fastest, then y, then z, over

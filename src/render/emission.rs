@@ -51,7 +51,7 @@ pub enum Emission {
     /// uniform medium is exact for `E_f = (s / l_f) (1 - exp(-sigma l_f)) exp(sigma (l_f - l)
     /// / 2)` (`l` the dominant axis's step, so `E_a` is chord's). `E_f` grows with `l_f`, past
     /// the paper's `1 - exp(-sigma s)` off the dominant axis, and there it overshoots on thin
-    /// structures (bonsai at 90,20: -2.3 dB), so each face but the dominant axis's takes
+    /// structures, so each face but the dominant axis's takes
     /// `min(E_f, paper's)`. The gain is the `w_f`-weighted mean of `E_a / (1 - exp(-sigma s))`
     /// and the others' `min(E_f / (1 - exp(-sigma s)), 1)`; chord's where the block is flat
     /// (zero normal). It reads the blocks' normals.

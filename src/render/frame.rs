@@ -203,8 +203,7 @@ impl Refined {
 /// finer block reads the field half the difference of the two slice steps away from `toward`
 /// (interpolated between cells as before). Without it a field swept on a coarser grid than the
 /// blocks (a volume over the grid's cap, rendered at level 0) lost much of the shadow of
-/// structures thinner than a cell: bonsai at level 0 on a level-1 grid, 24.9 dB without, 28.6
-/// with, 37.2 on its level-0 grid.
+/// structures thinner than a cell.
 #[inline]
 pub fn fine_sample_point(p: DVec3, scale: f64, cell: f64, toward: DVec3) -> DVec3 {
     let m = toward.x.abs().max(toward.y.abs()).max(toward.z.abs());

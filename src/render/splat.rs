@@ -99,8 +99,7 @@ impl Film {
     }
 
     /// [`Film::to_rgb_clearing`] into `out` (resized to the film's counts), whose memory an
-    /// earlier frame's image may lend: a fresh image-sized buffer costs a page fault every 4 KiB
-    /// (at 1024^2, 12 MB: 3.4 to 3.6 ms fresh against 2.1 ms lent, on two cores).
+    /// earlier frame's image may lend: a fresh image-sized buffer costs a page fault every 4 KiB.
     pub fn to_rgb_clearing_into(&mut self, out: &mut Vec<f32>) {
         // Every value is written below: only a buffer that grows is filled first.
         out.resize(self.counts.len(), 0.0);
@@ -236,10 +235,10 @@ pub const TABLE_WEIGHTS: usize = (PHASES * PHASES) as usize * 144;
 /// Footprint centres are held to the nearest multiple of `1 / PHASES` pixel (at most 1/128
 /// pixel away): the footprints of one shape then take `PHASES^2` sets of weights, which
 /// [`PhaseWeights`] computes once each. The weights are still normalised to sum to one, so a
-/// splat's energy is unchanged; only where it lands moves, by at most 1/128 pixel. Against the
-/// reference that moved PSNR by -0.05 to +0.01 dB (bonsai and vhf_pelvis, 512^2, azimuths 30
-/// and 90); 16 phases (centres up to 1/32 pixel away) cost up to 0.49 dB, along the pelvis's
-/// regular slices. Footprints larger than a standard deviation of about 2 pixels take fewer
+/// splat's energy is unchanged; only where it lands moves, by at most 1/128 pixel, which moves
+/// PSNR by a few hundredths of a dB; 16 phases (1/32 pixel) cost visibly more, along regular
+/// slices (BENCHMARKS.md's archive, "Footprint weights per phase"). Footprints larger than a
+/// standard deviation of about 2 pixels take fewer
 /// phases, in proportion ([`Shape::phases`]).
 pub const PHASES: i64 = 64;
 
@@ -323,7 +322,7 @@ impl Footprint {
     }
 }
 
-/// A footprint's weights as [`weights`] leaves them: over its cutoff box row by row, zero
+/// A footprint's weights as `weights` leaves them: over its cutoff box row by row, zero
 /// outside the cutoff ellipse. Reused from splat to splat (no allocation once grown).
 #[derive(Clone, Debug, Default)]
 pub struct Scratch {
@@ -473,7 +472,7 @@ fn deposit(film: &mut Film, fp: &Footprint, weights: &[f64], total: f64, area: f
 
 /// The weights of the footprints of one shape, per phase of their centres ([`PHASES`],
 /// [`Shape::phases`]), computed when first asked for: footprints of one shape and phase have
-/// the same box relative to their pixel and, computed by [`weights`], the same weights (the
+/// the same box relative to their pixel and, computed by `weights`, the same weights (the
 /// offsets of the box's pixels from the centre are exact, wherever the pixel). For the
 /// orthographic fast path, where every block of a level shares a shape; a new shape clears it.
 /// At most [`TABLE_WEIGHTS`] weights (4.7 MB) a table: the splat workers keep one a level.

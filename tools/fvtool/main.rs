@@ -1,6 +1,8 @@
 //! `fvtool`: the command line. Thin glue: parse and validate flags into a plain render job,
 //! show progress, print results. The library does the work.
 
+#![allow(rustdoc::broken_intra_doc_links, reason = "flag docs are clap's help text, where brackets mean optional parts")]
+
 mod args;
 mod balance;
 mod cluster;

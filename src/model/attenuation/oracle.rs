@@ -105,13 +105,13 @@ pub fn march_rational(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, v
     tau
 }
 
-/// The brute-force twin of [`sweep_rational`] for one voxel of the dense grid `sigma`.
+/// The brute-force twin of [`super::lattice::sweep_rational`] for one voxel of the dense grid `sigma`.
 pub fn tau_direct_rational(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
     let n = info.dims;
     march_rational(&|c: [usize; 3]| sigma[c[0] + n[0] * (c[1] + n[1] * c[2])], info, v, d, m)
 }
 
-/// The brute-force twin of [`sweep_direction`] for one voxel: walks the ray and sums.
+/// The brute-force twin of [`super::lattice::sweep_direction`] for one voxel: walks the ray and sums.
 pub fn tau_direct(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3]) -> f64 {
     let [nx, ny, nz] = info.dims;
     let l = step_length(d, info.spacing);

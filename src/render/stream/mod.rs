@@ -163,8 +163,7 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let tr = Instant::now();
         // The finest level whose grid fits the budget, read whole (extinction only) and swept
         // along the true direction. Even when coarser levels are splatted: a coarse field
-        // smears thin occluders (bonsai at --lod-pixels 4: 35.4 dB with the level-0 field,
-        // 23.3 with the level-1 one).
+        // smears thin occluders (BENCHMARKS.md, "Where coarse levels serve").
         let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= opts.grid_max_cells).unwrap_or(layout.levels() - 1);
         grid_level = Some(l as u64);
         let d = layout.level_dims[l].map(|v| v as usize);

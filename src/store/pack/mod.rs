@@ -10,7 +10,7 @@
 //! for the other directions: those
 //! with d_z = +1 descending, any ascending ones left over ascending, as many groups side by
 //! side as the budget holds. The paper's 26 directions are swept per ray
-//! ([`ShearedSweep`]): a slice costs its voxels with material only. Each direction builds its
+//! ([`crate::model::attenuation::lattice::ShearedSweep`]): a slice costs its voxels with material only. Each direction builds its
 //! attenuation frames of every level with the hierarchy filter as the slices go by. Memory is
 //! a few slices per direction plus one slab of bricks per level, whatever the depth of the
 //! volume.
@@ -63,7 +63,7 @@ pub struct PackOptions {
     /// Memory the attenuation sweeps may plan for: how many directions share one pass over the
     /// scratch file. Fewer bytes, more passes.
     pub memory_budget: u64,
-    /// The stored direction set (issue 7): the paper's 26, or a denser cube-face lattice.
+    /// The stored direction set: the paper's 26, or a denser cube-face lattice.
     pub directions: Set,
     /// Transfer-function samples per axis over each voxel's box ([`crate::model::classify`]):
     /// 1 classifies the voxel at its centre (the paper).
@@ -202,9 +202,9 @@ pub fn pack(
     let descending: Vec<usize> = (0..set.count()).filter(|&d| set.vector(d)[2] > 0).collect();
     let first_group: Vec<usize> = ascending[..in_pass1.min(group).min(ascending.len())].to_vec();
     // The directions after pass 1 split into at least two groups where there are enough, so
-    // that a wave has two streams with no barrier between them (bonsai's wave: 0.18 s in one
-    // group, 0.16 in two, 0.20 in three; a fixed number, not the thread count: the byte
-    // layout depends on the job alone).
+    // that a wave has two streams with no barrier between them (two measured quicker than one
+    // or three); a fixed number, not the thread count: the byte layout depends on the job
+    // alone.
     let per_group = |n: usize| group.min(n.div_ceil(2)).max(1);
     let mut groups: Vec<(Vec<usize>, bool)> = Vec::new();
     let rest = &ascending[first_group.len()..];

@@ -38,7 +38,7 @@ with_avx2! {
 /// coarser level read their own cell's centre), so only cells with material cost an
 /// exponential. Stops at a single cell, or after `max_levels` levels.
 /// `spans` are `sigma`'s (the first halving reads only its rows' material); the levels'
-/// buffers come from the sweeps' pool ([`recycle_field`] hands them back).
+/// buffers come from the sweeps' pool ([`super::recycle_field`] hands them back).
 pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize, spans: &GridSpans) -> Vec<TauField> {
     // Per cell of the level being built: the sum of weight * transmittance, then (in the
     // second half of the same buffer) the sum of weight; each level from the one below, planes

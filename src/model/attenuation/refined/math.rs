@@ -7,9 +7,9 @@
 /// `f64`. A cell's far field is interpolated between the rays around its own in
 /// transmittance, not in depth: where the rays differ (one past an occluder's edge, one
 /// through it) the depth of the mean depth is darker than the mean of what they let through,
-/// by Jensen's inequality, and the image came out dark along edges (vhf_pelvis at 30,20:
-/// 35.31 dB against the reference, the oracle's 36.74). The sweeps' twins use this; the
-/// sweeps the same in `f32` ([`far_row_shifted`], [`far_row_fan`]).
+/// by Jensen's inequality, and the image came out dark along edges (measured in BENCHMARKS.md's
+/// archive, "The far field in transmittance"). The sweeps' twins use this; the
+/// sweeps the same in `f32` (the row kernels `far_row_shifted` and `far_row_fan`).
 pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 {
     // Around the least depth that has weight, so that no term underflows all at once.
     let m = w.iter().zip(tau).filter(|(&w, _)| w > 0.0).map(|(_, &t)| t).fold(if missing > 0.0 { 0.0 } else { f64::INFINITY }, f64::min);

@@ -4,7 +4,7 @@
 //!
 //! For an orthographic view every ray is parallel, so the grid is crossed slice by slice
 //! (along the direction's dominant axis, from the viewer's side) by a lattice of rays, one per
-//! cell of an extended slice ([`parallel`]). Each ray sums extinction sampled bilinearly where
+//! cell of an extended slice (the `parallel` sweep). Each ray sums extinction sampled bilinearly where
 //! it crosses each slice (on cell centres for a lattice direction). A cell's optical depth is
 //! its own ray's, sampled exactly over the first few slices toward the viewer ([`near_slices`]:
 //! the near field, where occluders are sharp), plus beyond them the four lattice rays around
@@ -12,7 +12,7 @@
 //! [`math::depth_of_mean_transmittance`]; in depth, it darkened the cells behind occluders'
 //! edges). Every depth is interpolated once, not once per slice: a sweep that interpolated the
 //! accumulated depth slice after slice would blur shadows by several voxels over a few hundred
-//! slices. A perspective view's rays fan out from the eye ([`fan`]); coarser octree levels
+//! slices. A perspective view's rays fan out from the eye (the `fan` sweep); coarser octree levels
 //! read [`coarsen`]ed fields.
 //!
 //! Pure: a grid in, a grid out. Splatting stays order-free: the field is computed before any
@@ -84,7 +84,7 @@ pub(crate) const RING_BYTES: usize = 32 << 20;
 /// Rays are updated a band of rows at a time through a group of steps (a band stays in
 /// cache). Slices along y or z are read where they are, and a cell is finished in the step
 /// that gives its far field (its near field needs only the slices in front), by the band that
-/// owns its row, straight into the grid; slices along x are gathered in batches of [`BATCH`]
+/// owns its row, straight into the grid; slices along x are gathered in batches of `BATCH`
 /// (a sweep along x would otherwise touch a cache line per cell and slice), their far fields
 /// kept in slots until their step. The arithmetic is in `f32` (sums of a few thousand
 /// positive terms: a relative error near 1e-4 at most), and with [`Cells::NearMaterial`] only
