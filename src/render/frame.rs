@@ -336,7 +336,7 @@ impl<'a> FrameContext<'a> {
     /// (the caller's to ensure; else strip the tags), and `spans` the grid's (the same holds). A
     /// buffer tagged as a sweep here would leave it is used without zeroing.
     pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<SpareField>, spans: &crate::model::attenuation::refined::GridSpans) {
-        use crate::model::attenuation::refined::{slice_axis, sweep_toward_point_into, sweep_true_direction_reusing, Cells, SweepTag};
+        use crate::model::attenuation::refined::{slice_axis, Cells, Grid, Sweep, SweepTag, Toward};
         let spacing = self.info.spacing.map(|s| s * cell);
         // A sweep takes a buffer it left clean, if there is one.
         let take = |tag: SweepTag, tags: &mut Vec<Option<SweepTag>>, spare: &mut Vec<SpareField>| {
@@ -348,7 +348,7 @@ impl<'a> FrameContext<'a> {
         };
         let ortho = |dir: DVec3, cells: Cells, tags: &mut Vec<Option<SweepTag>>, spare: &mut Vec<SpareField>| {
             let (buf, clean) = take(SweepTag::Along(slice_axis(dir), cells), tags, spare);
-            sweep_true_direction_reusing(grid, dims, spacing, dir, cells, buf, clean, spans)
+            Sweep::new(Grid::new(grid, dims, spacing), Toward::Direction(dir)).cells(cells).reusing(buf, clean, spans).run()
         };
         let mut tags = Vec::new();
         // Blocks read the field where their material is (and trilinearly around it), but with
@@ -358,7 +358,7 @@ impl<'a> FrameContext<'a> {
             Some((dir, _)) => ortho(dir, view_cells, &mut tags, spare),
             None => {
                 let (buf, clean) = take(SweepTag::TowardPoint(view_cells), &mut tags, spare);
-                sweep_toward_point_into(grid, dims, spacing, to_index_pos(self.info, self.camera.eye) / cell, view_cells, buf, clean, spans)
+                Sweep::new(Grid::new(grid, dims, spacing), Toward::Point(to_index_pos(self.info, self.camera.eye) / cell)).cells(view_cells).reusing(buf, clean, spans).run()
             }
         };
         self.refined = Some((Refined::new(field, grid, coarse_levels, spans), cell));

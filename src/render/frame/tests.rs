@@ -1,3 +1,4 @@
+use crate::model::attenuation::refined::{Grid, Sweep, Toward};
 use super::*;
 use crate::render::emission::chord_gain;
 use crate::render::emission::layer_gain;
@@ -49,8 +50,8 @@ fn finer_blocks_read_a_coarse_field_half_a_step_behind_and_see_the_shadow_of_the
     }
     for toward in [DVec3::new(-1.0, 0.3, 0.2), DVec3::new(-1.0, -0.6, 0.5), DVec3::new(-0.7, 0.7, 0.1)] {
         let toward = toward.normalize();
-        let fine = crate::model::attenuation::refined::sweep_true_direction(&sigma, [n; 3], [1.0; 3], toward);
-        let field = crate::model::attenuation::refined::sweep_true_direction(&coarse, [m; 3], [2.0; 3], toward);
+        let fine = Sweep::new(Grid::new(&sigma, [n; 3], [1.0; 3]), Toward::Direction(toward)).run();
+        let field = Sweep::new(Grid::new(&coarse, [m; 3], [2.0; 3]), Toward::Direction(toward)).run();
         let (mut plain, mut shifted, mut count) = (0.0, 0.0, 0);
         for z in 8..24 {
             for y in 8..24 {

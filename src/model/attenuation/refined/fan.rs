@@ -1,11 +1,11 @@
 //! The perspective sweep: a fan of rays through the eye (outside the volume or inside it),
 //! crossed slice by slice in each of the pyramids the eye's position cuts the grid into.
 
+use super::{Grid, Sweep};
 use glam::DVec3;
 use rayon::prelude::*;
 use crate::model::attenuation::refined::BAND;
 use crate::model::attenuation::refined::BATCH;
-use crate::model::attenuation::refined::Cells;
 use crate::model::attenuation::refined::GridSpans;
 use crate::model::attenuation::refined::TauField;
 use crate::model::attenuation::refined::axes::SliceAxes;
@@ -239,12 +239,12 @@ pub(crate) fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize,
 }
 
 
-/// [`sweep_toward_point_into`] with groups of steps of the size that keeps at most
-/// `ring_bytes` of far-field slots (at least the near field's depth and one more: a group of
-/// one step; slots are kept only where slices are gathered). The group's size changes the
-/// order in which rows are visited, never a cell's arithmetic.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn sweep_toward_point_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>, clean: bool, grid_spans: &GridSpans, ring_bytes: usize) -> TauField {
+/// [`Sweep::run`] toward a point. Slices are read and written as toward a direction (in place,
+/// cells finished with their far field along y and z, unless the eye lies within the volume's
+/// span along the slice axis; gathered in batches otherwise, far-field slots kept only there),
+/// with branch-free taps; rows and rays that meet no material are skipped.
+pub(super) fn sweep_fan(sweep: Sweep<'_>, eye: DVec3, grid_spans: &GridSpans) -> TauField {
+    let Sweep { grid: Grid { sigma, dims, spacing }, cells, out, clean, ring_bytes, .. } = sweep;
     let e = eye.to_array();
     let mut out = if clean && out.len() == sigma.len() { out } else { zeroed(out, sigma.len()) };
     if sigma.is_empty() {

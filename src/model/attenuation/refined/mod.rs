@@ -30,8 +30,6 @@ pub use coarsen::coarsen;
 
 use glam::DVec3;
 use rayon::prelude::*;
-use crate::model::attenuation::refined::fan::sweep_toward_point_ring;
-use crate::model::attenuation::refined::parallel::sweep_true_direction_ring;
 
 /// Optical depth toward the viewer at the centres of a grid's cells.
 pub struct TauField {
@@ -78,22 +76,106 @@ pub(crate) const BAND: usize = 16;
 pub(crate) const RING_BYTES: usize = 32 << 20;
 
 
-/// Optical depth along the unit index-space direction `toward` (toward the viewer) for the
-/// `cells` asked of `sigma` (x fastest; per world length), cells of size `spacing`.
-///
-/// Rays are updated a band of rows at a time through a group of steps (a band stays in
-/// cache). Slices along y or z are read where they are, and a cell is finished in the step
-/// that gives its far field (its near field needs only the slices in front), by the band that
-/// owns its row, straight into the grid; slices along x are gathered in batches of `BATCH`
-/// (a sweep along x would otherwise touch a cache line per cell and slice), their far fields
-/// kept in slots until their step. The arithmetic is in `f32` (sums of a few thousand
-/// positive terms: a relative error near 1e-4 at most), and with [`Cells::NearMaterial`] only
-/// rows near material are computed, and rays gather only planes' rows that hold material. The
-/// brute-force twin in the tests keeps the `f64`, cell-by-cell form.
-pub fn sweep_true_direction_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells) -> TauField {
-    sweep_true_direction_reusing(sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default())
+
+
+/// The grid a sweep crosses: extinction per world length, x fastest, in cells of size
+/// `spacing` (index space: cell `i` spans `[i, i + 1]`).
+#[derive(Clone, Copy, Debug)]
+pub struct Grid<'a> {
+    pub sigma: &'a [f32],
+    pub dims: [usize; 3],
+    pub spacing: [f64; 3],
 }
 
+impl<'a> Grid<'a> {
+    pub fn new(sigma: &'a [f32], dims: [usize; 3], spacing: [f64; 3]) -> Self {
+        Grid { sigma, dims, spacing }
+    }
+}
+
+/// Where a sweep's rays run: along one unit index-space direction toward the viewer (or a
+/// light), parallel (orthographic), or toward a point (the eye of a perspective view).
+#[derive(Clone, Copy, Debug)]
+pub enum Toward {
+    Direction(DVec3),
+    Point(DVec3),
+}
+
+/// One sweep of a grid: optical depth toward the viewer at the centre of every cell it asks
+/// for, the cell itself excluded. Made with [`Sweep::new`], run with [`Sweep::run`].
+///
+/// **Toward a direction** (orthographic): the grid is crossed slice by slice along the
+/// direction's dominant axis ([`slice_axis`]), from the viewer's side, by a lattice of parallel
+/// rays; a cell takes its own ray over the near field ([`near_slices`]) and the four rays
+/// around it beyond, in transmittance. Slices are written in place by the band that owns each
+/// row; slices along x are gathered in batches (a sweep along x would otherwise touch a cache
+/// line per cell and slice), their far fields kept in slots until their step. The arithmetic
+/// is in `f32` (sums of a few thousand positive terms: a relative error near 1e-4 at most).
+///
+/// **Toward a point** (perspective, the eye anywhere, inside the volume included): the cells
+/// are split into the six pyramids of directions from the eye (dominant axis and sign). Each is
+/// swept slice by slice away from the eye by a fan of rays through the eye, one per cell of the
+/// farthest slice (so rays are never sparser than cells); a cell takes its own ray exactly over
+/// the nearest slices toward the eye and beyond them the bilinear interpolation of the fan's
+/// rays around its own: rays through one point keep their relative position, so the weights
+/// are exact at every depth.
+///
+/// With [`Cells::NearMaterial`] only rows near material are computed, and rays gather only
+/// planes' rows that hold material. The brute-force twins in the tests keep the `f64`,
+/// cell-by-cell form.
+#[derive(Debug)]
+pub struct Sweep<'a> {
+    grid: Grid<'a>,
+    toward: Toward,
+    cells: Cells,
+    out: Vec<f32>,
+    clean: bool,
+    spans: Option<&'a GridSpans>,
+    ring_bytes: usize,
+}
+
+impl<'a> Sweep<'a> {
+    /// Every cell of `grid`, into fresh memory.
+    pub fn new(grid: Grid<'a>, toward: Toward) -> Self {
+        Sweep { grid, toward, cells: Cells::All, out: Vec::new(), clean: false, spans: None, ring_bytes: RING_BYTES }
+    }
+
+    /// Only the cells `cells` asks for (the others are zero).
+    pub fn cells(mut self, cells: Cells) -> Self {
+        self.cells = cells;
+        self
+    }
+
+    /// Into `out`'s memory (its contents do not matter: a frame reusing the last frame's
+    /// buffer is spared a page fault every 4 KiB), with `spans`, the grid's spans kept from
+    /// earlier sweeps. With `clean`, `out` is what an earlier sweep of the same grid for the
+    /// same cells left (toward a direction: along the same [`slice_axis`]; toward a point: any
+    /// point) and is not zeroed first: such a sweep writes every cell it asks for, zeros
+    /// included (toward a point, each in the one pyramid of the eye it belongs to; the eye's own
+    /// cell, in none, is set to zero), and nothing else, so the cells it does not ask for are
+    /// still the zeros the first of them started from.
+    pub fn reusing(mut self, out: Vec<f32>, clean: bool, spans: &'a GridSpans) -> Self {
+        (self.out, self.clean, self.spans) = (out, clean, Some(spans));
+        self
+    }
+
+    /// Groups of steps of the size that keeps at most `ring_bytes` of far-field slots (at
+    /// least the near field's depth and one more: a group of one step). The group's size
+    /// changes the order in which rows are visited, never a cell's arithmetic.
+    pub fn ring_bytes(mut self, ring_bytes: usize) -> Self {
+        self.ring_bytes = ring_bytes;
+        self
+    }
+
+    pub fn run(self) -> TauField {
+        let local = GridSpans::default();
+        let spans = self.spans.unwrap_or(&local);
+        match self.toward {
+            Toward::Direction(d) => parallel::sweep_parallel(self, d, spans),
+            Toward::Point(eye) => fan::sweep_fan(self, eye, spans),
+        }
+    }
+}
 
 /// Scratch buffers of the sweeps, kept between calls (at most [`POOL_BYTES`]): each frame's
 /// sweeps would otherwise map fresh zero pages, a page fault each with a TLB shootdown on every
@@ -161,62 +243,13 @@ pub fn slice_axis(toward: DVec3) -> usize {
     (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap()
 }
 
-/// [`sweep_true_direction_cells`] into `out`'s memory (its contents do not matter: a frame
-/// reusing the last frame's buffer is spared a page fault every 4 KiB). With `clean`, `out` is
-/// what an earlier orthographic sweep of the same `sigma` along the same [`slice_axis`] for the
-/// same `cells` left, and is not zeroed first: such a sweep writes every cell it asks for (zeros included) and nothing else, so the
-/// cells it does not ask for are still the zeros the first of them started from.
-#[allow(clippy::too_many_arguments)]
-pub fn sweep_true_direction_reusing(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans) -> TauField {
-    sweep_true_direction_ring(sigma, dims, spacing, toward, cells, out, clean, spans, RING_BYTES)
-}
 
 
-/// Optical depth along the unit index-space direction `toward` (toward the viewer) for every
-/// cell of `sigma` (x fastest; per world length), cells of size `spacing`.
-pub fn sweep_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
-    sweep_true_direction_cells(sigma, dims, spacing, toward, Cells::All)
-}
 
 
-/// Optical depth from the `cells` asked of `sigma` (x fastest; per world length; cells of size
-/// `spacing`) to the point `eye` (index space: cell `i` spans `[i, i + 1]`): the perspective
-/// twin of [`sweep_true_direction_cells`], for the eye anywhere, inside the volume included.
-///
-/// The cells are split into the six pyramids of directions from the eye (dominant axis and
-/// sign). Each is swept slice by slice away from the eye by a fan of rays through the eye,
-/// one per cell of the farthest slice (so rays are never sparser than cells); a ray's depth
-/// is the sum of extinction sampled bilinearly where it crosses each slice. A cell takes its
-/// own ray exactly over the nearest slices toward the eye ([`near_slices`]) and beyond them the
-/// bilinear interpolation of the fan's rays around its own: rays through one point keep their
-/// relative position, so the weights are exact at every depth. The cell itself is excluded.
-///
-/// Slices are read and written as in [`sweep_true_direction_cells`] (in place and cells
-/// finished with their far field along y and z, unless the eye lies within the volume's span
-/// along the slice axis; gathered in batches otherwise), in `f32`, with branch-free taps; rows
-/// and rays that meet no material are skipped. The brute-force twin in the tests is the
-/// cell-by-cell `f64` form.
-pub fn sweep_toward_point_cells(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells) -> TauField {
-    sweep_toward_point_into(sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default())
-}
-
-/// [`sweep_toward_point_cells`] into `out`'s memory. Its contents do not matter unless
-/// `clean`: then `out` is what an earlier sweep toward a point (any point) of the same `sigma`
-/// for the same `cells` left, and is not zeroed. Such a sweep writes every cell it asks for,
-/// zeros included (each in the one pyramid of the eye it belongs to; the eye's own cell, in
-/// none, is set to zero), and nothing else, so the cells it does not ask for are still the zeros
-/// the first of them started from. `spans` are `sigma`'s.
-#[allow(clippy::too_many_arguments)]
-pub fn sweep_toward_point_into(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3, cells: Cells, out: Vec<f32>, clean: bool, grid_spans: &GridSpans) -> TauField {
-    sweep_toward_point_ring(sigma, dims, spacing, eye, cells, out, clean, grid_spans, RING_BYTES)
-}
 
 
-/// Optical depth from every cell of `sigma` to the point `eye`: [`sweep_toward_point_cells`]
-/// for all cells.
-pub fn sweep_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
-    sweep_toward_point_cells(sigma, dims, spacing, eye, Cells::All)
-}
+
 
 /// Hands a field's buffer back to the sweeps' pool (for a coarser level's, every frame).
 pub fn recycle_field(field: TauField) {

@@ -1,11 +1,11 @@
 //! The orthographic sweep: parallel rays, crossed slice by slice in batches of slices, in
 //! parallel over bands of rows.
 
+use super::{Grid, Sweep};
 use glam::DVec3;
 use rayon::prelude::*;
 use crate::model::attenuation::refined::BAND;
 use crate::model::attenuation::refined::BATCH;
-use crate::model::attenuation::refined::Cells;
 use crate::model::attenuation::refined::GridSpans;
 use crate::model::attenuation::refined::TauField;
 use crate::model::attenuation::refined::axes::SliceAxes;
@@ -25,12 +25,13 @@ use crate::model::attenuation::refined::scratch_any;
 use crate::model::attenuation::refined::slice_axis;
 use crate::model::attenuation::refined::zeroed;
 
-/// [`sweep_true_direction_reusing`] with groups of steps of the size that keeps at most
-/// `ring_bytes` of far-field slots (at least the near field's depth and one more: a group of
-/// one step; slots are kept only for x-slices). The group's size changes the order in which
-/// rows are visited, never a cell's arithmetic.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn sweep_true_direction_ring(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, out: Vec<f32>, clean: bool, spans: &GridSpans, ring_bytes: usize) -> TauField {
+/// [`Sweep::run`] toward a direction. Rays are updated a band of rows at a time through a group
+/// of steps (a band stays in cache). Slices along y or z are read where they are, and a cell is
+/// finished in the step that gives its far field (its near field needs only the slices in
+/// front), by the band that owns its row, straight into the grid; slices along x are gathered
+/// in batches of `BATCH`, their far fields kept in slots (only for x-slices) until their step.
+pub(super) fn sweep_parallel(sweep: Sweep<'_>, toward: DVec3, spans: &GridSpans) -> TauField {
+    let Sweep { grid: Grid { sigma, dims, spacing }, cells, out, clean, ring_bytes, .. } = sweep;
     let d = toward.to_array();
     let a = slice_axis(toward);
     let ax = SliceAxes::new(a, dims);

@@ -113,10 +113,10 @@ fn far_sample(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap, s: impl Fn(i64, i
     depth_of_mean_transmittance(&ws, &taus, missing)
 }
 
-/// The brute-force twin of [`sweep_toward_point_cells`] (its first form: `f64`, cell by cell).
+/// The brute-force twin of a [`Sweep`] toward a point (its first form: `f64`, cell by cell).
 /// Optical depth from every cell of `sigma` (x fastest; per world length; cells of size
 /// `spacing`) to the point `eye` (index space: cell `i` spans `[i, i + 1]`): the perspective
-/// twin of [`sweep_true_direction`], for the eye anywhere, inside the volume included.
+/// twin of a sweep toward a direction, for the eye anywhere, inside the volume included.
 ///
 /// The cells are split into the six pyramids of directions from the eye (dominant axis and
 /// sign). Each is swept slice by slice away from the eye by a fan of rays through the eye,
@@ -300,7 +300,7 @@ fn add_shifted_f64(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize
     });
 }
 
-/// The brute-force twin of [`sweep_true_direction_cells`] (the form it was first written in,
+/// The brute-force twin of a [`Sweep`] toward a direction (the form it was first written in,
 /// `f64`, a plane at a time, every cell): optical depth along `toward` for every
 /// cell of `sigma` (x fastest; per world length), cells of size `spacing`.
 pub fn twin_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
@@ -437,8 +437,8 @@ fn the_batched_sweep_reads_no_stale_columns_where_material_narrows() {
             d[a] = sign;
             let dir = DVec3::from_array(d).normalize();
             let want = twin_true_direction(&sigma, dims, [1.0; 3], dir);
-            let all = sweep_true_direction_cells(&sigma, dims, [1.0; 3], dir, Cells::All);
-            let sparse = sweep_true_direction_cells(&sigma, dims, [1.0; 3], dir, Cells::NearMaterial);
+            let all = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(dir)).cells(Cells::All).run();
+            let sparse = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(dir)).cells(Cells::NearMaterial).run();
             agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("{dir}"));
         }
     }
@@ -466,8 +466,8 @@ fn the_batched_sweep_equals_its_twin_on_every_axis_both_ways() {
     }
     for dir in dirs {
         let want = twin_true_direction(&sigma, dims, spacing, dir);
-        let all = sweep_true_direction_cells(&sigma, dims, spacing, dir, Cells::All);
-        let sparse = sweep_true_direction_cells(&sigma, dims, spacing, dir, Cells::NearMaterial);
+        let all = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Direction(dir)).cells(Cells::All).run();
+        let sparse = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Direction(dir)).cells(Cells::NearMaterial).run();
         agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("{dir}"));
     }
 }
@@ -491,8 +491,8 @@ fn the_batched_fan_equals_its_twin_eye_outside_and_inside() {
     ];
     for eye in eyes {
         let want = twin_toward_point(&sigma, dims, spacing, eye);
-        let all = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::All);
-        let sparse = sweep_toward_point_cells(&sigma, dims, spacing, eye, Cells::NearMaterial);
+        let all = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(Cells::All).run();
+        let sparse = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(Cells::NearMaterial).run();
         agrees_with_twin(&sigma, dims, &want, &all, &sparse, &format!("eye {eye}"));
     }
 }
@@ -514,8 +514,8 @@ fn an_orthographic_sweep_a_step_at_a_time_or_a_batch_at_a_time_is_the_same() {
     for toward in [DVec3::new(0.3, -0.5, 0.81), DVec3::new(-0.9, 0.2, -0.38), DVec3::new(0.1, 0.95, 0.29), DVec3::new(0.0, 0.0, -1.0)] {
         let toward = toward.normalize();
         for cells in [Cells::All, Cells::NearMaterial] {
-            let one = sweep_true_direction_ring(&sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default(), 1);
-            let batch = sweep_true_direction_ring(&sigma, dims, spacing, toward, cells, Vec::new(), false, &GridSpans::default(), usize::MAX);
+            let one = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Direction(toward)).cells(cells).reusing(Vec::new(), false, &GridSpans::default()).ring_bytes(1).run();
+            let batch = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Direction(toward)).cells(cells).reusing(Vec::new(), false, &GridSpans::default()).ring_bytes(usize::MAX).run();
             same_bits(&one, &batch, &format!("toward {toward}, {cells:?}"));
         }
     }
@@ -531,8 +531,8 @@ fn a_fan_swept_a_step_at_a_time_or_a_batch_at_a_time_is_the_same() {
     let sigma = sparse_blobs(dims);
     for eye in [DVec3::new(20.0, 26.0, 140.0), DVec3::new(-45.0, 70.0, 12.0), DVec3::new(18.3, 30.2, 15.6), DVec3::new(70.0, -20.0, -30.0)] {
         for cells in [Cells::All, Cells::NearMaterial] {
-            let one = sweep_toward_point_ring(&sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default(), 1);
-            let batch = sweep_toward_point_ring(&sigma, dims, spacing, eye, cells, Vec::new(), false, &GridSpans::default(), usize::MAX);
+            let one = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(cells).reusing(Vec::new(), false, &GridSpans::default()).ring_bytes(1).run();
+            let batch = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(cells).reusing(Vec::new(), false, &GridSpans::default()).ring_bytes(usize::MAX).run();
             same_bits(&one, &batch, &format!("eye {eye}, {cells:?}"));
         }
     }
@@ -567,8 +567,8 @@ fn a_point_sweep_into_the_last_one_s_buffer_is_a_fresh_one() {
         let mut buf = Vec::new();
         let mut at_centre = 0.0;
         for (i, eye) in eyes.into_iter().enumerate() {
-            let fresh = sweep_toward_point_cells(&sigma, dims, spacing, eye, cells);
-            let reused = sweep_toward_point_into(&sigma, dims, spacing, eye, cells, buf, i > 0, &spans);
+            let fresh = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(cells).run();
+            let reused = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(cells).reusing(buf, i > 0, &spans).run();
             let promised = |k: usize| cells == Cells::All || near[k];
             let differ = (0..sigma.len()).filter(|&k| promised(k) && fresh.data[k].to_bits() != reused.data[k].to_bits()).count();
             assert_eq!(differ, 0, "{cells:?}, eye {eye} after {}: cells differ", if i > 0 { format!("{}", eyes[i - 1]) } else { "none".into() });
@@ -588,7 +588,7 @@ fn along_lattice_directions_it_is_the_stored_attenuation() {
     let sigma: Vec<f32> = (0..9 * 7 * 6).map(|i| ((i * 37) % 13) as f32 * 0.02).collect();
     let info = VolumeInfo { dims, spacing: [1.0, 0.7, 1.4], origin: [0.0; 3] };
     for d in 0..COUNT {
-        let f = sweep_true_direction(&sigma, dims, info.spacing, vector(d).normalize());
+        let f = Sweep::new(Grid::new(&sigma, dims, info.spacing), Toward::Direction(vector(d).normalize())).run();
         for z in 0..dims[2] {
             for y in 0..dims[1] {
                 for x in 0..dims[0] {
@@ -658,7 +658,7 @@ fn toward_a_point_it_follows_the_marched_depth_eye_outside_and_inside() {
     let spacing = [1.0, 0.8, 1.25];
     let sigma = smooth(dims);
     for eye in [DVec3::new(20.0, 18.0, 90.0), DVec3::new(-30.0, 50.0, -10.0), DVec3::new(21.3, 17.2, 15.9), DVec3::new(3.0, 30.0, 28.0)] {
-        let f = sweep_toward_point(&sigma, dims, spacing, eye);
+        let f = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).run();
         let (mut worst, mut sum, mut n) = (0f64, 0.0, 0.0);
         for z in (0..32).step_by(3) {
             for y in (0..36).step_by(5) {
@@ -684,8 +684,8 @@ fn a_distant_eye_gives_the_orthographic_field() {
     let sigma: Vec<f32> = smooth(dims).iter().map(|s| s * 4.0).collect();
     let dir = DVec3::new(0.3, -0.4, 1.0).normalize();
     let centre = DVec3::new(12.0, 10.0, 8.0);
-    let ortho = sweep_true_direction(&sigma, dims, [1.0; 3], dir);
-    let persp = sweep_toward_point(&sigma, dims, [1.0; 3], centre + dir * 1e7);
+    let ortho = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(dir)).run();
+    let persp = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Point(centre + dir * 1e7)).run();
     // The two sweeps place their lattices differently (the orthographic one at the slice
     // nearest the viewer, the fan at the farthest), and interpolating between rays of which
     // one has left through a face and the other not is where both err most: they agree
@@ -827,7 +827,7 @@ fn the_shadow_of_a_sharp_edge_is_not_darkened_on_average() {
     let toward = DVec3::new(0.37, 0.21, 1.0).normalize();
     let eye = DVec3::new(24.0, 20.0, 22.0) + toward * 400.0;
     for point in [false, true] {
-        let f = if point { sweep_toward_point(&sigma, dims, [1.0; 3], eye) } else { sweep_true_direction(&sigma, dims, [1.0; 3], toward) };
+        let f = if point { Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Point(eye)).run() } else { Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(toward)).run() };
         // Cells well behind the plate (past the near field) whose rays pass within three
         // cells of its edge.
         let (mut got, mut want, mut n) = (0.0, 0.0, 0.0);
@@ -859,7 +859,7 @@ fn a_uniform_slab_has_the_closed_form_at_any_angle() {
     let dims = [64, 64, 10];
     let sigma = vec![0.1f32; 64 * 64 * 10];
     let dir = DVec3::new(0.3, 0.2, 1.0).normalize();
-    let f = sweep_true_direction(&sigma, dims, [1.0; 3], dir);
+    let f = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(dir)).run();
     let (x, y) = (20, 20);
     for z in 0..10 {
         let want = 0.1 * (9 - z) as f64 / dir.z;
@@ -892,14 +892,14 @@ mod timing {
         }
         for (name, d) in [("z", DVec3::new(0.38, 0.25, 0.89)), ("y", DVec3::new(0.38, 0.89, 0.25)), ("x", DVec3::new(0.89, 0.38, 0.25))] {
             let t = std::time::Instant::now();
-            let _ = sweep_true_direction(&sigma, dims, [1.0; 3], d.normalize());
+            let _ = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(d.normalize())).run();
             eprintln!("ortho {name} {:.3}", t.elapsed().as_secs_f64());
             let t = std::time::Instant::now();
-            let _ = sweep_true_direction_cells(&sigma, dims, [1.0; 3], d.normalize(), Cells::NearMaterial);
+            let _ = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Direction(d.normalize())).cells(Cells::NearMaterial).run();
             eprintln!("ortho {name} near material {:.3}", t.elapsed().as_secs_f64());
         }
         let t = std::time::Instant::now();
-        let _ = sweep_toward_point(&sigma, dims, [1.0; 3], DVec3::new(444.0, 342.0, 889.0));
+        let _ = Sweep::new(Grid::new(&sigma, dims, [1.0; 3]), Toward::Point(DVec3::new(444.0, 342.0, 889.0))).run();
         eprintln!("persp {:.3}", t.elapsed().as_secs_f64());
     }
 }
