@@ -26,6 +26,17 @@ pub const DEFAULT_SAMPLES: usize = 2;
 /// Most samples per axis (64 a voxel).
 pub const MAX_SAMPLES: usize = 4;
 
+/// Three consecutive slices of `nx` by `ny` samples (rows of `nx`): the slice being classified
+/// and its neighbours (`cur` itself at the volume's ends).
+#[derive(Clone, Copy, Debug)]
+pub struct SliceWindow<'a> {
+    pub below: &'a [f32],
+    pub cur: &'a [f32],
+    pub above: &'a [f32],
+    pub nx: usize,
+    pub ny: usize,
+}
+
 /// A transfer function applied over each voxel's box.
 pub struct Classifier<'a> {
     tf: &'a CompiledTf,
@@ -116,12 +127,11 @@ impl<'a> Classifier<'a> {
         self.zero.iter().any(|&(a, b)| a <= lo && hi <= b)
     }
 
-    /// Extinction (per world length) and colour of voxel `(x, y)` of slice `cur` (rows of
-    /// `nx`, `ny` of them), between the slices `below` and `above` (`cur` itself at the volume's
-    /// ends). Extinction 0 is an empty voxel, its colour then zero.
+    /// Extinction (per world length) and colour of voxel `(x, y)` of the window's middle slice.
+    /// Extinction 0 is an empty voxel, its colour then zero.
     #[inline]
-    #[allow(clippy::too_many_arguments)]
-    pub fn voxel(&self, below: &[f32], cur: &[f32], above: &[f32], nx: usize, ny: usize, x: usize, y: usize) -> (f64, [f64; 3]) {
+    pub fn voxel(&self, w: &SliceWindow, x: usize, y: usize) -> (f64, [f64; 3]) {
+        let SliceWindow { below, cur, above, nx, ny } = *w;
         if self.k == 1 {
             return self.centre(cur[x + nx * y]);
         }
@@ -139,8 +149,8 @@ impl<'a> Classifier<'a> {
     /// extinction, in order. The neighbourhoods' extremes come from the row's columns (the
     /// extremes of nine rows at each x, then three columns), so an empty stretch costs a few
     /// comparisons a voxel. `scratch` (two rows of extremes) is reused between calls.
-    #[allow(clippy::too_many_arguments)]
-    pub fn row(&self, below: &[f32], cur: &[f32], above: &[f32], nx: usize, ny: usize, y: usize, scratch: (&mut Vec<f32>, &mut Vec<f32>), mut f: impl FnMut(usize, f64, [f64; 3])) {
+    pub fn row(&self, w: &SliceWindow, y: usize, scratch: (&mut Vec<f32>, &mut Vec<f32>), mut f: impl FnMut(usize, f64, [f64; 3])) {
+        let SliceWindow { below, cur, above, nx, ny } = *w;
         if self.k == 1 {
             for (x, &s) in cur[nx * y..nx * (y + 1)].iter().enumerate() {
                 let (sigma, c) = self.centre(s);
@@ -310,7 +320,7 @@ mod tests {
                 let (below, above) = (&slices[z.saturating_sub(1)], &slices[(z + 1).min(nz - 1)]);
                 for y in 0..ny {
                     for x in 0..nx {
-                        let (s, col) = c.voxel(below, &slices[z], above, nx, ny, x, y);
+                        let (s, col) = c.voxel(&SliceWindow { below, cur: &slices[z], above, nx, ny }, x, y);
                         let (ws, wcol) = brute(&tf, k, &slices, nx, ny, [x, y, z]);
                         assert!((s - ws).abs() <= 1e-12 * ws.max(1.0), "k {k} at {x},{y},{z}: {s} vs {ws}");
                         for i in 0..3 {
@@ -335,8 +345,8 @@ mod tests {
                 let (below, above) = (&slices[z.saturating_sub(1)], &slices[(z + 1).min(nz - 1)]);
                 for y in 0..ny {
                     let mut got = Vec::new();
-                    c.row(below, &slices[z], above, nx, ny, y, (&mut lo, &mut hi), |x, s, col| got.push((x, s, col)));
-                    let want: Vec<_> = (0..nx).map(|x| (x, c.voxel(below, &slices[z], above, nx, ny, x, y))).filter(|(_, v)| v.0 > 0.0).map(|(x, (s, col))| (x, s, col)).collect();
+                    c.row(&SliceWindow { below, cur: &slices[z], above, nx, ny }, y, (&mut lo, &mut hi), |x, s, col| got.push((x, s, col)));
+                    let want: Vec<_> = (0..nx).map(|x| (x, c.voxel(&SliceWindow { below, cur: &slices[z], above, nx, ny }, x, y))).filter(|(_, v)| v.0 > 0.0).map(|(x, (s, col))| (x, s, col)).collect();
                     assert_eq!(got, want, "k {k} row {y} of slice {z}");
                 }
             }
@@ -349,7 +359,7 @@ mod tests {
         let c = Classifier::new(&tf, 1).unwrap();
         let slice: Vec<f32> = (0..12).map(|i| i as f32 * 9.0).collect();
         for i in 0..12 {
-            let (s, col) = c.voxel(&slice, &slice, &slice, 4, 3, i % 4, i / 4);
+            let (s, col) = c.voxel(&SliceWindow { below: &slice, cur: &slice, above: &slice, nx: 4, ny: 3 }, i % 4, i / 4);
             assert_eq!(s.to_bits(), tf.sigma(slice[i] as f64).to_bits());
             if s > 0.0 {
                 assert_eq!(col, tf.colour(slice[i] as f64));

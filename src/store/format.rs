@@ -520,6 +520,17 @@ pub fn decode_normal(b: [u8; 2]) -> [f32; 3] {
     [x / len, y / len, z / len]
 }
 
+/// The volume geometry of a packed file.
+pub fn volume_info(h: &Header) -> crate::model::volume::VolumeInfo {
+    crate::model::volume::VolumeInfo { dims: h.dims.map(|d| d as usize), spacing: h.spacing, origin: h.origin }
+}
+
+/// Largest stored (decompressed) voxel frame of `n` blocks: the palette count, a palette of
+/// `n` entries, 2-byte indices and the normals.
+pub const fn voxel_frame_capacity(n: usize) -> usize {
+    4 + 8 * n + 2 * n + 2 * n
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -605,13 +616,3 @@ mod tests {
     }
 }
 
-/// The volume geometry of a packed file.
-pub fn volume_info(h: &Header) -> crate::model::volume::VolumeInfo {
-    crate::model::volume::VolumeInfo { dims: h.dims.map(|d| d as usize), spacing: h.spacing, origin: h.origin }
-}
-
-/// Largest stored (decompressed) voxel frame of `n` blocks: the palette count, a palette of
-/// `n` entries, 2-byte indices and the normals.
-pub const fn voxel_frame_capacity(n: usize) -> usize {
-    4 + 8 * n + 2 * n + 2 * n
-}

@@ -139,7 +139,7 @@ pub fn z_order(dz: i32, nz: usize) -> Box<dyn Iterator<Item = usize>> {
 }
 
 /// A unit lattice step (the paper's 26): `tau(v) = sigma(v + d) l + tau(v + d)`.
-#[allow(clippy::too_many_arguments)]
+#[expect(clippy::too_many_arguments, reason = "a slice step of the lattice sweep, called per slice with the sweep's own state")]
 pub(crate) fn whole_step(out: &mut [f64], d: [i32; 3], dims: [usize; 3], l: f64, window: &[&[f32]], behind: Option<&[f64]>, xs: &[usize], ys: &[usize]) {
     let [nx, ny, _] = dims;
     let [dx, dy, dz] = d;
@@ -190,7 +190,7 @@ pub(crate) fn whole_step(out: &mut [f64], d: [i32; 3], dims: [usize; 3], l: f64,
 }
 
 /// A lattice step of a denser set: the stencil's extinction plus the depth where it lands.
-#[allow(clippy::too_many_arguments)]
+#[expect(clippy::too_many_arguments, reason = "a slice step of the lattice sweep, called per slice with the sweep's own state")]
 pub(crate) fn stencil_step(out: &mut [f64], d: [i32; 3], dims: [usize; 3], l: f64, st: &[(i64, i64, usize, f64)], window: &[&[f32]], behind: Option<&[f64]>, xs: &[usize], ys: &[usize]) {
     let [nx, ny, _] = dims;
     let [dx, dy, dz] = d;

@@ -20,6 +20,7 @@ use crate::model::tf::CompiledTf;
 use crate::model::volume::{Volume, VolumeInfo};
 use rayon::prelude::*;
 use crate::model::attenuation::lattice::sweep_direction;
+use crate::model::classify::SliceWindow;
 
 /// Level 0 in memory: the voxels that emit or absorb, with everything a splat needs.
 pub struct FreeVoxels {
@@ -60,7 +61,7 @@ impl FreeVoxels {
         let classify = |i: usize| {
             let z = i / slice.max(1);
             let at = |z: usize| &vol.data[z * slice..(z + 1) * slice];
-            classifier.voxel(at(z.saturating_sub(1)), at(z), at((z + 1).min(nz - 1)), nx, ny, i % nx, (i / nx) % ny)
+            classifier.voxel(&SliceWindow { below: at(z.saturating_sub(1)), cur: at(z), above: at((z + 1).min(nz - 1)), nx, ny }, i % nx, (i / nx) % ny)
         };
         let mut sigma_grid = vec![0f32; n];
         sigma_grid.par_chunks_mut(nx.max(1)).enumerate().for_each_init(
@@ -68,7 +69,7 @@ impl FreeVoxels {
             |(lo, hi), (r, row)| {
                 let (z, y) = (r / ny, r % ny);
                 let at = |z: usize| &vol.data[z * slice..(z + 1) * slice];
-                classifier.row(at(z.saturating_sub(1)), at(z), at((z + 1).min(nz - 1)), nx, ny, y, (lo, hi), |x, sigma, _| row[x] = sigma as f32);
+                classifier.row(&SliceWindow { below: at(z.saturating_sub(1)), cur: at(z), above: at((z + 1).min(nz - 1)), nx, ny }, y, (lo, hi), |x, sigma, _| row[x] = sigma as f32);
             },
         );
         let active: Vec<u32> = (0..n as u32).filter(|&i| sigma_grid[i as usize] > 0.0).collect();

@@ -53,6 +53,7 @@ use self::pyramid::Pyramid;
 use self::scratch::Material;
 use self::scratch::read_material;
 use self::output::TempPath;
+use crate::model::classify::SliceWindow;
 
 #[derive(Clone, Debug)]
 pub struct PackOptions {
@@ -400,7 +401,7 @@ pub fn pack(
                                 }
                             }
                         } else {
-                            classifier.row(below, cur, above, nx, ny, y, (&mut lo, &mut hi), |x, sigma, c| {
+                            classifier.row(&SliceWindow { below, cur, above, nx, ny }, y, (&mut lo, &mut hi), |x, sigma, c| {
                                 let (sigma, e) = premultiplied(sigma, c);
                                 if sigma > 0.0 {
                                     keep(x, y, sigma, e);

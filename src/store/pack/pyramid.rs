@@ -403,7 +403,7 @@ impl AttPyramid {
 
     /// Feeds level `l`'s slice `z`: records at `idx` with parents `parent`, weights `w` and
     /// attenuation `a`, in increasing index order.
-    #[allow(clippy::too_many_arguments)]
+    #[expect(clippy::too_many_arguments, reason = "one slice's records in the form the direction groups hold them (indices, parents, weights, values)")]
     pub(crate) fn push(&mut self, l: usize, z: usize, idx: &[u32], parent: &[u32], w: &[f64], a: &[f64], replay: &mut Replay, emit: &mut Emit) {
         let b = self.brick;
         let (q, k) = (self.quant, self.quant.bytes());

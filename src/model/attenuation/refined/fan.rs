@@ -211,7 +211,7 @@ pub(crate) fn fan_gather<'s>(row: &mut [f32], ty: PadTap, ray_taps: &[PadTap], p
 /// near field from the slices in front (`nears[j]`: the column and row taps into the slice
 /// `j + 1` steps nearer the eye, whose rows `plane(j, y)` gives with their material, `None`
 /// without), then each cell's step length (`step_b` along b, `dc2` the rest, squared).
-#[allow(clippy::too_many_arguments)]
+#[expect(clippy::too_many_arguments, reason = "an inner kernel of the fan sweep, inlined into its loop: the taps, planes and step lengths are the loop's own locals")]
 #[inline]
 pub(crate) fn fan_near_and_scale<'s>(row: &mut [f32], lo: usize, hi: usize, ic: usize, nears: &[(ColumnTaps, Vec<PadTap>)], step_b: &[f32], dc2: f32, plane: impl Fn(usize, usize) -> Option<(&'s [f32], u32, u32)>) {
     for (j, (taps_b, taps_c)) in nears.iter().enumerate() {

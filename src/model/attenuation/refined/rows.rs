@@ -17,7 +17,7 @@ pub(crate) fn add_row(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i6
 /// [`add_row`] of `src` times `scale` (each sample scaled first, as a copy scaled beforehand
 /// would hold it) when `SCALED`.
 #[inline]
-#[allow(clippy::too_many_arguments)]
+#[expect(clippy::too_many_arguments, reason = "a row kernel inlined into the sweeps' loops; its arguments are the loop's locals, a struct would be rebuilt per row")]
 pub(crate) fn add_row_scaled<const SCALED: bool>(dst: &mut [f32], lo: usize, hi: usize, src: &[f32], ox: i64, wl: f32, wr: f32, scale: f32) {
     let at = |x: f32| if SCALED { x * scale } else { x };
     let sw = src.len() as i64;
@@ -104,7 +104,7 @@ pub(crate) fn exact_depth(t: [f32; 4], w: [f32; 4], missing: f32) -> f32 {
 /// The far field of `row[lo..hi]` from ray rows `r0` and `r1` (`None`: past the lattice's
 /// edge, depth 0) read at columns `i + ox` and `i + ox + 1` (0 outside), bilinear weights `w`
 /// (row `r0`'s two, then `r1`'s), in transmittance ([`depth_of_mean_transmittance`]).
-#[allow(clippy::too_many_arguments)]
+#[expect(clippy::too_many_arguments, reason = "a row kernel inlined into the sweeps' loops; its arguments are the loop's locals, a struct would be rebuilt per row")]
 pub(crate) fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<&[f32]>, r1: Option<&[f32]>, ox: i64, w: [f32; 4], scratch: &mut Vec<f32>) {
     let rb = r0.or(r1).map_or(0, |r| r.len()) as i64;
     // Interior: both rows, both columns inside (vectorised).
@@ -139,7 +139,7 @@ pub(crate) fn far_row_shifted(row: &mut [f32], lo: usize, hi: usize, r0: Option<
 /// which multiplies the far and near fields together later. Weight past the lattice's edge
 /// counts at depth 0. Each ray the row reads takes one exponential (into `scratch`), not one
 /// per cell that reads it, unless the taps skip most rays (near the eye).
-#[allow(clippy::too_many_arguments)]
+#[expect(clippy::too_many_arguments, reason = "a row kernel inlined into the sweeps' loops; its arguments are the loop's locals, a struct would be rebuilt per row")]
 pub(crate) fn far_row_fan(row: &mut [f32], lo: usize, hi: usize, r: [&[f32]; 2], k: [usize; 2], wy: [f32; 2], taps: &[PadTap], step_b: &[f32], dc2: f32, (ray_sb2, ray_sc2): (&[f32], &[f32]), scratch: &mut Vec<f32>) {
     if lo >= hi {
         return;
