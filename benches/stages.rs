@@ -7,8 +7,8 @@ use freevoxel::model::attenuation::{lattice::sweep_direction, FreeVoxels};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{Volume, VolumeInfo};
 use freevoxel::render::camera::Camera;
-use freevoxel::render::{render, SplatOptions};
 use freevoxel::render::splat::{splat_footprint, splat_footprint_cached, Film, Footprint, PhaseWeights, Scratch, Shape};
+use freevoxel::render::{render, SplatOptions};
 
 fn blobs(n: usize) -> Volume {
     let c = n as f64;

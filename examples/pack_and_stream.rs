@@ -3,6 +3,7 @@
 //!
 //! cargo run --release --example pack_and_stream -- data/bonsai.nii.gz target/bonsai.fv
 
+use freevoxel::RenderJob;
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::open_volume;
 use freevoxel::render::stream::CachedFile;
@@ -10,7 +11,6 @@ use freevoxel::store::format::volume_info;
 use freevoxel::store::image::{write_image, PngDepth, RgbImage};
 use freevoxel::store::pack::{pack, PackOptions};
 use freevoxel::store::reader::FvFile;
-use freevoxel::RenderJob;
 use std::path::PathBuf;
 use std::sync::Arc;
 

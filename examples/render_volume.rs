@@ -2,10 +2,10 @@
 //!
 //! cargo run --release --example render_volume -- data/bonsai.nii.gz bonsai.png
 
+use freevoxel::RenderJob;
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{open_volume, Volume};
 use freevoxel::store::image::{write_image, PngDepth, RgbImage};
-use freevoxel::RenderJob;
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

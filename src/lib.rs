@@ -72,6 +72,8 @@ pub mod judge;
 pub mod model;
 pub mod render;
 pub mod store;
+#[doc(hidden)]
+pub mod testing;
 
 pub use job::{JobError, Method, RenderJob, RenderJobBuilder, View};
 

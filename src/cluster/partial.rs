@@ -8,8 +8,8 @@
 
 use crate::cluster::partition::Part;
 use crate::render::splat::Film;
-use std::path::{Path, PathBuf};
 use crate::store::write_atomic;
+use std::path::{Path, PathBuf};
 
 const MAGIC: &[u8; 8] = b"FVPART01";
 const HEADER_LEN: usize = 32;

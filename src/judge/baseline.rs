@@ -11,8 +11,8 @@
 
 use crate::model::attenuation::FreeVoxels;
 use crate::render::camera::Camera;
-use crate::render::{FrameContext, RenderError, SplatOptions, VoxelSplat};
 use crate::render::splat::for_each_coverage;
+use crate::render::{FrameContext, RenderError, SplatOptions, VoxelSplat};
 
 fn prepared(fv: &FreeVoxels, ctx: &FrameContext) -> Vec<VoxelSplat> {
     (0..fv.len()).filter_map(|r| ctx.prepare(fv, r)).collect()

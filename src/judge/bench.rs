@@ -19,21 +19,21 @@
 //! - quantisation: in memory against the file's level 0 (8 and 16 bits);
 //! - level of detail: the file's level 0 against each `--lod-pixels`.
 
-use super::{baseline, metrics, reference};
+use crate::judge::chart::{Chart, Mark};
 use crate::model::attenuation::FreeVoxels;
 use crate::model::directions::{Lookup, Set};
 use crate::model::tf::CompiledTf;
 use crate::model::volume::Volume;
 use crate::render::camera::{bounds, Camera, Projection};
-use crate::render::{render, Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
 use crate::render::light::{Light, Lighting};
 use crate::render::lod::LodOptions;
-use crate::render::stream::{render_stream, StreamOptions, StreamStats};
 use crate::render::stream::CachedFile;
-use crate::judge::chart::{Chart, Mark};
+use crate::render::stream::{render_stream, StreamOptions, StreamStats};
+use crate::render::{render, Attenuation, SplatOptions, DEFAULT_KERNEL_SIGMA};
 use crate::store::format::{Filter, Quant};
 use crate::store::pack::{pack, PackOptions};
 use crate::store::reader::FvFile;
+use super::{baseline, metrics, reference};
 use glam::DVec3;
 use std::fmt::Write as _;
 use std::path::PathBuf;

@@ -1,10 +1,10 @@
 //! PNG charts (run time against error, speedup against ranks), drawn with plotters and the
 //! DejaVu Sans Mono font shipped in `assets/fonts` (so no system font is needed).
 
+use crate::store::write_atomic;
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::Once;
-use crate::store::write_atomic;
 
 /// How a series is drawn.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -2,7 +2,6 @@
 //! edge, or corrections for the true ray's step (chord, facing, faces). Pure functions of a
 //! block's extinction and the ray's geometry.
 
-
 use crate::model::volume::VolumeInfo;
 use glam::DVec3;
 

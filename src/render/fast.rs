@@ -2,15 +2,14 @@
 //! shape, emission mode), and the per-brick gather of refined depths, so that a block's splat
 //! costs a table lookup and a few multiplications.
 
-
-use super::splat::{Footprint, Shape};
-use glam::DVec3;
 use crate::render::Emission;
 use crate::render::FrameContext;
 use crate::render::emission::GainMemo;
 use crate::render::emission::RayGeometry;
 use crate::render::emission::emission_gain;
 use crate::render::emission::facing_gain;
+use super::splat::{Footprint, Shape};
+use glam::DVec3;
 
 /// See [`FrameContext::fast_level`].
 #[derive(Clone, Copy, Debug)]

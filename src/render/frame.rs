@@ -11,16 +11,11 @@
 //! emission does not match the true-ray depths' steps: [`Emission`] gives the measured bias
 //! and the chord and facing alternatives.
 
-
-use super::camera::Camera;
-use super::light::Lighting;
-use super::splat::{splat, Film, Footprint, Kernel, RayKernel, Shape, CUTOFF};
 use crate::model::attenuation::FreeVoxels;
-use crate::model::directions::{DirectionWeights, Lookup, Set};
-use crate::model::volume::VolumeInfo;
-use glam::{DMat3, DVec3};
 use crate::model::attenuation::oracle::tau_at_point;
 use crate::model::attenuation::oracle::tau_marched;
+use crate::model::directions::{DirectionWeights, Lookup, Set};
+use crate::model::volume::VolumeInfo;
 use crate::render::Emission;
 use crate::render::emission::RayGeometry;
 use crate::render::emission::emission_gain;
@@ -38,6 +33,10 @@ use crate::render::geometry::tile_of;
 use crate::render::geometry::to_index_dir;
 use crate::render::geometry::to_index_pos;
 use crate::render::geometry::voxel_edge;
+use super::camera::Camera;
+use super::light::Lighting;
+use super::splat::{splat, Film, Footprint, Kernel, RayKernel, Shape, CUTOFF};
+use glam::{DMat3, DVec3};
 
 /// Where a voxel's attenuation toward the eye (and the lights) comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,7 +74,6 @@ impl Default for SplatOptions {
     }
 }
 
-
 /// A lattice of Gaussians of this width (in spacings) sums to a constant within 0.2%.
 pub const DEFAULT_KERNEL_SIGMA: f64 = 0.6;
 
@@ -103,7 +101,6 @@ pub const SHAPE_TILE: usize = 4;
 /// its depth), and the footprint's standard deviations by as much. Nearer the eye each
 /// block takes its own.
 pub const SHAPE_TILE_SPREAD: f64 = 1.0 / 64.0;
-
 
 /// Pixels whose rays can pass within `reach` of `centre` (the projection of the kernel's
 /// bounding cube), or None if none can; the whole image when the cube holds the eye's plane.
@@ -213,7 +210,6 @@ pub fn fine_sample_point(p: DVec3, scale: f64, cell: f64, toward: DVec3) -> DVec
     p - toward * ((cell - scale) * 0.5 / m)
 }
 
-
 /// A refined depth field's buffer kept from an earlier frame, with how the sweep that last
 /// wrote it left it (None: unknown).
 pub type SpareField = (Vec<f32>, Option<crate::model::attenuation::refined::SweepTag>);
@@ -262,8 +258,6 @@ impl NearMap {
         (1.0 - fy) * ((1.0 - fx) * at(x0, y0) + fx * at(x0 + 1, y0)) + fy * ((1.0 - fx) * at(x0, y0 + 1) + fx * at(x0 + 1, y0 + 1))
     }
 }
-
-
 
 impl<'a> FrameContext<'a> {
     pub fn new(fv: &'a FreeVoxels, camera: &'a Camera, opts: &'a SplatOptions) -> Result<Self, RenderError> {
@@ -711,7 +705,6 @@ impl<'a> FrameContext<'a> {
         }
     }
 }
-
 
 /// A block to splat: index-space centre, edge in voxels (2^level), unlit colour and opacity
 /// (for packed blocks: premultiplied emission and opacity 1), unit normal or zero.

@@ -1,12 +1,11 @@
 //! Index and world space: voxel centres and edges, directions and points between the two, and
 //! the screen covariance of a block's kernel.
 
-
-use super::camera::Camera;
 use crate::model::volume::VolumeInfo;
-use glam::DVec3;
 use crate::render::SHAPE_TILE;
 use crate::render::SplatOptions;
+use super::camera::Camera;
+use glam::DVec3;
 
 /// Edge of the cube a voxel counts as: the cube root of its volume.
 #[inline]

@@ -4,18 +4,16 @@
 //! alone, so workers take chunks of voxels in whatever order they get them, splat into private
 //! fixed-point films, and the films are summed: the same bytes for any order and thread count.
 
-
-use super::camera::Camera;
-use super::splat::Film;
 use crate::model::attenuation::FreeVoxels;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use crate::render::FrameContext;
 use crate::render::RenderError;
 use crate::render::SplatOptions;
+use super::camera::Camera;
+use super::splat::Film;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Voxels per work item handed to a worker.
 pub(crate) const CHUNK: usize = 4096;
-
 
 /// Renders level 0 in memory. `order`, if given, is the sequence of active-voxel ranks to
 /// splat (any permutation, for testing order independence); otherwise rank order.

@@ -26,11 +26,11 @@
 //! at the default 1/1024 on a test scene of colours up to 1). Not when the eye plane cuts the
 //! volume, where the depth is a difference, not a bound.
 
+use crate::store::format::Layout;
+use crate::store::reader::FvFile;
 use super::camera::Camera;
 use super::geometry::eye_inside;
 use super::{Attenuation, FrameContext};
-use crate::store::format::Layout;
-use crate::store::reader::FvFile;
 use glam::DVec3;
 
 #[derive(Clone, Debug)]

@@ -6,8 +6,8 @@
 //! checked against their checksum and decompressed into exactly the size the header implies:
 //! a frame that decompresses to more or less is corrupt.
 
-use super::format::*;
 use crate::model::tf::TransferFunction;
+use super::format::*;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]

@@ -1,8 +1,9 @@
 //! Attenuation and transfer functions on whole volumes.
 
 use crate::util::*;
-use freevoxel::model::attenuation::{lattice::step_length, oracle::tau_direct};
+use freevoxel::model::attenuation::lattice::step_length;
 use freevoxel::model::directions;
+use freevoxel::testing::tau_direct;
 
 #[test]
 fn uniform_translucent_cube_attenuation_matches_the_closed_form() {

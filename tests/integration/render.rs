@@ -3,13 +3,14 @@
 
 use crate::util::*;
 use freevoxel::judge::{baseline, reference};
-use freevoxel::model::attenuation::{lattice::step_length, oracle::tau_direct, FreeVoxels};
+use freevoxel::model::attenuation::{lattice::step_length, FreeVoxels};
 use freevoxel::model::directions::{self, Lookup};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::render::camera::{Camera, Projection};
-use freevoxel::render::{render, Attenuation, Emission, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::splat::CUTOFF;
+use freevoxel::render::{render, Attenuation, Emission, SplatOptions};
+use freevoxel::testing::tau_direct;
 use glam::DVec3;
 
 /// Orthographic camera looking along -z at a cube of side n with pixel = voxel, voxel centres

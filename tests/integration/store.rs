@@ -115,7 +115,7 @@ fn level_zero_from_the_file_equals_the_in_memory_model_within_quantisation() {
 
 #[test]
 fn denser_sets_store_the_march_along_each_direction() {
-    use freevoxel::model::attenuation::oracle::tau_direct_rational;
+    use freevoxel::testing::tau_direct_rational;
     use freevoxel::model::directions::Set;
     let vol = scene();
     let (fv, ctf) = build(&vol, &smooth_tf(0.4));

@@ -3,18 +3,19 @@
 //! image's energy; culling; a failing brick stops the render with its name.
 
 use crate::util::*;
+use freevoxel::cluster::partition::{Assignment, Distribution, Part};
 use freevoxel::model::directions::{Lookup, Set};
 use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::render::camera::Camera;
-use freevoxel::render::{render, Attenuation, Emission, SplatOptions};
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::render::lod::LodOptions;
-use freevoxel::cluster::partition::{Assignment, Distribution, Part};
-use freevoxel::render::stream::{render_stream, BrickSource, StreamOptions};
 use freevoxel::render::stream::CachedFile;
+use freevoxel::render::stream::{render_stream, BrickSource, StreamOptions};
+use freevoxel::render::{render, Attenuation, Emission, SplatOptions};
 use freevoxel::store::format::Quant;
 use freevoxel::store::pack::{pack, PackOptions};
 use freevoxel::store::reader::{BrickVoxels, FvFile, ReadError};
+use freevoxel::testing::Twins;
 use std::sync::Arc;
 
 fn packed(n: usize, quant: Quant, brick: u32) -> (tempfile::TempDir, Arc<FvFile>, freevoxel::model::volume::Volume) {
@@ -108,7 +109,7 @@ fn the_fast_path_gives_the_general_path_s_bytes() {
             let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, emission, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, ..StreamOptions::default() };
             let cache = CachedFile::new(f.clone(), 1 << 30);
             let (fast, fs) = render_stream(&cache, cam, &opts).unwrap();
-            let (general, gs) = render_stream(&cache, cam, &StreamOptions { general_path: true, ..opts.clone() }).unwrap();
+            let (general, gs) = render_stream(&cache, cam, &StreamOptions { twins: Twins { general_path: true, ..Twins::default() }, ..opts.clone() }).unwrap();
             assert!(fast == general, "{emission:?} lod {lod_pixels} occlusion {occlusion}: the fast path changed the image");
             assert_eq!((fs.blocks_splatted, fs.blocks_occluded), (gs.blocks_splatted, gs.blocks_occluded));
             fast_blocks += fs.blocks_splatted;
@@ -128,7 +129,7 @@ fn the_refined_grid_leaves_out_bricks_no_visible_ray_meets_and_the_image_is_the_
     let views = [Camera::orbit(&vol.info, 20.0, 30.0, 8.0, None, 64, 64), Camera::orbit(&vol.info, -60.0, 10.0, 8.0, Some(40.0), 64, 48), Camera::orbit(&vol.info, 0.0, 0.0, 6.0, None, 48, 48)];
     for (k, cam) in views.iter().enumerate() {
         for (opts, lights) in [(&unlit, false), (&lit_opts, true)] {
-            let render = |full_grid: bool| render_stream(&CachedFile::new(f.clone(), 1 << 30), cam, &StreamOptions { full_grid, ..opts.clone() }).unwrap();
+            let render = |full_grid: bool| render_stream(&CachedFile::new(f.clone(), 1 << 30), cam, &StreamOptions { twins: Twins { full_grid, ..Twins::default() }, ..opts.clone() }).unwrap();
             let ((part, ps), (full, fs)) = (render(false), render(true));
             assert!(part == full, "view {k}, lights {lights}: the partial grid changed the image");
             assert!(ps.blocks_splatted > 100, "view {k}: {}", ps.blocks_splatted);

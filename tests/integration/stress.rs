@@ -8,8 +8,8 @@ use freevoxel::model::directions::{self, Lookup};
 use freevoxel::model::tf::TransferFunction;
 use freevoxel::model::volume::{Volume, VolumeInfo};
 use freevoxel::render::camera::{Camera, Projection};
-use freevoxel::render::{render, Attenuation, SplatOptions};
 use freevoxel::render::splat::{Film, FIXED_SCALE};
+use freevoxel::render::{render, Attenuation, SplatOptions};
 use glam::DVec3;
 use proptest::prelude::*;
 

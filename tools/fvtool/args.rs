@@ -3,17 +3,17 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use freevoxel::model::directions::Lookup;
-use freevoxel::model::tf::TransferFunction;
-use freevoxel::model::synth::{Synth, SynthKind};
-use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
 use freevoxel::cluster::partition::Part;
-use freevoxel::render::camera::DEFAULT_FOV_DEG;
-use freevoxel::render::Emission;
-use freevoxel::{Method, RenderJob};
+use freevoxel::model::directions::Lookup;
+use freevoxel::model::synth::{Synth, SynthKind};
+use freevoxel::model::tf::TransferFunction;
+use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
 use freevoxel::render::DEFAULT_KERNEL_SIGMA;
+use freevoxel::render::Emission;
+use freevoxel::render::camera::DEFAULT_FOV_DEG;
 use freevoxel::render::light::{Light, Lighting};
 use freevoxel::store::image::PngDepth;
+use freevoxel::{Method, RenderJob};
 use glam::DVec3;
 use std::path::{Path, PathBuf};
 

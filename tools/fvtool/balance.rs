@@ -6,11 +6,11 @@
 
 use crate::args::BalanceArgs;
 use anyhow::{bail, Context, Result};
-use freevoxel::render::camera::Camera;
-use freevoxel::render::{FrameContext, SplatOptions};
-use freevoxel::render::lod::{select, LodOptions};
 use freevoxel::cluster::partition::{Assignment, Distribution};
 use freevoxel::judge::chart::{Chart, Mark};
+use freevoxel::render::camera::Camera;
+use freevoxel::render::lod::{select, LodOptions};
+use freevoxel::render::{FrameContext, SplatOptions};
 use freevoxel::store::reader::FvFile;
 use glam::DVec3;
 use rayon::prelude::*;

@@ -6,8 +6,8 @@
 
 use anyhow::Result;
 use freevoxel::cluster::partition::Part;
-use freevoxel::render::stream::StreamStats;
 use freevoxel::render::splat::Film;
+use freevoxel::render::stream::StreamStats;
 use freevoxel::store::cache::CacheStats;
 
 /// The rank count the environment says this process was launched with (OpenMPI, MPICH, PMIx).

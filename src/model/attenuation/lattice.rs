@@ -65,7 +65,7 @@ pub(crate) fn stencil(d: [i32; 3], n: usize) -> Vec<(i64, i64, usize, f64)> {
 /// lattice steps `d' = d / gcd(d)`, so the recurrence never interpolates optical depth:
 /// `tau(v) = l * sum_{j=1..n} sigma~(v + j d' / n) + tau(v + d')`, n = m / gcd(d), where
 /// `sigma~` is trilinear between voxels (zero outside) and `l` the world length of `d' / n`.
-/// That is exactly the march `sum_{k>=1} sigma~(v + k d / m) l` of [`super::oracle::tau_direct_rational`]:
+/// That is exactly the march `sum_{k>=1} sigma~(v + k d / m) l` of [`crate::testing::tau_direct_rational`]:
 /// the ray through the voxel, sampled once per voxel along its dominant axis. For the paper's
 /// 26 (n = 1) it is `sigma(v + d) l + tau(v + d)`. A step reaches back up to |d'_z| slices,
 /// so as many are kept.

@@ -15,12 +15,12 @@ pub mod lattice;
 pub mod oracle;
 pub mod refined;
 
+use crate::model::attenuation::lattice::sweep_direction;
+use crate::model::classify::SliceWindow;
 use crate::model::directions::{self, COUNT};
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{Volume, VolumeInfo};
 use rayon::prelude::*;
-use crate::model::attenuation::lattice::sweep_direction;
-use crate::model::classify::SliceWindow;
 
 /// Level 0 in memory: the voxels that emit or absorb, with everything a splat needs.
 pub struct FreeVoxels {

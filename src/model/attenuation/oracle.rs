@@ -1,12 +1,10 @@
 //! Attenuation marched along a ray through the extinction grid: the brute-force twins that the
 //! stored and refined attenuation are measured against, and the oracle renderer's depths.
 
-
+use crate::model::attenuation::lattice::rational_step_length;
 use crate::model::directions::Set;
 use crate::model::volume::VolumeInfo;
 use glam::DVec3;
-use crate::model::attenuation::lattice::rational_step_length;
-use crate::model::attenuation::lattice::step_length;
 
 /// Optical depth field of direction `d` of `set` at a continuous index-space point: trilinear
 /// between the voxel centres around it, each marched directly through `sigma_at` in steps of
@@ -65,8 +63,6 @@ pub fn tau_marched(sigma: &[f32], info: &VolumeInfo, p: DVec3, dir: DVec3, max_l
     }
 }
 
-
-
 /// Extinction at the continuous index point `p` (voxel centres at whole coordinates),
 /// trilinear between voxels and zero outside the volume; `sigma_at` reads one voxel.
 pub fn sigma_between(sigma_at: &dyn Fn([usize; 3]) -> f32, dims: [usize; 3], p: [f64; 3]) -> f64 {
@@ -103,27 +99,4 @@ pub fn march_rational(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, v
         tau += sigma_between(sigma_at, n, p) * l;
     }
     tau
-}
-
-/// The brute-force twin of [`super::lattice::sweep_rational`] for one voxel of the dense grid `sigma`.
-pub fn tau_direct_rational(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
-    let n = info.dims;
-    march_rational(&|c: [usize; 3]| sigma[c[0] + n[0] * (c[1] + n[1] * c[2])], info, v, d, m)
-}
-
-/// The brute-force twin of [`super::lattice::sweep_direction`] for one voxel: walks the ray and sums.
-pub fn tau_direct(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3]) -> f64 {
-    let [nx, ny, nz] = info.dims;
-    let l = step_length(d, info.spacing);
-    let mut p = [v[0] as i64, v[1] as i64, v[2] as i64];
-    let mut tau = 0.0;
-    loop {
-        for a in 0..3 {
-            p[a] += d[a] as i64;
-        }
-        if p[0] < 0 || p[1] < 0 || p[2] < 0 || p[0] >= nx as i64 || p[1] >= ny as i64 || p[2] >= nz as i64 {
-            return tau;
-        }
-        tau += sigma[p[0] as usize + nx * (p[1] as usize + ny * p[2] as usize)] as f64 * l;
-    }
 }

@@ -1,10 +1,10 @@
-use super::*;
 use crate::model::attenuation::lattice::ShearedSweep;
 use crate::model::attenuation::lattice::rational_step_length;
 use crate::model::attenuation::lattice::step_length;
 use crate::model::attenuation::lattice::sweep_rational;
-use crate::model::attenuation::oracle::tau_direct;
-use crate::model::attenuation::oracle::tau_direct_rational;
+use crate::testing::tau_direct;
+use crate::testing::tau_direct_rational;
+use super::*;
 
 fn grid(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> (Vec<f32>, VolumeInfo) {
     let info = VolumeInfo { dims, spacing: [1.0, 0.8, 1.5], origin: [0.0; 3] };

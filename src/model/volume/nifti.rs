@@ -2,8 +2,8 @@
 //! applied. Orientation (qform/sform) is not applied: index space is the on-disk order, and the
 //! origin is the qform offset, so images look as they do in tools that show voxel order.
 
-use super::stream::{Endian, SampleType};
 use super::stream::SampleStream;
+use super::stream::{Endian, SampleType};
 use super::{VolumeError, VolumeInfo};
 use std::io::Read;
 use std::path::Path;

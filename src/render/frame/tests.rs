@@ -1,8 +1,8 @@
 use crate::model::attenuation::refined::{Grid, Sweep, Toward};
-use super::*;
 use crate::render::emission::chord_gain;
 use crate::render::emission::layer_gain;
 use crate::render::geometry::voxel_centre;
+use super::*;
 
 #[test]
 fn a_gathered_block_field_reads_what_reading_cell_by_cell_does() {

@@ -2,9 +2,9 @@
 //! tests something that records or fails on purpose), and [`CachedFile`], a file's brick cache
 //! with the frame-to-frame memory that makes warm frames quick.
 
-use super::reuse::{Buffers, FrameMemory};
 use crate::store::cache::{BrickCache, CacheStats};
 use crate::store::reader::{BrickVoxels, FvFile, ReadError};
+use super::reuse::{Buffers, FrameMemory};
 use std::sync::Arc;
 
 /// Where decoded bricks come from: the cache, or (in tests) something that fails on purpose.

@@ -2,17 +2,11 @@
 //! batch behind the reader, later passes from the scratch file), each building its attenuation
 //! frames of every level as the slices go by.
 
-use crate::store::format::*;
 use crate::model::attenuation::lattice::{DirectionSweep, ShearedSweep};
-use crate::model::octree::{AttFilter, AttRec};
 use crate::model::directions::Set;
+use crate::model::octree::{AttFilter, AttRec};
 use crate::model::volume::VolumeInfo;
-use rayon::prelude::*;
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::os::unix::fs::FileExt;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use crate::store::format::*;
 use super::PackError;
 use super::PackOptions;
 use super::output::Frame;
@@ -25,6 +19,12 @@ use super::pyramid::Pyramid;
 use super::pyramid::Replay;
 use super::pyramid::Topology;
 use super::scratch::Material;
+use rayon::prelude::*;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 /// Slices a direction sweeps in a row before the next direction takes them (its state stays
 /// in cache), at most; fewer when the voxels with material of that many slices would take more
@@ -36,7 +36,6 @@ pub(crate) const SWEEP_BATCH: usize = 8;
 /// coordinates, parent, extinction, weight), their emitting subset's lists, and the input
 /// slices received for it.
 pub(crate) const BATCH_BYTES_PER_CELL: u64 = 40;
-
 
 /// How one direction is swept.
 pub(crate) enum Sweep {

@@ -20,25 +20,19 @@
 //! group after group from files of their own. The same job gives the same bytes at any thread
 //! count. The output is written under a temporary name and renamed when complete.
 
-
 mod groups;
 mod output;
 mod pyramid;
 mod scratch;
 
-use crate::store::format::*;
 use crate::model::attenuation::lattice::z_order;
 use crate::model::classify::Classifier;
-use crate::model::octree::{VoxelFilter, VoxelRec};
+use crate::model::classify::SliceWindow;
 use crate::model::directions::Set;
+use crate::model::octree::{VoxelFilter, VoxelRec};
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{SlabReader, VolumeError};
-use rayon::prelude::*;
-use std::fs::File;
-use std::io::{BufWriter, Seek, SeekFrom, Write};
-use std::os::unix::fs::FileExt;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use crate::store::format::*;
 use self::groups::BATCH_BYTES_PER_CELL;
 use self::groups::SWEEP_BATCH;
 use self::groups::Stream;
@@ -46,14 +40,19 @@ use self::groups::StreamCtx;
 use self::groups::Swept;
 use self::output::Frame;
 use self::output::Output;
+use self::output::TempPath;
 use self::output::WRITEBACK_BYTES;
 use self::output::compress;
 use self::output::gather;
 use self::pyramid::Pyramid;
 use self::scratch::Material;
 use self::scratch::read_material;
-use self::output::TempPath;
-use crate::model::classify::SliceWindow;
+use rayon::prelude::*;
+use std::fs::File;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 #[derive(Clone, Debug)]
 pub struct PackOptions {
@@ -109,7 +108,6 @@ pub struct PackReport {
     pub pass_seconds: Vec<f64>,
 }
 
-
 /// The classification of every integer scalar from `LO` to `LO + LEN - 1` (the range of 8-
 /// and 16-bit inputs, signed or not), computed once: the same function, so the same bits.
 struct ScalarTable(Vec<(f32, [f32; 3])>);
@@ -130,7 +128,6 @@ impl ScalarTable {
         self.0.get(k.wrapping_sub(Self::LO) as u32 as usize).copied()
     }
 }
-
 
 /// Packs `reader` with `tf` (resolved) into `out`. `progress(done, total)` is called as slices
 /// complete.

@@ -2,10 +2,10 @@
 //! stay bounded), the index written last, under a temporary name until complete.
 
 use crate::store::format::*;
+use super::PackError;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
-use super::PackError;
 
 /// Writes frames at the end of the output and remembers where they went.
 pub(crate) struct Output {
@@ -14,7 +14,6 @@ pub(crate) struct Output {
     pub(crate) pos: u64,
     pub(crate) dirty: usize,
 }
-
 
 /// Bytes written to a file between forced writebacks.
 pub(crate) const WRITEBACK_BYTES: usize = 64 << 20;
@@ -42,7 +41,6 @@ impl Output {
     }
 }
 
-
 /// Deletes a file when dropped unless kept: the temporary output and the scratch file.
 pub(crate) struct TempPath(pub(crate) PathBuf, pub(crate) bool);
 impl Drop for TempPath {
@@ -52,7 +50,6 @@ impl Drop for TempPath {
         }
     }
 }
-
 
 /// A finished brick frame: its brick's index position and the compressed bytes.
 pub(crate) struct Frame {
@@ -65,7 +62,6 @@ pub(crate) struct Frame {
     /// the blocks its direction frames hold values for.
     pub(crate) emits: Option<Vec<u64>>,
 }
-
 
 /// Gathers brick `bx, by` of a slab (slice-major records of `k` bytes) into block order,
 /// x fastest; blocks outside the level are zero.
@@ -93,7 +89,6 @@ thread_local! {
     /// frames take to compress.
     static COMPRESSOR: std::cell::RefCell<Option<(i32, zstd::bulk::Compressor<'static>)>> = const { std::cell::RefCell::new(None) };
 }
-
 
 pub(crate) fn compress(raw: &[u8], level: i32) -> Vec<u8> {
     COMPRESSOR.with(|c| {

@@ -2,8 +2,8 @@
 //! hierarchy filter ([`crate::model::octree`]); the attenuation pyramids share one topology
 //! (which parent each block feeds) across the directions of a group.
 
-use crate::store::format::*;
 use crate::model::octree::{AttAcc, AttFilter, AttRec, Hierarchy, VoxelFilter, VoxelRec};
+use crate::store::format::*;
 
 /// One level of a slice pyramid: the slab of the current brick row being filled (records
 /// already encoded for storage), and the parent slice being accumulated from this level's
@@ -256,7 +256,6 @@ impl Filtering for AttStore {
     }
 }
 
-
 /// What one flush of a level's parent slice makes in the level above, under the energy-
 /// preserving filter, in index order: each parent's index in that level's slice, its own
 /// parent's index in the level above that, the sum of its children's emission weights, and its
@@ -471,7 +470,6 @@ impl AttPyramid {
         }
     }
 }
-
 
 pub(crate) fn quantise(v: f64, q: Quant) -> u16 {
     // Round half up without the library call of f64::round (the value is not negative).

@@ -1,10 +1,10 @@
 //! The scratch file beside the output: pass 1 writes each slice's voxels with material, the
 //! later passes read them back for the directions they sweep.
 
+use super::PackError;
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::Path;
-use super::PackError;
 
 /// Bytes of one scratch record: a voxel with material's index in its slice (u32), extinction
 /// and emission weight (f32).
@@ -33,7 +33,6 @@ impl Material {
         self.w.push(w);
     }
 }
-
 
 /// Reads slice `z`'s voxels with material back from the scratch file.
 pub(crate) fn read_material(scratch: &File, path: &Path, at: u64, n: usize, nx: usize, pnx: usize) -> Result<Material, PackError> {

@@ -1,6 +1,5 @@
 //! Coarser levels of a refined field, for the blocks of coarser octree levels.
 
-use rayon::prelude::*;
 use crate::model::attenuation::refined::GridSpans;
 use crate::model::attenuation::refined::TauField;
 use crate::model::attenuation::refined::axes::SliceAxes;
@@ -9,6 +8,7 @@ use crate::model::attenuation::refined::math::exp_nonpositive;
 use crate::model::attenuation::refined::recycle;
 use crate::model::attenuation::refined::scratch;
 use crate::model::attenuation::refined::scratch_any;
+use rayon::prelude::*;
 
 with_avx2! {
     /// `out[i] = sigma[i] * e^-tau[i]` (a vector loop; wider where the CPU has AVX2).

@@ -1,9 +1,6 @@
 //! The perspective sweep: a fan of rays through the eye (outside the volume or inside it),
 //! crossed slice by slice in each of the pyramids the eye's position cuts the grid into.
 
-use super::{Grid, Sweep};
-use glam::DVec3;
-use rayon::prelude::*;
 use crate::model::attenuation::refined::BAND;
 use crate::model::attenuation::refined::BATCH;
 use crate::model::attenuation::refined::GridSpans;
@@ -16,6 +13,9 @@ use crate::model::attenuation::refined::rows::far_row_fan;
 use crate::model::attenuation::refined::scratch;
 use crate::model::attenuation::refined::scratch_any;
 use crate::model::attenuation::refined::zeroed;
+use super::{Grid, Sweep};
+use glam::DVec3;
+use rayon::prelude::*;
 
 /// The pyramid of a cell seen from the eye: the axis along which its offset `d` from the eye is
 /// largest (ties to the lower axis) and the sign of that component. The eye's own point has
@@ -237,7 +237,6 @@ pub(crate) fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize,
     };
     (a, b)
 }
-
 
 /// [`Sweep::run`] toward a point. Slices are read and written as toward a direction (in place,
 /// cells finished with their far field along y and z, unless the eye lies within the volume's

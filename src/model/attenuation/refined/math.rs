@@ -1,7 +1,6 @@
 //! The transmittance arithmetic of the sweeps: depths of mean transmittance, and an `exp`
 //! and `ln` in `f32` that vectorise, within their stated error.
 
-
 /// The depth of the mean transmittance of taps at depths `tau` weighted by `w`, with `missing`
 /// more weight at depth 0 (taps past the lattice's edge): `-ln(sum w e^-tau + missing)`, in
 /// `f64`. A cell's far field is interpolated between the rays around its own in

@@ -52,7 +52,6 @@ pub fn near_slices(drift: f64) -> usize {
     ((1.0 / drift).ceil() as usize).clamp(NEAR_SLICES, MAX_NEAR_SLICES)
 }
 
-
 /// Which cells a sweep gives a depth to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Cells {
@@ -74,9 +73,6 @@ pub(crate) const BAND: usize = 16;
 /// Most bytes of far-field slots a sweep keeps (the slots of up to a batch of steps taken
 /// together, and of the near field's depth).
 pub(crate) const RING_BYTES: usize = 32 << 20;
-
-
-
 
 /// The grid a sweep crosses: extinction per world length, x fastest, in cells of size
 /// `spacing` (index space: cell `i` spans `[i, i + 1]`).
@@ -235,21 +231,12 @@ pub(crate) fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
     v
 }
 
-
 /// The slice axis of an orthographic sweep toward `toward` (its largest component, ties to the
 /// higher axis: `max_by` returns the last of equal maxima).
 pub fn slice_axis(toward: DVec3) -> usize {
     let d = toward.to_array();
     (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap()
 }
-
-
-
-
-
-
-
-
 
 /// Hands a field's buffer back to the sweeps' pool (for a coarser level's, every frame).
 pub fn recycle_field(field: TauField) {

@@ -1,9 +1,6 @@
 //! The orthographic sweep: parallel rays, crossed slice by slice in batches of slices, in
 //! parallel over bands of rows.
 
-use super::{Grid, Sweep};
-use glam::DVec3;
-use rayon::prelude::*;
 use crate::model::attenuation::refined::BAND;
 use crate::model::attenuation::refined::BATCH;
 use crate::model::attenuation::refined::GridSpans;
@@ -24,6 +21,9 @@ use crate::model::attenuation::refined::scratch;
 use crate::model::attenuation::refined::scratch_any;
 use crate::model::attenuation::refined::slice_axis;
 use crate::model::attenuation::refined::zeroed;
+use super::{Grid, Sweep};
+use glam::DVec3;
+use rayon::prelude::*;
 
 /// [`Sweep::run`] toward a direction. Rays are updated a band of rows at a time through a group
 /// of steps (a band stays in cache). Slices along y or z are read where they are, and a cell is

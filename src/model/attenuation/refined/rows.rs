@@ -45,7 +45,6 @@ pub(crate) fn add_row_scaled<const SCALED: bool>(dst: &mut [f32], lo: usize, hi:
     }
 }
 
-
 with_avx2! {
     /// The far-field depths `out[i]` of an orthographic sweep's cells from two rows of rays `r0`
     /// and `r1` (`n + 1` each; cell `i` reads columns `i` and `i + 1` of both), bilinear weights

@@ -17,8 +17,6 @@ pub(crate) fn near_material(sigma: &[f32], dims: [usize; 3]) -> Vec<bool> {
     near
 }
 
-
-
 #[test]
 fn the_tap_range_is_the_one_a_search_over_every_tap_gives() {
     // Taps at spreads below, at and above one column a tap, clamped at both ends, against
@@ -54,7 +52,6 @@ fn push_snapshot(snapshots: &mut std::collections::VecDeque<Vec<f64>>, rays: &[f
     buf.extend_from_slice(rays);
     snapshots.push_back(buf);
 }
-
 
 /// One bilinear tap along an axis of `n` cell-centred samples (zero outside).
 #[derive(Clone, Copy)]
@@ -257,8 +254,6 @@ pub fn twin_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye
     TauField { dims, data: out }
 }
 
-
-
 /// Adds to every cell `(i, j)` of `dst` (`dw` wide, rows of `dw`) the bilinear sample of `src`
 /// (`sw x sh`, zero outside) at `(i + shift_x, j + shift_y)`. One shift for the whole plane, so
 /// the weights are computed once; rows in parallel.
@@ -366,10 +361,6 @@ pub fn twin_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], t
     TauField { dims, data: out }
 }
 
-
-use crate::model::attenuation::oracle::tau_direct;
-use crate::model::directions::{vector, COUNT, DIRECTIONS};
-use crate::model::volume::VolumeInfo;
 use crate::model::attenuation::refined::fan::ColumnTaps;
 use crate::model::attenuation::refined::fan::PadTap;
 use crate::model::attenuation::refined::fan::pyramid_of;
@@ -379,6 +370,9 @@ use crate::model::attenuation::refined::math::exp_nonpositive;
 use crate::model::attenuation::refined::math::ln_positive;
 use crate::model::attenuation::refined::rows::far_row_fan;
 use crate::model::attenuation::refined::rows::far_row_shifted;
+use crate::model::directions::{vector, COUNT, DIRECTIONS};
+use crate::model::volume::VolumeInfo;
+use crate::testing::tau_direct;
 
 /// Two blobs and a line of material with empty rows around: sparse enough that the fast
 /// sweeps skip rows and columns.

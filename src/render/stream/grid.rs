@@ -1,0 +1,113 @@
+//! A frame's refined attenuation, before any splat: the extinction grid of the finest level that
+//! fits the budget, read through the source from the bricks a rendered block's ray can meet,
+//! and the view's and lights' fields swept over it.
+
+use crate::render::FrameContext;
+use crate::render::camera::Camera;
+use crate::render::lod::{grown_corners, off_view, Selection};
+use crate::store::reader::{BrickVoxels, ReadError};
+use super::reuse::Buffers;
+use super::{BrickSource, StreamOptions};
+use rayon::prelude::*;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What sweeping the refined fields did, for the frame's statistics and the next frame.
+#[derive(Default)]
+pub(super) struct Refined {
+    /// Bricks with material read into the grid, and those left out because no rendered
+    /// block's ray to the eye can meet them.
+    pub(super) grid_bricks: u64,
+    pub(super) grid_bricks_left_out: u64,
+    /// The level the grid was swept at.
+    pub(super) grid_level: Option<u64>,
+    pub(super) seconds_read: f64,
+    pub(super) seconds_sweep: f64,
+    /// The grid the fields were swept from (kept with them for the next frame).
+    pub(super) swept_from: Option<Arc<Vec<f32>>>,
+}
+
+/// Reads the grid and sweeps `ctx`'s refined fields (view and lights), into `spare`'s buffers
+/// where they fit.
+pub(super) fn refine(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, spare: &mut Buffers) -> Result<Refined, ReadError> {
+    let file = source.file();
+    let layout = &file.layout;
+    let b = layout.brick as usize;
+    let tr = Instant::now();
+    // The finest level whose grid fits the budget, read whole (extinction only) and swept
+    // along the true direction. Even when coarser levels are splatted: a coarse field
+    // smears thin occluders (BENCHMARKS.md, "Where coarse levels serve").
+    let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= opts.grid_max_cells).unwrap_or(layout.levels() - 1);
+    let d = layout.level_dims[l].map(|v| v as usize);
+    let lb = layout.level_bricks[l];
+    let material: Vec<[u64; 3]> = (0..lb[2])
+        .flat_map(|z| (0..lb[1]).flat_map(move |y| (0..lb[0]).map(move |x| [x, y, z])))
+        .filter(|&c| !file.entries[layout.brick_index(l, c) as usize].is_empty())
+        .collect();
+    // Every point of a rendered block's ray to the eye projects where the block does: a
+    // brick whose box lies off the image or behind the eye holds nothing such a ray meets.
+    // Its box is grown by a brick besides the kernel's reach, because the sweep's
+    // interpolation spreads a shadow sideways (by about sqrt(steps) / 2 cells). Lights
+    // see everything. The set depends on the view alone: every rank of a job reads the
+    // same grid.
+    let lit = !opts.splat.lighting.lights.is_empty();
+    let margin = b as f64 + 3.0 * opts.splat.kernel_sigma;
+    let with_material = material.len();
+    let wanted: Vec<[u64; 3]> = if opts.twins.full_grid || lit {
+        material
+    } else {
+        material.into_iter().filter(|&c| off_view(camera, &grown_corners(file, l, c, margin)).is_none()).collect()
+    };
+    let ids: Vec<u64> = wanted.iter().map(|&c| layout.brick_index(l, c)).collect();
+    let key = (wanted.len() < with_material).then_some(&ids[..]);
+    let build = || -> Result<Vec<f32>, ReadError> {
+        let mut grid = vec![0f32; d[0] * d[1] * d[2]];
+        // Decoded in parallel (through the cache, so the splat stage finds them there).
+        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = wanted.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
+        // Into the grid a plane at a time, in parallel: each plane from the bricks of its
+        // layer.
+        let mut layers: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); lb[2] as usize];
+        for (c, v) in &decoded {
+            layers[c[2] as usize].push((*c, v));
+        }
+        grid.par_chunks_mut(d[0] * d[1]).enumerate().for_each(|(gz, plane)| {
+            let z = gz % b;
+            for &([bx, by, _], v) in &layers[gz / b] {
+                let (x0, y0) = (bx as usize * b, by as usize * b);
+                let w = b.min(d[0] - x0);
+                for y in 0..b.min(d[1] - y0) {
+                    let row = &mut plane[x0 + d[0] * (y0 + y)..][..w];
+                    let base = b * (y + b * z);
+                    for (x, g) in row.iter_mut().enumerate() {
+                        *g = v.sigma(base + x);
+                    }
+                }
+            }
+        });
+        Ok(grid)
+    };
+    // The grid depends on the file alone: a source may keep it between frames.
+    let grid = source.refine_grid(l, key, &build)?;
+    let seconds_read = tr.elapsed().as_secs_f64();
+    let ts = Instant::now();
+    // Kept fields say how they were swept only from the grid they were swept from.
+    if !spare.fields_grid.as_ref().is_some_and(|g| Arc::ptr_eq(g, &grid)) {
+        spare.fields.iter_mut().for_each(|f| f.1 = None);
+        spare.spans = Default::default();
+    }
+    // Blocks of level L take field level L - l: build as many as the coarsest needs.
+    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
+    // On a thread of the pool: the sweeps' hundreds of parallel steps then fork and join
+    // among its threads, instead of each being injected from outside and the caller woken
+    // when it ends (two futex round trips a step).
+    let (fields, spans) = (&mut spare.fields, &spare.spans);
+    rayon::scope(|_| ctx.refine_reusing(&grid, d, (1u64 << l) as f64, top.saturating_sub(l), fields, spans));
+    Ok(Refined {
+        grid_bricks: wanted.len() as u64,
+        grid_bricks_left_out: (with_material - wanted.len()) as u64,
+        grid_level: Some(l as u64),
+        seconds_read,
+        seconds_sweep: ts.elapsed().as_secs_f64(),
+        swept_from: Some(grid),
+    })
+}
