@@ -4,9 +4,10 @@
 #
 # usage: tools/same_bytes.sh FVTOOL DIR
 #   then: tools/same_bytes.sh target/release/fvtool /tmp/new && diff -r /tmp/old /tmp/new
-# Covers: orthographic and perspective, lit, the eye inside, LOD, a turntable frame, every
+# Covers: orthographic and perspective, lit, the eye inside, LOD, every
 # method and direction lookup; packs with both filters, u8 and u16 attenuation, a dense
-# direction set; renders of those packs; a partial image and its composite.
+# direction set, a small memory budget (many passes), centred classification; renders of those
+# packs; a turntable; a partial image and its composite.
 set -euo pipefail
 FV=$1; OUT=$2
 mkdir -p "$OUT"
@@ -30,6 +31,8 @@ p geometric $B --tf ct8 --filter geometric
 p u16 data/tooth.nhdr --tf ramp --quant u16
 p dense data/neghip_64x64x64_uint8.raw --dims 64x64x64 --dtype u8 --tf ramp --direction-order 3
 p shells --synthetic shells:96 --tf ramp --brick 16
+p budget $B --tf ct8 --memory-mb 8
+p centred data/tooth.nhdr --tf ramp --classify-samples 1 --memory-mb 16
 
 F=$OUT/bonsai.fv
 r fv-ortho $F $S --azimuth 30 --elevation 20
