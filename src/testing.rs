@@ -17,7 +17,7 @@ pub struct Twins {
     pub full_grid: bool,
 }
 
-/// The brute-force twin of [`crate::model::attenuation::lattice::sweep_rational`] for one voxel of the dense grid `sigma`.
+/// The brute-force twin of `sweep_rational` for one voxel of the dense grid `sigma`.
 pub fn tau_direct_rational(sigma: &[f32], info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
     let n = info.dims;
     march_rational(&|c: [usize; 3]| sigma[c[0] + n[0] * (c[1] + n[1] * c[2])], info, v, d, m)

@@ -40,7 +40,7 @@ pub fn render_blend(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Re
 
 /// Weighted-blended OIT with McGuire and Bavoil's depth weight (their equation 9, on depth
 /// normalised to the volume's extent). Returns linear RGB.
-pub fn render_wboit(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Result<Vec<f32>, RenderError> {
+pub(crate) fn render_wboit(fv: &FreeVoxels, camera: &Camera, opts: &SplatOptions) -> Result<Vec<f32>, RenderError> {
     let ctx = FrameContext::new(fv, camera, opts)?;
     let voxels = prepared(fv, &ctx);
     let (zmin, zmax) = voxels.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v.depth), b.max(v.depth)));

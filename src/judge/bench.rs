@@ -193,7 +193,7 @@ pub struct Results {
 }
 
 /// The variant (and packed file) of a denser stored direction set.
-pub fn dense_name(set: Set) -> String {
+pub(crate) fn dense_name(set: Set) -> String {
     format!("interpolate {}", set.count())
 }
 
@@ -593,7 +593,7 @@ impl Results {
     }
 
     /// The comparisons that choose the defaults, stated from the numbers.
-    pub fn defaults(&self) -> String {
+    pub(crate) fn defaults(&self) -> String {
         let mut md = String::from("### What the numbers choose\n\n");
         let off = |r: &Row| r.view != "lattice";
         let say = |md: &mut String, what: &str, d: Option<(f64, f64, usize)>| {

@@ -44,7 +44,7 @@ impl Chart {
     }
 
     /// Draws the chart as PNG bytes.
-    pub fn to_png(&self) -> Result<Vec<u8>, String> {
+    pub(crate) fn to_png(&self) -> Result<Vec<u8>, String> {
         static FONT: Once = Once::new();
         FONT.call_once(|| {
             // The bytes are a valid font (a test draws a chart); a failure here would only

@@ -24,7 +24,7 @@ use super::tf::CompiledTf;
 /// Samples per axis by default.
 pub const DEFAULT_SAMPLES: usize = 2;
 /// Most samples per axis (64 a voxel).
-pub const MAX_SAMPLES: usize = 4;
+pub(crate) const MAX_SAMPLES: usize = 4;
 
 /// Three consecutive slices of `nx` by `ny` samples (rows of `nx`): the slice being classified
 /// and its neighbours (`cur` itself at the volume's ends).
@@ -62,7 +62,7 @@ type Sample = (f64, [f64; 3]);
 const MAX_TABLE: usize = 1 << 21;
 
 impl<'a> Classifier<'a> {
-    /// `samples` per axis, 1 to [`MAX_SAMPLES`].
+    /// `samples` per axis, 1 to `MAX_SAMPLES`.
     pub fn new(tf: &'a CompiledTf, samples: usize) -> Result<Self, String> {
         if !(1..=MAX_SAMPLES).contains(&samples) {
             return Err(format!("classification samples per axis must be 1 to {MAX_SAMPLES}, not {samples}"));

@@ -75,7 +75,7 @@ impl DirectionWeights {
 }
 
 /// Largest order of a direction set (386 directions).
-pub const MAX_ORDER: usize = 4;
+pub(crate) const MAX_ORDER: usize = 4;
 
 /// The cube-face lattice of order `m`: the integer vectors whose largest component
 /// magnitude is exactly `m`, i.e. the lattice points on the surface of the cube `[-m, m]^3`.
@@ -144,8 +144,9 @@ impl Set {
         table(self.order()).vectors[i]
     }
 
+    #[cfg(test)]
     /// All vectors, in index order.
-    pub fn vectors(self) -> &'static [[i32; 3]] {
+    pub(crate) fn vectors(self) -> &'static [[i32; 3]] {
         &table(self.order()).vectors
     }
 
@@ -192,7 +193,7 @@ impl Set {
     }
 
     /// The brute-force twin of [`Set::nearest`]: every direction of the set.
-    pub fn nearest_exhaustive(self, dir: DVec3) -> usize {
+    pub(crate) fn nearest_exhaustive(self, dir: DVec3) -> usize {
         let unit = dir.normalize();
         let mut best = (f64::NEG_INFINITY, 0);
         for (i, u) in table(self.order()).units.iter().enumerate() {

@@ -3,7 +3,7 @@
 //! Opacity is per *unit length* (ParaView/VTK's "scalar opacity unit distance"): `alpha_u` is
 //! the opacity of a path of length `unit` (in multiples of the smallest voxel spacing) through
 //! constant material, so extinction is `sigma = -ln(1 - alpha_u) / unit_world`. Opacity 1 would
-//! make sigma infinite and optical depths `inf - inf`; it is capped at [`SIGMA_MAX_PER_UNIT`],
+//! make sigma infinite and optical depths `inf - inf`; it is capped at `SIGMA_MAX_PER_UNIT`,
 //! a transmittance of e^-30 per unit, which no 8- or 16-bit image can tell from zero.
 //!
 //! A transfer function may be *relative*: its scalars are fractions of the data's range, and it
@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// Largest extinction, in nepers per opacity unit length.
-pub const SIGMA_MAX_PER_UNIT: f64 = 30.0;
+pub(crate) const SIGMA_MAX_PER_UNIT: f64 = 30.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TfError {
@@ -47,7 +47,7 @@ fn one() -> f64 {
     1.0
 }
 
-pub const PRESETS: &[&str] = &["ct-bone", "ct-skin-bone", "ct8", "mri", "ramp"];
+pub(crate) const PRESETS: &[&str] = &["ct-bone", "ct-skin-bone", "ct8", "mri", "ramp"];
 
 impl TransferFunction {
     /// A named preset. `ct-bone` and `ct-skin-bone` are in Hounsfield units; `ct8` (8-bit CT
@@ -96,7 +96,7 @@ impl TransferFunction {
         Err(TfError::UnknownPreset(arg.to_string()))
     }
 
-    pub fn from_file(path: &Path) -> Result<Self, TfError> {
+    pub(crate) fn from_file(path: &Path) -> Result<Self, TfError> {
         let file = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| TfError::Io { file: file.clone(), source: e })?;
         Self::from_json(&text).map_err(|detail| TfError::Parse { file, detail })
@@ -104,7 +104,7 @@ impl TransferFunction {
 
     /// Parses our format, or ParaView's colour-map JSON (a list of objects with `RGBPoints`
     /// `[x, r, g, b, ...]` and optionally `Points` `[x, alpha, midpoint, sharpness, ...]`).
-    pub fn from_json(text: &str) -> Result<Self, String> {
+    pub(crate) fn from_json(text: &str) -> Result<Self, String> {
         let value: serde_json::Value = serde_json::from_str(text).map_err(|e| e.to_string())?;
         let tf = if value.get("colour").is_some() {
             serde_json::from_value::<TransferFunction>(value).map_err(|e| e.to_string())?
@@ -214,11 +214,6 @@ impl CompiledTf {
         &self.tf
     }
 
-    /// World length that opacity refers to.
-    pub fn unit_world(&self) -> f64 {
-        self.unit_world
-    }
-
     #[inline]
     pub fn colour(&self, s: f64) -> [f64; 3] {
         // One search of the rows for the three channels (each as `piecewise` computes it).
@@ -238,7 +233,7 @@ impl CompiledTf {
 
     /// Opacity per unit length at `s`.
     #[inline]
-    pub fn alpha_unit(&self, s: f64) -> f64 {
+    pub(crate) fn alpha_unit(&self, s: f64) -> f64 {
         piecewise(&self.tf.opacity, s, 1)
     }
 
@@ -250,7 +245,7 @@ impl CompiledTf {
 
     /// `(sigma(s), colour(s))`, the same values, with no logarithm where the opacity is zero.
     #[inline]
-    pub fn sigma_colour(&self, s: f64) -> (f64, [f64; 3]) {
+    pub(crate) fn sigma_colour(&self, s: f64) -> (f64, [f64; 3]) {
         let a = self.alpha_unit(s);
         let sigma = if a == 0.0 { 0.0 } else { self.sigma_of_alpha(a) };
         (sigma, self.colour(s))
@@ -262,8 +257,9 @@ impl CompiledTf {
         per_unit / self.unit_world
     }
 
+    #[cfg(test)]
     /// Whether every scalar in `[lo, hi]` has zero opacity (for skipping empty space).
-    pub fn is_empty_over(&self, lo: f64, hi: f64) -> bool {
+    pub(crate) fn is_empty_over(&self, lo: f64, hi: f64) -> bool {
         if self.alpha_unit(lo) > 0.0 || self.alpha_unit(hi) > 0.0 {
             return false;
         }

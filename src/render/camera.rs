@@ -111,11 +111,11 @@ impl Camera {
 
     /// Focal length in pixels (perspective).
     #[inline]
-    pub fn focal(&self) -> f64 {
+    pub(crate) fn focal(&self) -> f64 {
         self.focal
     }
 
-    pub fn is_perspective(&self) -> bool {
+    pub(crate) fn is_perspective(&self) -> bool {
         matches!(self.projection, Projection::Perspective { .. })
     }
 
@@ -137,7 +137,7 @@ impl Camera {
     /// [`Self::project`] and [`Self::jacobian`] at `p` together, from one offset, depth and
     /// scale (the same values as each alone).
     #[inline]
-    pub fn project_with_jacobian(&self, p: DVec3) -> ((f64, f64, f64), [DVec3; 2]) {
+    pub(crate) fn project_with_jacobian(&self, p: DVec3) -> ((f64, f64, f64), [DVec3; 2]) {
         let rel = p - self.eye;
         let z = rel.dot(self.forward);
         let k = self.scale_at(z);
@@ -168,7 +168,7 @@ impl Camera {
 
     /// Unit direction from world point `p` toward the viewer.
     #[inline]
-    pub fn toward_viewer(&self, p: DVec3) -> DVec3 {
+    pub(crate) fn toward_viewer(&self, p: DVec3) -> DVec3 {
         match self.projection {
             Projection::Orthographic { .. } => -self.forward,
             Projection::Perspective { .. } => (self.eye - p).normalize(),

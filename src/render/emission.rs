@@ -23,7 +23,7 @@ use glam::DVec3;
 pub enum Emission {
     /// The paper's: `c (1 - exp(-sigma s))` a voxel, the same for every view.
     Voxel,
-    /// Scaled by [`chord_gain`] to `c (s / l) (1 - exp(-sigma l))`: a uniform medium seen
+    /// Scaled by `chord_gain` to `c (s / l) (1 - exp(-sigma l))`: a uniform medium seen
     /// through the faces across the dominant axis equals the ray-cast image from every
     /// direction. It is darker than the paper's where the light leaves through other faces,
     /// whose layers the ray crosses over longer steps than `l`: a uniform cube at 30,20 is
@@ -87,7 +87,7 @@ impl RayGeometry {
 /// applies to the stored emission of a block of (mean) extinction `sigma` and unit normal
 /// `normal` (world; zero if flat), voxels of edge `edge`, seen along `ray`.
 #[inline]
-pub fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometry, normal: impl FnOnce() -> DVec3) -> f64 {
+pub(crate) fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometry, normal: impl FnOnce() -> DVec3) -> f64 {
     match emission {
         Emission::Voxel | Emission::Faces => 1.0,
         Emission::Chord => chord_gain(sigma, edge, ray.step),
@@ -98,7 +98,7 @@ pub fn emission_gain(emission: Emission, sigma: f64, edge: f64, ray: &RayGeometr
 /// [`Emission::Facing`]'s gain per face axis for extinction `sigma`: the dominant axis's
 /// [`chord_gain`], the others' [`layer_gain`] held at 1 (the paper's).
 #[inline]
-pub fn face_gains(sigma: f64, edge: f64, ray: &RayGeometry) -> [f64; 3] {
+pub(crate) fn face_gains(sigma: f64, edge: f64, ray: &RayGeometry) -> [f64; 3] {
     let mut g = [0.0; 3];
     for (f, g) in g.iter_mut().enumerate() {
         let gain = layer_gain(sigma, edge, ray.layers[f], ray.step);
@@ -110,7 +110,7 @@ pub fn face_gains(sigma: f64, edge: f64, ray: &RayGeometry) -> [f64; 3] {
 /// [`Emission::Facing`]'s gain from the faces' `gains` ([`face_gains`]) for a block of unit
 /// normal `normal` (zero if flat: the dominant axis's, chord's).
 #[inline]
-pub fn facing_gain(gains: &[f64; 3], ray: &RayGeometry, normal: DVec3) -> f64 {
+pub(crate) fn facing_gain(gains: &[f64; 3], ray: &RayGeometry, normal: DVec3) -> f64 {
     let t = ray.toward;
     let w = [normal.x.abs() * t.x.abs(), normal.y.abs() * t.y.abs(), normal.z.abs() * t.z.abs()];
     let sum = w[0] + w[1] + w[2];
@@ -120,7 +120,7 @@ pub fn facing_gain(gains: &[f64; 3], ray: &RayGeometry, normal: DVec3) -> f64 {
     (w[0] * gains[0] + w[1] * gains[1] + w[2] * gains[2]) / sum
 }
 
-/// [`face_gains`] of the blocks of one frame's fixed ray (orthographic), kept by their
+/// `face_gains` of the blocks of one frame's fixed ray (orthographic), kept by their
 /// extinction's stored bits (a half, non-negative: 2^15 values) as first asked for: a gain
 /// costs up to seven exponentials, and blocks share extinctions. The same values as computed
 /// afresh.
@@ -150,7 +150,7 @@ impl GainMemo {
 /// world direction `toward`: the optical depth standing for the block's transmittance (that
 /// of its faces' mean transmittance) and its level-0 voxel's projected area (world), from
 /// `depth_ahead(p)`, a depth counted from half a step ahead of `p` (as the oracle marches).
-pub fn front_faces(info: &VolumeInfo, centre: DVec3, scale: f64, view: DVec3, step: DVec3, toward: DVec3, depth_ahead: impl Fn(DVec3) -> f64) -> Option<(f64, f64)> {
+pub(crate) fn front_faces(info: &VolumeInfo, centre: DVec3, scale: f64, view: DVec3, step: DVec3, toward: DVec3, depth_ahead: impl Fn(DVec3) -> f64) -> Option<(f64, f64)> {
     let volume = info.spacing[0] * info.spacing[1] * info.spacing[2];
     let (mut projected, mut light) = (0.0, 0.0);
     for f in 0..3 {
@@ -170,7 +170,7 @@ pub fn front_faces(info: &VolumeInfo, centre: DVec3, scale: f64, view: DVec3, st
 /// block of (mean) extinction `sigma`, voxels of edge `edge` and projected area `projected`:
 /// `(P / s^2) (1 - exp(-sigma V / P)) / (1 - exp(-sigma s))`.
 #[inline]
-pub fn faces_gain(sigma: f64, edge: f64, projected: f64) -> f64 {
+pub(crate) fn faces_gain(sigma: f64, edge: f64, projected: f64) -> f64 {
     let x = sigma * edge;
     if x.is_nan() || x <= 0.0 {
         return 1.0;
@@ -184,7 +184,7 @@ pub fn faces_gain(sigma: f64, edge: f64, projected: f64) -> f64 {
 /// true-ray step of world length `step` per voxel of the dominant axis:
 /// `(s / l) (1 - exp(-sigma l)) / (1 - exp(-sigma s))`, 1 along an axis and in the thin limit.
 #[inline]
-pub fn chord_gain(sigma: f64, edge: f64, step: f64) -> f64 {
+pub(crate) fn chord_gain(sigma: f64, edge: f64, step: f64) -> f64 {
     let x = sigma * edge;
     if x.is_nan() || x <= 0.0 {
         return 1.0;
@@ -196,7 +196,7 @@ pub fn chord_gain(sigma: f64, edge: f64, step: f64) -> f64 {
 /// through faces whose layers lie `layer` apart along the ray (`step` the dominant axis's),
 /// for voxels of edge `edge` and extinction `sigma`; [`chord_gain`] when `layer == step`.
 #[inline]
-pub fn layer_gain(sigma: f64, edge: f64, layer: f64, step: f64) -> f64 {
+pub(crate) fn layer_gain(sigma: f64, edge: f64, layer: f64, step: f64) -> f64 {
     let x = sigma * edge;
     if x.is_nan() || x <= 0.0 {
         return 1.0;

@@ -11,7 +11,7 @@ use crate::render::emission::facing_gain;
 use super::splat::{Footprint, Shape};
 use glam::DVec3;
 
-/// See [`FrameContext::fast_level`].
+/// See `fast_level`.
 #[derive(Clone, Copy, Debug)]
 pub struct FastLevel {
     pub(crate) v: [f64; 3],
@@ -28,13 +28,13 @@ impl FastLevel {
     /// Whether every block of the level has the same footprint shape (orthographic), so that
     /// their weights can be kept per phase ([`crate::render::splat::PhaseWeights`]).
     #[inline]
-    pub fn shares_shape(&self) -> bool {
+    pub(crate) fn shares_shape(&self) -> bool {
         self.shape.is_some()
     }
 
     /// The emission gain of a block with extinction `stored()` (the half's bits, and its
     /// value) and normal `normal()` at world point `centre`, as
-    /// [`FrameContext::emission_gain`] gives it (through `memo` where the ray is the frame's);
+    /// `emission_gain` gives it (through `memo` where the ray is the frame's);
     /// with the paper's emission neither is read.
     #[inline]
     pub fn gain(&self, ctx: &FrameContext, stored: impl FnOnce() -> (u16, f64), centre: DVec3, normal: impl FnOnce() -> DVec3, memo: &mut GainMemo) -> f64 {
@@ -67,7 +67,7 @@ pub enum FastSplat {
 }
 
 /// A level of the view's refined field whose cells are the blocks of one level: a block's
-/// depth is its cell's (what [`FrameContext::refined_view_tau`] samples there), read without
+/// depth is its cell's (what `refined_view_tau` samples there), read without
 /// interpolation or copy.
 pub struct BlockField<'a> {
     pub(crate) data: &'a [f32],
@@ -92,7 +92,7 @@ impl BlockField<'_> {
     /// so the cell a few rows further on is prefetched: the misses then overlap instead of each
     /// waiting on the last.
     #[inline]
-    pub fn gather(&self, cells: impl Iterator<Item = [usize; 3]>, out: &mut Vec<f32>) {
+    pub(crate) fn gather(&self, cells: impl Iterator<Item = [usize; 3]>, out: &mut Vec<f32>) {
         const AHEAD_ROWS: usize = 4;
         let d = self.dims;
         out.clear();

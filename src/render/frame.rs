@@ -1,6 +1,6 @@
 //! One frame's shared terms (DESIGN 2): the camera, the lookups of stored directions, the eye
 //! and light terms and the refined depth fields, from which every block's splat follows on its
-//! own ([`FrameContext::prepare_block`]). Both renderers (in memory and streaming) build one per
+//! own (`prepare_block`). Both renderers (in memory and streaming) build one per
 //! frame; nothing here reads files or starts threads.
 //!
 //! Voxel contribution, generalised to anisotropic spacing: a voxel of volume `V` counts as a
@@ -61,7 +61,7 @@ pub struct SplatOptions {
     pub lighting: Lighting,
     pub threads: usize,
     /// Perspective: every block takes the footprint shape of its own centre's Jacobian,
-    /// instead of sharing its shape tile's (see [`SHAPE_TILE`]). The twin that bounds the
+    /// instead of sharing its shape tile's (see `SHAPE_TILE`). The twin that bounds the
     /// shared shapes' error.
     pub exact_shapes: bool,
     /// How much light a block emits for the attenuation it is given (see [`Emission`]).
@@ -82,7 +82,7 @@ pub const DEFAULT_KERNEL_SIGMA: f64 = 0.6;
 /// pixel's ray and a ray meets at most a few thousand blocks, so a pixel loses at most about
 /// 4096 * 2^-30 = 2^-18 of full intensity, a quarter of one 16-bit step. The decision depends
 /// on the block alone, so it does not disturb determinism.
-pub const MIN_CONTRIBUTION: f64 = 1.0 / (1u64 << 30) as f64;
+pub(crate) const MIN_CONTRIBUTION: f64 = 1.0 / (1u64 << 30) as f64;
 
 /// A perspective voxel nearer the eye than this many kernel reaches is splatted in ray space.
 pub(crate) const NEAR_REACHES: f64 = 20.0;
@@ -93,14 +93,14 @@ pub(crate) const NEAR_REACHES: f64 = 20.0;
 /// area (so each block's energy is exactly its own). A shape costs three exponentials, a
 /// division and two square roots, as much as the rest of a small splat; shared, it is
 /// taken once for up to 64 blocks.
-pub const SHAPE_TILE: usize = 4;
+pub(crate) const SHAPE_TILE: usize = 4;
 
 /// A tile shares one shape only when its half-diagonal is at most this share of its depth:
 /// then every block's Jacobian differs from the tile centre's by at most about that much
 /// relatively (the scale f/z and the skew x/z, y/z each move by at most the tile's reach over
 /// its depth), and the footprint's standard deviations by as much. Nearer the eye each
 /// block takes its own.
-pub const SHAPE_TILE_SPREAD: f64 = 1.0 / 64.0;
+pub(crate) const SHAPE_TILE_SPREAD: f64 = 1.0 / 64.0;
 
 /// Pixels whose rays can pass within `reach` of `centre` (the projection of the kernel's
 /// bounding cube), or None if none can; the whole image when the cube holds the eye's plane.
@@ -202,7 +202,7 @@ impl Refined {
 /// blocks (a volume over the grid's cap, rendered at level 0) lost much of the shadow of
 /// structures thinner than a cell.
 #[inline]
-pub fn fine_sample_point(p: DVec3, scale: f64, cell: f64, toward: DVec3) -> DVec3 {
+pub(crate) fn fine_sample_point(p: DVec3, scale: f64, cell: f64, toward: DVec3) -> DVec3 {
     let m = toward.x.abs().max(toward.y.abs()).max(toward.z.abs());
     if scale >= cell || m.is_nan() || m == 0.0 {
         return p;
@@ -321,7 +321,7 @@ impl<'a> FrameContext<'a> {
     /// cells, each `cell` voxels wide (a level of the octree), with `coarse_levels` coarser
     /// levels for blocks larger than the cells (as many as the coarsest block rendered needs:
     /// building them costs an exponential per cell, wasted at level 0).
-    pub fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize) {
+    pub(crate) fn refine(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize) {
         self.refine_reusing(grid, dims, cell, coarse_levels, &mut Vec::new(), &crate::model::attenuation::refined::GridSpans::default());
     }
 
@@ -329,7 +329,7 @@ impl<'a> FrameContext<'a> {
     /// an earlier frame's, from [`FrameContext::into_fields`], swept from this same `grid`
     /// (the caller's to ensure; else strip the tags), and `spans` the grid's (the same holds). A
     /// buffer tagged as a sweep here would leave it is used without zeroing.
-    pub fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<SpareField>, spans: &crate::model::attenuation::refined::GridSpans) {
+    pub(crate) fn refine_reusing(&mut self, grid: &[f32], dims: [usize; 3], cell: f64, coarse_levels: usize, spare: &mut Vec<SpareField>, spans: &crate::model::attenuation::refined::GridSpans) {
         use crate::model::attenuation::refined::{slice_axis, Cells, Grid, Sweep, SweepTag, Toward};
         let spacing = self.info.spacing.map(|s| s * cell);
         // A sweep takes a buffer it left clean, if there is one.
@@ -362,7 +362,7 @@ impl<'a> FrameContext<'a> {
 
     /// The finest level of each refined field (view, then lights) with how it was swept, for a
     /// later frame's [`FrameContext::refine_reusing`] from the same grid.
-    pub fn into_fields(self) -> Vec<SpareField> {
+    pub(crate) fn into_fields(self) -> Vec<SpareField> {
         // The coarser levels' buffers go back to the sweeps' pool.
         let fields = self.refined.into_iter().map(|(r, _)| r).chain(self.refined_lights).filter_map(|r| {
             let mut levels = r.levels.into_iter();
@@ -378,7 +378,7 @@ impl<'a> FrameContext<'a> {
     /// it is a bound on what lies between the block and the viewer: with refined attenuation,
     /// and not when the eye plane cuts the volume (there the depth is reduced per block).
     #[inline]
-    pub fn refined_view_tau(&self, centre: DVec3, scale: f64) -> Option<f64> {
+    pub(crate) fn refined_view_tau(&self, centre: DVec3, scale: f64) -> Option<f64> {
         match &self.refined {
             Some((field, cell)) if !self.ortho_inside => {
                 let toward = match &self.fixed_view {
@@ -398,7 +398,7 @@ impl<'a> FrameContext<'a> {
     /// [`FrameContext::refined_view_tau`] for the blocks of `scale` voxels read straight from
     /// the field's cells, when those blocks sit on the cells of one of its levels (else None;
     /// and None with the eye plane cutting the volume, where the depth is reduced per block).
-    pub fn refined_block_field(&self, scale: f64) -> Option<BlockField<'_>> {
+    pub(crate) fn refined_block_field(&self, scale: f64) -> Option<BlockField<'_>> {
         let (field, cell) = self.refined.as_ref().filter(|_| !self.ortho_inside)?;
         let k = power_of_two(scale / cell).map(|k| k as usize).filter(|&k| k < field.levels.len() && scale == cell * (1u64 << k) as f64)?;
         let level = &field.levels[k];
@@ -407,7 +407,7 @@ impl<'a> FrameContext<'a> {
 
     /// The emission whose gain blocks take: the chosen one with attenuation along true rays,
     /// the paper's ([`Emission::Voxel`], no gain) with stored directions.
-    pub fn gain_mode(&self) -> Emission {
+    pub(crate) fn gain_mode(&self) -> Emission {
         match (self.opts.emission, self.opts.attenuation) {
             (Emission::Chord | Emission::Facing, Attenuation::Refined | Attenuation::Oracle) => self.opts.emission,
             _ => Emission::Voxel,
@@ -416,14 +416,14 @@ impl<'a> FrameContext<'a> {
 
     /// The true ray toward the viewer of a block at world point `centre`.
     #[inline]
-    pub fn ray_at(&self, centre: DVec3) -> RayGeometry {
+    pub(crate) fn ray_at(&self, centre: DVec3) -> RayGeometry {
         RayGeometry::along(self.info.spacing, self.camera.toward_viewer(centre))
     }
 
     /// The factor on the stored emission of a block with (mean) extinction `sigma` and unit
     /// normal `normal` at world point `centre` ([`Emission`]).
     #[inline]
-    pub fn emission_gain(&self, sigma: f64, centre: DVec3, normal: DVec3) -> f64 {
+    pub(crate) fn emission_gain(&self, sigma: f64, centre: DVec3, normal: DVec3) -> f64 {
         match self.gain_mode() {
             Emission::Voxel | Emission::Faces => 1.0,
             mode => emission_gain(mode, sigma, self.edge, &self.ray_at(centre), || normal),
@@ -434,7 +434,7 @@ impl<'a> FrameContext<'a> {
     /// the eye plane outside the volume, no lights (else None). There
     /// [`FrameContext::prepare_block`] reduces to a projection and a footprint, which
     /// [`FrameContext::fast_splat`] computes in the same arithmetic.
-    pub fn fast_level(&self, scale: f64) -> Option<FastLevel> {
+    pub(crate) fn fast_level(&self, scale: f64) -> Option<FastLevel> {
         if self.opts.lighting.is_lit() || self.refined.is_none() || self.ortho_inside {
             return None;
         }
@@ -451,7 +451,7 @@ impl<'a> FrameContext<'a> {
     /// A block of `level`'s at world point `centre`, as [`FrameContext::prepare_block`] would
     /// splat it.
     #[inline]
-    pub fn fast_splat(&self, level: &FastLevel, centre: DVec3, tile_shape: Option<Shape>) -> FastSplat {
+    pub(crate) fn fast_splat(&self, level: &FastLevel, centre: DVec3, tile_shape: Option<Shape>) -> FastSplat {
         let cam = self.camera;
         // The level's shape, else (perspective) the block's tile's, else the Jacobian from
         // the projection's own offset and depth.
@@ -481,7 +481,7 @@ impl<'a> FrameContext<'a> {
     /// perspective (see [`SHAPE_TILE`]), or None where each takes its own: orthographic (one
     /// shape a level), [`SplatOptions::exact_shapes`], or a tile too near the eye for its
     /// Jacobian to stand for its blocks'.
-    pub fn tile_shape(&self, tile: [usize; 3], scale: f64) -> Option<Shape> {
+    pub(crate) fn tile_shape(&self, tile: [usize; 3], scale: f64) -> Option<Shape> {
         let cam = self.camera;
         if !cam.is_perspective() || self.opts.exact_shapes {
             return None;
@@ -501,7 +501,7 @@ impl<'a> FrameContext<'a> {
     /// Everything about active voxel `r` that a splatter needs this frame, or None if it
     /// cannot reach the image (behind the eye, footprint off-screen).
     #[inline]
-    pub fn prepare(&self, fv: &FreeVoxels, r: usize) -> Option<VoxelSplat> {
+    pub(crate) fn prepare(&self, fv: &FreeVoxels, r: usize) -> Option<VoxelSplat> {
         let c = fv.coord(r);
         let n = fv.normal[r];
         let col = fv.colour[r];
@@ -528,7 +528,7 @@ impl<'a> FrameContext<'a> {
     /// lattice direction `d`; `oracle(p, dir, max_len)`, when given, marches the optical depth
     /// along the true direction instead (from index-space point `p`, unit index direction).
     #[inline]
-    pub fn prepare_block(&self, b: &Block, tau: &dyn Fn(usize) -> f64, oracle: Option<&dyn Fn(DVec3, DVec3, f64) -> f64>) -> Option<VoxelSplat> {
+    pub(crate) fn prepare_block(&self, b: &Block, tau: &dyn Fn(usize) -> f64, oracle: Option<&dyn Fn(DVec3, DVec3, f64) -> f64>) -> Option<VoxelSplat> {
         let info = self.info;
         let centre = DVec3::new(
             info.origin[0] + b.centre.x * info.spacing[0],
@@ -657,7 +657,7 @@ impl<'a> FrameContext<'a> {
     }
 
     /// The lattice directions the view looks up for a block at world point `p`.
-    pub fn view_directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
+    pub(crate) fn view_directions_at(&self, p: DVec3, out: &mut Vec<usize>) {
         let view = match &self.fixed_view {
             Some((_, w)) => *w,
             None => self.set.lookup(to_index_dir(self.info, self.camera.toward_viewer(p)), self.lookup_mode()),
@@ -687,7 +687,7 @@ impl<'a> FrameContext<'a> {
 
     /// Splats active voxel `r` of `fv` into `film`: `c * alpha * A * area`, footprint-spread.
     #[inline]
-    pub fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut crate::render::splat::Scratch) {
+    pub(crate) fn splat_voxel(&self, fv: &FreeVoxels, r: usize, film: &mut Film, scratch: &mut crate::render::splat::Scratch) {
         if let Some(v) = self.prepare(fv, r) {
             let e = v.alpha * v.gain * (-v.tau_view).exp();
             let c = [v.colour[0] * e, v.colour[1] * e, v.colour[2] * e];
@@ -718,7 +718,7 @@ pub struct Block {
     pub sigma: f64,
     pub normal: DVec3,
     /// The refined optical depth toward the viewer, when the caller already has it (the value
-    /// [`FrameContext::refined_view_tau`] gives).
+    /// `refined_view_tau` gives).
     pub view_tau: Option<f64>,
 }
 

@@ -9,13 +9,14 @@ use glam::DVec3;
 
 /// Edge of the cube a voxel counts as: the cube root of its volume.
 #[inline]
-pub fn voxel_edge(info: &VolumeInfo) -> f64 {
+pub(crate) fn voxel_edge(info: &VolumeInfo) -> f64 {
     (info.spacing[0] * info.spacing[1] * info.spacing[2]).cbrt()
 }
 
+#[cfg(test)]
 /// World position of the centre of voxel `c`.
 #[inline]
-pub fn voxel_centre(info: &VolumeInfo, c: [usize; 3]) -> DVec3 {
+pub(crate) fn voxel_centre(info: &VolumeInfo, c: [usize; 3]) -> DVec3 {
     DVec3::new(
         info.origin[0] + (c[0] as f64 + 0.5) * info.spacing[0],
         info.origin[1] + (c[1] as f64 + 0.5) * info.spacing[1],
@@ -57,19 +58,19 @@ pub(crate) fn kernel_variances(info: &VolumeInfo, opts: &SplatOptions, scale: f6
 
 /// The shape tile (see [`SHAPE_TILE`]) of the block at `g` (block coordinates of its level).
 #[inline]
-pub fn tile_of(g: [usize; 3]) -> [usize; 3] {
+pub(crate) fn tile_of(g: [usize; 3]) -> [usize; 3] {
     g.map(|x| x / SHAPE_TILE)
 }
 
 /// A world direction expressed in index space (steps of one voxel per unit), normalised.
 #[inline]
-pub fn to_index_dir(info: &VolumeInfo, w: DVec3) -> DVec3 {
+pub(crate) fn to_index_dir(info: &VolumeInfo, w: DVec3) -> DVec3 {
     DVec3::new(w.x / info.spacing[0], w.y / info.spacing[1], w.z / info.spacing[2]).normalize()
 }
 
 /// Index-space position of a world point.
 #[inline]
-pub fn to_index_pos(info: &VolumeInfo, p: DVec3) -> DVec3 {
+pub(crate) fn to_index_pos(info: &VolumeInfo, p: DVec3) -> DVec3 {
     DVec3::new(
         (p.x - info.origin[0]) / info.spacing[0],
         (p.y - info.origin[1]) / info.spacing[1],
@@ -77,7 +78,7 @@ pub fn to_index_pos(info: &VolumeInfo, p: DVec3) -> DVec3 {
     )
 }
 
-pub fn eye_inside(info: &VolumeInfo, camera: &Camera) -> bool {
+pub(crate) fn eye_inside(info: &VolumeInfo, camera: &Camera) -> bool {
     let p = to_index_pos(info, camera.eye);
     (0..3).all(|a| p[a] >= 0.0 && p[a] <= info.dims[a] as f64)
 }

@@ -51,7 +51,7 @@ impl Default for Lighting {
 }
 
 impl Lighting {
-    pub fn is_lit(&self) -> bool {
+    pub(crate) fn is_lit(&self) -> bool {
         !self.lights.is_empty()
     }
 
@@ -67,7 +67,7 @@ impl Lighting {
 
     /// Lit colour from the TF colour, the normal, and each light's transmittance.
     #[inline]
-    pub fn shade(&self, colour: [f64; 3], normal: DVec3, transmittance: impl Fn(usize) -> f64) -> [f64; 3] {
+    pub(crate) fn shade(&self, colour: [f64; 3], normal: DVec3, transmittance: impl Fn(usize) -> f64) -> [f64; 3] {
         if !self.is_lit() {
             return colour;
         }

@@ -78,7 +78,7 @@ pub fn brick_box(layout: &Layout, l: usize, c: [u64; 3]) -> ([f64; 3], [f64; 3])
 }
 
 /// World corners of brick `c` of level `l`, its box grown by `reach` blocks of that level.
-pub fn grown_corners(file: &FvFile, l: usize, c: [u64; 3], reach: f64) -> [DVec3; 8] {
+pub(crate) fn grown_corners(file: &FvFile, l: usize, c: [u64; 3], reach: f64) -> [DVec3; 8] {
     let h = &file.header;
     let (lo, hi) = brick_box(&file.layout, l, c);
     let reach = reach * (1u64 << l) as f64;
@@ -96,7 +96,7 @@ pub fn grown_corners(file: &FvFile, l: usize, c: [u64; 3], reach: f64) -> [DVec3
 
 /// Why a box with these corners, projected by `cam`, cannot reach the image: all behind the
 /// eye, or (in front) all off one side of it. None when it may.
-pub fn off_view(cam: &Camera, corners: &[DVec3; 8]) -> Option<OffView> {
+pub(crate) fn off_view(cam: &Camera, corners: &[DVec3; 8]) -> Option<OffView> {
     let projected = corners.map(|p| cam.project(p));
     if projected.iter().all(|p| p.2 <= 0.0) {
         return Some(OffView::BehindEye);

@@ -13,5 +13,6 @@ pub mod splat;
 pub mod stream;
 
 pub use emission::Emission;
-pub use frame::{Attenuation, Block, FrameContext, RenderError, SplatOptions, VoxelSplat, DEFAULT_KERNEL_SIGMA, MIN_CONTRIBUTION, SHAPE_TILE};
+pub use frame::{Attenuation, Block, FrameContext, RenderError, SplatOptions, VoxelSplat, DEFAULT_KERNEL_SIGMA};
+pub(crate) use frame::{MIN_CONTRIBUTION, SHAPE_TILE};
 pub use in_memory::render;

@@ -15,7 +15,7 @@ use glam::{DMat3, DVec3};
 /// pixel may reach an intensity of 2^31 (2.1e9) with 2^31 contributions before wrapping; an
 /// emission-absorption pixel is at most `max colour * (1 + sum of light intensities)`, which is
 /// of order 1. Wrapping addition keeps the sum associative even past that bound. A splat's
-/// per-pixel contributions are rounded by [`round_counts`], exact below 2^52 counts (an
+/// per-pixel contributions are rounded by `round_counts`, exact below 2^52 counts (an
 /// intensity of 2^20 in one contribution).
 pub const FIXED_SCALE: f64 = 4294967296.0;
 
@@ -39,7 +39,7 @@ impl Film {
     /// A zeroed film in the memory of `counts` (reused when large enough): `zeroed` says that
     /// they are all zero already, as [`Film::merge_clearing`] and [`Film::to_rgb_clearing`]
     /// leave them; other contents are cleared here, which costs a pass.
-    pub fn reusing(width: usize, height: usize, mut counts: Vec<u64>, zeroed: bool) -> Self {
+    pub(crate) fn reusing(width: usize, height: usize, mut counts: Vec<u64>, zeroed: bool) -> Self {
         let n = width * height * 3;
         if counts.capacity() < n {
             return Film::new(width, height);
@@ -74,7 +74,7 @@ impl Film {
     /// [`Film::merge`], leaving `other` zeroed for reuse (in the same pass over it), on the
     /// threads of the pool: a frame's films are summed between its parallel stages, where a
     /// serial pass over a 512^2 film would leave the other cores idle.
-    pub fn merge_clearing(&mut self, other: &mut Film) {
+    pub(crate) fn merge_clearing(&mut self, other: &mut Film) {
         use rayon::prelude::*;
         debug_assert_eq!((self.width, self.height), (other.width, other.height));
         self.counts.par_chunks_mut(PAR_CHUNK).zip(other.counts.par_chunks_mut(PAR_CHUNK)).for_each(|(a, b)| {
@@ -84,7 +84,7 @@ impl Film {
         });
     }
 
-    /// Linear RGB floats (in parallel, as [`Film::merge_clearing`]).
+    /// Linear RGB floats (in parallel, as `merge_clearing`).
     pub fn to_rgb(&self) -> Vec<f32> {
         use rayon::prelude::*;
         self.counts.par_iter().with_min_len(PAR_CHUNK).map(|&c| to_float(c)).collect()
@@ -127,7 +127,7 @@ fn to_float(c: u64) -> f32 {
 const PAR_CHUNK: usize = 1 << 15;
 
 #[inline]
-pub fn to_fixed(v: f64) -> u64 {
+pub(crate) fn to_fixed(v: f64) -> u64 {
     debug_assert!(v >= 0.0 || v.is_nan(), "negative contribution {v}");
     // Round half up (v >= 0), without the libm call of f64::round. Through i64: x86-64 has no
     // direct conversion to u64 (a branch and two conversions otherwise); every value below
@@ -146,14 +146,14 @@ pub(crate) const ROUNDING_BIAS: f64 = 4503599627370496.0;
 /// contribution, far past the model; or NaN) the result is meaningless but still the same
 /// bits every time, so sums stay order-independent.
 #[inline(always)]
-pub fn round_counts(x: f64) -> u64 {
+pub(crate) fn round_counts(x: f64) -> u64 {
     (x + ROUNDING_BIAS).to_bits().wrapping_sub(ROUNDING_BIAS.to_bits())
 }
 
 /// `x.floor() as i64` without the library call the baseline x86-64 target makes for `floor`
 /// (no rounding instruction before SSE4.1); the same value wherever `as i64` does not saturate.
 #[inline]
-pub fn floor_i64(x: f64) -> i64 {
+pub(crate) fn floor_i64(x: f64) -> i64 {
     let t = x as i64;
     if (t as f64) > x {
         t - 1
@@ -164,7 +164,7 @@ pub fn floor_i64(x: f64) -> i64 {
 
 /// `x.ceil() as i64`, as [`floor_i64`].
 #[inline]
-pub fn ceil_i64(x: f64) -> i64 {
+pub(crate) fn ceil_i64(x: f64) -> i64 {
     let t = x as i64;
     if (t as f64) < x {
         t + 1
@@ -215,7 +215,7 @@ impl Shape {
 
     /// Positions a pixel its footprints' centres are held to: [`PHASES`] for a box of up to
     /// 144 weights (a standard deviation up to about 2 pixels), fewer for larger ones, so that
-    /// [`PhaseWeights`] holds every phase of a shape within [`TABLE_WEIGHTS`].
+    /// [`PhaseWeights`] holds every phase of a shape within `TABLE_WEIGHTS`.
     #[inline]
     pub fn phases(&self) -> i64 {
         1 << self.phase_bits
@@ -230,7 +230,7 @@ fn exp2_exact(k: i64) -> f64 {
 
 /// The most weights a table of one shape's phases holds (4.7 MB in `f64`): `PHASES^2` boxes of
 /// 144 weights. A shape whose box needs more at a single phase a pixel is computed each time.
-pub const TABLE_WEIGHTS: usize = (PHASES * PHASES) as usize * 144;
+pub(crate) const TABLE_WEIGHTS: usize = (PHASES * PHASES) as usize * 144;
 
 /// Footprint centres are held to the nearest multiple of `1 / PHASES` pixel (at most 1/128
 /// pixel away): the footprints of one shape then take `PHASES^2` sets of weights, which
@@ -301,13 +301,13 @@ impl Footprint {
     /// Pixel rectangle `[x0, x1) x [y0, y1)` of centres within the cutoff (may lie partly
     /// outside the image).
     #[inline]
-    pub fn extent(&self) -> (i64, i64, i64, i64) {
+    pub(crate) fn extent(&self) -> (i64, i64, i64, i64) {
         self.ext
     }
 
     /// Whether any part of the footprint can touch a `width x height` image.
     #[inline]
-    pub fn touches(&self, width: usize, height: usize) -> bool {
+    pub(crate) fn touches(&self, width: usize, height: usize) -> bool {
         let (x0, x1, y0, y1) = self.extent();
         (x1 > 0 && y1 > 0 && x0 < width as i64 && y0 < height as i64) || self.nearest_in(width, height).is_some()
     }
@@ -396,7 +396,7 @@ fn weights(fp: &Footprint, s: &mut Scratch) -> f64 {
 /// image is lost, as it would be for rays. A footprint too small or degenerate for the pixel
 /// grid gives all its weight to the pixel under its centre.
 #[inline]
-pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mut Scratch, mut f: impl FnMut(usize, f64)) {
+pub(crate) fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mut Scratch, mut f: impl FnMut(usize, f64)) {
     let total = weights(fp, scratch);
     if total > 0.0 {
         let inv = 1.0 / total;
@@ -417,7 +417,7 @@ pub fn for_each_weight(fp: &Footprint, width: usize, height: usize, scratch: &mu
 }
 
 /// Adds `energy * area` (per channel) to `film`, spread over `fp`'s pixels by its normalised
-/// weights: [`for_each_weight`] with the normalisation, the area and the fixed-point scale
+/// weights: `for_each_weight` with the normalisation, the area and the fixed-point scale
 /// folded into one factor a channel, so that a pixel costs a multiply-add and a conversion a
 /// channel (a weight of zero adds zero counts).
 #[inline]
@@ -475,7 +475,7 @@ fn deposit(film: &mut Film, fp: &Footprint, weights: &[f64], total: f64, area: f
 /// the same box relative to their pixel and, computed by `weights`, the same weights (the
 /// offsets of the box's pixels from the centre are exact, wherever the pixel). For the
 /// orthographic fast path, where every block of a level shares a shape; a new shape clears it.
-/// At most [`TABLE_WEIGHTS`] weights (4.7 MB) a table: the splat workers keep one a level.
+/// At most `TABLE_WEIGHTS` weights (4.7 MB) a table: the splat workers keep one a level.
 #[derive(Clone, Debug, Default)]
 pub struct PhaseWeights {
     /// The shape held (its covariance's bits).
@@ -486,7 +486,7 @@ pub struct PhaseWeights {
 
 impl PhaseWeights {
     /// `fp`'s weights and their sum, or None where its shape's phases would hold more than
-    /// [`TABLE_WEIGHTS`] (a footprint too large even at one phase a pixel).
+    /// `TABLE_WEIGHTS` (a footprint too large even at one phase a pixel).
     #[inline]
     pub fn get(&mut self, fp: &Footprint, scratch: &mut Scratch) -> Option<(&[f64], f64)> {
         let (x0, x1, y0, y1) = fp.extent();
@@ -587,7 +587,7 @@ pub struct RayKernel {
 
 /// Complementary error function (Abramowitz and Stegun 7.1.26, |error| < 1.5e-7).
 #[inline]
-pub fn erfc(x: f64) -> f64 {
+pub(crate) fn erfc(x: f64) -> f64 {
     let z = x.abs();
     let t = 1.0 / (1.0 + 0.3275911 * z);
     let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
@@ -630,7 +630,7 @@ impl RayKernel {
 /// Calls `f(pixel, coverage)` for every pixel the kernel touches; coverage is the share of the
 /// pixel's ray that passes through the voxel (a layer of voxels sums to about one).
 #[inline]
-pub fn for_each_coverage(kernel: &Kernel, width: usize, height: usize, scratch: &mut Scratch, mut f: impl FnMut(usize, f64)) {
+pub(crate) fn for_each_coverage(kernel: &Kernel, width: usize, height: usize, scratch: &mut Scratch, mut f: impl FnMut(usize, f64)) {
     match kernel {
         Kernel::Screen { footprint, area } => for_each_weight(footprint, width, height, scratch, |i, w| f(i, area * w)),
         Kernel::Ray(k) => k.for_each(f),

@@ -33,7 +33,7 @@ fn key(planar: &[u8], n: usize, i: usize) -> u64 {
 /// Palette-codes a planar voxel frame of `n` blocks (`VOXEL_RECORD_LEN * n` bytes: three
 /// emission planes and the extinction plane of halves, then the normals). The palette is the
 /// distinct keys in ascending order, so the output depends on the blocks alone.
-pub fn palette_encode(planar: &[u8], n: usize) -> Vec<u8> {
+pub(crate) fn palette_encode(planar: &[u8], n: usize) -> Vec<u8> {
     assert_eq!(planar.len(), VOXEL_RECORD_LEN * n, "a voxel frame of {n} blocks");
     // Distinct keys by open addressing (a slot holds id + 1 of its key; 0 is free).
     let bits = (2 * n).next_power_of_two().trailing_zeros().max(4);
@@ -95,7 +95,7 @@ pub fn palette_encode(planar: &[u8], n: usize) -> Vec<u8> {
 
 /// Expands a palette-coded voxel frame of `n` blocks back into the planar frame
 /// (`VOXEL_RECORD_LEN * n` bytes). The values themselves are checked by the caller.
-pub fn palette_decode(stored: &[u8], n: usize) -> Result<Vec<u8>, String> {
+pub(crate) fn palette_decode(stored: &[u8], n: usize) -> Result<Vec<u8>, String> {
     if stored.len() < 4 {
         return Err(format!("a palette-coded voxel frame of {} bytes (at least 4)", stored.len()));
     }
@@ -135,7 +135,7 @@ pub fn palette_decode(stored: &[u8], n: usize) -> Result<Vec<u8>, String> {
 /// (`values`, `q.bytes()` each, little-endian, in block order), each stored as its difference
 /// from the one before (the first from 0), modulo 2^8 or 2^16. Every byte string of the right
 /// length decodes.
-pub fn sequence_encode(values: &mut [u8], q: Quant) {
+pub(crate) fn sequence_encode(values: &mut [u8], q: Quant) {
     match q {
         Quant::U8 => {
             let mut prev = 0u8;
@@ -159,7 +159,7 @@ pub fn sequence_encode(values: &mut [u8], q: Quant) {
 /// Undoes [`sequence_encode`] and places the values at the `active` blocks (increasing, below
 /// `n`) of a plane of `n` blocks, the others 0. The stored frame must hold exactly one value
 /// per active block.
-pub fn sequence_decode(stored: &[u8], active: &[u32], n: usize, q: Quant) -> Result<Vec<u8>, String> {
+pub(crate) fn sequence_decode(stored: &[u8], active: &[u32], n: usize, q: Quant) -> Result<Vec<u8>, String> {
     let k = q.bytes();
     if stored.len() != active.len() * k {
         return Err(format!("{} bytes for {} blocks with emission: needs {}", stored.len(), active.len(), active.len() * k));
@@ -187,7 +187,7 @@ pub fn sequence_decode(stored: &[u8], active: &[u32], n: usize, q: Quant) -> Res
 /// Whether block `i` of a planar voxel frame of `n` blocks (as decoded) emits: one of its
 /// emission halves is not zero (either sign). Direction frames hold values for these blocks.
 #[inline]
-pub fn emits(planar: &[u8], n: usize, i: usize) -> bool {
+pub(crate) fn emits(planar: &[u8], n: usize, i: usize) -> bool {
     (0..3).any(|c| planar[2 * (c * n + i)] != 0 || planar[2 * (c * n + i) + 1] & 0x7f != 0)
 }
 

@@ -13,18 +13,15 @@
 
 use crate::model::directions::Set;
 
-pub const MAGIC: [u8; 8] = *b"FVOXEL\r\n";
+pub(crate) const MAGIC: [u8; 8] = *b"FVOXEL\r\n";
 /// 3: voxel frames palette-coded, direction frames holding the values of the blocks that emit
 /// only, sequence-delta-coded ([`super::codec`]). Older files (1: the frames as the blocks; 2:
 /// direction frames with every block, delta-coded along x) are refused by name and must be
 /// packed again.
-pub const VERSION: u32 = 3;
+pub(crate) const VERSION: u32 = 3;
 pub const HEADER_LEN: usize = 256;
-/// Frames per brick with the paper's 26 directions: one voxel frame (emission, normal), then
-/// one per direction ([`frames_per_brick`] for any set).
-pub const FRAMES_PER_BRICK: usize = 1 + 26;
 /// One frame reference: offset u64, length u32, xxh3-64 of the compressed bytes u64.
-pub const FRAME_REF_LEN: usize = 8 + 4 + 8;
+pub(crate) const FRAME_REF_LEN: usize = 8 + 4 + 8;
 /// Index entry with the paper's 26 directions ([`index_entry_len`] for any set).
 pub const INDEX_ENTRY_LEN: usize = index_entry_len(26);
 const _: () = assert!(INDEX_ENTRY_LEN == 612);
@@ -40,39 +37,39 @@ pub const fn index_entry_len(directions: usize) -> usize {
     1 + 1 + 2 + 12 + 4 + 2 * directions + FRAME_REF_LEN * frames_per_brick(directions)
 }
 /// Bytes per block in a voxel frame: emission r, g, b and extinction as f16, normal as 2 bytes.
-pub const VOXEL_RECORD_LEN: usize = 10;
+pub(crate) const VOXEL_RECORD_LEN: usize = 10;
 /// Deepest hierarchy a header may claim (a 2^30 voxel side at the smallest brick).
-pub const MAX_LEVELS: u32 = 28;
+pub(crate) const MAX_LEVELS: u32 = 28;
 /// Largest volume a header may claim, as for inputs.
-pub const MAX_VOXELS: u64 = crate::model::volume::MAX_SAMPLES;
+pub(crate) const MAX_VOXELS: u64 = crate::model::volume::MAX_SAMPLES;
 /// Longest transfer-function JSON accepted.
-pub const MAX_TF_LEN: u64 = 1 << 20;
+pub(crate) const MAX_TF_LEN: u64 = 1 << 20;
 
 /// Header field offsets.
 mod at {
-    pub const MAGIC: usize = 0; // 8
-    pub const VERSION: usize = 8; // u32
+    pub(crate) const MAGIC: usize = 0; // 8
+    pub(crate) const VERSION: usize = 8; // u32
     pub const HEADER_LEN: usize = 12; // u32
-    pub const DIMS: usize = 16; // 3 x u32
-    pub const LEVELS: usize = 28; // u32
-    pub const BRICK: usize = 32; // u32
+    pub(crate) const DIMS: usize = 16; // 3 x u32
+    pub(crate) const LEVELS: usize = 28; // u32
+    pub(crate) const BRICK: usize = 32; // u32
     pub const DIRECTIONS: usize = 36; // u32
-    pub const QUANT: usize = 40; // u32
-    pub const CODEC: usize = 44; // u32
-    pub const FILTER: usize = 48; // u32
-    pub const FLAGS: usize = 52; // u32
-    pub const SPACING: usize = 56; // 3 x f64
-    pub const ORIGIN: usize = 80; // 3 x f64
-    pub const TF_OFFSET: usize = 104; // u64
-    pub const TF_LEN: usize = 112; // u64
-    pub const INDEX_OFFSET: usize = 120; // u64
-    pub const INDEX_LEN: usize = 128; // u64
-    pub const BRICK_COUNT: usize = 136; // u64
-    pub const INDEX_HASH: usize = 144; // u64
-    pub const TF_HASH: usize = 152; // u64
-    pub const KERNEL_EDGE: usize = 160; // f64: the world edge of a level-0 block's cube
+    pub(crate) const QUANT: usize = 40; // u32
+    pub(crate) const CODEC: usize = 44; // u32
+    pub(crate) const FILTER: usize = 48; // u32
+    pub(crate) const FLAGS: usize = 52; // u32
+    pub(crate) const SPACING: usize = 56; // 3 x f64
+    pub(crate) const ORIGIN: usize = 80; // 3 x f64
+    pub(crate) const TF_OFFSET: usize = 104; // u64
+    pub(crate) const TF_LEN: usize = 112; // u64
+    pub(crate) const INDEX_OFFSET: usize = 120; // u64
+    pub(crate) const INDEX_LEN: usize = 128; // u64
+    pub(crate) const BRICK_COUNT: usize = 136; // u64
+    pub(crate) const INDEX_HASH: usize = 144; // u64
+    pub(crate) const TF_HASH: usize = 152; // u64
+    pub(crate) const KERNEL_EDGE: usize = 160; // f64: the world edge of a level-0 block's cube
     // 168..248 reserved, zero
-    pub const HEADER_HASH: usize = 248; // u64: xxh3 of bytes 0..248
+    pub(crate) const HEADER_HASH: usize = 248; // u64: xxh3 of bytes 0..248
 }
 const _: () = assert!(at::HEADER_HASH + 8 == HEADER_LEN);
 
@@ -220,10 +217,6 @@ impl Layout {
         (l, [r % b[0], (r / b[0]) % b[1], r / (b[0] * b[1])])
     }
 
-    /// Blocks per brick.
-    pub fn blocks_per_brick(&self) -> usize {
-        (self.brick * self.brick * self.brick) as usize
-    }
 }
 
 impl Header {
@@ -256,7 +249,7 @@ impl Header {
     /// Largest decompressed length of frame `f` as stored: a direction frame at most its
     /// decoded length (a value per block), a palette-coded voxel frame at most
     /// [`voxel_frame_capacity`].
-    pub fn stored_frame_capacity(&self, f: usize) -> usize {
+    pub(crate) fn stored_frame_capacity(&self, f: usize) -> usize {
         if f == 0 {
             voxel_frame_capacity((self.brick as usize).pow(3))
         } else {
@@ -406,7 +399,7 @@ pub struct FrameRef {
 }
 
 /// The brick holds no material: nothing emits or absorbs, and it has no frames.
-pub const FLAG_EMPTY: u8 = 1;
+pub(crate) const FLAG_EMPTY: u8 = 1;
 
 /// One brick of one level: where its frames are and what the renderer may decide without them.
 #[derive(Clone, Debug, PartialEq)]
@@ -493,7 +486,7 @@ impl IndexEntry {
 
 /// Octahedral encoding of a unit normal in two bytes (zero vector: (128, 128) is not used by
 /// unit vectors' rounding in practice, so zero is stored as (0, 0) and decoded as zero).
-pub fn encode_normal(n: [f32; 3]) -> [u8; 2] {
+pub(crate) fn encode_normal(n: [f32; 3]) -> [u8; 2] {
     let l1 = n[0].abs() + n[1].abs() + n[2].abs();
     if l1 < 1e-6 {
         return [0, 0];
@@ -508,7 +501,7 @@ pub fn encode_normal(n: [f32; 3]) -> [u8; 2] {
     [q(u), q(v)]
 }
 
-pub fn decode_normal(b: [u8; 2]) -> [f32; 3] {
+pub(crate) fn decode_normal(b: [u8; 2]) -> [f32; 3] {
     if b == [0, 0] {
         return [0.0; 3];
     }

@@ -31,7 +31,7 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ImageError + '_ {
     move |e| ImageError::Io { file: path.to_path_buf(), source: e }
 }
 
-pub fn encode_png(img: &RgbImage, depth: PngDepth) -> Result<Vec<u8>, String> {
+pub(crate) fn encode_png(img: &RgbImage, depth: PngDepth) -> Result<Vec<u8>, String> {
     use image::ImageEncoder;
     let mut out = Vec::new();
     let enc = image::codecs::png::PngEncoder::new(&mut out);
@@ -52,7 +52,7 @@ pub fn encode_png(img: &RgbImage, depth: PngDepth) -> Result<Vec<u8>, String> {
 }
 
 /// PFM: "PF\n", "W H\n", a negative scale for little-endian, then rows bottom to top.
-pub fn encode_pfm(img: &RgbImage) -> Vec<u8> {
+pub(crate) fn encode_pfm(img: &RgbImage) -> Vec<u8> {
     let mut out = format!("PF\n{} {}\n-1.0\n", img.width, img.height).into_bytes();
     for row in (0..img.height).rev() {
         for v in &img.data[row * img.width * 3..(row + 1) * img.width * 3] {

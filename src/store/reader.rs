@@ -30,7 +30,7 @@ thread_local! {
 }
 
 /// Largest optical depth a decoded plane holds: attenuation below e^-40 is zero to any image.
-pub const TAU_MAX: f32 = 40.0;
+pub(crate) const TAU_MAX: f32 = 40.0;
 
 /// Half float bits to f32, for every bit pattern.
 fn f16_table() -> &'static [f32] {
@@ -81,7 +81,7 @@ impl BrickVoxels {
     /// Checks a decompressed voxel frame of `n` blocks (of the length the header implies) and
     /// keeps it; the first value that is not finite and non-negative is returned as (plane: 0-2
     /// emission, 3 extinction; block; value).
-    pub fn from_frame(raw: Vec<u8>, n: usize) -> Result<BrickVoxels, (usize, usize, f32)> {
+    pub(crate) fn from_frame(raw: Vec<u8>, n: usize) -> Result<BrickVoxels, (usize, usize, f32)> {
         assert_eq!(raw.len(), VOXEL_RECORD_LEN * n, "a voxel frame of {n} blocks");
         // Emission and extinction finite and not negative (-0 allowed): an f16 with exponent
         // bits all set is infinite or NaN, one with the sign set and anything else negative.
@@ -125,7 +125,7 @@ impl BrickVoxels {
 
     /// The stored bits of block `i`'s extinction (a half; [`BrickVoxels::sigma`] is its value).
     #[inline]
-    pub fn sigma_bits(&self, i: usize) -> u16 {
+    pub(crate) fn sigma_bits(&self, i: usize) -> u16 {
         self.half(3, i)
     }
 
@@ -239,7 +239,7 @@ impl FvFile {
 
     /// A frame decompressed and decoded ([`super::codec`]), exactly the size the header
     /// implies. A direction frame needs its brick's voxel frame (which blocks emit): decoded
-    /// here; [`FvFile::direction_frame`] takes it from the caller.
+    /// here; `direction_frame` takes it from the caller.
     pub fn frame(&self, brick: u64, frame: usize) -> Result<Vec<u8>, ReadError> {
         if frame == 0 {
             let raw = self.decompressed(brick, 0)?;
@@ -258,7 +258,7 @@ impl FvFile {
 
     /// Direction frame `frame` (1 or more) of a brick whose decoded voxels are `voxels`: a
     /// value for every block, 0 for those that do not emit.
-    pub fn direction_frame(&self, brick: u64, frame: usize, voxels: &BrickVoxels) -> Result<Vec<u8>, ReadError> {
+    pub(crate) fn direction_frame(&self, brick: u64, frame: usize, voxels: &BrickVoxels) -> Result<Vec<u8>, ReadError> {
         let raw = self.decompressed(brick, frame)?;
         super::codec::sequence_decode(&raw, voxels.active(), voxels.len(), self.header.quant).map_err(|e| self.frame_err(brick, frame, e))
     }
@@ -283,7 +283,7 @@ impl FvFile {
     }
 
     /// Optical depth toward lattice direction `d` of every block of a brick whose decoded
-    /// voxels are `voxels`, capped at [`TAU_MAX`] (where the stored attenuation is 0, and for
+    /// voxels are `voxels`, capped at `TAU_MAX` (where the stored attenuation is 0, and for
     /// the blocks that do not emit).
     pub fn tau_plane(&self, brick: u64, d: usize, voxels: &BrickVoxels) -> Result<Vec<f32>, ReadError> {
         assert!(d < self.header.directions.count(), "direction index {d}");

@@ -11,7 +11,7 @@ pub fn step_length(d: [i32; 3], spacing: [f64; 3]) -> f64 {
 }
 
 /// World length of one step `d / m` of direction `d` of order `m`.
-pub fn rational_step_length(d: [i32; 3], m: usize, spacing: [f64; 3]) -> f64 {
+pub(crate) fn rational_step_length(d: [i32; 3], m: usize, spacing: [f64; 3]) -> f64 {
     let v = [0, 1, 2].map(|a| d[a] as f64 / m as f64 * spacing[a]);
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
@@ -84,7 +84,7 @@ pub struct DirectionSweep {
 
 impl DirectionSweep {
     /// Direction `d` of the set of order `m`.
-    pub fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Self {
+    pub(crate) fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Self {
         let [nx, ny, _] = info.dims;
         let (d, n) = reduce(d, m);
         let l = rational_step_length(d, n, info.spacing);
@@ -101,7 +101,7 @@ impl DirectionSweep {
     }
 
     /// The z-slices in the order this direction must visit them.
-    pub fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
+    pub(crate) fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
         z_order(self.d[2], self.dims[2])
     }
 
@@ -130,7 +130,7 @@ impl DirectionSweep {
 
 /// The order in which a sweep of a direction with z component `dz` visits `nz` slices: the far
 /// end of the direction first (descending z when it points up the slices).
-pub fn z_order(dz: i32, nz: usize) -> Box<dyn Iterator<Item = usize>> {
+pub(crate) fn z_order(dz: i32, nz: usize) -> Box<dyn Iterator<Item = usize>> {
     if dz > 0 {
         Box::new((0..nz).rev())
     } else {
@@ -254,7 +254,7 @@ pub struct ShearedSweep {
 impl ShearedSweep {
     /// Direction `d` of order `m`, if it reduces to a unit lattice step (`None` otherwise: the
     /// dense [`DirectionSweep`] interpolates those).
-    pub fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Option<Self> {
+    pub(crate) fn rational(d: [i32; 3], m: usize, info: &VolumeInfo) -> Option<Self> {
         let (d, n) = reduce(d, m);
         if n != 1 || d.iter().any(|c| c.abs() > 1) || d == [0; 3] {
             return None;
@@ -265,12 +265,13 @@ impl ShearedSweep {
         Some(ShearedSweep { d, dims: info.dims, l, state: vec![0.0; slots], started: false })
     }
 
+    #[cfg(test)]
     /// The z-slices in the order this direction must visit them (the far end of `d` first).
-    pub fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
+    pub(crate) fn z_order(&self) -> Box<dyn Iterator<Item = usize>> {
         z_order(self.d[2], self.dims[2])
     }
 
-    /// Slice `z` (the next in [`z_order`](Self::z_order)) given its voxels with material:
+    /// Slice `z` (the next in `z_order`) given its voxels with material:
     /// their coordinates `xs`, `ys` and extinctions, in increasing index order (y, then x).
     /// Writes the optical depth of each into `tau` (same order).
     pub fn step(&mut self, z: usize, xs: &[u32], ys: &[u32], sigma: &[f32], tau: &mut Vec<f64>) {
@@ -380,7 +381,7 @@ pub fn sweep_direction(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], sink: impl
 }
 
 /// [`sweep_direction`] for direction `d` of the set of order `m`.
-pub fn sweep_rational(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], m: usize, mut sink: impl FnMut(usize, &[f64])) {
+pub(crate) fn sweep_rational(sigma: &[f32], info: &VolumeInfo, d: [i32; 3], m: usize, mut sink: impl FnMut(usize, &[f64])) {
     let [nx, ny, nz] = info.dims;
     let slice = nx * ny;
     let mut sweep = DirectionSweep::rational(d, m, info);

@@ -128,7 +128,7 @@ impl FreeVoxels {
 
 /// Unit normal at voxel `i`: minus the central-difference gradient in world units (one-sided
 /// at the border), zero where the gradient vanishes.
-pub fn normal_at(vol: &Volume, i: usize) -> [f32; 3] {
+pub(crate) fn normal_at(vol: &Volume, i: usize) -> [f32; 3] {
     let [nx, ny, nz] = vol.info.dims;
     let c = [i % nx, (i / nx) % ny, i / (nx * ny)];
     let n = [nx, ny, nz];

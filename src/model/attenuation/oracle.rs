@@ -9,7 +9,7 @@ use glam::DVec3;
 /// Optical depth field of direction `d` of `set` at a continuous index-space point: trilinear
 /// between the voxel centres around it, each marched directly through `sigma_at` in steps of
 /// `d / m` (extinction interpolated where a step lands between voxels, zero outside).
-pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: DVec3, set: Set, d: usize) -> f64 {
+pub(crate) fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: DVec3, set: Set, d: usize) -> f64 {
     let mut base = [0usize; 3];
     let mut frac = [0f64; 3];
     for a in 0..3 {
@@ -39,14 +39,14 @@ pub fn tau_at_point(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, p: 
 
 /// Trilinear extinction at a continuous index-space point (clamped to the edge samples).
 #[inline]
-pub fn sigma_trilinear(sigma: &[f32], info: &VolumeInfo, p: DVec3) -> f64 {
+pub(crate) fn sigma_trilinear(sigma: &[f32], info: &VolumeInfo, p: DVec3) -> f64 {
     crate::model::attenuation::refined::trilinear(sigma, info.dims, p)
 }
 
 /// The oracle: optical depth from index-space point `p` along unit index direction `dir`,
 /// sampling extinction every voxel step of the dominant axis (on voxel centres for lattice
 /// directions, where it equals the stored value), up to `max_len` world units.
-pub fn tau_marched(sigma: &[f32], info: &VolumeInfo, p: DVec3, dir: DVec3, max_len: f64) -> f64 {
+pub(crate) fn tau_marched(sigma: &[f32], info: &VolumeInfo, p: DVec3, dir: DVec3, max_len: f64) -> f64 {
     let m = dir.x.abs().max(dir.y.abs()).max(dir.z.abs());
     let step = dir / m;
     let l = DVec3::new(step.x * info.spacing[0], step.y * info.spacing[1], step.z * info.spacing[2]).length();
@@ -65,7 +65,7 @@ pub fn tau_marched(sigma: &[f32], info: &VolumeInfo, p: DVec3, dir: DVec3, max_l
 
 /// Extinction at the continuous index point `p` (voxel centres at whole coordinates),
 /// trilinear between voxels and zero outside the volume; `sigma_at` reads one voxel.
-pub fn sigma_between(sigma_at: &dyn Fn([usize; 3]) -> f32, dims: [usize; 3], p: [f64; 3]) -> f64 {
+pub(crate) fn sigma_between(sigma_at: &dyn Fn([usize; 3]) -> f32, dims: [usize; 3], p: [f64; 3]) -> f64 {
     let mut s = 0.0;
     for corner in 0..8 {
         let mut w = 1.0;
@@ -86,7 +86,7 @@ pub fn sigma_between(sigma_at: &dyn Fn([usize; 3]) -> f32, dims: [usize; 3], p: 
 /// Optical depth from voxel `v` along direction `d` of order `m`, marched: the ray
 /// `v + k d / m`, k >= 1, sampled trilinearly through `sigma_at` (zero outside) until it has
 /// left the volume.
-pub fn march_rational(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
+pub(crate) fn march_rational(sigma_at: &dyn Fn([usize; 3]) -> f32, info: &VolumeInfo, v: [usize; 3], d: [i32; 3], m: usize) -> f64 {
     let n = info.dims;
     let l = rational_step_length(d, m, info.spacing);
     let mut tau = 0.0;

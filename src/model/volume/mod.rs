@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 /// Largest volume, in samples, that a header may claim (2^40, a 10240^3 grid): a hostile
 /// header cannot make us plan for more.
-pub const MAX_SAMPLES: u64 = 1 << 40;
+pub(crate) const MAX_SAMPLES: u64 = 1 << 40;
 
 /// Errors of reading a volume. Each names the file.
 #[derive(Debug, thiserror::Error)]

@@ -41,7 +41,7 @@ pub struct FrameMemory {
 impl FrameMemory {
     /// Keeps a finished frame's buffers for the next frame (replacing any kept before: one
     /// frame's worth at most).
-    pub fn keep_buffers(&self, buffers: Buffers) {
+    pub(crate) fn keep_buffers(&self, buffers: Buffers) {
         *self.spare.lock().expect("buffer lock") = buffers;
     }
 
@@ -56,7 +56,7 @@ impl FrameMemory {
     }
 
     /// The buffers the last frame left, if any (taken: a frame owns them while it runs).
-    pub fn take_buffers(&self) -> Buffers {
+    pub(crate) fn take_buffers(&self) -> Buffers {
         std::mem::take(&mut *self.spare.lock().expect("buffer lock"))
     }
 

@@ -38,7 +38,7 @@ pub(crate) const SWEEP_BATCH: usize = 8;
 pub(crate) const BATCH_BYTES_PER_CELL: u64 = 40;
 
 /// How one direction is swept.
-pub(crate) enum Sweep {
+pub enum Sweep {
     /// Every voxel of every slice: denser sets' interpolating steps, and the geometric filter
     /// (which counts every child, with material or not).
     Dense(DirectionSweep),

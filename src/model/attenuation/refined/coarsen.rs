@@ -39,7 +39,7 @@ with_avx2! {
 /// exponential. Stops at a single cell, or after `max_levels` levels.
 /// `spans` are `sigma`'s (the first halving reads only its rows' material); the levels'
 /// buffers come from the sweeps' pool ([`super::recycle_field`] hands them back).
-pub fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize, spans: &GridSpans) -> Vec<TauField> {
+pub(crate) fn coarsen(field: &TauField, sigma: &[f32], max_levels: usize, spans: &GridSpans) -> Vec<TauField> {
     // Per cell of the level being built: the sum of weight * transmittance, then (in the
     // second half of the same buffer) the sum of weight; each level from the one below, planes
     // of the new level in parallel, children added in storage order. `add(row, lo, hi, t, w,

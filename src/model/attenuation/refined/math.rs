@@ -9,7 +9,7 @@
 /// by Jensen's inequality, and the image came out dark along edges (measured in BENCHMARKS.md's
 /// archive, "The far field in transmittance"). The sweeps' twins use this; the
 /// sweeps the same in `f32` (the row kernels `far_row_shifted` and `far_row_fan`).
-pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 {
+pub(crate) fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 {
     // Around the least depth that has weight, so that no term underflows all at once.
     let m = w.iter().zip(tau).filter(|(&w, _)| w > 0.0).map(|(_, &t)| t).fold(if missing > 0.0 { 0.0 } else { f64::INFINITY }, f64::min);
     if m == f64::INFINITY {
@@ -23,7 +23,7 @@ pub fn depth_of_mean_transmittance(w: &[f64], tau: &[f64], missing: f64) -> f64 
 /// relative of the exact value down to `x = -87`, and `e^-87` (1.6e-38, still a normal `f32`)
 /// below it (tested against `f64`).
 #[inline(always)]
-pub fn exp_nonpositive(x: f32) -> f32 {
+pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     let x = if x > -87.0 { x } else { -87.0 };
     // x = n ln 2 + r, |r| <= ln 2 / 2, n rounded to nearest with the 1.5 * 2^23 trick.
     // The integer n is then in the low bits of the rounded sum (its unit in the last place is
@@ -40,7 +40,7 @@ pub fn exp_nonpositive(x: f32) -> f32 {
 /// `ln y` for normal `y > 0` in `f32`, branch-free: within 2e-7 absolute for `y` in `(0, 1]`
 /// (tested against `f64`).
 #[inline(always)]
-pub fn ln_positive(y: f32) -> f32 {
+pub(crate) fn ln_positive(y: f32) -> f32 {
     let bits = y.to_bits() as i32;
     // y = 2^e * m with m in [sqrt(1/2), sqrt(2)).
     let shifted = bits - 0x3f35_04f3; // the bits of sqrt(1/2)

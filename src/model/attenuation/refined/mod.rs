@@ -6,14 +6,14 @@
 //! (along the direction's dominant axis, from the viewer's side) by a lattice of rays, one per
 //! cell of an extended slice (the `parallel` sweep). Each ray sums extinction sampled bilinearly where
 //! it crosses each slice (on cell centres for a lattice direction). A cell's optical depth is
-//! its own ray's, sampled exactly over the first few slices toward the viewer ([`near_slices`]:
+//! its own ray's, sampled exactly over the first few slices toward the viewer (`near_slices`:
 //! the near field, where occluders are sharp), plus beyond them the four lattice rays around
 //! its own, interpolated bilinearly in transmittance (the far field:
-//! [`math::depth_of_mean_transmittance`]; in depth, it darkened the cells behind occluders'
+//! `depth_of_mean_transmittance`; in depth, it darkened the cells behind occluders'
 //! edges). Every depth is interpolated once, not once per slice: a sweep that interpolated the
 //! accumulated depth slice after slice would blur shadows by several voxels over a few hundred
 //! slices. A perspective view's rays fan out from the eye (the `fan` sweep); coarser octree levels
-//! read [`coarsen`]ed fields.
+//! read `coarsen`ed fields.
 //!
 //! Pure: a grid in, a grid out. Splatting stays order-free: the field is computed before any
 //! splat and only read after.
@@ -26,7 +26,7 @@ mod parallel;
 mod rows;
 
 pub use axes::{GridSpans, SweepTag};
-pub use coarsen::coarsen;
+pub(crate) use coarsen::coarsen;
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -38,14 +38,14 @@ pub struct TauField {
 }
 
 /// Slices toward the viewer over which a cell's own ray is sampled exactly.
-pub const NEAR_SLICES: usize = 3;
+pub(crate) const NEAR_SLICES: usize = 3;
 const _: () = assert!(NEAR_SLICES >= 1);
 /// Most slices of near field: near a lattice direction a ray drifts slowly across the cells,
 /// so the near field is stretched until the drift reaches a whole cell, up to this many.
-pub const MAX_NEAR_SLICES: usize = 8;
+pub(crate) const MAX_NEAR_SLICES: usize = 8;
 
 /// Near-field slices for a ray drifting `drift` cells per slice (the larger lateral component).
-pub fn near_slices(drift: f64) -> usize {
+pub(crate) fn near_slices(drift: f64) -> usize {
     if drift <= 0.0 {
         return NEAR_SLICES;
     }
@@ -101,8 +101,8 @@ pub enum Toward {
 /// for, the cell itself excluded. Made with [`Sweep::new`], run with [`Sweep::run`].
 ///
 /// **Toward a direction** (orthographic): the grid is crossed slice by slice along the
-/// direction's dominant axis ([`slice_axis`]), from the viewer's side, by a lattice of parallel
-/// rays; a cell takes its own ray over the near field ([`near_slices`]) and the four rays
+/// direction's dominant axis (`slice_axis`), from the viewer's side, by a lattice of parallel
+/// rays; a cell takes its own ray over the near field (`near_slices`) and the four rays
 /// around it beyond, in transmittance. Slices are written in place by the band that owns each
 /// row; slices along x are gathered in batches (a sweep along x would otherwise touch a cache
 /// line per cell and slice), their far fields kept in slots until their step. The arithmetic
@@ -150,15 +150,16 @@ impl<'a> Sweep<'a> {
     /// included (toward a point, each in the one pyramid of the eye it belongs to; the eye's own
     /// cell, in none, is set to zero), and nothing else, so the cells it does not ask for are
     /// still the zeros the first of them started from.
-    pub fn reusing(mut self, out: Vec<f32>, clean: bool, spans: &'a GridSpans) -> Self {
+    pub(crate) fn reusing(mut self, out: Vec<f32>, clean: bool, spans: &'a GridSpans) -> Self {
         (self.out, self.clean, self.spans) = (out, clean, Some(spans));
         self
     }
 
+    #[cfg(test)]
     /// Groups of steps of the size that keeps at most `ring_bytes` of far-field slots (at
     /// least the near field's depth and one more: a group of one step). The group's size
     /// changes the order in which rows are visited, never a cell's arithmetic.
-    pub fn ring_bytes(mut self, ring_bytes: usize) -> Self {
+    pub(crate) fn ring_bytes(mut self, ring_bytes: usize) -> Self {
         self.ring_bytes = ring_bytes;
         self
     }
@@ -233,13 +234,13 @@ pub(crate) fn zeroed(mut v: Vec<f32>, n: usize) -> Vec<f32> {
 
 /// The slice axis of an orthographic sweep toward `toward` (its largest component, ties to the
 /// higher axis: `max_by` returns the last of equal maxima).
-pub fn slice_axis(toward: DVec3) -> usize {
+pub(crate) fn slice_axis(toward: DVec3) -> usize {
     let d = toward.to_array();
     (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap()
 }
 
 /// Hands a field's buffer back to the sweeps' pool (for a coarser level's, every frame).
-pub fn recycle_field(field: TauField) {
+pub(crate) fn recycle_field(field: TauField) {
     recycle([field.data]);
 }
 

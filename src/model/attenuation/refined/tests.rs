@@ -122,7 +122,7 @@ fn far_sample(p: &[f64], w: usize, h: usize, tx: Tap, ty: Tap, s: impl Fn(i64, i
 /// own ray exactly over the nearest slices toward the eye ([`near_slices`]) and beyond them the
 /// bilinear interpolation of the fan's rays around its own: rays through one point keep their
 /// relative position, so the weights are exact at every depth. The cell itself is excluded.
-pub fn twin_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
+pub(crate) fn twin_toward_point(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], eye: DVec3) -> TauField {
     let e = eye.to_array();
     let mut out = vec![0f32; sigma.len()];
     let idx = |p: [usize; 3]| p[0] + dims[0] * (p[1] + dims[1] * p[2]);
@@ -298,7 +298,7 @@ fn add_shifted_f64(src: &[f64], sw: usize, sh: usize, dst: &mut [f64], dw: usize
 /// The brute-force twin of a [`Sweep`] toward a direction (the form it was first written in,
 /// `f64`, a plane at a time, every cell): optical depth along `toward` for every
 /// cell of `sigma` (x fastest; per world length), cells of size `spacing`.
-pub fn twin_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
+pub(crate) fn twin_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> TauField {
     let d = toward.to_array();
     let a = (0..3).max_by(|&i, &j| d[i].abs().total_cmp(&d[j].abs())).unwrap();
     let (b, c) = ((a + 1) % 3, (a + 2) % 3);
