@@ -68,7 +68,7 @@ pub enum JobError {
     #[error("--method {0}: a .fv file renders with freevoxel only (render the source volume for the others)")]
     MethodNeedsVolume(&'static str),
     #[error("building the attenuation: {0}")]
-    Attenuation(String),
+    Attenuation(#[from] crate::model::attenuation::BuildError),
     #[error(transparent)]
     Render(#[from] RenderError),
     #[error(transparent)]
@@ -378,7 +378,7 @@ impl RenderJob {
             let opts = reference::ReferenceOptions { step: self.step, lighting: self.lighting.clone() };
             return Ok(reference::render(vol, tf, &camera, &opts));
         }
-        let fv = FreeVoxels::build_classified(vol, tf, self.classify_samples, progress).map_err(JobError::Attenuation)?;
+        let fv = FreeVoxels::build_classified(vol, tf, self.classify_samples, progress)?;
         let opts = self.splat_options();
         Ok(match self.method {
             Method::Blend => baseline::render_blend(&fv, &camera, &opts)?,

@@ -76,7 +76,7 @@ impl Partial {
         if bytes.len() as u64 != expected {
             return Err(corrupt(format!("{} bytes, but a {width}x{height} partial has {expected} (truncated or padded)", bytes.len())));
         }
-        let part = Part::new(rank, ranks).map_err(corrupt)?;
+        let part = Part::new(rank, ranks).map_err(|e| corrupt(e.to_string()))?;
         let body = &bytes[..bytes.len() - 8];
         let stored = u64::from_le_bytes(bytes[bytes.len() - 8..].try_into().unwrap());
         if xxhash_rust::xxh3::xxh3_64(body) != stored {

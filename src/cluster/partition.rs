@@ -24,25 +24,38 @@ pub struct Part {
     pub ranks: u32,
 }
 
+/// A rank's share that cannot be.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PartError {
+    #[error("a job has at least one rank")]
+    NoRanks,
+    #[error("rank {rank} is out of range for {ranks} ranks (ranks count from 0)")]
+    OutOfRange { rank: u32, ranks: u32 },
+    #[error("{text:?}: {detail}")]
+    Syntax { text: String, detail: String },
+}
+
 impl Part {
     /// The whole job: one rank.
     pub const WHOLE: Part = Part { rank: 0, ranks: 1 };
 
-    pub fn new(rank: u32, ranks: u32) -> Result<Part, String> {
+    pub fn new(rank: u32, ranks: u32) -> Result<Part, PartError> {
         if ranks == 0 {
-            return Err("a job has at least one rank".into());
+            return Err(PartError::NoRanks);
         }
         if rank >= ranks {
-            return Err(format!("rank {rank} is out of range for {ranks} ranks (ranks count from 0)"));
+            return Err(PartError::OutOfRange { rank, ranks });
         }
         Ok(Part { rank, ranks })
     }
 
     /// Parses `r/R`.
-    pub fn parse(s: &str) -> Result<Part, String> {
-        let (r, n) = s.split_once('/').ok_or_else(|| format!("{s:?}: expected RANK/RANKS, as 0/4"))?;
-        let r: u32 = r.trim().parse().map_err(|_| format!("{s:?}: rank {r:?} is not a whole number"))?;
-        let n: u32 = n.trim().parse().map_err(|_| format!("{s:?}: rank count {n:?} is not a whole number"))?;
+    pub fn parse(s: &str) -> Result<Part, PartError> {
+        let syntax = |detail: String| PartError::Syntax { text: s.to_string(), detail };
+        let (r, n) = s.split_once('/').ok_or_else(|| syntax("expected RANK/RANKS, as 0/4".into()))?;
+        let r: u32 = r.trim().parse().map_err(|_| syntax(format!("rank {r:?} is not a whole number")))?;
+        let n: u32 = n.trim().parse().map_err(|_| syntax(format!("rank count {n:?} is not a whole number")))?;
         Part::new(r, n)
     }
 
@@ -159,9 +172,9 @@ mod tests {
     #[test]
     fn parse_names_what_is_wrong() {
         assert_eq!(Part::parse("2/4").unwrap(), Part { rank: 2, ranks: 4 });
-        assert!(Part::parse("4/4").unwrap_err().contains("out of range"));
-        assert!(Part::parse("0/0").unwrap_err().contains("at least one"));
-        assert!(Part::parse("a/4").unwrap_err().contains("\"a\""));
-        assert!(Part::parse("3").unwrap_err().contains("RANK/RANKS"));
+        assert!(Part::parse("4/4").unwrap_err().to_string().contains("out of range"));
+        assert!(Part::parse("0/0").unwrap_err().to_string().contains("at least one"));
+        assert!(Part::parse("a/4").unwrap_err().to_string().contains("\"a\""));
+        assert!(Part::parse("3").unwrap_err().to_string().contains("RANK/RANKS"));
     }
 }

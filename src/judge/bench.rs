@@ -226,8 +226,26 @@ fn stream(file: &Arc<FvFile>, cam: &Camera, splat: &SplatOptions, lod_pixels: f6
     Ok((film.to_rgb(), st))
 }
 
+/// Why the benchmark did not complete.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BenchError {
+    /// A pack, render or measurement failed (the message names the dataset and step).
+    #[error("{0}")]
+    Run(String),
+    /// Earlier results (`fvtool bench --replot`) that do not parse.
+    #[error("{0}")]
+    Csv(String),
+}
+
 /// Runs the benchmark. `progress(message)` is called before each step.
-pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn(&str)) -> Result<Results, String> {
+/// Runs the benchmark: every dataset, view, knob and variant, timed and measured against the
+/// reference.
+pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn(&str)) -> Result<Results, BenchError> {
+    run_all(datasets, views, cfg, progress).map_err(BenchError::Run)
+}
+
+fn run_all(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn(&str)) -> Result<Results, String> {
     let mut out = Results { views: views.iter().map(|v| v.name.clone()).collect(), ..Results::default() };
     std::fs::create_dir_all(&cfg.work_dir).map_err(|e| format!("{}: {e}", cfg.work_dir.display()))?;
     let (w, h) = (cfg.size, cfg.size);
@@ -255,7 +273,7 @@ pub fn run(datasets: &[Dataset], views: &[View], cfg: &Config, progress: &dyn Fn
             files.push(Arc::new(FvFile::open(&path).map_err(|e| e.to_string())?));
         }
         progress(&format!("{}: attenuation in memory", ds.name));
-        let fv = FreeVoxels::build(vol, &ds.tf, &|_, _| {})?;
+        let fv = FreeVoxels::build(vol, &ds.tf, &|_, _| {}).map_err(|e| e.to_string())?;
         for view in views {
             progress(&format!("{}: {} (reference)", ds.name, view.name));
             let lighting = view.lighting();
@@ -392,7 +410,11 @@ impl Results {
     /// The rows and error sources back from [`Results::csv`] and [`Results::sources_csv`] (no
     /// packs or views: what the charts need), to chart a run again from its files. An error
     /// names the file's line and what is wrong with it.
-    pub fn from_csv(results: &str, sources: &str) -> Result<Results, String> {
+    pub fn from_csv(results: &str, sources: &str) -> Result<Results, BenchError> {
+        Self::parse_csv(results, sources).map_err(BenchError::Csv)
+    }
+
+    fn parse_csv(results: &str, sources: &str) -> Result<Results, String> {
         fn fields<'a>(line: &'a str, n: usize, what: &str, at: usize) -> Result<Vec<&'a str>, String> {
             let f: Vec<&str> = line.split(',').collect();
             if f.len() != n {
@@ -707,8 +729,8 @@ mod tests {
         // The files read back give the same files (and so the same charts).
         let back = Results::from_csv(&res.csv(), &res.sources_csv()).unwrap();
         assert_eq!((back.csv(), back.sources_csv()), (res.csv(), res.sources_csv()));
-        assert!(Results::from_csv(&res.csv().replace(",lattice,", ",lattice,x,"), &res.sources_csv()).unwrap_err().contains("fields, expected 13"));
-        assert!(Results::from_csv(&res.csv(), "nope\n").unwrap_err().contains("sources.csv: the first line"));
+        assert!(Results::from_csv(&res.csv().replace(",lattice,", ",lattice,x,"), &res.sources_csv()).unwrap_err().to_string().contains("fields, expected 13"));
+        assert!(Results::from_csv(&res.csv(), "nope\n").unwrap_err().to_string().contains("sources.csv: the first line"));
         let md = res.markdown(&cfg);
         assert!(md.contains("### blobs") && md.contains("interpolate minus nearest") && md.contains("interpolate 218 stored directions minus the 26"), "{md}");
         for (name, chart) in res.charts() {

@@ -23,6 +23,17 @@ pub struct Series {
     pub mark: Mark,
 }
 
+/// A chart that could not be drawn or written.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ChartError {
+    /// Drawing failed (the detail names the chart).
+    #[error("{detail}")]
+    Draw { detail: String },
+    #[error("{}: {source}", file.display())]
+    Io { file: std::path::PathBuf, source: std::io::Error },
+}
+
 #[derive(Clone, Debug)]
 pub struct Chart {
     pub title: String,
@@ -60,9 +71,9 @@ impl Chart {
         Ok(out.into_inner())
     }
 
-    pub fn write(&self, path: &Path) -> Result<(), String> {
-        let png = self.to_png()?;
-        write_atomic(path, &png).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn write(&self, path: &Path) -> Result<(), ChartError> {
+        let png = self.to_png().map_err(|detail| ChartError::Draw { detail })?;
+        write_atomic(path, &png).map_err(|source| ChartError::Io { file: path.to_path_buf(), source })
     }
 
     fn draw(&self, rgb: &mut [u8]) -> Result<(), Box<dyn std::error::Error>> {

@@ -26,6 +26,11 @@ pub const DEFAULT_SAMPLES: usize = 2;
 /// Most samples per axis (64 a voxel).
 pub(crate) const MAX_SAMPLES: usize = 4;
 
+/// A classification asked for with a number of samples per axis outside 1 to `MAX_SAMPLES`.
+#[derive(Debug, thiserror::Error)]
+#[error("classification samples per axis must be 1 to {MAX_SAMPLES}, not {0}")]
+pub struct SamplesOutOfRange(pub usize);
+
 /// Three consecutive slices of `nx` by `ny` samples (rows of `nx`): the slice being classified
 /// and its neighbours (`cur` itself at the volume's ends).
 #[derive(Clone, Copy, Debug)]
@@ -63,9 +68,9 @@ const MAX_TABLE: usize = 1 << 21;
 
 impl<'a> Classifier<'a> {
     /// `samples` per axis, 1 to `MAX_SAMPLES`.
-    pub fn new(tf: &'a CompiledTf, samples: usize) -> Result<Self, String> {
+    pub fn new(tf: &'a CompiledTf, samples: usize) -> Result<Self, SamplesOutOfRange> {
         if !(1..=MAX_SAMPLES).contains(&samples) {
-            return Err(format!("classification samples per axis must be 1 to {MAX_SAMPLES}, not {samples}"));
+            return Err(SamplesOutOfRange(samples));
         }
         let taps = (0..samples)
             .map(|j| {
@@ -398,7 +403,7 @@ mod tests {
     fn impossible_sample_counts_are_refused() {
         let tf = tf(&[[0.0, 0.5]]);
         for k in [0, MAX_SAMPLES + 1, 100] {
-            let e = Classifier::new(&tf, k).err().expect("refused");
+            let e = Classifier::new(&tf, k).err().expect("refused").to_string();
             assert!(e.contains("samples per axis"), "{e}");
         }
     }

@@ -129,11 +129,17 @@ impl TransferFunction {
             };
             TransferFunction { colour, opacity, unit: 1.0, relative: false }
         };
-        tf.validate()?;
+        tf.check()?;
         Ok(tf)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the rows: at least one of each, scalars finite and non-decreasing, colours and
+    /// opacities in [0, 1], a positive unit.
+    pub fn validate(&self) -> Result<(), TfError> {
+        self.check().map_err(TfError::Invalid)
+    }
+
+    fn check(&self) -> Result<(), String> {
         if self.colour.is_empty() || self.opacity.is_empty() {
             return Err("colour and opacity need at least one row each".into());
         }
@@ -180,7 +186,7 @@ impl TransferFunction {
         if self.relative {
             return Err(TfError::Invalid("a relative transfer function must be resolved against the data range".into()));
         }
-        self.validate().map_err(TfError::Invalid)?;
+        self.validate()?;
         Ok(CompiledTf { tf: self.clone(), unit_world: self.unit * min_spacing })
     }
 }

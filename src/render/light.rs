@@ -20,21 +20,27 @@ impl Light {
     }
 
     /// Parses `AZ,EL[,R,G,B]`.
-    pub fn parse(s: &str) -> Result<Light, String> {
-        let v: Vec<f64> = s
-            .split(',')
-            .map(|t| t.trim().parse::<f64>().map_err(|_| format!("light '{s}': '{t}' is not a number")))
-            .collect::<Result<_, _>>()?;
+    pub fn parse(s: &str) -> Result<Light, LightError> {
+        let bad = |reason: String| LightError { text: s.to_string(), reason };
+        let v: Vec<f64> = s.split(',').map(|t| t.trim().parse::<f64>().map_err(|_| bad(format!("'{t}' is not a number")))).collect::<Result<_, _>>()?;
         if v.iter().any(|x| !x.is_finite()) {
-            return Err(format!("light '{s}': values must be finite"));
+            return Err(bad("values must be finite".into()));
         }
         match v.len() {
             2 => Ok(Light::from_angles(v[0], v[1], [1.0; 3])),
             5 if v[2..].iter().all(|&c| c >= 0.0) => Ok(Light::from_angles(v[0], v[1], [v[2], v[3], v[4]])),
-            5 => Err(format!("light '{s}': colour must be non-negative")),
-            _ => Err(format!("light '{s}': expected AZ,EL or AZ,EL,R,G,B")),
+            5 => Err(bad("colour must be non-negative".into())),
+            _ => Err(bad("expected AZ,EL or AZ,EL,R,G,B".into())),
         }
     }
+}
+
+/// A light description that does not parse: the text, and what is wrong with it.
+#[derive(Debug, thiserror::Error)]
+#[error("light '{text}': {reason}")]
+pub struct LightError {
+    pub text: String,
+    pub reason: String,
 }
 
 /// Lights and the ambient term. No lights: colour is pure emission.

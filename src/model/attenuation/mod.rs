@@ -22,6 +22,17 @@ use crate::model::tf::CompiledTf;
 use crate::model::volume::{Volume, VolumeInfo};
 use rayon::prelude::*;
 
+/// Why level 0 could not be built in memory.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BuildError {
+    /// Voxels are indexed by `u32` in memory.
+    #[error("{0} voxels is too many to render in memory; pack the volume first")]
+    TooLarge(usize),
+    #[error(transparent)]
+    Samples(#[from] crate::model::classify::SamplesOutOfRange),
+}
+
 /// Level 0 in memory: the voxels that emit or absorb, with everything a splat needs.
 pub struct FreeVoxels {
     pub info: VolumeInfo,
@@ -42,17 +53,17 @@ pub struct FreeVoxels {
 impl FreeVoxels {
     /// Builds level 0 from a volume, all cores, calling `progress(done, total)` as directions
     /// finish (total = 26).
-    pub fn build(vol: &Volume, tf: &CompiledTf, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<Self, String> {
+    pub fn build(vol: &Volume, tf: &CompiledTf, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<Self, BuildError> {
         Self::build_classified(vol, tf, crate::model::classify::DEFAULT_SAMPLES, progress)
     }
 
     /// [`FreeVoxels::build`] with `samples` TF samples per axis over each voxel's box
     /// ([`crate::model::classify`]; 1: at the centre), as `fvtool pack --classify-samples`.
-    pub fn build_classified(vol: &Volume, tf: &CompiledTf, samples: usize, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<Self, String> {
+    pub fn build_classified(vol: &Volume, tf: &CompiledTf, samples: usize, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<Self, BuildError> {
         let info = vol.info.clone();
         let n = info.voxel_count();
         if n > u32::MAX as usize {
-            return Err(format!("{n} voxels is too many to render in memory; pack the volume first"));
+            return Err(BuildError::TooLarge(n));
         }
         let classifier = crate::model::classify::Classifier::new(tf, samples)?;
         let [nx, ny, nz] = info.dims;

@@ -129,7 +129,7 @@ pub fn pack(reader: &mut dyn SlabReader, tf: &CompiledTf, out: &Path, opts: &Pac
     if !(1..=22).contains(&opts.zstd_level) {
         return Err(PackError::Options(format!("zstd level {} (1 to 22)", opts.zstd_level)));
     }
-    let classifier = Classifier::new(tf, opts.classify_samples).map_err(PackError::Options)?;
+    let classifier = Classifier::new(tf, opts.classify_samples).map_err(|e| PackError::Options(e.to_string()))?;
     let layout = Layout::new(info.dims.map(|d| d as u64), opts.brick as u64)?;
     // Voxels are indexed within their slice by u32.
     if info.dims[0] * info.dims[1] > u32::MAX as usize {
