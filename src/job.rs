@@ -18,12 +18,12 @@ use crate::model::classify;
 use crate::model::directions::Lookup;
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{Volume, VolumeInfo};
-use crate::render::camera::{bounds, Camera, Projection, DEFAULT_FOV_DEG};
+use crate::render::camera::{bounds, Camera, DEFAULT_FOV_DEG, Projection};
 use crate::render::light::Lighting;
 use crate::render::lod::LodOptions;
 use crate::render::splat::Film;
-use crate::render::stream::{render_stream, BrickSource, Progress, StreamError, StreamOptions, StreamStats, REFINE_MAX_CELLS};
-use crate::render::{Attenuation, Emission, RenderError, SplatOptions, DEFAULT_KERNEL_SIGMA};
+use crate::render::stream::{render_stream, BrickSource, Progress, REFINE_MAX_CELLS, StreamError, StreamOptions, StreamStats};
+use crate::render::{Attenuation, DEFAULT_KERNEL_SIGMA, Emission, RenderError, SplatOptions};
 use glam::DVec3;
 
 /// How a frame is rendered.

@@ -1,6 +1,5 @@
 use crate::model::attenuation::refined::{Grid, Sweep, Toward};
-use crate::render::emission::chord_gain;
-use crate::render::emission::layer_gain;
+use crate::render::emission::{chord_gain, layer_gain};
 use crate::render::geometry::voxel_centre;
 use super::*;
 

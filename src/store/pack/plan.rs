@@ -1,9 +1,9 @@
 //! How the directions are shared out among passes, from the memory budget alone (never the
 //! thread count: the file's bytes depend on the job alone).
 
-use super::groups::{BATCH_BYTES_PER_CELL, SWEEP_BATCH};
-use super::PackOptions;
 use crate::store::format::VOXEL_RECORD_LEN;
+use super::PackOptions;
+use super::groups::{BATCH_BYTES_PER_CELL, SWEEP_BATCH};
 
 /// Which directions sweep in pass 1, which in the later groups, and how the groups run.
 pub(super) struct Plan {

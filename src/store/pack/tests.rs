@@ -1,11 +1,6 @@
-use crate::model::octree::AttFilter;
-use crate::model::octree::AttRec;
+use crate::model::octree::{AttFilter, AttRec};
 use super::*;
-use super::pyramid::AttPyramid;
-use super::pyramid::AttStore;
-use super::pyramid::Pyramid;
-use super::pyramid::Replay;
-use super::pyramid::Topology;
+use super::pyramid::{AttPyramid, AttStore, Pyramid, Replay, Topology};
 
 /// Level-0 slices of random blocks that emit (weights and attenuation random, some
 /// slices and rows empty), fed to the generic pyramid sparse and to the shared topology

@@ -3,16 +3,16 @@
 //! pyramid (whose finished slabs become voxel frames, written as they finish) and to the scratch
 //! file; the first group of directions sweeps one batch of slices behind.
 
-use super::groups::{Stream, StreamCtx};
-use super::output::{compress, gather, Frame, Output, WRITEBACK_BYTES};
-use super::pyramid::Pyramid;
-use super::scratch::Material;
-use super::{PackError, ScalarTable};
 use crate::model::classify::{Classifier, SliceWindow};
 use crate::model::octree::{VoxelFilter, VoxelRec};
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{SlabReader, VolumeError};
 use crate::store::format::{IndexEntry, VOXEL_RECORD_LEN};
+use super::groups::{Stream, StreamCtx};
+use super::output::{compress, gather, Frame, Output, WRITEBACK_BYTES};
+use super::pyramid::Pyramid;
+use super::scratch::Material;
+use super::{PackError, ScalarTable};
 use rayon::prelude::*;
 use std::collections::VecDeque;
 use std::os::unix::fs::FileExt;

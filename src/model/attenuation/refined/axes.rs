@@ -2,8 +2,7 @@
 //! material per row (spans, built once per grid and axis), and where a sweep's rows are
 //! written.
 
-use crate::model::attenuation::refined::BATCH;
-use crate::model::attenuation::refined::Cells;
+use crate::model::attenuation::refined::{BATCH, Cells};
 use rayon::prelude::*;
 
 /// Per slice `ia` and row `ic` of a sweep's slices, the columns `[lo, hi)` holding material

@@ -1,13 +1,8 @@
 //! Coarser levels of a refined field, for the blocks of coarser octree levels.
 
-use crate::model::attenuation::refined::GridSpans;
-use crate::model::attenuation::refined::TauField;
 use crate::model::attenuation::refined::axes::SliceAxes;
-use crate::model::attenuation::refined::math::depth_of;
-use crate::model::attenuation::refined::math::exp_nonpositive;
-use crate::model::attenuation::refined::recycle;
-use crate::model::attenuation::refined::scratch;
-use crate::model::attenuation::refined::scratch_any;
+use crate::model::attenuation::refined::math::{depth_of, exp_nonpositive};
+use crate::model::attenuation::refined::{recycle, scratch, scratch_any, GridSpans, TauField};
 use rayon::prelude::*;
 
 with_avx2! {

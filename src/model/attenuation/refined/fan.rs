@@ -1,18 +1,9 @@
 //! The perspective sweep: a fan of rays through the eye (outside the volume or inside it),
 //! crossed slice by slice in each of the pyramids the eye's position cuts the grid into.
 
-use crate::model::attenuation::refined::BAND;
-use crate::model::attenuation::refined::BATCH;
-use crate::model::attenuation::refined::GridSpans;
-use crate::model::attenuation::refined::TauField;
-use crate::model::attenuation::refined::axes::SliceAxes;
-use crate::model::attenuation::refined::axes::Spans;
-use crate::model::attenuation::refined::near_slices;
-use crate::model::attenuation::refined::recycle;
+use crate::model::attenuation::refined::axes::{SliceAxes, Spans};
 use crate::model::attenuation::refined::rows::far_row_fan;
-use crate::model::attenuation::refined::scratch;
-use crate::model::attenuation::refined::scratch_any;
-use crate::model::attenuation::refined::zeroed;
+use crate::model::attenuation::refined::{near_slices, recycle, scratch, scratch_any, zeroed, BAND, BATCH, GridSpans, TauField};
 use super::{Grid, Sweep};
 use glam::DVec3;
 use rayon::prelude::*;

@@ -1,26 +1,10 @@
 //! The orthographic sweep: parallel rays, crossed slice by slice in batches of slices, in
 //! parallel over bands of rows.
 
-use crate::model::attenuation::refined::BAND;
-use crate::model::attenuation::refined::BATCH;
-use crate::model::attenuation::refined::GridSpans;
-use crate::model::attenuation::refined::TauField;
 use crate::model::attenuation::refined::axes::SliceAxes;
-use crate::model::attenuation::refined::fan::band_ghosts;
-use crate::model::attenuation::refined::fan::band_row;
-use crate::model::attenuation::refined::fan::shifted_band_ends;
-use crate::model::attenuation::refined::near_slices;
-use crate::model::attenuation::refined::recycle;
-use crate::model::attenuation::refined::rows::Shift;
-use crate::model::attenuation::refined::rows::add_row;
-use crate::model::attenuation::refined::rows::add_row_scaled;
-use crate::model::attenuation::refined::rows::far_row_shifted;
-use crate::model::attenuation::refined::rows::reach_of;
-use crate::model::attenuation::refined::rows::shift_weights;
-use crate::model::attenuation::refined::scratch;
-use crate::model::attenuation::refined::scratch_any;
-use crate::model::attenuation::refined::slice_axis;
-use crate::model::attenuation::refined::zeroed;
+use crate::model::attenuation::refined::fan::{band_ghosts, band_row, shifted_band_ends};
+use crate::model::attenuation::refined::rows::{add_row, add_row_scaled, far_row_shifted, reach_of, shift_weights, Shift};
+use crate::model::attenuation::refined::{near_slices, recycle, scratch, scratch_any, slice_axis, zeroed, BAND, BATCH, GridSpans, TauField};
 use super::{Grid, Sweep};
 use glam::DVec3;
 use rayon::prelude::*;

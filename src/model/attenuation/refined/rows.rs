@@ -2,11 +2,7 @@
 //! rows interpolated in transmittance.
 
 use crate::model::attenuation::refined::fan::PadTap;
-use crate::model::attenuation::refined::math::depth_of;
-use crate::model::attenuation::refined::math::depth_of_mean_transmittance;
-use crate::model::attenuation::refined::math::exp_nonpositive;
-use crate::model::attenuation::refined::math::max_f;
-use crate::model::attenuation::refined::math::min_f;
+use crate::model::attenuation::refined::math::{depth_of, depth_of_mean_transmittance, exp_nonpositive, max_f, min_f};
 
 /// `dst[i] += wl * src[i + ox] + wr * src[i + ox + 1]` for `i` in `lo..hi`, `src` zero outside.
 #[inline]

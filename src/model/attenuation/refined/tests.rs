@@ -361,15 +361,9 @@ pub(crate) fn twin_true_direction(sigma: &[f32], dims: [usize; 3], spacing: [f64
     TauField { dims, data: out }
 }
 
-use crate::model::attenuation::refined::fan::ColumnTaps;
-use crate::model::attenuation::refined::fan::PadTap;
-use crate::model::attenuation::refined::fan::pyramid_of;
-use crate::model::attenuation::refined::fan::tap_range;
-use crate::model::attenuation::refined::math::depth_of_mean_transmittance;
-use crate::model::attenuation::refined::math::exp_nonpositive;
-use crate::model::attenuation::refined::math::ln_positive;
-use crate::model::attenuation::refined::rows::far_row_fan;
-use crate::model::attenuation::refined::rows::far_row_shifted;
+use crate::model::attenuation::refined::fan::{pyramid_of, tap_range, ColumnTaps, PadTap};
+use crate::model::attenuation::refined::math::{depth_of_mean_transmittance, exp_nonpositive, ln_positive};
+use crate::model::attenuation::refined::rows::{far_row_fan, far_row_shifted};
 use crate::model::directions::{vector, COUNT, DIRECTIONS};
 use crate::model::volume::VolumeInfo;
 use crate::testing::tau_direct;

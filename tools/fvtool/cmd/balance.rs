@@ -4,8 +4,8 @@
 //! splatted) and its bytes (the voxel frame and the direction planes the view reads). The
 //! slowest rank bounds the frame, so the speedup a rank count allows is total / max.
 
-use crate::args::BalanceArgs;
 use anyhow::{bail, Context, Result};
+use clap::Args;
 use freevoxel::cluster::partition::{Assignment, Distribution};
 use freevoxel::judge::chart::{Chart, Mark};
 use freevoxel::render::camera::Camera;
@@ -15,8 +15,43 @@ use freevoxel::store::reader::FvFile;
 use glam::DVec3;
 use rayon::prelude::*;
 use std::fmt::Write as _;
+use std::path::PathBuf;
 
-pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
+#[derive(Args)]
+pub struct BalanceArgs {
+    /// A packed .fv file.
+    pub input: PathBuf,
+    /// Rank counts, comma-separated.
+    #[arg(long, default_value = "8,16,32,64,96,128")]
+    pub ranks: String,
+    /// Random viewpoints (uniform over the sphere).
+    #[arg(long, default_value_t = 300)]
+    pub views: usize,
+    /// Image size of each view.
+    #[arg(long, default_value_t = 1024)]
+    pub size: usize,
+    /// Perspective views (field of view 30 degrees) instead of orthographic ones.
+    #[arg(long)]
+    pub perspective: bool,
+    /// Zoom of the orbit camera.
+    #[arg(long, default_value_t = 1.0)]
+    pub zoom: f64,
+    /// Level-of-detail knob, as for render.
+    #[arg(long, default_value_t = 1.0)]
+    pub lod_pixels: f64,
+    /// Occlusion threshold, as for render.
+    #[arg(long, default_value_t = 1.0 / 1024.0)]
+    pub occlusion: f64,
+    /// Seed of the viewpoints.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Output directory: balance.csv (a row per view and rank count), balance.png (the chart),
+    /// balance.md (the table).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+pub(crate) fn balance_cmd(a: BalanceArgs) -> Result<()> {
     let ranks: Vec<u32> = a
         .ranks
         .split(',')
@@ -34,7 +69,7 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
     let file = FvFile::open(&a.input)?;
     let info = freevoxel::store::format::volume_info(&file.header);
     // Work per brick: its non-empty blocks (what the workers splat).
-    let bar = crate::progress_bar(file.entries.len() as u64, "count");
+    let bar = crate::cli::progress_bar(file.entries.len() as u64, "count");
     let blocks: Vec<u64> = (0..file.entries.len() as u64)
         .into_par_iter()
         .map(|b| {
@@ -60,7 +95,7 @@ pub fn balance_cmd(a: BalanceArgs) -> Result<()> {
         rng ^= rng << 17;
         (rng >> 11) as f64 / (1u64 << 53) as f64
     };
-    let bar = crate::progress_bar(a.views as u64, "views");
+    let bar = crate::cli::progress_bar(a.views as u64, "views");
     for v in 0..a.views {
         // Uniform over the sphere: azimuth uniform, sin(elevation) uniform.
         let azimuth = 360.0 * uniform() - 180.0;

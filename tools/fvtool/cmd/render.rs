@@ -1,243 +1,30 @@
-//! Flags in two steps (as ripgrep does): clap parses raw flags, [`parse_render`] validates them
-//! into the library's [`RenderJob`] and the command's own settings ([`RenderCmd`]), so nothing downstream sees a string.
+//! `fvtool render` and `fvtool demo`: a volume in memory with any method, or a packed file
+//! streamed (LOD, culling, the cache; turntables, repeated frames, partial images, MPI ranks).
 
+use crate::cli::{is_gif, numbered, parse_input, parse_size, peak_rss_bytes, progress_bar, rss_anon_bytes, triple, write_float, write_gif, Input, InputArgs};
 use anyhow::{anyhow, bail, Context, Result};
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, ValueEnum};
+use freevoxel::cluster::partial::Partial;
 use freevoxel::cluster::partition::Part;
 use freevoxel::model::directions::Lookup;
-use freevoxel::model::synth::{Synth, SynthKind};
 use freevoxel::model::tf::TransferFunction;
-use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
-use freevoxel::render::DEFAULT_KERNEL_SIGMA;
-use freevoxel::render::Emission;
-use freevoxel::render::camera::DEFAULT_FOV_DEG;
+use freevoxel::model::volume::{self, Volume};
+use freevoxel::render::camera::{Camera, DEFAULT_FOV_DEG};
 use freevoxel::render::light::{Light, Lighting};
-use freevoxel::store::image::PngDepth;
+use freevoxel::render::stream::StreamOptions;
+use freevoxel::render::{DEFAULT_KERNEL_SIGMA, Emission};
+use freevoxel::store::image::{write_image, PngDepth, RgbImage};
+use freevoxel::store::reader::FvFile;
 use freevoxel::{Method, RenderJob};
 use glam::DVec3;
+use indicatif::ProgressBar;
 use std::path::{Path, PathBuf};
-
-#[derive(Parser)]
-#[command(name = "fvtool", version, about = "FreeVoxel volume renderer: order-independent, attenuation-leakage-free splatting")]
-pub struct Cli {
-    #[command(subcommand)]
-    pub command: Command,
-}
-
-#[derive(Subcommand)]
-pub enum Command {
-    /// Render the volume shipped in the repository (bonsai CT) to a PNG.
-    Demo(DemoArgs),
-    /// Render a packed .fv file (streamed: LOD, culling, cache) or a volume (.nrrd, .nhdr, .nii,
-    /// .nii.gz, or raw with --dims and --dtype; in memory, every method).
-    Render(Box<RenderArgs>),
-    /// Compare two images (PNG, EXR or PFM): RMSE, PSNR, SSIM and mean FLIP.
-    Compare(CompareArgs),
-    /// Sum the partial images of `fvtool render --part r/N` (every rank once) into the image.
-    Composite(CompositeArgs),
-    /// The LOD-quality benchmark: run time against error for datasets x views x knobs x
-    /// variants, with the error split into its sources (results.csv, sources.csv, report.md,
-    /// PNG charts in DIR).
-    Bench(BenchArgs),
-    /// The paper's figure 8: each rank's work under the static distribution, from the real LOD
-    /// selection and culling over random views, and the speedup it allows.
-    Balance(BalanceArgs),
-    /// Pack a volume and a transfer function into a .fv file of octree bricks.
-    Pack(Box<PackArgs>),
-    /// Describe a .fv file: levels, bricks, bytes.
-    Info(FileArgs),
-    /// Check every checksum and frame of a .fv file (exit status 0 only if all hold).
-    Verify(FileArgs),
-    /// Write a procedural volume of any size as NRRD, slice by slice.
-    Synth(SynthArgs),
-    /// Convert any input volume to a detached float32 NRRD (for other tools), slice by slice.
-    Convert(Box<ConvertArgs>),
-}
+use std::time::Instant;
 
 #[derive(Args)]
 pub struct DemoArgs {
     /// Output PNG.
     #[arg(short, long, default_value = "demo.png")]
-    pub output: PathBuf,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum QuantArg {
-    U8,
-    U16,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum FilterArg {
-    /// The paper's: geometric mean of the children's attenuation.
-    Geometric,
-    /// Emission-weighted arithmetic mean: keeps each block's energy.
-    Energy,
-}
-
-#[derive(Args)]
-pub struct PackArgs {
-    #[command(flatten)]
-    pub input: InputArgs,
-    /// Output .fv file.
-    #[arg(short, long)]
-    pub output: PathBuf,
-    /// Transfer function: a preset or a JSON file (stored in the file).
-    #[arg(long)]
-    pub tf: String,
-    /// Blocks per brick side (a power of two).
-    #[arg(long, default_value_t = 32)]
-    pub brick: u32,
-    /// Quantisation of stored attenuation.
-    #[arg(long, value_enum, default_value = "u8")]
-    pub quant: QuantArg,
-    /// Hierarchy filter for attenuation.
-    #[arg(long, value_enum, default_value = "energy")]
-    pub filter: FilterArg,
-    /// zstd compression level (1 to 22).
-    #[arg(long, default_value_t = 3)]
-    pub zstd_level: i32,
-    /// Stored direction set: the cube-face lattice of this order (1: the paper's 26; 2: 98,
-    /// 3: 218, 4: 386 directions). Denser sets make the stored lookup more accurate off the 26
-    /// directions at the cost of pack time and disk; refined attenuation needs none of them.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
-    pub direction_order: u8,
-    /// Transfer-function samples per axis over each voxel's box: a voxel takes their mean
-    /// extinction and extinction-weighted colour (1: the TF at the voxel's centre only, the
-    /// paper's way; 2, the default, gives surfaces under sharp TFs without voxel steps).
-    #[arg(long, default_value_t = freevoxel::model::classify::DEFAULT_SAMPLES as u8, value_parser = clap::value_parser!(u8).range(1..=4))]
-    pub classify_samples: u8,
-    /// Memory (MiB) the attenuation sweeps plan for; less means more passes over the scratch file.
-    #[arg(long, default_value_t = 512)]
-    pub memory_mb: u64,
-    /// Worker threads (0: all cores).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
-    /// Print a JSON report on stdout.
-    #[arg(long)]
-    pub json: bool,
-}
-
-#[derive(Args)]
-pub struct FileArgs {
-    /// A .fv file.
-    pub file: PathBuf,
-    /// Print one JSON object.
-    #[arg(long)]
-    pub json: bool,
-}
-
-#[derive(Args)]
-pub struct ConvertArgs {
-    #[command(flatten)]
-    pub input: InputArgs,
-    /// Output NRRD header (.nhdr; float32 samples go beside it as .raw).
-    #[arg(short, long)]
-    pub output: PathBuf,
-}
-
-#[derive(Args)]
-pub struct SynthArgs {
-    /// shells, blobs or marschner-lobb.
-    pub kind: String,
-    /// Voxels per side.
-    #[arg(long)]
-    pub size: usize,
-    /// Output NRRD header (.nhdr; the samples go beside it as .raw, float32).
-    #[arg(short, long)]
-    pub output: PathBuf,
-}
-
-#[derive(Args)]
-pub struct CompareArgs {
-    /// Reference image.
-    pub a: PathBuf,
-    /// Test image.
-    pub b: PathBuf,
-    /// Print one JSON object.
-    #[arg(long)]
-    pub json: bool,
-}
-
-#[derive(Args)]
-pub struct CompositeArgs {
-    /// The partial images, one per rank, in any order.
-    #[arg(required = true)]
-    pub parts: Vec<PathBuf>,
-    /// Output image (PNG, EXR or PFM).
-    #[arg(short, long)]
-    pub output: PathBuf,
-    /// Also write linear floats (EXR or PFM).
-    #[arg(long)]
-    pub float_out: Option<PathBuf>,
-    /// Write a 16-bit PNG.
-    #[arg(long)]
-    pub png16: bool,
-}
-
-#[derive(Args)]
-pub struct BenchArgs {
-    /// A small run (the synthetic volume and bonsai; lattice, 22.5 degrees off orthographic,
-    /// perspective and lit; 128^2): a minute or two.
-    #[arg(long)]
-    pub quick: bool,
-    /// Output directory.
-    #[arg(short, long)]
-    pub output: PathBuf,
-    /// Render nothing: draw the charts again from the results.csv and sources.csv an earlier
-    /// run left in the output directory.
-    #[arg(long)]
-    pub replot: bool,
-    /// Where the real volumes are (engine, cranium, mni152, vhf_pelvis; bonsai is built in).
-    #[arg(long, default_value = "../shared/data")]
-    pub data: PathBuf,
-    /// Only these datasets (comma-separated: synthetic, bonsai, engine, cranium, mni152,
-    /// vhf_pelvis).
-    #[arg(long)]
-    pub datasets: Option<String>,
-    /// Image size (default 320, quick 128).
-    #[arg(long)]
-    pub size: Option<usize>,
-    /// Timing runs per point (default 2, quick 1).
-    #[arg(long)]
-    pub runs: Option<usize>,
-    /// Denser stored direction sets to pack and measure, by order (2: 98, 3: 218, 4: 386
-    /// directions; default 2,3,4, quick 2; "none" for none).
-    #[arg(long)]
-    pub direction_orders: Option<String>,
-}
-
-#[derive(Args)]
-pub struct BalanceArgs {
-    /// A packed .fv file.
-    pub input: PathBuf,
-    /// Rank counts, comma-separated.
-    #[arg(long, default_value = "8,16,32,64,96,128")]
-    pub ranks: String,
-    /// Random viewpoints (uniform over the sphere).
-    #[arg(long, default_value_t = 300)]
-    pub views: usize,
-    /// Image size of each view.
-    #[arg(long, default_value_t = 1024)]
-    pub size: usize,
-    /// Perspective views (field of view 30 degrees) instead of orthographic ones.
-    #[arg(long)]
-    pub perspective: bool,
-    /// Zoom of the orbit camera.
-    #[arg(long, default_value_t = 1.0)]
-    pub zoom: f64,
-    /// Level-of-detail knob, as for render.
-    #[arg(long, default_value_t = 1.0)]
-    pub lod_pixels: f64,
-    /// Occlusion threshold, as for render.
-    #[arg(long, default_value_t = 1.0 / 1024.0)]
-    pub occlusion: f64,
-    /// Seed of the viewpoints.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Output directory: balance.csv (a row per view and rank count), balance.png (the chart),
-    /// balance.md (the table).
-    #[arg(short, long)]
     pub output: PathBuf,
 }
 
@@ -281,143 +68,6 @@ pub enum EmissionArg {
     /// transmittance from its centre, marched (`--method oracle` only, a diagnostic; with
     /// exact depths, exact for opaque media through any face).
     Faces,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum DtypeArg {
-    U8,
-    U16,
-    I16,
-    F32,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum EndianArg {
-    Little,
-    Big,
-}
-
-/// Where a volume comes from: a file, raw with its geometry, or a synthetic volume.
-#[derive(Args, Clone)]
-pub struct InputArgs {
-    /// Input: a volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype); for
-    /// render also a packed .fv file.
-    #[arg(required_unless_present = "synthetic")]
-    pub input: Option<PathBuf>,
-    /// A procedural volume instead of a file: KIND:N (shells, blobs, marschner-lobb; N^3 voxels).
-    #[arg(long, conflicts_with = "input")]
-    pub synthetic: Option<String>,
-    /// Raw input: dimensions NXxNYxNZ.
-    #[arg(long)]
-    pub dims: Option<String>,
-    /// Raw input: sample type.
-    #[arg(long, value_enum)]
-    pub dtype: Option<DtypeArg>,
-    /// Raw input: byte order.
-    #[arg(long, value_enum, default_value = "little")]
-    pub endian: EndianArg,
-    /// Voxel spacing SX,SY,SZ (raw input; overrides the header otherwise).
-    #[arg(long)]
-    pub spacing: Option<String>,
-}
-
-/// A validated input.
-pub struct Input {
-    pub label: String,
-    pub path: Option<PathBuf>,
-    pub synthetic: Option<(SynthKind, usize)>,
-    pub raw: Option<RawOptions>,
-    pub spacing_override: Option<[f64; 3]>,
-}
-
-impl Input {
-    pub fn is_fv(&self) -> bool {
-        self.path.as_ref().is_some_and(|p| p.extension().is_some_and(|e| e == "fv"))
-    }
-
-    /// Opens the volume for streaming.
-    pub fn open(&self) -> Result<Box<dyn SlabReader>> {
-        let mut reader: Box<dyn SlabReader> = match (&self.synthetic, &self.path) {
-            (Some((kind, n)), _) => Box::new(Synth::new(*kind, *n)?),
-            (None, Some(p)) => volume::open_volume(p, self.raw.as_ref()).with_context(|| format!("reading {}", p.display()))?,
-            (None, None) => bail!("no input volume"),
-        };
-        if let Some(s) = self.spacing_override {
-            let mut info = reader.info().clone();
-            info.spacing = s;
-            reader = Box::new(Respaced { inner: reader, info });
-        }
-        Ok(reader)
-    }
-}
-
-/// A reader whose spacing the user overrode.
-struct Respaced {
-    inner: Box<dyn SlabReader>,
-    info: VolumeInfo,
-}
-
-impl SlabReader for Respaced {
-    fn info(&self) -> &VolumeInfo {
-        &self.info
-    }
-    fn path(&self) -> &Path {
-        self.inner.path()
-    }
-    fn remaining_slices(&self) -> usize {
-        self.inner.remaining_slices()
-    }
-    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
-        self.inner.read_slices(out)
-    }
-}
-
-pub fn parse_input(a: &InputArgs) -> Result<Input> {
-    let spacing_override = a.spacing.as_deref().map(|s| triple("spacing", s)).transpose()?;
-    if let Some(s) = spacing_override {
-        if s.iter().any(|&v| v <= 0.0) {
-            bail!("--spacing: every spacing must be positive");
-        }
-    }
-    let raw = match (&a.dims, a.dtype) {
-        (Some(d), Some(t)) => Some(RawOptions {
-            dims: parse_dims(d)?,
-            dtype: match t {
-                DtypeArg::U8 => SampleType::U8,
-                DtypeArg::U16 => SampleType::U16,
-                DtypeArg::I16 => SampleType::I16,
-                DtypeArg::F32 => SampleType::F32,
-            },
-            endian: match a.endian {
-                EndianArg::Little => Endian::Little,
-                EndianArg::Big => Endian::Big,
-            },
-            spacing: spacing_override.unwrap_or([1.0; 3]),
-            skip: 0,
-        }),
-        (None, None) => None,
-        _ => bail!("raw input needs both --dims and --dtype"),
-    };
-    let synthetic = match &a.synthetic {
-        Some(s) => {
-            let (k, n) = s.split_once(':').ok_or_else(|| anyhow!("--synthetic {s}: expected KIND:N"))?;
-            let kind = SynthKind::parse(k).ok_or_else(|| anyhow!("--synthetic {s}: unknown kind '{k}' (known: {})", SynthKind::NAMES))?;
-            let n: usize = n.parse().map_err(|_| anyhow!("--synthetic {s}: '{n}' is not a whole number"))?;
-            if n == 0 || n > 10240 {
-                bail!("--synthetic {s}: N must be between 1 and 10240");
-            }
-            Some((kind, n))
-        }
-        None => None,
-    };
-    let label = match (&synthetic, &a.input) {
-        (Some((k, n)), _) => format!("synthetic {k:?} {n}^3"),
-        (None, Some(p)) => p.display().to_string(),
-        (None, None) => bail!("no input volume"),
-    };
-    // Raw input carries its spacing; other inputs take --spacing as an override.
-    let spacing_override = if raw.is_some() { None } else { spacing_override };
-    Ok(Input { label, path: a.input.clone(), synthetic, raw: if synthetic.is_some() { None } else { raw }, spacing_override })
 }
 
 #[derive(Args, Clone)]
@@ -591,7 +241,7 @@ impl From<MethodArg> for Method {
 }
 
 /// The arguments `fvtool demo` renders with.
-pub fn demo_args(output: &Path) -> RenderArgs {
+pub(crate) fn demo_args(output: &Path) -> RenderArgs {
     let mut a = RenderArgs::parse_from_defaults();
     a.output = output.to_path_buf();
     a.tf = "ct8".into();
@@ -613,41 +263,7 @@ impl RenderArgs {
     }
 }
 
-fn triple(flag: &str, s: &str) -> Result<[f64; 3]> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>().map_err(|_| anyhow!("--{flag} {s}: '{t}' is not a number")))
-        .collect::<Result<_>>()?;
-    if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
-        bail!("--{flag} {s}: expected three finite numbers X,Y,Z");
-    }
-    Ok([v[0], v[1], v[2]])
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let parse = |t: &str| t.trim().parse::<usize>().map_err(|_| anyhow!("--size {s}: '{t}' is not a whole number"));
-    let (w, h) = match s.split_once(['x', 'X']) {
-        Some((w, h)) => (parse(w)?, parse(h)?),
-        None => (parse(s)?, parse(s)?),
-    };
-    if w == 0 || h == 0 || w > 65536 || h > 65536 {
-        bail!("--size {s}: width and height must be between 1 and 65536");
-    }
-    Ok((w, h))
-}
-
-fn parse_dims(s: &str) -> Result<[usize; 3]> {
-    let v: Vec<usize> = s
-        .split(['x', 'X'])
-        .map(|t| t.trim().parse::<usize>().map_err(|_| anyhow!("--dims {s}: '{t}' is not a whole number")))
-        .collect::<Result<_>>()?;
-    if v.len() != 3 || v.contains(&0) {
-        bail!("--dims {s}: expected NXxNYxNZ, each at least 1");
-    }
-    Ok([v[0], v[1], v[2]])
-}
-
-pub fn parse_render(a: &RenderArgs) -> Result<RenderCmd> {
+pub(crate) fn parse_render(a: &RenderArgs) -> Result<RenderCmd> {
     let (width, height) = parse_size(&a.size)?;
     let input = parse_input(&a.input)?;
     let tf = TransferFunction::from_arg(&a.tf).with_context(|| format!("--tf {}", a.tf))?;
@@ -752,3 +368,223 @@ pub fn parse_render(a: &RenderArgs) -> Result<RenderCmd> {
     })
 }
 
+/// The volume shipped in the binary for `fvtool demo` (bonsai CT, see data/README.md).
+pub(crate) static DEMO_VOLUME: &[u8] = include_bytes!("../../../data/bonsai.nii.gz");
+
+pub(crate) fn demo(output: PathBuf) -> Result<()> {
+    let mut reader = volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?;
+    let vol = Volume::read_all(&mut reader)?;
+    let mut job = parse_render(&demo_args(&output))?;
+    job.input.label = "bonsai (built in)".into();
+    run_render(&vol, &job)?;
+    eprintln!("wrote {}", output.display());
+    Ok(())
+}
+
+pub(crate) fn render_cmd(a: RenderArgs) -> Result<()> {
+    let job = parse_render(&a)?;
+    if job.input.is_fv() {
+        return render_fv(&job);
+    }
+    if job.orbit.is_some() {
+        bail!("--orbit renders .fv files (fvtool pack the volume first)");
+    }
+    if job.repeat.is_some() {
+        bail!("--repeat renders .fv files (fvtool pack the volume first)");
+    }
+    let mut reader = job.input.open()?;
+    let vol = Volume::read_all(reader.as_mut()).with_context(|| format!("reading {}", job.input.label))?;
+    run_render(&vol, &job)
+}
+
+pub(crate) fn run_render(vol: &Volume, cmd: &RenderCmd) -> Result<()> {
+    let t_all = Instant::now();
+    let job = &cmd.job;
+    let (lo, hi) = vol.range();
+    let tf = cmd.tf.resolve(lo as f64, hi as f64).compile(vol.info.min_spacing())?;
+    let camera = job.camera(&vol.info)?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(job.threads).build()?;
+    let mut stats = serde_json::Map::new();
+    let rgb = pool.install(|| -> Result<Vec<f32>> {
+        let t = Instant::now();
+        let bar = if job.method == Method::Reference { ProgressBar::hidden() } else { progress_bar(26, "attenuation") };
+        let img = job.render_volume(vol, &tf, &|done, _| bar.set_position(done))?;
+        bar.finish_and_clear();
+        stats.insert("seconds_render".into(), t.elapsed().as_secs_f64().into());
+        stats.insert("voxels".into(), vol.info.voxel_count().into());
+        Ok(img)
+    })?;
+    let img = RgbImage { width: camera.width, height: camera.height, data: rgb };
+    write_image(&cmd.output, &img, cmd.png_depth)?;
+    if let Some(f) = &cmd.float_out {
+        write_float(f, &img)?;
+    }
+    stats.insert("seconds".into(), t_all.elapsed().as_secs_f64().into());
+    stats.insert("peak_rss_bytes".into(), peak_rss_bytes().into());
+    stats.insert("rss_anon_bytes".into(), rss_anon_bytes().into());
+    stats.insert("method".into(), job.method.name().into());
+    stats.insert("input".into(), cmd.input.label.clone().into());
+    let json = serde_json::Value::Object(stats);
+    if cmd.stats {
+        eprintln!("{}", serde_json::to_string_pretty(&json)?);
+    }
+    if let Some(p) = &cmd.stats_json {
+        freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// Streams a packed file: level of detail, culling, the brick cache, loaders and workers.
+pub(crate) fn render_fv(job: &RenderCmd) -> Result<()> {
+    // Under mpirun the ranks come from MPI; otherwise --part, or the whole job.
+    let cluster = crate::cluster::Cluster::join()?;
+    let result = render_fv_ranks(job, cluster.as_ref());
+    if let (Err(e), Some(c)) = (&result, &cluster) {
+        // A rank that stops while others wait in a collective call would hang the job (and
+        // MPI_Finalize with it): say why, then end every rank.
+        eprintln!("fvtool: error: {e:#}");
+        c.abort();
+    }
+    result
+}
+
+pub(crate) fn render_fv_ranks(cmd: &RenderCmd, cluster: Option<&crate::cluster::Cluster>) -> Result<()> {
+    use freevoxel::render::stream::CachedFile;
+    let t_all = Instant::now();
+    let path = cmd.input.path.as_ref().context("no input")?;
+    if cmd.job.method != Method::Freevoxel {
+        return Err(freevoxel::JobError::MethodNeedsVolume(cmd.job.method.name()).into());
+    }
+    if cmd.input.raw.is_some() || cmd.input.spacing_override.is_some() {
+        bail!("{}: a .fv file carries its own geometry; drop --dims, --dtype and --spacing", path.display());
+    }
+    let file = std::sync::Arc::new(FvFile::open(path)?);
+    let info = freevoxel::store::format::volume_info(&file.header);
+    let cache = CachedFile::new(file.clone(), cmd.job.cache_bytes);
+    let part = match (cluster, cmd.part) {
+        (Some(_), Some(_)) => bail!("--part and mpirun both share out the bricks: use one"),
+        (Some(c), None) => c.part(),
+        (None, p) => p.unwrap_or(Part::WHOLE),
+    };
+    let job = freevoxel::RenderJob { part, ..cmd.job.clone() };
+    let root = cluster.is_none_or(|c| c.is_root());
+    let frames = cmd.orbit.or(cmd.repeat).unwrap_or(1);
+    let bar = if root { progress_bar(0, "render") } else { ProgressBar::hidden() };
+    let b2 = bar.clone();
+    let progress = freevoxel::render::stream::Progress(std::sync::Arc::new(move |done, total| {
+        b2.set_length(total);
+        b2.set_position(done);
+    }));
+    let opts = job.stream_options(Some(progress));
+    let mut images = Vec::new();
+    let mut frame_seconds = Vec::new();
+    let mut last = None;
+    let mut rank_stats = None;
+    let mut spare_rgb: Vec<f32> = Vec::new();
+    for i in 0..frames {
+        let t = Instant::now();
+        let camera = if cmd.orbit.is_some() { job.turntable_camera(&info, i, frames)? } else { job.camera(&info)? };
+        bar.set_message(if frames > 1 { format!("frame {}/{frames}", i + 1) } else { "render".into() });
+        let rendered = freevoxel::render::stream::render_stream(&cache, &camera, &opts).with_context(|| format!("rendering {}", path.display()));
+        let (mut film, st) = match cluster {
+            Some(c) => {
+                // Every rank reaches this point, so no rank is left waiting on one that failed.
+                let (film, st) = c.settle(rendered)?;
+                rank_stats = c.gather_stats(&st, &cache.stats());
+                match c.reduce(&film) {
+                    Some(f) => (f, st),
+                    None => {
+                        last = Some(st);
+                        continue;
+                    }
+                }
+            }
+            None => rendered?,
+        };
+        if cmd.part.is_some() {
+            let key = job_key(&file, &camera, &opts);
+            Partial { part, job: key, film }.write(&cmd.output)?;
+            frame_seconds.push(t.elapsed().as_secs_f64());
+            last = Some(st);
+            continue;
+        }
+        // Into the last frame's image memory, when that was not kept.
+        let mut data = std::mem::take(&mut spare_rgb);
+        film.to_rgb_clearing_into(&mut data);
+        let img = RgbImage { width: camera.width, height: camera.height, data };
+        cache.keep_film(film.counts, true);
+        frame_seconds.push(t.elapsed().as_secs_f64());
+        if cmd.repeat.is_some() && i + 1 < frames {
+            // Only the last of the repeated frames is written.
+            spare_rgb = img.data;
+        } else if frames == 1 || cmd.repeat.is_some() {
+            write_image(&cmd.output, &img, cmd.png_depth)?;
+            if let Some(f) = &cmd.float_out {
+                write_float(f, &img)?;
+            }
+        } else if is_gif(&cmd.output) {
+            images.push(img);
+        } else {
+            write_image(&numbered(&cmd.output, i, frames), &img, cmd.png_depth)?;
+            spare_rgb = img.data;
+        }
+        last = Some(st);
+    }
+    bar.finish_and_clear();
+    if !root {
+        return Ok(());
+    }
+    if frames > 1 && is_gif(&cmd.output) {
+        write_gif(&cmd.output, &images)?;
+    }
+    let st = last.expect("at least one frame");
+    let cache_stats = cache.stats();
+    let mut warm: Vec<f64> = frame_seconds.iter().skip(1).copied().collect();
+    warm.sort_by(f64::total_cmp);
+    let json = serde_json::json!({
+        "input": cmd.input.label,
+        "frames": frames,
+        "bricks_considered": st.bricks_considered,
+        "bricks_rendered": st.bricks_rendered,
+        "bricks_culled": st.bricks_culled,
+        "bricks_per_level": st.bricks_per_level,
+        "blocks_splatted": st.blocks_splatted,
+        "blocks_occluded": st.blocks_occluded,
+        "planes_requested": st.planes_requested,
+        "cache_hits": cache_stats.hits,
+        "cache_misses": cache_stats.misses,
+        "cache_evictions": cache_stats.evictions,
+        "cache_peak_bytes": cache_stats.peak_bytes,
+        "bytes_read": cache_stats.bytes_read,
+        "bytes_decoded": cache_stats.bytes_decoded,
+        "grid_bricks": st.grid_bricks,
+        "grid_bricks_left_out": st.grid_bricks_left_out,
+        "grid_level": st.grid_level,
+        "seconds_select": st.seconds_select,
+        "seconds_refine_read": st.seconds_refine_read,
+        "seconds_refine_sweep": st.seconds_refine_sweep,
+        "seconds_render": st.seconds_render,
+        "seconds_first_frame": frame_seconds[0],
+        "seconds_warm_frame_median": warm.get(warm.len() / 2).copied(),
+        "seconds": t_all.elapsed().as_secs_f64(),
+        "peak_rss_bytes": peak_rss_bytes(),
+        "rss_anon_bytes": rss_anon_bytes(),
+        "part": part,
+        "ranks": rank_stats,
+    });
+    if cmd.stats {
+        eprintln!("{}", serde_json::to_string_pretty(&json)?);
+    }
+    if let Some(p) = &cmd.stats_json {
+        freevoxel::store::write_atomic(p, serde_json::to_string_pretty(&json)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// A key for everything that shapes a partial image (the file's content, the camera, the
+/// splatting and level-of-detail settings), so that partials of different jobs are not summed.
+pub(crate) fn job_key(file: &FvFile, camera: &Camera, opts: &StreamOptions) -> u64 {
+    let text = format!("{:016x} {camera:?} {:?} {:?} {:?}", file.content_key(), opts.splat, opts.lod, opts.distribution);
+    xxhash_rust::xxh3::xxh3_64(text.as_bytes())
+}
