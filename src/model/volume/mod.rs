@@ -227,3 +227,33 @@ pub fn load_volume(path: &Path, raw: Option<&RawOptions>) -> Result<Volume, Volu
     let mut reader = open_volume(path, raw)?;
     Volume::read_all(reader.as_mut())
 }
+
+/// A reader with another spacing than its file's (the user's `--spacing`): the same samples.
+pub struct Respaced {
+    inner: Box<dyn SlabReader>,
+    info: VolumeInfo,
+}
+
+impl Respaced {
+    /// `inner` with its spacing replaced by `spacing`.
+    pub fn new(inner: Box<dyn SlabReader>, spacing: [f64; 3]) -> Self {
+        let mut info = inner.info().clone();
+        info.spacing = spacing;
+        Respaced { inner, info }
+    }
+}
+
+impl SlabReader for Respaced {
+    fn info(&self) -> &VolumeInfo {
+        &self.info
+    }
+    fn path(&self) -> &Path {
+        self.inner.path()
+    }
+    fn remaining_slices(&self) -> usize {
+        self.inner.remaining_slices()
+    }
+    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
+        self.inner.read_slices(out)
+    }
+}

@@ -13,7 +13,7 @@ use crate::cmd::volume::{ConvertArgs, SynthArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use freevoxel::model::synth::{Synth, SynthKind};
-use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader, VolumeError, VolumeInfo};
+use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader};
 use freevoxel::store::image::{read_image, write_image, PngDepth, RgbImage};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -115,32 +115,9 @@ impl Input {
             (None, None) => bail!("no input volume"),
         };
         if let Some(s) = self.spacing_override {
-            let mut info = reader.info().clone();
-            info.spacing = s;
-            reader = Box::new(Respaced { inner: reader, info });
+            reader = Box::new(volume::Respaced::new(reader, s));
         }
         Ok(reader)
-    }
-}
-
-/// A reader whose spacing the user overrode.
-struct Respaced {
-    inner: Box<dyn SlabReader>,
-    info: VolumeInfo,
-}
-
-impl SlabReader for Respaced {
-    fn info(&self) -> &VolumeInfo {
-        &self.info
-    }
-    fn path(&self) -> &Path {
-        self.inner.path()
-    }
-    fn remaining_slices(&self) -> usize {
-        self.inner.remaining_slices()
-    }
-    fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
-        self.inner.read_slices(out)
     }
 }
 
