@@ -24,6 +24,7 @@ for m in reference blend wboit oracle; do r "method-$m" $B --tf ct8 $S --azimuth
 for d in nearest interpolate; do r "dir-$d" $B --tf ct8 $S --azimuth 30 --elevation 20 --directions $d; done
 for e in chord facing; do r "emission-$e" $B --tf ct8 $S --azimuth 30 --elevation 20 --emission $e; done
 r neghip data/neghip_64x64x64_uint8.raw --dims 64x64x64 --dtype u8 $S --azimuth 10
+r respaced $B --tf ct8 $S --spacing 1,1,2 --azimuth 30
 r stent data/stent.nrrd --tf ramp $S --azimuth 100 --elevation 35 --perspective
 
 p bonsai $B --tf ct8

@@ -1,13 +1,41 @@
 //! The orthographic sweep: parallel rays, crossed slice by slice in batches of slices, in
 //! parallel over bands of rows.
 
-use crate::model::attenuation::refined::axes::SliceAxes;
+use crate::model::attenuation::refined::axes::{SliceAxes, Spans};
 use crate::model::attenuation::refined::fan::{band_ghosts, band_row, shifted_band_ends};
 use crate::model::attenuation::refined::rows::{add_row, add_row_scaled, far_row_shifted, reach_of, shift_weights, Shift};
-use crate::model::attenuation::refined::{near_slices, recycle, scratch, scratch_any, slice_axis, zeroed, BAND, BATCH, GridSpans, TauField};
+use crate::model::attenuation::refined::{near_slices, recycle, scratch, scratch_any, slice_axis, zeroed, Cells, GridSpans, TauField, BAND, BATCH};
 use super::{Grid, Sweep};
 use glam::DVec3;
 use rayon::prelude::*;
+
+/// What both paths of an orthographic sweep share: the grid, the slice axes and step, the
+/// lattice of rays (`rb` by `rc`, from `ub0, uc0`), the near field and the group of steps.
+struct Walk<'a> {
+    sigma: &'a [f32],
+    dims: [usize; 3],
+    cells: Cells,
+    a: usize,
+    ax: SliceAxes,
+    /// World length of one step along the slice axis.
+    l: f64,
+    na: usize,
+    nb: usize,
+    nc: usize,
+    sb: f64,
+    sc: f64,
+    /// Slices in sweep order, from the viewer's side.
+    order: Vec<usize>,
+    ub0: i64,
+    uc0: i64,
+    rb: usize,
+    rc: usize,
+    spans: &'a Spans,
+    near: usize,
+    nears: Vec<Shift>,
+    group: usize,
+    ring: usize,
+}
 
 /// [`Sweep::run`] toward a direction. Rays are updated a band of rows at a time through a group
 /// of steps (a band stays in cache). Slices along y or z are read where they are, and a cell is
@@ -34,9 +62,7 @@ pub(super) fn sweep_parallel(sweep: Sweep<'_>, toward: DVec3, spans: &GridSpans)
     let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
     let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
     let spans = spans.along(&ax, sigma);
-    let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
     let near = near_slices(sb.abs().max(sc.abs()));
-    let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
     // The ray depths, updated in place as the sweep goes; for the slices `near` steps ahead,
     // the far field their cells take from the rays as they are before step t - near, computed
     // at that step (so no copy of the rays is kept); two batches of extinction planes (the
@@ -47,101 +73,123 @@ pub(super) fn sweep_parallel(sweep: Sweep<'_>, toward: DVec3, spans: &GridSpans)
     let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near).clamp(1, BATCH);
     let ring = group + near;
     let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * sb, j as f64 * sc)).collect();
-    let in_place = a != 0;
-    let mut pending: Vec<Vec<f32>> = (0..if in_place { 0 } else { ring }).map(|_| scratch_any(nb * nc)).collect();
-    let plane_len = if in_place { 0 } else { nc * BATCH * nb };
-    let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
-    if in_place {
-        // Slices whose rows are contiguous in `sigma` (a is not x) are read where they are (a
-        // step reads only columns within one of a row's material, as from a gathered copy),
-        // each sample scaled by the step length as it is read, and a cell is finished in the
-        // step that gives its far field, by the band of rays that owns its row, straight into
-        // the grid (as in the sweep toward a point); the first `near` slices have no far field.
-        let plane_row = |u: usize, y: usize| -> &[f32] {
-            let ia = order[u];
-            let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
-            &sigma[at..][..nb]
-        };
-        // `dst += (wl, wr)` taps of row `y` of slice `u` at column shift `ox`, over the part of
-        // `lo..hi` that reaches its material.
-        let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, u: usize, y: i64, (ox, wl, wr): (i64, f32, f32)| {
-            if y >= 0 && y < nc as i64 {
-                let (l2, h2) = reach_of(span_of(order[u], y as usize), ox, lo, hi);
-                if l2 < h2 {
-                    add_row_scaled::<true>(dst, l2, h2, plane_row(u, y as usize), ox, wl, wr, l as f32);
-                }
+    let walk = Walk { sigma, dims, cells, a, ax, l, na, nb, nc, sb, sc, order, ub0, uc0, rb, rc, spans, near, nears, group, ring };
+    if a != 0 {
+        in_place(&walk, &mut out, &mut rays);
+        recycle([rays]);
+    } else {
+        let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
+        let plane_len = nc * BATCH * nb;
+        let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
+        gathered(&walk, &mut out, &mut rays, &mut pending, &mut planes);
+        let [p0, p1] = planes;
+        recycle(pending.into_iter().chain([rays, p0, p1]));
+    }
+    TauField { dims, data: out }
+}
+
+/// Slices whose rows are contiguous in `sigma` (a is not x) are read where they are (a step
+/// reads only columns within one of a row's material, as from a gathered copy), each sample
+/// scaled by the step length as it is read, and a cell is finished in the step that gives its
+/// far field, by the band of rays that owns its row, straight into the grid (as in the sweep
+/// toward a point); the first `near` slices have no far field.
+fn in_place(w: &Walk, out: &mut [f32], rays: &mut [f32]) {
+    let Walk { sigma, dims, cells, a, ref ax, l, na, nb, nc, sb, sc, ref order, ub0, uc0, rb, rc, spans, near, ref nears, group, .. } = *w;
+    let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
+    let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
+    let plane_row = |u: usize, y: usize| -> &[f32] {
+        let ia = order[u];
+        let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
+        &sigma[at..][..nb]
+    };
+    // `dst += (wl, wr)` taps of row `y` of slice `u` at column shift `ox`, over the part of
+    // `lo..hi` that reaches its material.
+    let add_plane_row = |dst: &mut [f32], lo: usize, hi: usize, u: usize, y: i64, (ox, wl, wr): (i64, f32, f32)| {
+        if y >= 0 && y < nc as i64 {
+            let (l2, h2) = reach_of(span_of(order[u], y as usize), ox, lo, hi);
+            if l2 < h2 {
+                add_row_scaled::<true>(dst, l2, h2, plane_row(u, y as usize), ox, wl, wr, l as f32);
             }
-        };
-        let near_field = |row: &mut [f32], lo: usize, hi: usize, u: usize, ic: usize| {
-            for (j, &(ox, oy, w)) in nears.iter().enumerate().take(u.min(near)) {
-                for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
-                    add_plane_row(row, lo, hi, u - j - 1, ic as i64 + oy + dy, (ox, wl, wr));
-                }
+        }
+    };
+    let near_field = |row: &mut [f32], lo: usize, hi: usize, u: usize, ic: usize| {
+        for (j, &(ox, oy, w)) in nears.iter().enumerate().take(u.min(near)) {
+            for (dy, wl, wr) in [(0, w[0], w[1]), (1, w[2], w[3])] {
+                add_plane_row(row, lo, hi, u - j - 1, ic as i64 + oy + dy, (ox, wl, wr));
             }
-        };
-        for u in 0..near.min(na) {
-            ax.slice_rows(&mut out, &[order[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
-                let (lo, hi) = wanted(order[u], ic);
-                if lo < hi {
-                    row[lo..hi].fill(0.0);
+        }
+    };
+    for u in 0..near.min(na) {
+        ax.slice_rows(out, &[order[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
+            let (lo, hi) = wanted(order[u], ic);
+            if lo < hi {
+                row[lo..hi].fill(0.0);
+                near_field(row, lo, hi, u, ic);
+            }
+        });
+    }
+    let steps_needed = na.saturating_sub(near);
+    for g0 in (0..steps_needed).step_by(group) {
+        let ts = g0..steps_needed.min(g0 + group);
+        let fars: Vec<Shift> = ts.clone().map(|t| shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)).collect();
+        let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
+        let bands = rc.div_ceil(BAND);
+        let us: Vec<usize> = ts.clone().map(|t| order[t + near]).collect();
+        let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(ts.len())).collect();
+        for (&(_, oy, _), rows) in fars.iter().zip(ax.slice_rows(out, &us)) {
+            let mut rows = rows.into_iter();
+            let mut from = 0;
+            for (p, to) in per_band.iter_mut().zip(shifted_band_ends(oy, bands, nc)) {
+                p.push((from, rows.by_ref().take(to - from).collect()));
+                from = to;
+            }
+        }
+        let ghosts = band_ghosts(&rays, rb, rc);
+        rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
+            let r0 = m * BAND;
+            for (s, (ic0, rows)) in pieces.iter_mut().enumerate() {
+                let (t, (ox, oy, w)) = (ts.start + s, fars[s]);
+                let u = t + near;
+                let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                for (i, row) in rows.iter_mut().enumerate() {
+                    let ic = *ic0 + i;
+                    let (lo, hi) = wanted(order[u], ic);
+                    if lo >= hi {
+                        continue;
+                    }
+                    let ray_row = |dy: i64| Some(ic as i64 + oy + dy).filter(|&y| y >= 0 && y < rc as i64).map(|y| row_at(y as usize));
+                    far_row_shifted(row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
                     near_field(row, lo, hi, u, ic);
                 }
-            });
-        }
-        let steps_needed = na.saturating_sub(near);
-        for g0 in (0..steps_needed).step_by(group) {
-            let ts = g0..steps_needed.min(g0 + group);
-            let fars: Vec<Shift> = ts.clone().map(|t| shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)).collect();
-            let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
-            let bands = rc.div_ceil(BAND);
-            let us: Vec<usize> = ts.clone().map(|t| order[t + near]).collect();
-            let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(ts.len())).collect();
-            for (&(_, oy, _), rows) in fars.iter().zip(ax.slice_rows(&mut out, &us)) {
-                let mut rows = rows.into_iter();
-                let mut from = 0;
-                for (p, to) in per_band.iter_mut().zip(shifted_band_ends(oy, bands, nc)) {
-                    p.push((from, rows.by_ref().take(to - from).collect()));
-                    from = to;
+                // The rays need slice t only for the far fields of later slices.
+                if u + 1 < na {
+                    let (gx, gy, gw) = gathers[s];
+                    let gather = |row: &mut [f32], j: usize| {
+                        for (dy, wl, wr) in [(0, gw[0], gw[1]), (1, gw[2], gw[3])] {
+                            add_plane_row(row, 0, rb, t, j as i64 + gy + dy, (gx, wl, wr));
+                        }
+                    };
+                    for (j, row) in band.chunks_mut(rb).enumerate() {
+                        gather(row, r0 + j);
+                    }
+                    if let Some(g) = &mut ghost {
+                        gather(g, r0 + BAND);
+                    }
                 }
             }
-            let ghosts = band_ghosts(&rays, rb, rc);
-            rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
-                let r0 = m * BAND;
-                for (s, (ic0, rows)) in pieces.iter_mut().enumerate() {
-                    let (t, (ox, oy, w)) = (ts.start + s, fars[s]);
-                    let u = t + near;
-                    let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
-                    for (i, row) in rows.iter_mut().enumerate() {
-                        let ic = *ic0 + i;
-                        let (lo, hi) = wanted(order[u], ic);
-                        if lo >= hi {
-                            continue;
-                        }
-                        let ray_row = |dy: i64| Some(ic as i64 + oy + dy).filter(|&y| y >= 0 && y < rc as i64).map(|y| row_at(y as usize));
-                        far_row_shifted(row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
-                        near_field(row, lo, hi, u, ic);
-                    }
-                    // The rays need slice t only for the far fields of later slices.
-                    if u + 1 < na {
-                        let (gx, gy, gw) = gathers[s];
-                        let gather = |row: &mut [f32], j: usize| {
-                            for (dy, wl, wr) in [(0, gw[0], gw[1]), (1, gw[2], gw[3])] {
-                                add_plane_row(row, 0, rb, t, j as i64 + gy + dy, (gx, wl, wr));
-                            }
-                        };
-                        for (j, row) in band.chunks_mut(rb).enumerate() {
-                            gather(row, r0 + j);
-                        }
-                        if let Some(g) = &mut ghost {
-                            gather(g, r0 + BAND);
-                        }
-                    }
-                }
-            });
-        }
+        });
     }
+}
+
+/// Slices along x, gathered in batches of `BATCH` (a sweep along x would otherwise touch a
+/// cache line per cell and slice), their far fields kept in the ring of `pending` slots until
+/// their step.
+fn gathered(w: &Walk, out: &mut [f32], rays: &mut [f32], pending: &mut [Vec<f32>], planes: &mut [Vec<f32>; 2]) {
+    let Walk { sigma, cells, ref ax, l, na, nb, nc, sb, sc, ref order, ub0, uc0, rb, rc, spans, near, ref nears, group, ring, .. } = *w;
+    let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
+    let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
     let batches: Vec<&[usize]> = order.chunks(BATCH).collect();
-    for (bi, ias) in batches.iter().enumerate().filter(|_| !in_place) {
+    for (bi, ias) in batches.iter().enumerate() {
         let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
         // Only the columns a sweep step reads: a row's material and one cell either side
         // (`reach_of`); the rest of the buffer is stale and never read.
@@ -232,7 +280,7 @@ pub(super) fn sweep_parallel(sweep: Sweep<'_>, toward: DVec3, spans: &GridSpans)
             // field from the planes of the steps in between, the cells asked for of each row
             // (zeros included: see `clean`) straight into the grid.
             let pending: &[Vec<f32>] = &pending;
-            ax.out_rows(&mut out, &order[ts.clone()]).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
+            ax.out_rows(out, &order[ts.clone()]).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
                 for (k, t) in ts.clone().enumerate() {
                     let ia = order[t];
                     let (lo, hi) = wanted(ia, ic);
@@ -261,7 +309,4 @@ pub(super) fn sweep_parallel(sweep: Sweep<'_>, toward: DVec3, spans: &GridSpans)
             });
         }
     }
-    let [p0, p1] = planes;
-    recycle(pending.into_iter().chain([rays, p0, p1]));
-    TauField { dims, data: out }
 }
