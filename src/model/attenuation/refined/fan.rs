@@ -3,7 +3,7 @@
 
 use crate::model::attenuation::refined::axes::{SliceAxes, Spans};
 use crate::model::attenuation::refined::rows::far_row_fan;
-use crate::model::attenuation::refined::{near_slices, recycle, scratch, scratch_any, zeroed, BAND, BATCH, GridSpans, TauField};
+use crate::model::attenuation::refined::{near_slices, recycle, scratch, scratch_any, zeroed, Cells, GridSpans, TauField, BAND, BATCH};
 use super::{Grid, Sweep};
 use glam::DVec3;
 use rayon::prelude::*;
@@ -229,6 +229,438 @@ pub(crate) fn tap_range(taps: &[PadTap], from: usize, l: u32, h: u32) -> (usize,
     (a, b)
 }
 
+/// What a step needs besides the planes: its near field's taps per slice in front
+/// (column taps, row taps), the fan's taps for the far field of slice t + near_max,
+/// the cells' squared step lengths along b, and the rays that cross the slice with
+/// their column taps.
+struct FanStep {
+    t: usize,
+    ia: usize,
+    // The slice whose cells the step finishes (t, or t + near_max when its cells
+    // are finished as soon as their far field is known), with its near field's
+    // taps and step lengths (none past the last slice).
+    u: usize,
+    nears: Vec<(ColumnTaps, Vec<PadTap>)>,
+    far: Option<(Vec<PadTap>, Vec<PadTap>)>,
+    step_b: Vec<f32>,
+    // The squared step lengths along b of the slice whose far field the step gives
+    // (t + near_max), when that is not u.
+    far_step_b: Option<Vec<f32>>,
+    jb: std::ops::Range<usize>,
+    jc: std::ops::Range<usize>,
+    ray_taps: Vec<PadTap>,
+    inv: f64,
+}
+
+/// One of the six pyramids of directions from the eye (slice axis `a`, the side `positive`):
+/// the slices it meets from the eye outward, the fan of rays through the eye (`rb` by `rc`, from
+/// `ub, uc`, one per cell of the farthest slice), the near field's depth and the group of steps.
+struct Pyramid<'a> {
+    sigma: &'a [f32],
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    cells: Cells,
+    e: [f64; 3],
+    a: usize,
+    b: usize,
+    c: usize,
+    nb: usize,
+    nc: usize,
+    positive: bool,
+    ax: SliceAxes,
+    /// Slices away from the eye with their distance from it along a, nearest first.
+    slices: Vec<(usize, f64)>,
+    /// The farthest slice's distance.
+    far: f64,
+    spans: &'a Spans,
+    ub: f64,
+    rb: usize,
+    uc: f64,
+    rc: usize,
+    /// Each ray's squared step length per slice, along b (per column of the lattice) and the
+    /// rest (per row).
+    ray_sb2: Vec<f32>,
+    ray_sc2: Vec<f32>,
+    near_max: usize,
+    group: usize,
+    ring: usize,
+    eye_in_span: bool,
+    ia_of: Vec<usize>,
+}
+
+impl<'a> Pyramid<'a> {
+    /// The pyramid along `a` on side `positive`, if it meets any slice; `spans`, the grid's
+    /// spans along `a`, are taken from `grid_spans` the first time a pyramid needs them.
+    fn new(grid: Grid<'a>, cells: Cells, e: [f64; 3], (a, positive): (usize, bool), spans: &mut Option<&'a Spans>, grid_spans: &'a GridSpans, ring_bytes: usize) -> Option<Pyramid<'a>> {
+        let Grid { sigma, dims, spacing } = grid;
+        let ax = SliceAxes::new(a, dims);
+        let (b, c) = (ax.b, ax.c);
+        let (na, nb, nc) = (dims[a], dims[b], dims[c]);
+        // Slices away from the eye, with their distance from it along a, that the pyramid
+        // meets: its cross-section at distance delta, |offset| <= delta on b and c, must
+        // touch the slice (cells reach half a cell beyond their centres).
+        let meets = |delta: f64, n: usize, ec: f64| ec - delta <= n as f64 + 0.5 && ec + delta >= -0.5;
+        let mut slices: Vec<(usize, f64)> = (0..na)
+            .map(|ia| (ia, if positive { ia as f64 + 0.5 - e[a] } else { e[a] - ia as f64 - 0.5 }))
+            .filter(|&(_, delta)| delta > 0.0 && meets(delta, nb, e[b]) && meets(delta, nc, e[c]))
+            .collect();
+        slices.sort_by(|x, y| x.1.total_cmp(&y.1));
+        let &(_, far) = slices.last()?;
+        let spans = *spans.get_or_insert_with(|| grid_spans.along(&ax, sigma));
+        // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
+        // delta it crosses the plane at e + (u - e) * delta / far. Its extent covers every
+        // cell of the pyramid (|offset| <= delta on both axes, so |u - e| <= far).
+        let extent = |n: usize, ec: f64| {
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for &(_, delta) in &slices {
+                let k = far / delta;
+                lo = lo.min(ec + ((ec - delta).max(-0.5) - ec) * k);
+                hi = hi.max(ec + ((ec + delta).min(n as f64 + 0.5) - ec) * k);
+            }
+            let lo = lo.max(ec - far).floor() - 1.0;
+            let hi = hi.min(ec + far).ceil() + 1.0;
+            (lo, ((hi - lo).max(0.0) as usize) + 1)
+        };
+        let ((ub, rb), (uc, rc)) = (extent(nb, e[b]), extent(nc, e[c]));
+        // Each ray's squared step length per slice, along b (per column of the lattice)
+        // and the rest (per row).
+        let ray_sb2: Vec<f32> = (0..rb).map(|j| ((ub + j as f64 + 0.5 - e[b]) / far * spacing[b]).powi(2) as f32).collect();
+        let ray_sc2: Vec<f32> = (0..rc).map(|k| (((uc + k as f64 + 0.5 - e[c]) / far * spacing[c]).powi(2) + spacing[a].powi(2)) as f32).collect();
+        // Near-field depth from the drift of the ray toward the volume's centre (the
+        // pyramid's rays drift more toward its edges, and need fewer slices there).
+        let centre = dims.map(|n| n as f64 / 2.0);
+        let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
+        let near_max = near_slices(drift);
+        // Steps are taken `group` at a time (fewer when a slot is large), and the far fields
+        // wait in a ring of slots, each written at step t - near_max and read at step t.
+        let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
+        let ring = group + near_max;
+        // Each slice stands for the slab of one cell around it; the first one also for the
+        // stretch between the eye and its slab when the eye is inside the volume's span
+        // along a (the extinction there taken as this slice's, weighted in a gathered
+        // copy). Otherwise, when the slices' rows are contiguous in `sigma` (a is not x),
+        // they are read where they are: a tap reads only columns within one of a row's
+        // material, where a gathered copy holds the same values.
+        let eye_in_span = e[a] > 0.0 && e[a] < na as f64;
+        let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
+        Some(Pyramid { sigma, dims, spacing, cells, e, a, b, c, nb, nc, positive, ax, slices, far, spans, ub, rb, uc, rc, ray_sb2, ray_sc2, near_max, group, ring, eye_in_span, ia_of })
+    }
+
+    /// Whether the slices are read where they are (see `new`).
+    fn in_place(&self) -> bool {
+        self.a != 0 && !self.eye_in_span
+    }
+
+    /// The cells of row `ic` of step `t`'s slice in this pyramid and asked for: |db| <=
+    /// delta (an interval), the pyramid's own among ties, none if |dc| > delta.
+    fn pyramid_row(&self, t: usize, ic: usize) -> Option<(usize, usize)> {
+        let &Pyramid { cells, e, a, b, c, positive, ref slices, spans, .. } = self;
+        let (ia, delta) = slices[t];
+        let dc = ic as f64 + 0.5 - e[c];
+        if dc.abs() > delta {
+            return None;
+        }
+        let (lo, hi) = spans.wanted(cells, ia, ic);
+        let mine = |ib: usize| {
+            let mut d = [0.0; 3];
+            d[a] = if positive { delta } else { -delta };
+            d[b] = ib as f64 + 0.5 - e[b];
+            d[c] = dc;
+            d[b].abs() <= delta && pyramid_of(d) == Some((a, positive))
+        };
+        // The cells with |db| <= delta, from their closed form (within a cell of it
+        // when rounded), then walked to the exact ends of the pyramid's own.
+        let (lo0, hi0) = (lo, hi);
+        let walked = || -> Option<(usize, usize)> {
+            if lo0 >= hi0 {
+                return None;
+            }
+            let at = |x: f64| (x.max(lo0 as f64) as usize).min(hi0);
+            let mut lo = at((e[b] - delta - 0.5).ceil() - 2.0);
+            while lo > lo0 && mine(lo - 1) {
+                lo -= 1;
+            }
+            while lo < hi0 && !mine(lo) {
+                lo += 1;
+            }
+            if lo == hi0 {
+                return None;
+            }
+            let mut hi = at((e[b] + delta - 0.5).floor() + 3.0).max(lo + 1);
+            while hi > lo + 1 && !mine(hi - 1) {
+                hi -= 1;
+            }
+            while hi < hi0 && mine(hi) {
+                hi += 1;
+            }
+            Some((lo, hi))
+        };
+        let row = walked();
+        if cfg!(test) {
+            // The twin: a walk over the whole row.
+            let twin = (lo0..hi0).find(|&ib| mine(ib)).map(|l| (l, (l..hi0).rev().find(|&ib| mine(ib)).unwrap() + 1));
+            assert_eq!(row, twin, "pyramid row {ic} of step {t}");
+        }
+        row
+    }
+
+    /// The squared step lengths along b of slice u's cells.
+    fn step_b_of(&self, u: usize) -> Vec<f32> {
+        let &Pyramid { spacing, e, b, nb, ref slices, .. } = self;
+        let delta = slices[u].1;
+        (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect()
+    }
+
+    /// The near field's taps of slice u's cells and their squared step lengths along b.
+    fn cells_of(&self, u: usize) -> (Vec<(ColumnTaps, Vec<PadTap>)>, Vec<f32>) {
+        let &Pyramid { e, b, c, nb, nc, ref slices, near_max, .. } = self;
+        if u >= slices.len() {
+            return (Vec::new(), Vec::new());
+        }
+        let delta = slices[u].1;
+        // A cell's crossing of another plane moves along b with ib only and along c
+        // with ic only, so the taps are per column and per row.
+        let ratio = |j: usize| slices[u - j].1 / delta;
+        let nears = (1..=u.min(near_max))
+            .map(|j| {
+                let r = ratio(j);
+                let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * r, nb)).collect(), nb);
+                let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * r, nc)).collect();
+                (tb, tc)
+            })
+            .collect();
+        (nears, self.step_b_of(u))
+    }
+
+    /// The rest of a cell's step length, squared: along c and a.
+    fn dc2_of(&self, u: usize, ic: usize) -> f32 {
+        let &Pyramid { spacing, e, a, c, ref slices, .. } = self;
+        let dc = ic as f64 + 0.5 - e[c];
+        ((dc / slices[u].1 * spacing[c]).powi(2) + spacing[a].powi(2)) as f32
+    }
+
+    fn step_of(&self, t: usize, u: usize) -> FanStep {
+        let &Pyramid { e, b, c, nb, nc, ref slices, far, ub, rb, uc, rc, near_max, .. } = self;
+        let (ia, delta) = slices[t];
+        let k = far / delta;
+        let (nears, step_b) = self.cells_of(u);
+        let tn = t + near_max;
+        let far = (tn < slices.len()).then(|| {
+            let kn = far / slices[tn].1;
+            let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
+            let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
+            (tb, tc)
+        });
+        let inv = 1.0 / k;
+        let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
+            // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
+            // lie in [-0.5, n + 0.5].
+            let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
+            let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
+            lo.min(hi)..hi
+        };
+        let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
+        let ray_taps = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
+        let far_step_b = (tn < slices.len() && tn != u).then(|| self.step_b_of(tn));
+        FanStep { t, ia, u, nears, far, step_b, far_step_b, jb, jc, ray_taps, inv }
+    }
+
+    /// Slices whose rows are contiguous in `sigma` (a is not x), read where they are, a cell
+    /// finished in the step that gives its far field (see the comments within).
+    fn in_place_sweep(&self, out: &mut [f32], rays: &mut [f32]) {
+        let &Pyramid { ref ray_sc2, ref ray_sb2, sigma, dims, e, a, c, nb, nc, ref ax, ref slices, spans, rb, uc, rc, near_max, group, ref ia_of, .. } = self;
+        let ray_steps = (&ray_sb2[..], &ray_sc2[..]);
+        // Slices whose rows are contiguous in `sigma` (a is not x), read where they are
+        // (a tap reads only columns within one of a row's material, where a gathered
+        // copy would hold the same values), and a cell is finished in the step that
+        // gives its far field: its near field needs only the planes in front. So the
+        // steps run a group at a time, each band of rays through the group's steps, at
+        // each finishing the cells of slice t + near_max whose first far tap row is the
+        // band's (straight into the grid), then gathering slice t; the first near_max
+        // slices have no far field.
+        let plane_at = |u: usize, y: usize| -> Option<(&[f32], u32, u32)> {
+            let ia = ia_of[u];
+            let (l, h) = spans.of(ia, y);
+            let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
+            (l < h).then(|| (&sigma[at..][..nb], l, h))
+        };
+        for u in 0..near_max.min(slices.len()) {
+            let (nears, step_b) = self.cells_of(u);
+            ax.slice_rows(out, &[ia_of[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
+                if let Some((lo, hi)) = self.pyramid_row(u, ic) {
+                    row[lo..hi].fill(0.0);
+                    fan_near_and_scale(row, lo, hi, ic, &nears, &step_b, self.dc2_of(u, ic), |j, y| plane_at(u - j - 1, y));
+                }
+            });
+        }
+        let steps_needed = slices.len().saturating_sub(near_max);
+        // A group's steps (their taps: a tenth of the work, in small tasks) are built
+        // while the group before runs, filling the gaps its uneven bands leave.
+        let build = |g0: usize| -> Vec<FanStep> { (g0..steps_needed.min(g0 + group)).into_par_iter().map(|t| self.step_of(t, t + near_max)).collect() };
+        let mut next = build(0);
+        for g0 in (0..steps_needed).step_by(group) {
+            let steps = std::mem::take(&mut next);
+            let (built, ()) = rayon::join(|| build(g0 + group), || {
+                let us: Vec<usize> = steps.iter().map(|st| ia_of[st.u]).collect();
+                let bands = rc.div_ceil(BAND);
+                let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
+                for (st, rows) in steps.iter().zip(ax.slice_rows(out, &us)) {
+                    let (_, tc) = st.far.as_ref().expect("a finishing step has a far field");
+                    let mut rows = rows.into_iter();
+                    let mut from = 0;
+                    for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
+                        p.push((from, rows.by_ref().take(to - from).collect()));
+                        from = to;
+                    }
+                }
+                let ghosts = band_ghosts(&rays, rb, rc);
+                rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
+                    let r0 = m * BAND;
+                    for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
+                        let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
+                        let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                        for (i, row) in rows.iter_mut().enumerate() {
+                            let ic = *ic0 + i;
+                            if let Some((lo, hi)) = self.pyramid_row(st.u, ic) {
+                                let (t, dc2) = (tc[ic], self.dc2_of(st.u, ic));
+                                far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2, ray_steps, scratch);
+                                fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2, |j, y| plane_at(st.u - j - 1, y));
+                            }
+                        }
+                        // The rays need slice t only for the far fields of later slices.
+                        if st.u + 1 < slices.len() {
+                            let gather = |row: &mut [f32], j: usize| {
+                                if st.jc.contains(&j) {
+                                    let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
+                                    fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
+                                }
+                            };
+                            for (j, row) in band.chunks_mut(rb).enumerate() {
+                                gather(row, r0 + j);
+                            }
+                            if let Some(g) = &mut ghost {
+                                gather(g, r0 + BAND);
+                            }
+                        }
+                    }
+                });
+            });
+            next = built;
+        }
+    }
+
+    /// Slices gathered in batches (along x, or with the eye within the slice axis's span), their
+    /// far fields kept in the ring of `pending` slots until their step.
+    fn gathered(&self, out: &mut [f32], rays: &mut [f32], pending: &mut [Vec<f32>], planes: &mut [Vec<f32>; 2]) {
+        let &Pyramid { ref ray_sc2, ref ray_sb2, sigma, e, c, nb, nc, ref ax, ref slices, spans, rb, uc, rc, near_max, group, ring, eye_in_span, ref ia_of, .. } = self;
+        let ray_steps = (&ray_sb2[..], &ray_sc2[..]);
+        for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
+            let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
+            let t0 = bi * BATCH;
+            // Only the columns of each row that taps can read: its material and one column
+            // either side (a tap's two samples straddle the span's ends; rows without
+            // material are never read).
+            ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
+                let (l, h) = spans.of(ia, ic);
+                if l < h {
+                    ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
+                } else {
+                    (0, 0)
+                }
+            });
+            if eye_in_span && t0 == 0 {
+                let weight = (slices[0].1 + 0.5) as f32;
+                for ic in 0..nc {
+                    cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
+                }
+            }
+            let cur: &[f32] = cur;
+            // Row `y` of slice t's plane with its material, if it has some.
+            let plane_at = |t: usize, y: usize| -> Option<(&[f32], u32, u32)> {
+                let (l, h) = spans.of(ia_of[t], y);
+                let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
+                (l < h).then(|| (&buf[(y * BATCH + k) * nb..][..nb], l, h))
+            };
+            let gather_ray = |row: &mut [f32], j: usize, st: &FanStep| {
+                if st.jc.contains(&j) {
+                    let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
+                    fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
+                }
+            };
+            for g0 in (0..ias.len()).step_by(group) {
+                let steps: Vec<FanStep> = (t0 + g0..t0 + ias.len().min(g0 + group)).into_par_iter().map(|t| self.step_of(t, t)).collect();
+                // The rays, a band of rows at a time through all the group's steps: at
+                // each, first the far field of slice t + near_max from the rays as they
+                // are (the rows whose first tap row is the band's; the second may be the
+                // row after the band, which the band carries along as its own copy), then
+                // every ray gathers slice t where it crosses it.
+                let bands = rc.div_ceil(BAND);
+                let mut slots: Vec<Option<&mut Vec<f32>>> = pending.iter_mut().map(Some).collect();
+                let mut per_band: Vec<Vec<Option<(usize, &mut [f32])>>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
+                for st in &steps {
+                    let Some((_, tc)) = &st.far else {
+                        per_band.iter_mut().for_each(|p| p.push(None));
+                        continue;
+                    };
+                    let slot = slots[(st.t + near_max) % ring].take().expect("a group's far fields go to distinct slots");
+                    let mut rest: &mut [f32] = &mut slot[..nb * nc];
+                    let mut from = 0;
+                    for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
+                        let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
+                        rest = r;
+                        p.push(Some((from, piece)));
+                        from = to;
+                    }
+                }
+                let ghosts = band_ghosts(&rays, rb, rc);
+                rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
+                    let r0 = m * BAND;
+                    for (st, piece) in steps.iter().zip(pieces.iter_mut()) {
+                        if let (Some((tb, tc)), Some((ic0, piece))) = (&st.far, piece) {
+                            let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
+                            let tn = st.t + near_max;
+                            let step_b = st.far_step_b.as_deref().expect("a step with a far field has its slice's step lengths");
+                            for (i, far_row) in piece.chunks_mut(nb).enumerate() {
+                                let ic = *ic0 + i;
+                                if let Some((lo, hi)) = self.pyramid_row(tn, ic) {
+                                    let t = tc[ic];
+                                    far_row_fan(far_row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, step_b, self.dc2_of(tn, ic), ray_steps, scratch);
+                                }
+                            }
+                        }
+                        for (j, row) in band.chunks_mut(rb).enumerate() {
+                            gather_ray(row, r0 + j, st);
+                        }
+                        if let Some(g) = &mut ghost {
+                            gather_ray(g, r0 + BAND, st);
+                        }
+                    }
+                });
+                // The cells of each row through the group's slices: far field from its
+                // slot, near field from the planes in front, times the step length; the
+                // pyramid's cells of the row, zeros included (see `clean`), go straight
+                // into the grid.
+                let pending: &[Vec<f32>] = &pending;
+                let group_ias: Vec<usize> = steps.iter().map(|st| st.ia).collect();
+                ax.out_rows(out, &group_ias).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
+                    for (k, st) in steps.iter().enumerate() {
+                        let t = st.t;
+                        // Each row is written and read only over its pyramid's cells.
+                        let Some((lo, hi)) = self.pyramid_row(t, ic) else { continue };
+                        if t >= near_max {
+                            row[lo..hi].copy_from_slice(&pending[t % ring][ic * nb + lo..ic * nb + hi]);
+                        } else {
+                            row[lo..hi].fill(0.0);
+                        }
+                        fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, self.dc2_of(t, ic), |j, y| plane_at(t - j - 1, y));
+                        target.put(&ax, k, st.ia, lo, hi, row);
+                    }
+                });
+            }
+        }
+    }
+}
+
 /// [`Sweep::run`] toward a point. Slices are read and written as toward a direction (in place,
 /// cells finished with their far field along y and z, unless the eye lies within the volume's
 /// span along the slice axis; gathered in batches otherwise, far-field slots kept only there),
@@ -241,384 +673,24 @@ pub(super) fn sweep_fan(sweep: Sweep<'_>, eye: DVec3, grid_spans: &GridSpans) ->
         return TauField { dims, data: out };
     }
     for a in 0..3 {
-        let ax = SliceAxes::new(a, dims);
-        let (b, c) = (ax.b, ax.c);
-        let (na, nb, nc) = (dims[a], dims[b], dims[c]);
         let mut spans: Option<&Spans> = None;
         for positive in [true, false] {
-            // Slices away from the eye, with their distance from it along a, that the pyramid
-            // meets: its cross-section at distance delta, |offset| <= delta on b and c, must
-            // touch the slice (cells reach half a cell beyond their centres).
-            let meets = |delta: f64, n: usize, ec: f64| ec - delta <= n as f64 + 0.5 && ec + delta >= -0.5;
-            let mut slices: Vec<(usize, f64)> = (0..na)
-                .map(|ia| (ia, if positive { ia as f64 + 0.5 - e[a] } else { e[a] - ia as f64 - 0.5 }))
-                .filter(|&(_, delta)| delta > 0.0 && meets(delta, nb, e[b]) && meets(delta, nc, e[c]))
-                .collect();
-            slices.sort_by(|x, y| x.1.total_cmp(&y.1));
-            let Some(&(_, far)) = slices.last() else { continue };
-            let spans = *spans.get_or_insert_with(|| grid_spans.along(&ax, sigma));
-            let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
-            let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
-            // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
-            // delta it crosses the plane at e + (u - e) * delta / far. Its extent covers every
-            // cell of the pyramid (|offset| <= delta on both axes, so |u - e| <= far).
-            let extent = |n: usize, ec: f64| {
-                let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-                for &(_, delta) in &slices {
-                    let k = far / delta;
-                    lo = lo.min(ec + ((ec - delta).max(-0.5) - ec) * k);
-                    hi = hi.max(ec + ((ec + delta).min(n as f64 + 0.5) - ec) * k);
-                }
-                let lo = lo.max(ec - far).floor() - 1.0;
-                let hi = hi.min(ec + far).ceil() + 1.0;
-                (lo, ((hi - lo).max(0.0) as usize) + 1)
-            };
-            let ((ub, rb), (uc, rc)) = (extent(nb, e[b]), extent(nc, e[c]));
-            // Each ray's squared step length per slice, along b (per column of the lattice)
-            // and the rest (per row).
-            let ray_sb2: Vec<f32> = (0..rb).map(|j| ((ub + j as f64 + 0.5 - e[b]) / far * spacing[b]).powi(2) as f32).collect();
-            let ray_sc2: Vec<f32> = (0..rc).map(|k| (((uc + k as f64 + 0.5 - e[c]) / far * spacing[c]).powi(2) + spacing[a].powi(2)) as f32).collect();
-            let ray_steps = (&ray_sb2[..], &ray_sc2[..]);
-            // Near-field depth from the drift of the ray toward the volume's centre (the
-            // pyramid's rays drift more toward its edges, and need fewer slices there).
-            let centre = dims.map(|n| n as f64 / 2.0);
-            let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
-            let near_max = near_slices(drift);
+            let Some(p) = Pyramid::new(Grid { sigma, dims, spacing }, cells, e, (a, positive), &mut spans, grid_spans, ring_bytes) else { continue };
             // The fan's depths, updated in place; for the slices near_max steps ahead, their
             // far field (taken from the rays as they are then), and the batches as in the
             // orthographic sweep.
-            let mut rays = scratch(rb * rc);
-            // Steps are taken `group` at a time (fewer when a slot is large), and the far fields
-            // wait in a ring of slots, each written at step t - near_max and read at step t.
-            let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
-            let ring = group + near_max;
-            // Each slice stands for the slab of one cell around it; the first one also for the
-            // stretch between the eye and its slab when the eye is inside the volume's span
-            // along a (the extinction there taken as this slice's, weighted in a gathered
-            // copy). Otherwise, when the slices' rows are contiguous in `sigma` (a is not x),
-            // they are read where they are: a tap reads only columns within one of a row's
-            // material, where a gathered copy holds the same values.
-            let eye_in_span = e[a] > 0.0 && e[a] < na as f64;
-            let in_place = a != 0 && !eye_in_span;
-            let plane_len = if in_place { 0 } else { nc * BATCH * nb };
-            let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
-            let mut pending: Vec<Vec<f32>> = (0..if in_place { 0 } else { ring }).map(|_| scratch_any(nb * nc)).collect();
-            let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
-            let mut t_of = vec![usize::MAX; na];
-            for (t, &ia) in ia_of.iter().enumerate() {
-                t_of[ia] = t;
+            let mut rays = scratch(p.rb * p.rc);
+            if p.in_place() {
+                p.in_place_sweep(&mut out, &mut rays);
+                recycle([rays]);
+            } else {
+                let plane_len = p.nc * BATCH * p.nb;
+                let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
+                let mut pending: Vec<Vec<f32>> = (0..p.ring).map(|_| scratch_any(p.nb * p.nc)).collect();
+                p.gathered(&mut out, &mut rays, &mut pending, &mut planes);
+                let [p0, p1] = planes;
+                recycle(pending.into_iter().chain([rays, p0, p1]));
             }
-            // The cells of row `ic` of step `t`'s slice in this pyramid and asked for: |db| <=
-            // delta (an interval), the pyramid's own among ties, none if |dc| > delta.
-            let pyramid_row = |t: usize, ic: usize| -> Option<(usize, usize)> {
-                let (ia, delta) = slices[t];
-                let dc = ic as f64 + 0.5 - e[c];
-                if dc.abs() > delta {
-                    return None;
-                }
-                let (lo, hi) = wanted(ia, ic);
-                let mine = |ib: usize| {
-                    let mut d = [0.0; 3];
-                    d[a] = if positive { delta } else { -delta };
-                    d[b] = ib as f64 + 0.5 - e[b];
-                    d[c] = dc;
-                    d[b].abs() <= delta && pyramid_of(d) == Some((a, positive))
-                };
-                // The cells with |db| <= delta, from their closed form (within a cell of it
-                // when rounded), then walked to the exact ends of the pyramid's own.
-                let (lo0, hi0) = (lo, hi);
-                let walked = || -> Option<(usize, usize)> {
-                    if lo0 >= hi0 {
-                        return None;
-                    }
-                    let at = |x: f64| (x.max(lo0 as f64) as usize).min(hi0);
-                    let mut lo = at((e[b] - delta - 0.5).ceil() - 2.0);
-                    while lo > lo0 && mine(lo - 1) {
-                        lo -= 1;
-                    }
-                    while lo < hi0 && !mine(lo) {
-                        lo += 1;
-                    }
-                    if lo == hi0 {
-                        return None;
-                    }
-                    let mut hi = at((e[b] + delta - 0.5).floor() + 3.0).max(lo + 1);
-                    while hi > lo + 1 && !mine(hi - 1) {
-                        hi -= 1;
-                    }
-                    while hi < hi0 && mine(hi) {
-                        hi += 1;
-                    }
-                    Some((lo, hi))
-                };
-                let row = walked();
-                if cfg!(test) {
-                    // The twin: a walk over the whole row.
-                    let twin = (lo0..hi0).find(|&ib| mine(ib)).map(|l| (l, (l..hi0).rev().find(|&ib| mine(ib)).unwrap() + 1));
-                    assert_eq!(row, twin, "pyramid row {ic} of step {t}");
-                }
-                row
-            };
-            // What a step needs besides the planes: its near field's taps per slice in front
-            // (column taps, row taps), the fan's taps for the far field of slice t + near_max,
-            // the cells' squared step lengths along b, and the rays that cross the slice with
-            // their column taps.
-            struct FanStep {
-                t: usize,
-                ia: usize,
-                // The slice whose cells the step finishes (t, or t + near_max when its cells
-                // are finished as soon as their far field is known), with its near field's
-                // taps and step lengths (none past the last slice).
-                u: usize,
-                nears: Vec<(ColumnTaps, Vec<PadTap>)>,
-                far: Option<(Vec<PadTap>, Vec<PadTap>)>,
-                step_b: Vec<f32>,
-                // The squared step lengths along b of the slice whose far field the step gives
-                // (t + near_max), when that is not u.
-                far_step_b: Option<Vec<f32>>,
-                jb: std::ops::Range<usize>,
-                jc: std::ops::Range<usize>,
-                ray_taps: Vec<PadTap>,
-                inv: f64,
-            }
-            // The squared step lengths along b of slice u's cells.
-            let step_b_of = |u: usize| -> Vec<f32> {
-                let delta = slices[u].1;
-                (0..nb).map(|ib| ((ib as f64 + 0.5 - e[b]) / delta * spacing[b]).powi(2) as f32).collect()
-            };
-            // The near field's taps of slice u's cells and their squared step lengths along b.
-            let cells_of = |u: usize| -> (Vec<(ColumnTaps, Vec<PadTap>)>, Vec<f32>) {
-                if u >= slices.len() {
-                    return (Vec::new(), Vec::new());
-                }
-                let delta = slices[u].1;
-                // A cell's crossing of another plane moves along b with ib only and along c
-                // with ic only, so the taps are per column and per row.
-                let ratio = |j: usize| slices[u - j].1 / delta;
-                let nears = (1..=u.min(near_max))
-                    .map(|j| {
-                        let r = ratio(j);
-                        let tb = ColumnTaps::new((0..nb).map(|ib| PadTap::at(e[b] + (ib as f64 + 0.5 - e[b]) * r, nb)).collect(), nb);
-                        let tc = (0..nc).map(|ic| PadTap::at(e[c] + (ic as f64 + 0.5 - e[c]) * r, nc)).collect();
-                        (tb, tc)
-                    })
-                    .collect();
-                (nears, step_b_of(u))
-            };
-            // The rest of a cell's step length, squared: along c and a.
-            let dc2_of = |u: usize, ic: usize| {
-                let dc = ic as f64 + 0.5 - e[c];
-                ((dc / slices[u].1 * spacing[c]).powi(2) + spacing[a].powi(2)) as f32
-            };
-            let step_of = |t: usize, u: usize| -> FanStep {
-                let (ia, delta) = slices[t];
-                let k = far / delta;
-                let (nears, step_b) = cells_of(u);
-                let tn = t + near_max;
-                let far = (tn < slices.len()).then(|| {
-                    let kn = far / slices[tn].1;
-                    let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
-                    let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
-                    (tb, tc)
-                });
-                let inv = 1.0 / k;
-                let ray_range = |n: usize, ec: f64, u0: f64, count: usize| {
-                    // Ray j sits at u = u0 + j + 0.5; its crossing x = ec + (u - ec) / k must
-                    // lie in [-0.5, n + 0.5].
-                    let lo = ((ec + (-0.5 - ec) * k - u0 - 0.5).floor().max(0.0)) as usize;
-                    let hi = ((ec + (n as f64 + 0.5 - ec) * k - u0 - 0.5).ceil().max(0.0) as usize + 1).min(count);
-                    lo.min(hi)..hi
-                };
-                let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
-                let ray_taps = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
-                let far_step_b = (tn < slices.len() && tn != u).then(|| step_b_of(tn));
-                FanStep { t, ia, u, nears, far, step_b, far_step_b, jb, jc, ray_taps, inv }
-            };
-            if in_place {
-                // Slices whose rows are contiguous in `sigma` (a is not x), read where they are
-                // (a tap reads only columns within one of a row's material, where a gathered
-                // copy would hold the same values), and a cell is finished in the step that
-                // gives its far field: its near field needs only the planes in front. So the
-                // steps run a group at a time, each band of rays through the group's steps, at
-                // each finishing the cells of slice t + near_max whose first far tap row is the
-                // band's (straight into the grid), then gathering slice t; the first near_max
-                // slices have no far field.
-                let plane_at = |u: usize, y: usize| -> Option<(&[f32], u32, u32)> {
-                    let ia = ia_of[u];
-                    let (l, h) = span_of(ia, y);
-                    let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
-                    (l < h).then(|| (&sigma[at..][..nb], l, h))
-                };
-                for u in 0..near_max.min(slices.len()) {
-                    let (nears, step_b) = cells_of(u);
-                    ax.slice_rows(&mut out, &[ia_of[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
-                        if let Some((lo, hi)) = pyramid_row(u, ic) {
-                            row[lo..hi].fill(0.0);
-                            fan_near_and_scale(row, lo, hi, ic, &nears, &step_b, dc2_of(u, ic), |j, y| plane_at(u - j - 1, y));
-                        }
-                    });
-                }
-                let steps_needed = slices.len().saturating_sub(near_max);
-                // A group's steps (their taps: a tenth of the work, in small tasks) are built
-                // while the group before runs, filling the gaps its uneven bands leave.
-                let build = |g0: usize| -> Vec<FanStep> { (g0..steps_needed.min(g0 + group)).into_par_iter().map(|t| step_of(t, t + near_max)).collect() };
-                let mut next = build(0);
-                for g0 in (0..steps_needed).step_by(group) {
-                    let steps = std::mem::take(&mut next);
-                    let (built, ()) = rayon::join(|| build(g0 + group), || {
-                        let us: Vec<usize> = steps.iter().map(|st| ia_of[st.u]).collect();
-                        let bands = rc.div_ceil(BAND);
-                        let mut per_band: Vec<Vec<(usize, Vec<&mut [f32]>)>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
-                        for (st, rows) in steps.iter().zip(ax.slice_rows(&mut out, &us)) {
-                            let (_, tc) = st.far.as_ref().expect("a finishing step has a far field");
-                            let mut rows = rows.into_iter();
-                            let mut from = 0;
-                            for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
-                                p.push((from, rows.by_ref().take(to - from).collect()));
-                                from = to;
-                            }
-                        }
-                        let ghosts = band_ghosts(&rays, rb, rc);
-                        rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
-                            let r0 = m * BAND;
-                            for (st, (ic0, rows)) in steps.iter().zip(pieces.iter_mut()) {
-                                let (tb, tc) = st.far.as_ref().expect("a finishing step has a far field");
-                                let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
-                                for (i, row) in rows.iter_mut().enumerate() {
-                                    let ic = *ic0 + i;
-                                    if let Some((lo, hi)) = pyramid_row(st.u, ic) {
-                                        let (t, dc2) = (tc[ic], dc2_of(st.u, ic));
-                                        far_row_fan(row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, &st.step_b, dc2, ray_steps, scratch);
-                                        fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2, |j, y| plane_at(st.u - j - 1, y));
-                                    }
-                                }
-                                // The rays need slice t only for the far fields of later slices.
-                                if st.u + 1 < slices.len() {
-                                    let gather = |row: &mut [f32], j: usize| {
-                                        if st.jc.contains(&j) {
-                                            let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
-                                            fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
-                                        }
-                                    };
-                                    for (j, row) in band.chunks_mut(rb).enumerate() {
-                                        gather(row, r0 + j);
-                                    }
-                                    if let Some(g) = &mut ghost {
-                                        gather(g, r0 + BAND);
-                                    }
-                                }
-                            }
-                        });
-                    });
-                    next = built;
-                }
-            }
-            for (bi, ias) in ia_of.chunks(BATCH).enumerate().filter(|_| !in_place) {
-                let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
-                let t0 = bi * BATCH;
-                // Only the columns of each row that taps can read: its material and one column
-                // either side (a tap's two samples straddle the span's ends; rows without
-                // material are never read).
-                ax.gather_cols(sigma, ias, 1.0, cur, &|ia, ic| {
-                    let (l, h) = span_of(ia, ic);
-                    if l < h {
-                        ((l as usize).saturating_sub(1), (h as usize + 1).min(nb))
-                    } else {
-                        (0, 0)
-                    }
-                });
-                if eye_in_span && t0 == 0 {
-                    let weight = (slices[0].1 + 0.5) as f32;
-                    for ic in 0..nc {
-                        cur[ic * BATCH * nb..][..nb].iter_mut().for_each(|v| *v *= weight);
-                    }
-                }
-                let cur: &[f32] = cur;
-                // Row `y` of slice t's plane with its material, if it has some.
-                let plane_at = |t: usize, y: usize| -> Option<(&[f32], u32, u32)> {
-                    let (l, h) = span_of(ia_of[t], y);
-                    let (buf, k): (&[f32], usize) = if t >= t0 { (cur, t - t0) } else { (prev.as_slice(), t + BATCH - t0) };
-                    (l < h).then(|| (&buf[(y * BATCH + k) * nb..][..nb], l, h))
-                };
-                let gather_ray = |row: &mut [f32], j: usize, st: &FanStep| {
-                    if st.jc.contains(&j) {
-                        let ty = PadTap::at(e[c] + (uc + j as f64 + 0.5 - e[c]) * st.inv, nc);
-                        fan_gather(&mut row[st.jb.clone()], ty, &st.ray_taps, |y| plane_at(st.t, y));
-                    }
-                };
-                for g0 in (0..ias.len()).step_by(group) {
-                    let steps: Vec<FanStep> = (t0 + g0..t0 + ias.len().min(g0 + group)).into_par_iter().map(|t| step_of(t, t)).collect();
-                    // The rays, a band of rows at a time through all the group's steps: at
-                    // each, first the far field of slice t + near_max from the rays as they
-                    // are (the rows whose first tap row is the band's; the second may be the
-                    // row after the band, which the band carries along as its own copy), then
-                    // every ray gathers slice t where it crosses it.
-                    let bands = rc.div_ceil(BAND);
-                    let mut slots: Vec<Option<&mut Vec<f32>>> = pending.iter_mut().map(Some).collect();
-                    let mut per_band: Vec<Vec<Option<(usize, &mut [f32])>>> = (0..bands).map(|_| Vec::with_capacity(steps.len())).collect();
-                    for st in &steps {
-                        let Some((_, tc)) = &st.far else {
-                            per_band.iter_mut().for_each(|p| p.push(None));
-                            continue;
-                        };
-                        let slot = slots[(st.t + near_max) % ring].take().expect("a group's far fields go to distinct slots");
-                        let mut rest: &mut [f32] = &mut slot[..nb * nc];
-                        let mut from = 0;
-                        for (p, to) in per_band.iter_mut().zip(band_ends(tc, bands)) {
-                            let (piece, r) = std::mem::take(&mut rest).split_at_mut((to - from) * nb);
-                            rest = r;
-                            p.push(Some((from, piece)));
-                            from = to;
-                        }
-                    }
-                    let ghosts = band_ghosts(&rays, rb, rc);
-                    rays.par_chunks_mut(BAND * rb).zip(per_band).zip(ghosts).enumerate().for_each_init(Vec::new, |scratch, (m, ((band, mut pieces), mut ghost))| {
-                        let r0 = m * BAND;
-                        for (st, piece) in steps.iter().zip(pieces.iter_mut()) {
-                            if let (Some((tb, tc)), Some((ic0, piece))) = (&st.far, piece) {
-                                let row_at = |y: usize| band_row(band, &ghost, r0, rb, y);
-                                let tn = st.t + near_max;
-                                let step_b = st.far_step_b.as_deref().expect("a step with a far field has its slice's step lengths");
-                                for (i, far_row) in piece.chunks_mut(nb).enumerate() {
-                                    let ic = *ic0 + i;
-                                    if let Some((lo, hi)) = pyramid_row(tn, ic) {
-                                        let t = tc[ic];
-                                        far_row_fan(far_row, lo, hi, [row_at(t.i0 as usize), row_at(t.i1 as usize)], [t.i0 as usize, t.i1 as usize], [t.w0, t.w1], tb, step_b, dc2_of(tn, ic), ray_steps, scratch);
-                                    }
-                                }
-                            }
-                            for (j, row) in band.chunks_mut(rb).enumerate() {
-                                gather_ray(row, r0 + j, st);
-                            }
-                            if let Some(g) = &mut ghost {
-                                gather_ray(g, r0 + BAND, st);
-                            }
-                        }
-                    });
-                    // The cells of each row through the group's slices: far field from its
-                    // slot, near field from the planes in front, times the step length; the
-                    // pyramid's cells of the row, zeros included (see `clean`), go straight
-                    // into the grid.
-                    let pending: &[Vec<f32>] = &pending;
-                    let group_ias: Vec<usize> = steps.iter().map(|st| st.ia).collect();
-                    ax.out_rows(&mut out, &group_ias).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
-                        for (k, st) in steps.iter().enumerate() {
-                            let t = st.t;
-                            // Each row is written and read only over its pyramid's cells.
-                            let Some((lo, hi)) = pyramid_row(t, ic) else { continue };
-                            if t >= near_max {
-                                row[lo..hi].copy_from_slice(&pending[t % ring][ic * nb + lo..ic * nb + hi]);
-                            } else {
-                                row[lo..hi].fill(0.0);
-                            }
-                            fan_near_and_scale(row, lo, hi, ic, &st.nears, &st.step_b, dc2_of(t, ic), |j, y| plane_at(t - j - 1, y));
-                            target.put(&ax, k, st.ia, lo, hi, row);
-                        }
-                    });
-                }
-            }
-            let [p0, p1] = planes;
-            recycle(pending.into_iter().chain([rays, p0, p1]));
         }
     }
     // The eye's own cell, when the eye is at its centre, is in no pyramid (its offset is zero
