@@ -18,7 +18,27 @@ const IGNORED_FIELDS: &[&str] = &[
 /// Longest header we read (1 MiB): a file without the blank line that ends a header is not NRRD.
 const MAX_HEADER: u64 = 1 << 20;
 
-pub fn open_nrrd(path: &Path) -> Result<SampleStream, VolumeError> {
+/// The fields of a header, as written (checked for form, not yet against each other).
+struct Fields {
+    dtype: Option<SampleType>,
+    dimension: Option<usize>,
+    sizes: Option<Vec<i64>>,
+    spacings: Option<Vec<f64>>,
+    origin: [f64; 3],
+    endian: Option<Endian>,
+    /// Whether the data are gzip-compressed.
+    encoding: Option<bool>,
+    data_file: Option<String>,
+    byte_skip: i64,
+    line_skip: i64,
+    /// Whether the blank line that ends an attached header was met.
+    ended: bool,
+    /// Bytes of the header, where attached data begin.
+    header_bytes: u64,
+}
+
+/// Reads the header of `path`, field by field.
+fn read_fields(path: &Path) -> Result<Fields, VolumeError> {
     let bad = |detail: String| VolumeError::Header { file: path.to_path_buf(), detail };
     let unsupported = |what: String| VolumeError::Unsupported { file: path.to_path_buf(), what };
     let io = |e| VolumeError::Io { file: path.to_path_buf(), source: e };
@@ -117,6 +137,14 @@ pub fn open_nrrd(path: &Path) -> Result<SampleStream, VolumeError> {
             _ => return Err(unsupported(format!("NRRD field '{key}'"))),
         }
     }
+    Ok(Fields { dtype, dimension, sizes, spacings, origin, endian, encoding, data_file, byte_skip, line_skip, ended, header_bytes })
+}
+
+/// Opens a NRRD file (attached `.nrrd` or detached `.nhdr`, raw or gzip, either byte order).
+pub fn open_nrrd(path: &Path) -> Result<SampleStream, VolumeError> {
+    let bad = |detail: String| VolumeError::Header { file: path.to_path_buf(), detail };
+    let unsupported = |what: String| VolumeError::Unsupported { file: path.to_path_buf(), what };
+    let Fields { dtype, dimension, sizes, spacings, origin, endian, encoding, data_file, byte_skip, line_skip, ended, header_bytes } = read_fields(path)?;
     if !ended && data_file.is_none() {
         return Err(bad("header has no blank line before the data".into()));
     }
@@ -149,6 +177,15 @@ pub fn open_nrrd(path: &Path) -> Result<SampleStream, VolumeError> {
     let info = VolumeInfo { dims: [sizes[0] as usize, sizes[1] as usize, sizes[2] as usize], spacing, origin };
     let n = info.validate(path)?;
     let bytes = n * dtype.size() as u64;
+    let (payload_path, input) = open_data(path, data_file, (header_bytes, byte_skip, line_skip), gzip, bytes)?;
+    Ok(SampleStream::new(info, &payload_path, input, dtype, endian, 1.0, 0.0))
+}
+
+/// The data of `path` (attached after `header_bytes`, or in `data_file` beside it), past
+/// `line_skip` lines and `byte_skip` bytes: where they are, and a reader of their `bytes`.
+fn open_data(path: &Path, data_file: Option<String>, (header_bytes, byte_skip, line_skip): (u64, i64, i64), gzip: bool, bytes: u64) -> Result<(PathBuf, Box<dyn Read + Send>), VolumeError> {
+    let unsupported = |what: String| VolumeError::Unsupported { file: path.to_path_buf(), what };
+    let io = |e| VolumeError::Io { file: path.to_path_buf(), source: e };
     if byte_skip < 0 {
         return Err(unsupported("NRRD 'byte skip: -1' (data at the end of the file)".into()));
     }
@@ -185,7 +222,7 @@ pub fn open_nrrd(path: &Path) -> Result<SampleStream, VolumeError> {
     } else {
         open_payload(&payload_path, skip + byte_skip as u64, false, bytes)?
     };
-    Ok(SampleStream::new(info, &payload_path, input, dtype, endian, 1.0, 0.0))
+    Ok((payload_path, input))
 }
 
 fn parse_type(v: &str) -> Option<SampleType> {
