@@ -46,8 +46,13 @@ pub enum Method {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum View {
     /// Degrees about +y (0 looks along -z from the +z side) and above the horizontal.
+    /// Zoom 1 fits the bounding sphere to the image height; `perspective` is the vertical field
+    /// of view in degrees (None: orthographic).
+    #[allow(missing_docs, reason = "the variant's doc says what its fields are")]
     Orbit { azimuth: f64, elevation: f64, zoom: f64, perspective: Option<f64> },
     /// Eye, point looked at (the volume's centre if None) and up vector, in index space.
+    /// Zoom and projection as for the orbit camera (zoom applies to orthographic views).
+    #[allow(missing_docs, reason = "the variant's doc says what its fields are")]
     Explicit { eye: DVec3, look_at: Option<DVec3>, up: DVec3, zoom: f64, perspective: Option<f64> },
 }
 
@@ -57,7 +62,14 @@ pub enum View {
 pub enum JobError {
     /// A setting out of its range; `setting` is spelled as `fvtool render`'s flag.
     #[error("--{setting} {value}: {reason}")]
-    Invalid { setting: &'static str, value: String, reason: &'static str },
+    Invalid {
+        /// The setting, as `fvtool render` spells its flag.
+        setting: &'static str,
+        /// Its value.
+        value: String,
+        /// What it must be.
+        reason: &'static str,
+    },
     /// The camera cannot be placed (the eye on the point looked at, a zero up vector...).
     #[error("camera: {0}")]
     Camera(String),
@@ -67,10 +79,13 @@ pub enum JobError {
     /// A packed file renders with FreeVoxel splatting only.
     #[error("--method {0}: a .fv file renders with freevoxel only (render the source volume for the others)")]
     MethodNeedsVolume(&'static str),
+    /// Level 0 could not be built in memory.
     #[error("building the attenuation: {0}")]
     Attenuation(#[from] crate::model::attenuation::BuildError),
+    /// The renderer refused its options.
     #[error(transparent)]
     Render(#[from] RenderError),
+    /// Streaming a packed file failed (reading a brick, or the renderer).
     #[error(transparent)]
     Stream(#[from] StreamError),
 }
@@ -92,17 +107,23 @@ impl Method {
 /// [`RenderJob::builder`].
 #[derive(Clone, Debug)]
 pub struct RenderJob {
+    /// Where the camera is.
     pub view: View,
+    /// Image size in pixels.
     pub width: usize,
+    #[allow(missing_docs, reason = "documented with width")]
     pub height: usize,
+    /// How frames are rendered.
     pub method: Method,
     /// How stored directions are looked up (where attenuation is not refined).
     pub lookup: Lookup,
     /// View-refined attenuation (the default): swept along every true ray each frame.
     pub refined: bool,
+    /// Directional lights and the ambient term (no lights: pure emission).
     pub lighting: Lighting,
     /// Worker threads (0: all cores).
     pub threads: usize,
+    /// Level of detail and occlusion culling (packed files).
     pub lod: LodOptions,
     /// Packed files: the brick cache's budget, in decoded bytes.
     pub cache_bytes: u64,
@@ -114,6 +135,7 @@ pub struct RenderJob {
     pub kernel_sigma: f64,
     /// Perspective: every block's footprint from its own centre's Jacobian.
     pub exact_footprints: bool,
+    /// A block's emission for attenuation along true rays.
     pub emission: Emission,
     /// Volumes rendered in memory: classification samples per voxel.
     pub classify_samples: usize,
@@ -121,6 +143,7 @@ pub struct RenderJob {
     pub step: f64,
     /// This process's share of a packed file's bricks, and how bricks are dealt to ranks.
     pub part: Part,
+    /// How bricks are dealt to ranks.
     pub distribution: Distribution,
 }
 
@@ -155,6 +178,7 @@ impl Default for RenderJobBuilder {
 }
 
 impl RenderJobBuilder {
+    /// Image size in pixels (1 to 16384 a side).
     pub fn size(mut self, width: usize, height: usize) -> Self {
         (self.0.width, self.0.height) = (width, height);
         self
@@ -185,6 +209,7 @@ impl RenderJobBuilder {
         }
         self
     }
+    /// How frames are rendered (FreeVoxel splatting by default).
     pub fn method(mut self, m: Method) -> Self {
         self.0.method = m;
         self
@@ -194,10 +219,12 @@ impl RenderJobBuilder {
         (self.0.refined, self.0.lookup) = (false, lookup);
         self
     }
+    /// Lights and the ambient term.
     pub fn lighting(mut self, l: Lighting) -> Self {
         self.0.lighting = l;
         self
     }
+    /// Worker threads (0: all cores).
     pub fn threads(mut self, n: usize) -> Self {
         self.0.threads = n;
         self
@@ -212,38 +239,47 @@ impl RenderJobBuilder {
         self.0.lod.occlusion = t;
         self
     }
+    /// Packed files: the brick cache's budget in decoded bytes.
     pub fn cache_bytes(mut self, b: u64) -> Self {
         self.0.cache_bytes = b;
         self
     }
+    /// Packed files, refined attenuation: the most cells the extinction grid may have.
     pub fn grid_cells(mut self, n: u64) -> Self {
         self.0.grid_cells = n;
         self
     }
+    /// Packed files: loader threads (1 to 64).
     pub fn loaders(mut self, n: usize) -> Self {
         self.0.loaders = n;
         self
     }
+    /// The splat kernel's standard deviation, in voxel spacings.
     pub fn kernel_sigma(mut self, s: f64) -> Self {
         self.0.kernel_sigma = s;
         self
     }
+    /// Perspective: every block's footprint from its own centre's Jacobian (slower).
     pub fn exact_footprints(mut self, on: bool) -> Self {
         self.0.exact_footprints = on;
         self
     }
+    /// A block's emission for attenuation along true rays.
     pub fn emission(mut self, e: Emission) -> Self {
         self.0.emission = e;
         self
     }
+    /// Volumes in memory: transfer-function samples per axis over each voxel's box.
     pub fn classify_samples(mut self, n: usize) -> Self {
         self.0.classify_samples = n;
         self
     }
+    /// The reference ray caster's step, in voxels.
     pub fn step(mut self, s: f64) -> Self {
         self.0.step = s;
         self
     }
+    /// This process's share of a packed file's bricks, and how bricks are dealt to ranks.
     pub fn part(mut self, p: Part, d: Distribution) -> Self {
         (self.0.part, self.0.distribution) = (p, d);
         self
@@ -306,6 +342,7 @@ impl RenderJobBuilder {
 }
 
 impl RenderJob {
+    /// A builder with `fvtool render`'s defaults.
     pub fn builder() -> RenderJobBuilder {
         RenderJobBuilder::default()
     }

@@ -62,6 +62,7 @@
 //! opaque media overshoot at silhouettes, where the kernels of two unoccluded faces overlap.
 
 #![deny(unsafe_code)]
+#![warn(missing_docs)]
 
 #[macro_use]
 mod simd;

@@ -17,30 +17,44 @@ const HEADER_LEN: usize = 32;
 /// One rank's share of an image.
 #[derive(Clone, Debug)]
 pub struct Partial {
+    /// Which rank of how many.
     pub part: Part,
+    /// A key of the job (file and view): partials of different jobs are refused.
     pub job: u64,
+    /// The rank's fixed-point image.
     pub film: Film,
 }
 
+/// Why partial images could not be read, written or summed.
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs, reason = "a variant\'s fields are what its message names")]
 pub enum PartialError {
+    /// The file could not be read or written.
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    /// Not a partial image.
     #[error("{path}: not a FreeVoxel partial image (no FVPART01 magic)")]
     Magic { path: PathBuf },
+    /// A partial image that contradicts itself.
     #[error("{path}: {what}")]
     Corrupt { path: PathBuf, what: String },
+    /// Nothing to sum.
     #[error("no partial images given")]
     NoParts,
+    /// Partials of different jobs.
     #[error("{path}: {what} differs from {first}'s ({mine} against {theirs}): partials of different jobs")]
     Mismatch { path: PathBuf, first: PathBuf, what: &'static str, mine: String, theirs: String },
+    /// One rank twice.
     #[error("{path}: rank {rank} of {ranks} again (first in {other})")]
     Duplicate { path: PathBuf, other: PathBuf, rank: u32, ranks: u32 },
+    /// Ranks without their partial.
     #[error("rank(s) {missing:?} of {ranks} missing: every rank's partial is needed")]
     Missing { missing: Vec<u32>, ranks: u32 },
 }
 
 impl Partial {
+    /// The partial's bytes: magic, image size, rank and ranks, the job key, the film's counts
+    /// (little-endian), and an xxh3 of all that.
     pub fn encode(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(HEADER_LEN + 8 * self.film.counts.len() + 8);
         out.extend_from_slice(MAGIC);
@@ -86,10 +100,12 @@ impl Partial {
         Ok(Partial { part, job, film: Film { width: width as usize, height: height as usize, counts } })
     }
 
+    /// Writes the partial to `path`, atomically.
     pub fn write(&self, path: &Path) -> Result<(), PartialError> {
         write_atomic(path, &self.encode()).map_err(|source| PartialError::Io { path: path.to_path_buf(), source })
     }
 
+    /// Reads and checks a partial image.
     pub fn read(path: &Path) -> Result<Partial, PartialError> {
         let bytes = std::fs::read(path).map_err(|source| PartialError::Io { path: path.to_path_buf(), source })?;
         Partial::decode(path, &bytes)

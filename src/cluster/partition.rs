@@ -20,18 +20,24 @@ use crate::store::format::{IndexEntry, Layout};
 /// Rank `rank` of `ranks`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
 pub struct Part {
+    /// This rank, from 0.
     pub rank: u32,
+    /// Ranks in the job.
     pub ranks: u32,
 }
 
 /// A rank's share that cannot be.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
+#[allow(missing_docs, reason = "a variant's fields are what its message names")]
 pub enum PartError {
+    /// Zero ranks.
     #[error("a job has at least one rank")]
     NoRanks,
+    /// A rank past the last.
     #[error("rank {rank} is out of range for {ranks} ranks (ranks count from 0)")]
     OutOfRange { rank: u32, ranks: u32 },
+    /// Not `RANK/RANKS`.
     #[error("{text:?}: {detail}")]
     Syntax { text: String, detail: String },
 }
@@ -40,6 +46,7 @@ impl Part {
     /// The whole job: one rank.
     pub const WHOLE: Part = Part { rank: 0, ranks: 1 };
 
+    /// Rank `rank` of `ranks`.
     pub fn new(rank: u32, ranks: u32) -> Result<Part, PartError> {
         if ranks == 0 {
             return Err(PartError::NoRanks);
@@ -79,11 +86,13 @@ pub enum Distribution {
 /// The owner of every brick of a file among some number of ranks.
 #[derive(Clone, Debug)]
 pub struct Assignment {
+    /// Ranks dealt to.
     pub ranks: u32,
     owner: Vec<u32>,
 }
 
 impl Assignment {
+    /// Deals the bricks of `entries` to `ranks` ranks, as `how` says.
     pub fn new(layout: &Layout, entries: &[IndexEntry], ranks: u32, how: Distribution) -> Assignment {
         let ranks = ranks.max(1);
         let total = entries.len() as u64;
@@ -111,6 +120,7 @@ impl Assignment {
         Assignment { ranks, owner }
     }
 
+    /// The rank that renders `brick`.
     pub fn owner(&self, brick: u64) -> u32 {
         self.owner[brick as usize]
     }

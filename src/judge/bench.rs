@@ -41,23 +41,31 @@ use std::time::Instant;
 
 /// A volume with its transfer function (resolved and compiled).
 pub struct Dataset {
+    /// Its name in the tables.
     pub name: String,
+    /// The volume.
     pub volume: Volume,
+    /// Its transfer function.
     pub tf: CompiledTf,
 }
 
+/// Where a benchmark view's camera is.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ViewKind {
     /// The orbit camera (degrees).
+    #[allow(missing_docs, reason = "the variant's doc says what its fields are")]
     Orbit { azimuth: f64, elevation: f64, perspective: bool },
     /// Perspective, the eye inside the volume a quarter of the way from the centre to the +x
     /// face, looking back through the centre.
     EyeInside,
 }
 
+/// A benchmark view.
 #[derive(Clone, Debug)]
 pub struct View {
+    /// Its name in the tables.
     pub name: String,
+    /// Its camera.
     pub kind: ViewKind,
     /// A directional light off the lattice (shadows), or emission only.
     pub lit: bool,
@@ -68,6 +76,7 @@ impl View {
         View { name: name.into(), kind: ViewKind::Orbit { azimuth, elevation, perspective }, lit: false }
     }
 
+    /// The view's lights.
     pub fn lighting(&self) -> Lighting {
         if self.lit {
             Lighting { lights: vec![Light::from_angles(40.0, -30.0, [1.0, 0.95, 0.9])], ambient: 0.25 }
@@ -76,6 +85,7 @@ impl View {
         }
     }
 
+    /// The view's camera for `vol`, `size` pixels square.
     pub fn camera(&self, vol: &Volume, size: usize) -> Camera {
         match self.kind {
             ViewKind::Orbit { azimuth, elevation, perspective } => Camera::orbit(&vol.info, azimuth, elevation, 1.0, perspective.then_some(30.0), size, size),
@@ -108,11 +118,16 @@ pub fn standard_views() -> Vec<View> {
     ]
 }
 
+/// What the benchmark measures.
 #[derive(Clone, Debug)]
 pub struct Config {
+    /// Image size (square).
     pub size: usize,
+    /// The knobs' values: `--lod-pixels`, kernel widths, reference steps.
     pub lod_pixels: Vec<f64>,
+    /// See `lod_pixels`.
     pub kernels: Vec<f64>,
+    /// See `lod_pixels`.
     pub reference_steps: Vec<f64>,
     /// Timing repetitions (the median is kept).
     pub runs: usize,
@@ -124,10 +139,12 @@ pub struct Config {
 }
 
 impl Config {
+    /// The full benchmark.
     pub fn full(work_dir: PathBuf) -> Config {
         Config { size: 320, lod_pixels: vec![0.0, 1.0, 2.0, 4.0, 8.0], kernels: vec![0.8, 1.0], reference_steps: vec![0.5, 1.0], runs: 2, direction_orders: vec![2, 3, 4], work_dir }
     }
 
+    /// The quick benchmark, for CI.
     pub fn quick(work_dir: PathBuf) -> Config {
         Config { size: 128, lod_pixels: vec![0.0, 2.0, 4.0], kernels: vec![0.8], reference_steps: vec![1.0], runs: 1, direction_orders: vec![2], work_dir }
     }
@@ -135,6 +152,7 @@ impl Config {
 
 /// One rendered image against the reference.
 #[derive(Clone, Debug, serde::Serialize)]
+#[allow(missing_docs, reason = "CSV columns, named as in the header of their file")]
 pub struct Row {
     pub dataset: String,
     pub view: String,
@@ -155,6 +173,7 @@ pub struct Row {
 /// The error of the default image split into its sources (PSNR in dB between two images that
 /// differ by one source; higher is smaller).
 #[derive(Clone, Debug, serde::Serialize)]
+#[allow(missing_docs, reason = "CSV columns, named as in the header of their file")]
 pub struct Sources {
     pub dataset: String,
     pub view: String,
@@ -175,6 +194,7 @@ pub struct Sources {
 
 /// What a packed variant costs.
 #[derive(Clone, Debug, serde::Serialize)]
+#[allow(missing_docs, reason = "CSV columns, named as in the header of their file")]
 pub struct PackRow {
     pub dataset: String,
     pub variant: String,
@@ -183,11 +203,16 @@ pub struct PackRow {
     pub seconds: f64,
 }
 
+/// Everything a run measured.
 #[derive(Clone, Debug, Default)]
 pub struct Results {
+    /// One row per image.
     pub rows: Vec<Row>,
+    /// The error split into its sources, per dataset and view.
     pub sources: Vec<Sources>,
+    /// What each packed variant costs.
     pub packs: Vec<PackRow>,
+    /// The views, in order.
     pub views: Vec<String>,
 }
 
@@ -378,6 +403,7 @@ fn num(v: f64) -> String {
 }
 
 impl Results {
+    /// `results.csv`.
     pub fn csv(&self) -> String {
         let mut s = String::from("dataset,view,variant,knob,value,seconds,bytes_read,bricks,blocks,rmse,psnr,ssim,flip\n");
         for r in &self.rows {
@@ -390,6 +416,7 @@ impl Results {
         s
     }
 
+    /// `sources.csv`.
     pub fn sources_csv(&self) -> String {
         let mut s = String::from("dataset,view,total,total_interpolate,reconstruction,angular,angular_refined,quantisation_u8,quantisation_u16,lod_pixels,lod\n");
         for r in &self.sources {

@@ -9,17 +9,24 @@ use std::sync::Once;
 /// How a series is drawn.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Mark {
+    /// Lines between points.
     Line,
+    /// Points alone.
     Points,
+    /// Lines and points.
     LinePoints,
     /// A dashed reference line (as "ideal").
     Dashed,
 }
 
+/// One named series of points.
 #[derive(Clone, Debug)]
 pub struct Series {
+    /// Its name in the legend.
     pub name: String,
+    /// (x, y) points; non-finite ones are not drawn.
     pub points: Vec<(f64, f64)>,
+    /// How it is drawn.
     pub mark: Mark,
 }
 
@@ -29,26 +36,44 @@ pub struct Series {
 pub enum ChartError {
     /// Drawing failed (the detail names the chart).
     #[error("{detail}")]
-    Draw { detail: String },
+    Draw {
+        /// What failed.
+        detail: String,
+    },
+    /// The chart could not be written.
     #[error("{}: {source}", file.display())]
-    Io { file: std::path::PathBuf, source: std::io::Error },
+    Io {
+        /// The file.
+        file: std::path::PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
 }
 
+/// A line chart written as PNG.
 #[derive(Clone, Debug)]
 pub struct Chart {
+    /// Title and axis labels.
     pub title: String,
+    /// See `title`.
     pub x_label: String,
+    /// See `title`.
     pub y_label: String,
+    /// A logarithmic x axis.
     pub log_x: bool,
+    /// The series drawn.
     pub series: Vec<Series>,
+    /// Size in pixels.
     pub size: (u32, u32),
 }
 
 impl Chart {
+    /// An empty chart of 900 by 600 pixels.
     pub fn new(title: &str, x_label: &str, y_label: &str) -> Chart {
         Chart { title: title.into(), x_label: x_label.into(), y_label: y_label.into(), log_x: false, series: Vec::new(), size: (900, 600) }
     }
 
+    /// Adds a series.
     pub fn add(&mut self, name: &str, points: Vec<(f64, f64)>, mark: Mark) -> &mut Chart {
         self.series.push(Series { name: name.into(), points, mark });
         self
@@ -71,6 +96,7 @@ impl Chart {
         Ok(out.into_inner())
     }
 
+    /// Draws the chart and writes it to `path` as PNG, atomically.
     pub fn write(&self, path: &Path) -> Result<(), ChartError> {
         let png = self.to_png().map_err(|detail| ChartError::Draw { detail })?;
         write_atomic(path, &png).map_err(|source| ChartError::Io { file: path.to_path_buf(), source })

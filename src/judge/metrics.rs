@@ -2,18 +2,25 @@
 //! window of 11 with sigma 1.5, on luminance) and mean FLIP (NVIDIA's LDR FLIP via `nv-flip`,
 //! on the images clamped to [0, 1] and quantised to 8 bits, as they would be displayed).
 
+/// The four metrics of one image against another.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct Metrics {
+    /// Root-mean-square error over every channel.
     pub rmse: f64,
+    /// Peak signal-to-noise ratio in dB (peak 1).
     pub psnr: f64,
+    /// Structural similarity on luminance.
     pub ssim: f64,
+    /// Mean FLIP error.
     pub flip: f64,
 }
 
+/// Two images of different sizes (width and height of each).
 #[derive(Debug, thiserror::Error)]
 #[error("images differ in size: {0}x{1} and {2}x{3}")]
 pub struct SizeMismatch(pub usize, pub usize, pub usize, pub usize);
 
+/// Root-mean-square difference of two equal-length buffers.
 pub fn rmse(a: &[f32], b: &[f32]) -> f64 {
     let n = a.len().max(1) as f64;
     (a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / n).sqrt()

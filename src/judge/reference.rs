@@ -17,10 +17,12 @@ use crate::render::light::Lighting;
 use glam::DVec3;
 use rayon::prelude::*;
 
+/// The reference ray caster's settings.
 #[derive(Clone, Debug)]
 pub struct ReferenceOptions {
     /// Step in units of the smallest voxel spacing.
     pub step: f64,
+    /// Lights and the ambient term.
     pub lighting: Lighting,
 }
 

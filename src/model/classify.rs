@@ -35,10 +35,15 @@ pub struct SamplesOutOfRange(pub usize);
 /// and its neighbours (`cur` itself at the volume's ends).
 #[derive(Clone, Copy, Debug)]
 pub struct SliceWindow<'a> {
+    /// The slice below (`cur` at the volume's first slice).
     pub below: &'a [f32],
+    /// The slice being classified.
     pub cur: &'a [f32],
+    /// The slice above (`cur` at the last).
     pub above: &'a [f32],
+    /// Samples along x and y.
     pub nx: usize,
+    /// See `nx`.
     pub ny: usize,
 }
 
@@ -122,6 +127,7 @@ impl<'a> Classifier<'a> {
         Ok(Classifier { tf, k: samples, taps, zero, lo, hi, table })
     }
 
+    /// Samples per axis.
     pub fn samples(&self) -> usize {
         self.k
     }

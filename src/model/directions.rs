@@ -7,6 +7,7 @@
 
 use glam::DVec3;
 
+/// The paper's lattice directions: the 26 neighbours of a voxel.
 pub const COUNT: usize = 26;
 
 /// Direction `i` is the `i`-th vector of `{-1,0,1}^3 \ {0}` with x varying fastest, then y,
@@ -45,7 +46,9 @@ pub fn index_of(d: [i32; 3]) -> Option<usize> {
 /// How a view direction is looked up among the lattice directions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Lookup {
+    /// The nearest stored direction (the paper's).
     Nearest,
+    /// Bilinear in optical depth between the stored directions around the view's.
     Interpolate,
 }
 
@@ -53,16 +56,21 @@ pub enum Lookup {
 /// the optical depth along `dir`. Indices are within the [`Set`] that produced them.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DirectionWeights {
+    /// The directions (the first `count` of them) and their weights.
     pub index: [u16; 4],
+    /// See `index`.
     pub weight: [f64; 4],
+    /// See `index`.
     pub count: u8,
 }
 
 impl DirectionWeights {
+    /// Direction `i` alone.
     pub fn single(i: usize) -> Self {
         DirectionWeights { index: [i as u16, 0, 0, 0], weight: [1.0, 0.0, 0.0, 0.0], count: 1 }
     }
 
+    /// The directions and their weights.
     pub fn iter(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
         (0..self.count as usize).map(move |k| (self.index[k] as usize, self.weight[k]))
     }
@@ -129,6 +137,7 @@ impl Set {
         (1..=MAX_ORDER).contains(&m).then_some(Set { order: m as u8 })
     }
 
+    /// The set's order (1: the paper's 26).
     pub fn order(self) -> usize {
         self.order as usize
     }

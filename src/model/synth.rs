@@ -9,14 +9,19 @@
 use super::volume::{SlabReader, VolumeError, VolumeInfo};
 use std::path::{Path, PathBuf};
 
+/// The procedural volumes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SynthKind {
+    /// Concentric shells of rising density.
     Shells,
+    /// Overlapping Gaussian blobs at fixed pseudo-random places.
     Blobs,
+    /// The Marschner-Lobb test signal.
     MarschnerLobb,
 }
 
 impl SynthKind {
+    /// Parses a kind's name as `--synthetic` gives it.
     pub fn parse(s: &str) -> Option<SynthKind> {
         Some(match s {
             "shells" => SynthKind::Shells,
@@ -26,9 +31,11 @@ impl SynthKind {
         })
     }
 
+    /// The kinds' names, for messages.
     pub const NAMES: &'static str = "shells, blobs, marschner-lobb";
 }
 
+/// A procedural volume of any size, produced slice by slice (never whole in memory).
 pub struct Synth {
     kind: SynthKind,
     info: VolumeInfo,
@@ -38,6 +45,7 @@ pub struct Synth {
 }
 
 impl Synth {
+    /// An `n^3` volume of `kind`.
     pub fn new(kind: SynthKind, n: usize) -> Result<Synth, VolumeError> {
         let info = VolumeInfo { dims: [n, n, n], spacing: [1.0; 3], origin: [0.0; 3] };
         let name = PathBuf::from(format!("<synthetic {kind:?} {n}^3>"));

@@ -16,14 +16,20 @@ use std::path::Path;
 /// Largest extinction, in nepers per opacity unit length.
 pub(crate) const SIGMA_MAX_PER_UNIT: f64 = 30.0;
 
+/// Why a transfer function could not be had.
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs, reason = "a variant\'s fields are what its message names")]
 pub enum TfError {
+    /// A preset name this build does not know.
     #[error("unknown transfer-function preset '{0}' (known: {known})", known = PRESETS.join(", "))]
     UnknownPreset(String),
+    /// The file could not be read.
     #[error("{file}: {source}")]
     Io { file: String, source: std::io::Error },
+    /// The file is not a transfer function.
     #[error("{file}: not a transfer function: {detail}")]
     Parse { file: String, detail: String },
+    /// Rows that do not make a transfer function (the message says why).
     #[error("transfer function: {0}")]
     Invalid(String),
 }
@@ -216,10 +222,12 @@ fn piecewise<const N: usize>(rows: &[[f64; N]], s: f64, k: usize) -> f64 {
 }
 
 impl CompiledTf {
+    /// The transfer function this was compiled from.
     pub fn source(&self) -> &TransferFunction {
         &self.tf
     }
 
+    /// Colour at scalar `s` (piecewise linear between rows, constant past the ends).
     #[inline]
     pub fn colour(&self, s: f64) -> [f64; 3] {
         // One search of the rows for the three channels (each as `piecewise` computes it).

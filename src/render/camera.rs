@@ -5,23 +5,33 @@
 use crate::model::volume::VolumeInfo;
 use glam::DVec3;
 
+/// How the camera projects.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Projection {
-    /// `half_height` world units from the image centre to its top edge.
+    /// Parallel rays over `half_height` world units from the image centre to its top edge.
+    #[allow(missing_docs, reason = "the variant's doc says what its field is")]
     Orthographic { half_height: f64 },
-    /// Vertical field of view in radians.
+    /// Rays through the eye, over a vertical field of view of `fov_y` radians.
+    #[allow(missing_docs, reason = "the variant's doc says what its field is")]
     Perspective { fov_y: f64 },
 }
 
+/// A pinhole or orthographic camera in world space, and the image it makes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Camera {
+    /// The eye (orthographic: the centre of the eye plane).
     pub eye: DVec3,
     /// Unit vectors: viewing direction, image right, image up.
     pub forward: DVec3,
+    /// See `forward`.
     pub right: DVec3,
+    /// See `forward`.
     pub up: DVec3,
+    /// Orthographic or perspective.
     pub projection: Projection,
+    /// Image size in pixels.
     pub width: usize,
+    /// See `width`.
     pub height: usize,
     /// [`Camera::focal`], computed once (a tangent a projection otherwise): the constructors
     /// set it, so change a camera by making a new one.

@@ -53,12 +53,16 @@ pub enum Attenuation {
     Refined,
 }
 
+/// How blocks are splatted.
 #[derive(Clone, Debug)]
 pub struct SplatOptions {
+    /// Where a block's attenuation toward the eye and the lights comes from.
     pub attenuation: Attenuation,
     /// Standard deviation of a voxel's 3-D Gaussian, in voxel spacings per axis.
     pub kernel_sigma: f64,
+    /// Lights and the ambient term.
     pub lighting: Lighting,
+    /// Worker threads (0: all cores).
     pub threads: usize,
     /// Perspective: every block takes the footprint shape of its own centre's Jacobian,
     /// instead of sharing its shape tile's (see `SHAPE_TILE`). The twin that bounds the
@@ -128,16 +132,21 @@ pub(crate) fn near_rect(cam: &Camera, centre: DVec3, reach: f64) -> Option<(usiz
     (rect.0 < rect.1 && rect.2 < rect.3).then_some(rect)
 }
 
+/// Why a frame cannot be rendered.
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
+    /// Options out of their range (the message says which).
     #[error("invalid render options: {0}")]
     Invalid(String),
 }
 
 /// What every voxel of one frame shares: camera, lookups, eye and light terms.
 pub struct FrameContext<'a> {
+    /// The frame's camera.
     pub camera: &'a Camera,
+    /// The volume's geometry.
     pub info: &'a VolumeInfo,
+    /// The splat options.
     pub opts: &'a SplatOptions,
     /// The stored direction set the lattice lookups index.
     pub set: Set,
@@ -260,6 +269,7 @@ impl NearMap {
 }
 
 impl<'a> FrameContext<'a> {
+    /// The frame of level 0 in memory (refined fields swept if asked for).
     pub fn new(fv: &'a FreeVoxels, camera: &'a Camera, opts: &'a SplatOptions) -> Result<Self, RenderError> {
         let [nx, ny, _] = fv.info.dims;
         let grid = &fv.sigma_grid;
@@ -710,12 +720,17 @@ impl<'a> FrameContext<'a> {
 /// (for packed blocks: premultiplied emission and opacity 1), unit normal or zero.
 #[derive(Clone, Copy, Debug)]
 pub struct Block {
+    /// Index-space centre (voxels).
     pub centre: DVec3,
+    /// Edge in voxels (2^level).
     pub scale: f64,
+    /// Unlit colour (packed blocks: premultiplied emission).
     pub colour: [f64; 3],
+    /// Opacity (packed blocks: 1).
     pub alpha: f64,
     /// Extinction (per world length; for a coarser block the mean of its voxels').
     pub sigma: f64,
+    /// Unit normal, or zero.
     pub normal: DVec3,
     /// The refined optical depth toward the viewer, when the caller already has it (the value
     /// `refined_view_tau` gives).

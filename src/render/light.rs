@@ -4,10 +4,12 @@
 
 use glam::DVec3;
 
+/// A directional light, fixed in the world.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Light {
     /// Unit world direction from the volume toward the light.
     pub toward: DVec3,
+    /// Its colour (intensity per channel).
     pub colour: [f64; 3],
 }
 
@@ -39,14 +41,18 @@ impl Light {
 #[derive(Debug, thiserror::Error)]
 #[error("light '{text}': {reason}")]
 pub struct LightError {
+    /// The description as given.
     pub text: String,
+    /// What is wrong with it.
     pub reason: String,
 }
 
 /// Lights and the ambient term. No lights: colour is pure emission.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Lighting {
+    /// The lights.
     pub lights: Vec<Light>,
+    /// The ambient term, added to every lit block's shading.
     pub ambient: f64,
 }
 

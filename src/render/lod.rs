@@ -33,6 +33,7 @@ use super::geometry::eye_inside;
 use super::{Attenuation, FrameContext};
 use glam::DVec3;
 
+/// Level-of-detail selection and occlusion culling.
 #[derive(Clone, Debug)]
 pub struct LodOptions {
     /// Largest projected block size, in pixels, before finer levels are used; 0: level 0.
@@ -47,19 +48,27 @@ impl Default for LodOptions {
     }
 }
 
+/// Bricks left out of a frame, by reason.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Culled {
+    /// Without material.
     pub empty: u64,
+    /// Off the image.
     pub frustum: u64,
+    /// Behind the eye.
     pub behind_eye: u64,
+    /// Hidden behind what is in front (below the occlusion threshold).
     pub occluded: u64,
 }
 
+/// The bricks a frame renders, with what was looked at and left out.
 #[derive(Clone, Debug, Default)]
 pub struct Selection {
     /// Index positions of the bricks to render, in walk order.
     pub bricks: Vec<u64>,
+    /// Bricks looked at.
     pub considered: u64,
+    /// Bricks left out, by reason.
     pub culled: Culled,
     /// Selected bricks per level.
     pub per_level: Vec<u64>,
@@ -109,9 +118,12 @@ pub(crate) fn off_view(cam: &Camera, corners: &[DVec3; 8]) -> Option<OffView> {
     (x1 < 0.0 || y1 < 0.0 || x0 > cam.width as f64 || y0 > cam.height as f64).then_some(OffView::Outside)
 }
 
+/// Why a box is not in view.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OffView {
+    /// Wholly behind the eye.
     BehindEye,
+    /// Off the image.
     Outside,
 }
 

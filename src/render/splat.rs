@@ -25,13 +25,16 @@ pub const CUTOFF: f64 = 3.0;
 /// An RGB image accumulated in fixed point.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Film {
+    /// Image size in pixels.
     pub width: usize,
+    /// See `width`.
     pub height: usize,
     /// 3 counts per pixel, row-major from the top-left.
     pub counts: Vec<u64>,
 }
 
 impl Film {
+    /// An all-zero film.
     pub fn new(width: usize, height: usize) -> Self {
         Film { width, height, counts: vec![0; width * height * 3] }
     }
@@ -194,6 +197,7 @@ pub struct Shape {
 }
 
 impl Shape {
+    /// The shape of a Gaussian of screen covariance `cov` (xx, xy, yy, in pixels^2).
     pub fn of(cov: [f64; 3]) -> Shape {
         let [a, b, c] = cov;
         let det = a * c - b * b;
@@ -247,8 +251,11 @@ pub const PHASES: i64 = 64;
 /// [`Footprint::at`] or [`Footprint::new`], read-only after.
 #[derive(Clone, Copy, Debug)]
 pub struct Footprint {
+    /// Centre, in continuous pixel coordinates.
     pub cx: f64,
+    /// See `cx`.
     pub cy: f64,
+    /// Its shape.
     pub shape: Shape,
     ext: (i64, i64, i64, i64),
     /// The centre's phase within its pixel, in `1 / shape.phases()` pixel (x, y).
@@ -561,6 +568,7 @@ fn accumulate_scalar(counts: &mut [u64], rows: &FootprintRows, e: [f64; 3]) {
 pub enum Kernel {
     /// The Jacobian-projected footprint (EWA), its weights normalised to sum to `area`, the
     /// voxel's cross-section in pixels^2: exact energy however small the splat.
+    #[allow(missing_docs, reason = "the variant's doc says what its fields are")]
     Screen { footprint: Footprint, area: f64 },
     /// Near the eye a projected Gaussian is a poor likeness (a voxel beside the eye would smear
     /// over the whole image); there each pixel takes the exact integral of the voxel's 3-D
@@ -581,7 +589,9 @@ pub struct RayKernel {
     pub rect: (usize, usize, usize, usize),
     /// Camera basis and focal length (pixels) to form each pixel's ray.
     pub basis: [DVec3; 3],
+    /// The camera's focal length in pixels.
     pub focal: f64,
+    /// The image's size.
     pub size: (usize, usize),
 }
 

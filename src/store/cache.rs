@@ -14,8 +14,10 @@ use std::sync::{Arc, Mutex};
 /// Which frame: a brick's voxel frame (slot 0) or direction `d` (slot `1 + d`).
 pub type FrameKey = (u64, u16);
 
+/// A decoded frame.
 #[derive(Clone)]
 pub enum Decoded {
+    /// A brick's voxel frame.
     Voxels(Arc<BrickVoxels>),
     /// Optical depth toward one direction, per block.
     Tau(Arc<Vec<f32>>),
@@ -24,8 +26,11 @@ pub enum Decoded {
 /// Counters, summed over the cache's life.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct CacheStats {
+    /// Frames found, frames decoded, frames dropped for the budget.
     pub hits: u64,
+    /// See `hits`.
     pub misses: u64,
+    /// See `hits`.
     pub evictions: u64,
     /// Compressed bytes read from the file.
     pub bytes_read: u64,
@@ -41,6 +46,7 @@ struct Inner {
     stats: CacheStats,
 }
 
+/// Decoded frames under a byte budget (see the module's doc).
 pub struct BrickCache {
     file: Arc<FvFile>,
     budget: u64,
@@ -48,14 +54,17 @@ pub struct BrickCache {
 }
 
 impl BrickCache {
+    /// An empty cache of `file`'s frames, holding at most `budget_bytes` decoded bytes.
     pub fn new(file: Arc<FvFile>, budget_bytes: u64) -> Self {
         BrickCache { file, budget: budget_bytes, inner: Mutex::new(Inner { lru: lru::LruCache::unbounded(), bytes: 0, stats: CacheStats::default() }) }
     }
 
+    /// The file.
     pub fn file(&self) -> &FvFile {
         &self.file
     }
 
+    /// The counters so far.
     pub fn stats(&self) -> CacheStats {
         self.inner.lock().expect("cache lock").stats
     }
@@ -87,6 +96,7 @@ impl BrickCache {
         Ok(decoded)
     }
 
+    /// Brick `brick`'s voxel frame, decoded once while it stays in the cache.
     pub fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError> {
         let f = &self.file;
         match self.get((brick, 0), || {

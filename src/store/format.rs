@@ -19,6 +19,7 @@ pub(crate) const MAGIC: [u8; 8] = *b"FVOXEL\r\n";
 /// direction frames with every block, delta-coded along x) are refused by name and must be
 /// packed again.
 pub(crate) const VERSION: u32 = 3;
+/// Bytes of the header at the start of a file.
 pub const HEADER_LEN: usize = 256;
 /// One frame reference: offset u64, length u32, xxh3-64 of the compressed bytes u64.
 pub(crate) const FRAME_REF_LEN: usize = 8 + 4 + 8;
@@ -77,17 +78,21 @@ const _: () = assert!(at::HEADER_HASH + 8 == HEADER_LEN);
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u32)]
 pub enum Quant {
+    /// One byte a value.
     U8 = 1,
+    /// Two bytes a value, little-endian.
     U16 = 2,
 }
 
 impl Quant {
+    /// Bytes of one stored value.
     pub fn bytes(self) -> usize {
         match self {
             Quant::U8 => 1,
             Quant::U16 => 2,
         }
     }
+    /// The largest stored value (attenuation 1).
     pub fn max(self) -> f64 {
         match self {
             Quant::U8 => 255.0,
@@ -96,9 +101,11 @@ impl Quant {
     }
 }
 
+/// How frames are compressed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u32)]
 pub enum Codec {
+    /// zstd.
     Zstd = 1,
 }
 
@@ -106,9 +113,12 @@ pub use crate::model::octree::Filter;
 
 /// A file that lies, or that this version cannot read.
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs, reason = "a variant\'s fields are what its message names")]
 pub enum FormatError {
+    /// The file contradicts itself or the format (`what` names the part).
     #[error("corrupt {what}: {detail}")]
     Corrupt { what: &'static str, detail: String },
+    /// A valid file of a version or feature this build does not read.
     #[error("unsupported {what}: {detail}")]
     Unsupported { what: &'static str, detail: String },
 }
@@ -117,25 +127,42 @@ fn corrupt(what: &'static str, detail: impl Into<String>) -> FormatError {
     FormatError::Corrupt { what, detail: detail.into() }
 }
 
+/// The header, field by field as `docs/format.md` lays it out.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Header {
+    /// Voxels along x, y and z.
     pub dims: [u32; 3],
+    /// Octree levels (level 0 the voxels).
     pub levels: u32,
+    /// Blocks per brick side.
     pub brick: u32,
     /// The stored direction set; its order is the header value (1: the paper's 26).
     pub directions: Set,
+    /// How attenuation is quantised.
     pub quant: Quant,
+    /// How frames are compressed.
     pub codec: Codec,
+    /// The hierarchy filter the levels were made with.
     pub filter: Filter,
+    /// Voxel spacing along each axis, in world units.
     pub spacing: [f64; 3],
+    /// World position of voxel (0, 0, 0)'s corner.
     pub origin: [f64; 3],
+    /// Where the transfer function's JSON is, and its length.
     pub tf_offset: u64,
+    /// See `tf_offset`.
     pub tf_len: u64,
+    /// Where the index is, and its length.
     pub index_offset: u64,
+    /// See `index_offset`.
     pub index_len: u64,
+    /// Bricks in the index, every level.
     pub brick_count: u64,
+    /// xxh3 of the index.
     pub index_hash: u64,
+    /// xxh3 of the transfer function's JSON.
     pub tf_hash: u64,
+    /// The edge of the cube a voxel counts as (the cube root of its volume).
     pub kernel_edge: f64,
 }
 
@@ -152,10 +179,13 @@ fn f64_at(b: &[u8], o: usize) -> f64 {
 /// Geometry of the hierarchy implied by dims and brick size: what a header must agree with.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Layout {
+    /// Voxels along x, y and z.
     pub dims: [u64; 3],
+    /// Blocks per brick side.
     pub brick: u64,
     /// Per level: block grid dims and brick grid dims.
     pub level_dims: Vec<[u64; 3]>,
+    /// See `level_dims`.
     pub level_bricks: Vec<[u64; 3]>,
     /// Index of the first brick of each level in the index (and one past the last).
     pub level_start: Vec<u64>,
@@ -195,10 +225,12 @@ impl Layout {
         Ok(Layout { dims, brick, level_dims, level_bricks, level_start })
     }
 
+    /// Octree levels.
     pub fn levels(&self) -> usize {
         self.level_dims.len()
     }
 
+    /// Bricks of every level.
     pub fn brick_count(&self) -> u64 {
         *self.level_start.last().unwrap()
     }
@@ -220,6 +252,7 @@ impl Layout {
 }
 
 impl Header {
+    /// The layout the header implies, checked against it.
     pub fn layout(&self) -> Result<Layout, FormatError> {
         Layout::new([self.dims[0] as u64, self.dims[1] as u64, self.dims[2] as u64], self.brick as u64)
     }
@@ -257,6 +290,7 @@ impl Header {
         }
     }
 
+    /// The header's bytes, its checksum last.
     pub fn encode(&self) -> [u8; HEADER_LEN] {
         let mut b = [0u8; HEADER_LEN];
         b[at::MAGIC..at::MAGIC + 8].copy_from_slice(&MAGIC);
@@ -393,8 +427,11 @@ impl Header {
 /// Where one frame lies in the file.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FrameRef {
+    /// Bytes from the start of the file.
     pub offset: u64,
+    /// Bytes stored (compressed).
     pub len: u32,
+    /// xxh3 of the stored bytes.
     pub hash: u64,
 }
 
@@ -404,8 +441,11 @@ pub(crate) const FLAG_EMPTY: u8 = 1;
 /// One brick of one level: where its frames are and what the renderer may decide without them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct IndexEntry {
+    /// The brick's level.
     pub level: u8,
+    /// Flags (`FLAG_EMPTY`: no material, no frames).
     pub flags: u8,
+    /// The brick's position in its level's brick grid.
     pub coord: [u32; 3],
     /// Largest emission channel of any block: the voxel frame's quantisation scale.
     pub emax: f32,
@@ -417,14 +457,17 @@ pub struct IndexEntry {
 }
 
 impl IndexEntry {
+    /// The entry of a brick without material.
     pub fn empty(level: u8, coord: [u32; 3], set: Set) -> Self {
         IndexEntry { level, flags: FLAG_EMPTY, coord, emax: 0.0, amax: vec![0; set.count()], frames: vec![FrameRef::default(); frames_per_brick(set.count())] }
     }
 
+    /// Whether the brick holds no material.
     pub fn is_empty(&self) -> bool {
         self.flags & FLAG_EMPTY != 0
     }
 
+    /// Appends the entry's bytes to `out`.
     pub fn encode(&self, out: &mut Vec<u8>) {
         out.push(self.level);
         out.push(self.flags);

@@ -4,10 +4,14 @@
 use super::write_atomic;
 use std::path::{Path, PathBuf};
 
+/// Why an image could not be read or written. Each names the file.
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs, reason = "a variant\'s fields are what its message names")]
 pub enum ImageError {
+    /// The file could not be read or written.
     #[error("{file}: {source}")]
     Io { file: PathBuf, source: std::io::Error },
+    /// The file is not an image this build reads (or the image cannot be encoded).
     #[error("{file}: {detail}")]
     Format { file: PathBuf, detail: String },
 }
@@ -15,15 +19,20 @@ pub enum ImageError {
 /// A linear RGB float image.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RgbImage {
+    /// Size in pixels.
     pub width: usize,
+    /// See `width`.
     pub height: usize,
     /// 3 floats per pixel, row-major from the top-left.
     pub data: Vec<f32>,
 }
 
+/// Bits per channel of a written PNG.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PngDepth {
+    /// 8 bits a channel (linear values clamped to [0, 1]).
     Eight,
+    /// 16 bits a channel (the same, finer).
     Sixteen,
 }
 

@@ -10,12 +10,17 @@ use crate::model::tf::TransferFunction;
 use super::format::*;
 use std::path::{Path, PathBuf};
 
+/// Why a `.fv` file, or a frame of it, could not be read. Each names the file (and the brick).
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs, reason = "a variant\'s fields are what its message names")]
 pub enum ReadError {
+    /// The file could not be opened or mapped.
     #[error("{file}: {source}")]
     Io { file: PathBuf, source: std::io::Error },
+    /// The header or index lies, or is of a version this build does not read.
     #[error("{file}: {source}")]
     Format { file: PathBuf, source: FormatError },
+    /// A frame that does not decode to what the index says.
     #[error("{file}: brick {brick} (level {level}, {coord:?}) frame {frame}: {detail}")]
     Frame { file: PathBuf, brick: u64, level: u8, coord: [u32; 3], frame: usize, detail: String },
 }
@@ -51,15 +56,21 @@ fn tau_table(q: Quant, tau_max: f32) -> Vec<f32> {
     (0..n).map(|v| if v == 0 { tau_max } else { (-(v as f64 / q.max()).ln()).min(tau_max as f64) as f32 }).collect()
 }
 
+/// A packed `.fv` file, memory-mapped: its header, layout, transfer function and index, checked
+/// when opened; frames are read and checked as they are asked for (`docs/format.md`).
 pub struct FvFile {
     path: PathBuf,
     map: Bytes,
+    /// The header, as stored.
     pub header: Header,
+    /// The octree's levels and bricks, from the header.
     pub layout: Layout,
+    /// The transfer function the file was packed with.
     pub tf: TransferFunction,
     /// Transfer-function samples per axis each voxel was classified with
     /// ([`crate::model::classify`]).
     pub classify_samples: usize,
+    /// The index: one entry a brick, where its frames are.
     pub entries: Vec<IndexEntry>,
     tau_tables: std::sync::OnceLock<Vec<f32>>,
 }
@@ -100,6 +111,7 @@ impl BrickVoxels {
         self.n
     }
 
+    /// Whether the brick holds no block with material.
     pub fn is_empty(&self) -> bool {
         self.n == 0
     }
@@ -147,6 +159,7 @@ impl BrickVoxels {
 }
 
 impl FvFile {
+    /// Opens and checks `path` (magic, version, header and index checksums, every offset).
     pub fn open(path: &Path) -> Result<FvFile, ReadError> {
         let io = |e| ReadError::Io { file: path.to_path_buf(), source: e };
         let file = std::fs::File::open(path).map_err(io)?;
@@ -195,6 +208,7 @@ impl FvFile {
         Ok(FvFile { path: path.to_path_buf(), map, header, layout, tf, classify_samples, entries, tau_tables: std::sync::OnceLock::new() })
     }
 
+    /// The file's path.
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -206,6 +220,7 @@ impl FvFile {
         u64::from_le_bytes(self.map[o..o + 8].try_into().unwrap())
     }
 
+    /// The file's size in bytes.
     pub fn file_len(&self) -> u64 {
         self.map.len() as u64
     }
@@ -263,6 +278,7 @@ impl FvFile {
         super::codec::sequence_decode(&raw, voxels.active(), voxels.len(), self.header.quant).map_err(|e| self.frame_err(brick, frame, e))
     }
 
+    /// Brick `brick`'s voxel frame, decoded and checked.
     pub fn voxels(&self, brick: u64) -> Result<BrickVoxels, ReadError> {
         let raw = self.frame(brick, 0)?;
         let n = (self.header.brick as usize).pow(3);

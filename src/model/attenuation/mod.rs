@@ -29,12 +29,14 @@ pub enum BuildError {
     /// Voxels are indexed by `u32` in memory.
     #[error("{0} voxels is too many to render in memory; pack the volume first")]
     TooLarge(usize),
+    /// A classification sample count out of range.
     #[error(transparent)]
     Samples(#[from] crate::model::classify::SamplesOutOfRange),
 }
 
 /// Level 0 in memory: the voxels that emit or absorb, with everything a splat needs.
 pub struct FreeVoxels {
+    /// The volume's geometry.
     pub info: VolumeInfo,
     /// Linear index (x fastest) of each voxel with non-zero extinction, increasing.
     pub active: Vec<u32>,
@@ -120,10 +122,12 @@ impl FreeVoxels {
         Ok(FreeVoxels { info, active, colour, sigma, normal, tau, sigma_grid })
     }
 
+    /// Voxels with material.
     pub fn len(&self) -> usize {
         self.active.len()
     }
 
+    /// Whether no voxel has material.
     pub fn is_empty(&self) -> bool {
         self.active.is_empty()
     }

@@ -27,23 +27,33 @@ pub(crate) const MAX_SAMPLES: u64 = 1 << 40;
 
 /// Errors of reading a volume. Each names the file.
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs, reason = "a variant's fields are what its message names")]
 pub enum VolumeError {
+    /// The file could not be opened or read.
     #[error("{file}: {source}")]
     Io { file: PathBuf, source: std::io::Error },
+    /// The header is not of its format.
     #[error("{file}: malformed header: {detail}")]
     Header { file: PathBuf, detail: String },
+    /// A valid header this reader does not read.
     #[error("{file}: unsupported {what}")]
     Unsupported { file: PathBuf, what: String },
+    /// Dimensions that no volume can have (or too many voxels).
     #[error("{file}: impossible dimensions {dims:?}: {detail}")]
     Dims { file: PathBuf, dims: Vec<i64>, detail: String },
+    /// Fewer samples than the header says.
     #[error("{file}: data ends after {got} bytes, but the header implies {expected}")]
     Truncated { file: PathBuf, got: u64, expected: u64 },
+    /// More bytes than the header says.
     #[error("{file}: holds {got} bytes of samples, but the header implies {expected}")]
     SizeMismatch { file: PathBuf, got: u64, expected: u64 },
+    /// A NaN or infinite sample (named by its voxel).
     #[error("{file}: sample at voxel ({x}, {y}, {z}) is {value}; volumes must be finite")]
     NonFinite { file: PathBuf, x: usize, y: usize, z: usize, value: f32 },
+    /// A path whose format is not recognised.
     #[error("{file}: unknown volume format (use .nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype)")]
     UnknownFormat { file: PathBuf },
+    /// Samples that do not make a volume (the message says why).
     #[error("{0}")]
     Invalid(String),
 }
@@ -52,8 +62,11 @@ pub enum VolumeError {
 /// world position = origin + index position * spacing (DESIGN 2).
 #[derive(Clone, Debug, PartialEq)]
 pub struct VolumeInfo {
+    /// Samples along x, y and z (x fastest in memory).
     pub dims: [usize; 3],
+    /// Distance between samples along each axis, in world units.
     pub spacing: [f64; 3],
+    /// World position of the first sample.
     pub origin: [f64; 3],
 }
 
@@ -90,10 +103,12 @@ impl VolumeInfo {
         Ok(n)
     }
 
+    /// Samples in all.
     pub fn voxel_count(&self) -> usize {
         self.dims[0] * self.dims[1] * self.dims[2]
     }
 
+    /// Samples in one z-slice.
     pub fn slice_len(&self) -> usize {
         self.dims[0] * self.dims[1]
     }
@@ -106,6 +121,7 @@ impl VolumeInfo {
 
 /// Delivers a volume slab by slab, in increasing z, so that large inputs need not fit in memory.
 pub trait SlabReader: Send {
+    /// The volume's geometry.
     fn info(&self) -> &VolumeInfo;
     /// The file being read, for error messages.
     fn path(&self) -> &Path;
@@ -118,11 +134,14 @@ pub trait SlabReader: Send {
 /// A whole grid in memory, x fastest, then y, then z.
 #[derive(Clone, Debug)]
 pub struct Volume {
+    /// The geometry.
     pub info: VolumeInfo,
+    /// The samples, x fastest, then y, then z.
     pub data: Vec<f32>,
 }
 
 impl Volume {
+    /// A volume of `data` laid out as `info` says (checked: the count, finite samples).
     pub fn new(info: VolumeInfo, data: Vec<f32>) -> Result<Self, VolumeError> {
         info.validate(Path::new("<memory>"))?;
         if data.len() != info.voxel_count() {
@@ -157,11 +176,13 @@ impl Volume {
         Ok(Volume { info, data })
     }
 
+    /// The index of sample `(x, y, z)` in `data`.
     #[inline]
     pub fn index(&self, x: usize, y: usize, z: usize) -> usize {
         x + self.info.dims[0] * (y + self.info.dims[1] * z)
     }
 
+    /// Sample `(x, y, z)`.
     #[inline]
     pub fn at(&self, x: usize, y: usize, z: usize) -> f32 {
         self.data[self.index(x, y, z)]

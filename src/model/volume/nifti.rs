@@ -10,6 +10,7 @@ use std::path::Path;
 
 const HEADER_LEN: usize = 348;
 
+/// Opens a NIfTI-1 file (`.nii`, or gzip-compressed `.nii.gz`), samples scaled by `scl_slope` and `scl_inter`.
 pub fn open_nifti(path: &Path) -> Result<SampleStream, VolumeError> {
     let io = |e| VolumeError::Io { file: path.to_path_buf(), source: e };
     let gzip = path.to_string_lossy().to_ascii_lowercase().ends_with(".gz");

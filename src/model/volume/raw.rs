@@ -7,9 +7,13 @@ use std::path::Path;
 /// How to read a headerless file.
 #[derive(Clone, Debug)]
 pub struct RawOptions {
+    /// Samples along x, y and z.
     pub dims: [usize; 3],
+    /// The samples' type.
     pub dtype: SampleType,
+    /// Their byte order.
     pub endian: Endian,
+    /// Voxel spacing along each axis.
     pub spacing: [f64; 3],
     /// Bytes to skip at the start of the file.
     pub skip: u64,

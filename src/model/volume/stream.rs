@@ -9,17 +9,26 @@ use std::path::{Path, PathBuf};
 /// and f64 beyond 2^24, which volume data does not reach in practice.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SampleType {
+    /// Unsigned 8-bit integers.
     U8,
+    /// Signed 8-bit integers.
     I8,
+    /// Unsigned 16-bit integers.
     U16,
+    /// Signed 16-bit integers.
     I16,
+    /// Unsigned 32-bit integers.
     U32,
+    /// Signed 32-bit integers.
     I32,
+    /// 32-bit floats.
     F32,
+    /// 64-bit floats.
     F64,
 }
 
 impl SampleType {
+    /// Bytes of one sample.
     pub fn size(self) -> usize {
         match self {
             SampleType::U8 | SampleType::I8 => 1,
@@ -29,6 +38,7 @@ impl SampleType {
         }
     }
 
+    /// Parses a name as raw input gives it (`u8`, `uint8`, `f32`, `float`...).
     pub fn parse(s: &str) -> Option<Self> {
         Some(match s {
             "u8" | "uint8" => SampleType::U8,
@@ -65,9 +75,12 @@ impl SampleType {
     }
 }
 
+/// Byte order of multi-byte samples.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Endian {
+    /// Least significant byte first.
     Little,
+    /// Most significant byte first.
     Big,
 }
 

@@ -41,9 +41,12 @@ impl std::fmt::Debug for Progress {
     }
 }
 
+/// How the streaming renderer renders a frame of a packed file.
 #[derive(Clone, Debug)]
 pub struct StreamOptions {
+    /// The splat kernel's settings.
     pub splat: SplatOptions,
+    /// Level of detail and occlusion culling.
     pub lod: LodOptions,
     /// Loader threads (at least 1).
     pub loaders: usize,
@@ -51,10 +54,12 @@ pub struct StreamOptions {
     pub workers: usize,
     /// Loader order: None walks the selection in order; Some(seed) shuffles it.
     pub shuffle: Option<u64>,
+    /// Called as bricks are splatted.
     pub progress: Option<Progress>,
     /// This process's share of the bricks (the whole job by default), and how bricks are
     /// dealt to ranks.
     pub part: Part,
+    /// How bricks are dealt to ranks.
     pub distribution: Distribution,
     /// The fast paths' brute-force twins, for tests.
     #[doc(hidden)]
@@ -70,37 +75,52 @@ impl Default for StreamOptions {
     }
 }
 
+/// Why a frame could not be streamed.
 #[derive(Debug, thiserror::Error)]
 pub enum StreamError {
+    /// Reading or decoding a brick failed (the error names it).
     #[error(transparent)]
     Read(#[from] ReadError),
+    /// The renderer refused its options.
     #[error(transparent)]
     Render(#[from] RenderError),
 }
 
+/// What a frame did, counted over its threads.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct StreamStats {
+    /// Bricks the selection looked at.
     pub bricks_considered: u64,
+    /// Bricks splatted (this rank's share).
     pub bricks_rendered: u64,
+    /// Bricks left out, by reason.
     pub bricks_culled: Culled,
+    /// Bricks splatted per octree level.
     pub bricks_per_level: Vec<u64>,
+    /// Blocks splatted.
     pub blocks_splatted: u64,
     /// Blocks of rendered bricks left out as occluded (refined attenuation: the light a block
     /// sends to the viewer is below the occlusion threshold).
     pub blocks_occluded: u64,
+    /// Direction planes read for the stored lookups.
     pub planes_requested: u64,
+    /// The brick cache's counters, over its life.
     pub cache: CacheStats,
     /// Refined attenuation: bricks with material read into the extinction grid, and those
     /// left out because no rendered block's ray to the eye can meet them.
     pub grid_bricks: u64,
+    #[allow(missing_docs, reason = "documented with grid_bricks")]
     pub grid_bricks_left_out: u64,
     /// The octree level the grid was swept at (the finest within `grid_max_cells`; None
     /// without refined attenuation).
     pub grid_level: Option<u64>,
+    /// Seconds of selection and refined attenuation, before any splat.
     pub seconds_select: f64,
     /// Of which: reading the grid and sweeping the refined fields (view and lights).
     pub seconds_refine_read: f64,
+    /// 
     pub seconds_refine_sweep: f64,
+    /// Seconds of loading and splatting.
     pub seconds_render: f64,
 }
 

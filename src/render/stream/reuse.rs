@@ -16,6 +16,7 @@ pub struct Buffers {
     /// Depth fields, each with how it was swept, and the grid they were swept from (held, so
     /// that no other grid can take its place in memory while the tags refer to it).
     pub fields: Vec<SpareField>,
+    /// See `fields`.
     pub fields_grid: Option<Arc<Vec<f32>>>,
     /// That grid's spans along each slice axis, built by the first sweep that asked.
     pub spans: GridSpans,

@@ -9,9 +9,13 @@ use std::sync::Arc;
 
 /// Where decoded bricks come from: the cache, or (in tests) something that fails on purpose.
 pub trait BrickSource: Sync {
+    /// The file.
     fn file(&self) -> &FvFile;
+    /// Brick `brick`'s voxel frame.
     fn voxels(&self, brick: u64) -> Result<Arc<BrickVoxels>, ReadError>;
+    /// Brick `brick`'s optical depth toward stored direction `d`, per block.
     fn tau(&self, brick: u64, d: usize) -> Result<Arc<Vec<f32>>, ReadError>;
+    /// The cache's counters, if there is a cache.
     fn cache_stats(&self) -> Option<CacheStats> {
         None
     }
@@ -61,14 +65,17 @@ impl CachedFile {
         CachedFile { cache: BrickCache::new(file, budget_bytes), memory: FrameMemory::default() }
     }
 
+    /// The brick cache.
     pub fn cache(&self) -> &BrickCache {
         &self.cache
     }
 
+    /// What the last frame left for the next.
     pub fn memory(&self) -> &FrameMemory {
         &self.memory
     }
 
+    /// The cache's counters.
     pub fn stats(&self) -> CacheStats {
         self.cache.stats()
     }

@@ -43,11 +43,16 @@ use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64};
 
+/// How a volume is packed; the defaults are `fvtool pack`'s.
 #[derive(Clone, Debug)]
 pub struct PackOptions {
+    /// Blocks per brick side (a power of two).
     pub brick: u32,
+    /// How stored attenuation is quantised.
     pub quant: Quant,
+    /// The hierarchy filter for attenuation.
     pub filter: Filter,
+    /// zstd compression level (1 to 22).
     pub zstd_level: i32,
     /// Memory the attenuation sweeps may plan for: how many directions share one pass over the
     /// scratch file. Fewer bytes, more passes.
@@ -73,14 +78,24 @@ impl Default for PackOptions {
     }
 }
 
+/// Why a pack did not complete (no output is left behind).
 #[derive(Debug, thiserror::Error)]
 pub enum PackError {
+    /// Reading the input failed.
     #[error(transparent)]
     Volume(#[from] VolumeError),
+    /// A file could not be read or written.
     #[error("{file}: {source}")]
-    Io { file: PathBuf, source: std::io::Error },
+    Io {
+        /// The file being read or written.
+        file: PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
+    /// The volume does not fit the format (dimensions, bricks).
     #[error("{0}")]
     Format(#[from] FormatError),
+    /// The options or the input are not usable (the message says which).
     #[error("invalid pack options: {0}")]
     Options(String),
 }
@@ -88,10 +103,15 @@ pub enum PackError {
 /// What pack did.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct PackReport {
+    /// Voxels packed.
     pub voxels: u64,
+    /// Bricks in the file, and those without material.
     pub bricks: u64,
+    #[allow(missing_docs, reason = "documented with bricks")]
     pub empty_bricks: u64,
+    /// The file's size.
     pub file_bytes: u64,
+    /// Seconds in all.
     pub seconds: f64,
     /// Seconds of pass 1 (voxels) and of each attenuation pass.
     pub pass_seconds: Vec<f64>,

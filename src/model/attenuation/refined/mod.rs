@@ -33,7 +33,9 @@ use rayon::prelude::*;
 
 /// Optical depth toward the viewer at the centres of a grid's cells.
 pub struct TauField {
+    /// Cells along x, y and z.
     pub dims: [usize; 3],
+    /// Optical depth per cell, x fastest.
     pub data: Vec<f32>,
 }
 
@@ -78,12 +80,16 @@ pub(crate) const RING_BYTES: usize = 32 << 20;
 /// `spacing` (index space: cell `i` spans `[i, i + 1]`).
 #[derive(Clone, Copy, Debug)]
 pub struct Grid<'a> {
+    /// Extinction per world length, per cell, x fastest.
     pub sigma: &'a [f32],
+    /// Cells along x, y and z.
     pub dims: [usize; 3],
+    /// A cell's size along each axis, in world units.
     pub spacing: [f64; 3],
 }
 
 impl<'a> Grid<'a> {
+    /// The grid of `sigma`.
     pub fn new(sigma: &'a [f32], dims: [usize; 3], spacing: [f64; 3]) -> Self {
         Grid { sigma, dims, spacing }
     }
@@ -93,7 +99,9 @@ impl<'a> Grid<'a> {
 /// light), parallel (orthographic), or toward a point (the eye of a perspective view).
 #[derive(Clone, Copy, Debug)]
 pub enum Toward {
+    /// Parallel rays along this unit index-space direction.
     Direction(DVec3),
+    /// Rays toward this index-space point.
     Point(DVec3),
 }
 
@@ -164,6 +172,7 @@ impl<'a> Sweep<'a> {
         self
     }
 
+    /// Sweeps.
     pub fn run(self) -> TauField {
         let local = GridSpans::default();
         let spans = self.spans.unwrap_or(&local);
