@@ -39,14 +39,16 @@
 //! ```
 //!
 //! # Layout
-//! Dependencies run one way, each layer using only those above it in this list
+//! Dependencies run one way, each module using only those before it in this list
 //! (`docs/architecture.md` has the data path and a glossary):
+//! - [`film`]: the fixed-point film, summed in integers (and, private, `simd`: every SIMD
+//!   intrinsic and `unsafe` block but the file mapping).
 //! - [`model`]: volumes and readers, transfer functions, lattice directions, attenuation (stored,
 //!   refined, marched), the octree's hierarchy filter.
 //! - [`store`]: the `.fv` format, pack, the reader and the brick cache; images.
-//! - [`render`]: cameras, lights, LOD, the splat kernel and fixed-point film, a frame's shared
-//!   terms, and the two renderers: in memory and streaming.
 //! - [`cluster`]: the static distribution of bricks among ranks, and partial images.
+//! - [`render`]: cameras, lights, LOD, the splat kernel, a frame's shared terms, and the two
+//!   renderers: in memory and streaming.
 //! - [`judge`]: the reference ray caster, the alpha-blended and WBOIT baselines, metrics, the
 //!   LOD-quality benchmark, charts.
 //! - [`job`]: [`RenderJob`], the plain object a program or `fvtool render` builds.
@@ -66,6 +68,8 @@
 
 #[macro_use]
 mod simd;
+
+pub mod film;
 
 pub mod cluster;
 pub mod job;

@@ -4,7 +4,7 @@
 
 #![allow(unsafe_code)]
 
-use crate::render::splat::{round_counts, FootprintRows, ROUNDING_BIAS};
+use crate::film::{round_counts, ROUNDING_BIAS};
 
 /// Defines `fn $name(args) body` compiled twice: for the baseline target, and with AVX2, which
 /// is picked at run time where the CPU has it. The same IEEE operations in wider registers (no
@@ -28,6 +28,17 @@ macro_rules! with_avx2 {
             body($($a),*)
         }
     };
+}
+
+/// A footprint's weights within the image, as [`accumulate`] adds them: `rows` rows of `len`
+/// weights, `cols` apart in `weights`, onto film rows `stride` counts apart from count `first`.
+pub(crate) struct FootprintRows<'w> {
+    pub(crate) weights: &'w [f64],
+    pub(crate) cols: usize,
+    pub(crate) len: usize,
+    pub(crate) rows: usize,
+    pub(crate) first: usize,
+    pub(crate) stride: usize,
 }
 
 /// A hint to fetch the cache line at `p` (any address: a prefetch never faults).

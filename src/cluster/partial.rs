@@ -7,7 +7,7 @@
 //! from the top-left; the xxh3-64 of all preceding bytes (u64).
 
 use crate::cluster::partition::Part;
-use crate::render::splat::Film;
+use crate::film::Film;
 use crate::store::write_atomic;
 use std::path::{Path, PathBuf};
 
