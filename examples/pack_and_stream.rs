@@ -23,7 +23,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut reader = open_volume(&input, None)?;
     let info = reader.info().clone();
     let tf = TransferFunction::preset("ct8")?.resolve(0.0, 255.0).compile(info.min_spacing())?;
-    let report = pack(reader.as_mut(), &tf, &packed, &PackOptions::default(), &|_, _| {})?;
+    let opts = PackOptions::builder().brick(32).zstd_level(3).build()?;
+    let report = pack(reader.as_mut(), &tf, &packed, &opts, &|_, _| {})?;
     println!("packed {} bricks into {}", report.bricks, packed.display());
 
     // Stream: a view at --lod-pixels 2, then four turntable frames from the same cache.

@@ -436,3 +436,32 @@ impl RenderJob {
 
 /// The default vertical field of view of a perspective camera, in degrees.
 pub const DEFAULT_FOV: f64 = DEFAULT_FOV_DEG;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_builder_refuses_each_setting_out_of_range_by_its_flag_name() {
+        let b = RenderJob::builder;
+        for (job, flag) in [
+            (b().zoom(0.0), "--zoom 0"),
+            (b().orbit(f64::INFINITY, 0.0), "--azimuth inf"),
+            (b().orbit(0.0, f64::NAN), "--elevation NaN"),
+            (b().perspective(180.0), "--fov 180"),
+            (b().size(0, 10), "--size 0x10"),
+            (b().grid_cells(0), "--grid-cells 0"),
+            (b().lod_pixels(-1.0), "--lod-pixels -1"),
+            (b().occlusion(1.0), "--occlusion 1"),
+            (b().loaders(0), "--loaders 0"),
+            (b().kernel_sigma(f64::NAN), "--kernel-sigma NaN"),
+            (b().step(-0.5), "--step -0.5"),
+            (b().classify_samples(5), "--classify-samples 5"),
+        ] {
+            let e = job.build().unwrap_err().to_string();
+            assert!(e.starts_with(flag), "{e:?} does not start with {flag:?}");
+        }
+        let ok = b().size(64, 32).look_from(DVec3::new(0.0, 0.0, 40.0), None, DVec3::Y).zoom(2.0).perspective(40.0).build().unwrap();
+        assert_eq!(ok.view, View::Explicit { eye: DVec3::new(0.0, 0.0, 40.0), look_at: None, up: DVec3::Y, zoom: 2.0, perspective: Some(40.0) });
+    }
+}

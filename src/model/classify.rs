@@ -31,6 +31,15 @@ pub(crate) const MAX_SAMPLES: usize = 4;
 #[error("classification samples per axis must be 1 to {MAX_SAMPLES}, not {0}")]
 pub struct SamplesOutOfRange(pub usize);
 
+/// Whether `samples` per axis is a classification this build makes (1 to `MAX_SAMPLES`).
+pub fn check_samples(samples: usize) -> Result<(), SamplesOutOfRange> {
+    if (1..=MAX_SAMPLES).contains(&samples) {
+        Ok(())
+    } else {
+        Err(SamplesOutOfRange(samples))
+    }
+}
+
 /// Three consecutive slices of `nx` by `ny` samples (rows of `nx`): the slice being classified
 /// and its neighbours (`cur` itself at the volume's ends).
 #[derive(Clone, Copy, Debug)]
@@ -74,9 +83,7 @@ const MAX_TABLE: usize = 1 << 21;
 impl<'a> Classifier<'a> {
     /// `samples` per axis, 1 to `MAX_SAMPLES`.
     pub fn new(tf: &'a CompiledTf, samples: usize) -> Result<Self, SamplesOutOfRange> {
-        if !(1..=MAX_SAMPLES).contains(&samples) {
-            return Err(SamplesOutOfRange(samples));
-        }
+        check_samples(samples)?;
         let taps = (0..samples)
             .map(|j| {
                 let o = (j as f64 + 0.5) / samples as f64 - 0.5;

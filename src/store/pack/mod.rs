@@ -78,6 +78,72 @@ impl Default for PackOptions {
     }
 }
 
+impl PackOptions {
+    /// A builder from the defaults, whose [`PackOptionsBuilder::build`] checks every setting.
+    pub fn builder() -> PackOptionsBuilder {
+        PackOptionsBuilder(PackOptions::default())
+    }
+
+    /// Checks the settings that the volume does not decide (brick size, zstd level,
+    /// classification samples): what a pack would refuse at its start.
+    pub fn check(&self) -> Result<(), PackError> {
+        if !(self.brick.is_power_of_two() && (2..=256).contains(&self.brick)) {
+            return Err(PackError::Options(format!("brick {}: a power of two from 2 to 256", self.brick)));
+        }
+        if !(1..=22).contains(&self.zstd_level) {
+            return Err(PackError::Options(format!("zstd level {} (1 to 22)", self.zstd_level)));
+        }
+        crate::model::classify::check_samples(self.classify_samples).map_err(|e| PackError::Options(e.to_string()))
+    }
+}
+
+/// Builds [`PackOptions`].
+#[derive(Clone, Debug)]
+pub struct PackOptionsBuilder(PackOptions);
+
+impl PackOptionsBuilder {
+    /// Blocks per brick side (a power of two).
+    pub fn brick(mut self, b: u32) -> Self {
+        self.0.brick = b;
+        self
+    }
+    /// How stored attenuation is quantised.
+    pub fn quant(mut self, q: Quant) -> Self {
+        self.0.quant = q;
+        self
+    }
+    /// The hierarchy filter for attenuation.
+    pub fn filter(mut self, f: Filter) -> Self {
+        self.0.filter = f;
+        self
+    }
+    /// zstd compression level (1 to 22).
+    pub fn zstd_level(mut self, l: i32) -> Self {
+        self.0.zstd_level = l;
+        self
+    }
+    /// Memory the attenuation sweeps may plan for.
+    pub fn memory_budget(mut self, bytes: u64) -> Self {
+        self.0.memory_budget = bytes;
+        self
+    }
+    /// The stored direction set.
+    pub fn directions(mut self, set: Set) -> Self {
+        self.0.directions = set;
+        self
+    }
+    /// Transfer-function samples per axis over each voxel's box.
+    pub fn classify_samples(mut self, n: usize) -> Self {
+        self.0.classify_samples = n;
+        self
+    }
+    /// The options, checked ([`PackOptions::check`]).
+    pub fn build(self) -> Result<PackOptions, PackError> {
+        self.0.check()?;
+        Ok(self.0)
+    }
+}
+
 /// Why a pack did not complete (no output is left behind).
 #[derive(Debug, thiserror::Error)]
 pub enum PackError {
@@ -146,9 +212,7 @@ pub fn pack(reader: &mut dyn SlabReader, tf: &CompiledTf, out: &Path, opts: &Pac
     if reader.remaining_slices() != info.dims[2] {
         return Err(PackError::Options("the reader has already been read from".into()));
     }
-    if !(1..=22).contains(&opts.zstd_level) {
-        return Err(PackError::Options(format!("zstd level {} (1 to 22)", opts.zstd_level)));
-    }
+    opts.check()?;
     let classifier = Classifier::new(tf, opts.classify_samples).map_err(|e| PackError::Options(e.to_string()))?;
     let layout = Layout::new(info.dims.map(|d| d as u64), opts.brick as u64)?;
     // Voxels are indexed within their slice by u32.

@@ -75,3 +75,17 @@ fn the_shared_topology_gives_the_generic_pyramid_s_slabs() {
         assert!(want.iter().any(|(l, _, _)| *l + 1 == layout.levels()), "{dims:?}: the top level was reached");
     }
 }
+
+#[test]
+fn the_options_builder_refuses_what_a_pack_would_and_names_it() {
+    assert!(PackOptions::builder().build().is_ok());
+    for (opts, needle) in [
+        (PackOptions::builder().brick(3), "brick 3"),
+        (PackOptions::builder().brick(512), "brick 512"),
+        (PackOptions::builder().zstd_level(0), "zstd level 0"),
+        (PackOptions::builder().classify_samples(9), "not 9"),
+    ] {
+        let e = opts.build().unwrap_err().to_string();
+        assert!(e.contains(needle), "{e:?} lacks {needle:?}");
+    }
+}

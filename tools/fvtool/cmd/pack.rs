@@ -96,21 +96,21 @@ pub(crate) fn pack_cmd(a: PackArgs) -> Result<()> {
         };
         let mut reader = input.open()?;
         let ctf = tf.compile(reader.info().min_spacing())?;
-        let opts = PackOptions {
-            brick: a.brick,
-            quant: match a.quant {
+        let opts = PackOptions::builder()
+            .brick(a.brick)
+            .quant(match a.quant {
                 QuantArg::U8 => Quant::U8,
                 QuantArg::U16 => Quant::U16,
-            },
-            filter: match a.filter {
+            })
+            .filter(match a.filter {
                 FilterArg::Geometric => Filter::Geometric,
                 FilterArg::Energy => Filter::EnergyPreserving,
-            },
-            zstd_level: a.zstd_level,
-            memory_budget: a.memory_mb << 20,
-            directions: Set::of_order(a.direction_order as usize).expect("clap checks the range"),
-            classify_samples: a.classify_samples as usize,
-        };
+            })
+            .zstd_level(a.zstd_level)
+            .memory_budget(a.memory_mb << 20)
+            .directions(Set::of_order(a.direction_order as usize).expect("clap checks the range"))
+            .classify_samples(a.classify_samples as usize)
+            .build()?;
         let bar = progress_bar(4 * reader.info().dims[2] as u64, "pack");
         let report = pack(reader.as_mut(), &ctf, &a.output, &opts, &|done, total| {
             bar.set_length(total);
