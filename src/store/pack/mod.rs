@@ -88,7 +88,7 @@ impl PackOptions {
     /// classification samples): what a pack would refuse at its start.
     pub fn check(&self) -> Result<(), PackError> {
         if !(self.brick.is_power_of_two() && (2..=256).contains(&self.brick)) {
-            return Err(PackError::Options(format!("brick {}: a power of two from 2 to 256", self.brick)));
+            return Err(PackError::Options(format!("brick size {} (a power of two from 2 to 256)", self.brick)));
         }
         if !(1..=22).contains(&self.zstd_level) {
             return Err(PackError::Options(format!("zstd level {} (1 to 22)", self.zstd_level)));

@@ -80,8 +80,8 @@ fn the_shared_topology_gives_the_generic_pyramid_s_slabs() {
 fn the_options_builder_refuses_what_a_pack_would_and_names_it() {
     assert!(PackOptions::builder().build().is_ok());
     for (opts, needle) in [
-        (PackOptions::builder().brick(3), "brick 3"),
-        (PackOptions::builder().brick(512), "brick 512"),
+        (PackOptions::builder().brick(3), "brick size 3"),
+        (PackOptions::builder().brick(512), "brick size 512"),
         (PackOptions::builder().zstd_level(0), "zstd level 0"),
         (PackOptions::builder().classify_samples(9), "not 9"),
     ] {
