@@ -18,7 +18,8 @@ use glam::DVec3;
 /// l))`. The paper's `E` is that only along an axis (`l = s`) or for thin media; elsewhere it
 /// is too bright by `(l / s) (1 - exp(-sigma s)) / (1 - exp(-sigma l))`: for `sigma s = 0.92`
 /// (opacity 0.6 a voxel), 9% at azimuth 30, elevation 20, 16% at 45 degrees about an axis and
-/// 30% along a diagonal (a uniform cube, measured against the reference ray caster).
+/// 30% along a diagonal, as a uniform cube rendered against the reference shows
+/// (BENCHMARKS.md's archive, "Emission off the axes").
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Emission {
     /// The paper's: `c (1 - exp(-sigma s))` a voxel, the same for every view.
@@ -27,8 +28,8 @@ pub enum Emission {
     /// through the faces across the dominant axis equals the ray-cast image from every
     /// direction. It is darker than the paper's where the light leaves through other faces,
     /// whose layers the ray crosses over longer steps than `l`: a uniform cube at 30,20 is
-    /// right on its face across the dominant axis (9% too bright before) and 8 to 9% darker
-    /// than before on the other two (already 7 and 18% too dark). A coarser block takes the
+    /// right on its face across the dominant axis and darker than before on the other two,
+    /// which were already too dark (BENCHMARKS.md's archive). A coarser block takes the
     /// gain of a voxel of its mean extinction: its depths, read from the coarser field, already
     /// hold its voxels' shading of each other.
     Chord,
@@ -40,8 +41,8 @@ pub enum Emission {
     /// translucent one within 2% through the faces across the dominant axis (the layer model
     /// of [`Emission`]); the oracle's depths, marched through trilinear extinction, blur sharp
     /// faces by half a voxel. A diagnostic of the oracle (`--method oracle`) alone: depths
-    /// sampled between the refined field's cells blur shadow edges, and cost the pelvis 3.4
-    /// dB against the paper's emission where the oracle's marched ones cost 0.4 (BENCHMARKS).
+    /// sampled between the refined field's cells blur shadow edges, and cost several times
+    /// what the oracle's marched ones do (BENCHMARKS.md's archive).
     Faces,
     /// The layer model's exact emission for the faces the block's surface faces, held at the
     /// paper's: the light of a surface with unit normal `n` leaves by the faces of its voxels'
