@@ -18,7 +18,7 @@ use crate::model::classify;
 use crate::model::directions::Lookup;
 use crate::model::tf::CompiledTf;
 use crate::model::volume::{Volume, VolumeInfo};
-use crate::render::camera::{bounds, Camera, DEFAULT_FOV_DEG, Projection};
+use crate::render::camera::{bounds, Camera, Projection};
 use crate::render::light::Lighting;
 use crate::render::lod::LodOptions;
 use crate::render::splat::Film;
@@ -433,9 +433,6 @@ impl RenderJob {
         Ok(render_stream(source, camera, &self.stream_options(progress))?)
     }
 }
-
-/// The default vertical field of view of a perspective camera, in degrees.
-pub const DEFAULT_FOV: f64 = DEFAULT_FOV_DEG;
 
 #[cfg(test)]
 mod tests {
