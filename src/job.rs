@@ -178,7 +178,7 @@ impl Default for RenderJobBuilder {
 }
 
 impl RenderJobBuilder {
-    /// Image size in pixels (1 to 16384 a side).
+    /// Image size in pixels (1 to 65536 a side).
     pub fn size(mut self, width: usize, height: usize) -> Self {
         (self.0.width, self.0.height) = (width, height);
         self
@@ -316,8 +316,8 @@ impl RenderJobBuilder {
                 return bad("fov", &fov, "must lie strictly between 0 and 180 degrees");
             }
         }
-        if j.width == 0 || j.height == 0 || j.width > 16384 || j.height > 16384 {
-            return bad("size", &format_args!("{}x{}", j.width, j.height), "each side must be 1 to 16384 pixels");
+        if j.width == 0 || j.height == 0 || j.width > 65536 || j.height > 65536 {
+            return bad("size", &format_args!("{}x{}", j.width, j.height), "each side must be 1 to 65536 pixels");
         }
         if j.grid_cells == 0 {
             return bad("grid-cells", &0, "must be at least 1");
