@@ -402,7 +402,6 @@ pub(crate) fn run_render(vol: &Volume, cmd: &RenderCmd) -> Result<()> {
     let job = &cmd.job;
     let (lo, hi) = vol.range();
     let tf = cmd.tf.resolve(lo as f64, hi as f64).compile(vol.info.min_spacing())?;
-    let camera = job.camera(&vol.info)?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(job.threads).build()?;
     let mut stats = serde_json::Map::new();
     let rgb = pool.install(|| -> Result<Vec<f32>> {
@@ -414,7 +413,7 @@ pub(crate) fn run_render(vol: &Volume, cmd: &RenderCmd) -> Result<()> {
         stats.insert("voxels".into(), vol.info.voxel_count().into());
         Ok(img)
     })?;
-    let img = RgbImage { width: camera.width, height: camera.height, data: rgb };
+    let img = RgbImage { width: job.width, height: job.height, data: rgb };
     write_image(&cmd.output, &img, cmd.png_depth)?;
     if let Some(f) = &cmd.float_out {
         write_float(f, &img)?;
