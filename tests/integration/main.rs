@@ -2,6 +2,7 @@
 //! the command line.
 
 mod cli;
+mod formats;
 mod model;
 mod readers;
 mod render;

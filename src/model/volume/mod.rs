@@ -1,23 +1,34 @@
 //! Scalar volumes: the grid, its geometry, and readers that deliver it slab by slab.
 //!
 //! Owns: [`VolumeInfo`] (dims, spacing, origin), [`Volume`] (a whole grid in memory, f32), the
-//! [`SlabReader`] trait that every input format implements, and the raw, NRRD and NIfTI-1
-//! readers. Readers convert samples to f32 as they stream (applying NIfTI's scl_slope/scl_inter)
+//! [`SlabReader`] trait that every input format implements, and the readers: raw, NRRD,
+//! NIfTI-1, DICOM series, TIFF stacks and (OME-)Zarr, each detected from its path by
+//! [`open_volume_with`]. Readers convert samples to f32 as they stream (applying NIfTI's scl_slope/scl_inter)
 //! and reject non-finite samples with the position of the first one: NaN has no place in an
 //! emission-absorption integral, and silently mapping it would hide a broken input.
 //!
 //! Must not: render, or write files. Nothing here trusts a header: every size is checked
 //! against overflow and against the bytes actually present before anything is allocated.
 
+#[cfg(feature = "dicom")]
+mod dicom;
 mod nifti;
 mod nrrd;
 mod raw;
 mod stream;
+mod tiff;
+#[cfg(feature = "zarr")]
+mod zarr;
 
+#[cfg(feature = "dicom")]
+pub use dicom::{is_dicom_file, open_dicom, DicomOptions, DicomSeries};
 pub use nifti::{nifti_from_bytes, open_nifti};
 pub use nrrd::open_nrrd;
 pub use raw::{open_raw, RawOptions};
 pub use stream::{Endian, SampleType};
+pub use self::tiff::{open_tiff, TiffStack};
+#[cfg(feature = "zarr")]
+pub use zarr::{open_zarr, ZarrOptions, ZarrVolume};
 
 use std::path::{Path, PathBuf};
 
@@ -51,7 +62,7 @@ pub enum VolumeError {
     #[error("{file}: sample at voxel ({x}, {y}, {z}) is {value}; volumes must be finite")]
     NonFinite { file: PathBuf, x: usize, y: usize, z: usize, value: f32 },
     /// A path whose format is not recognised.
-    #[error("{file}: unknown volume format (use .nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype)")]
+    #[error("{file}: unknown volume format (use .nrrd, .nhdr, .nii, .nii.gz, .tif, .tiff, .zarr, a folder of DICOM or TIFF slices, or raw with --dims and --dtype)")]
     UnknownFormat { file: PathBuf },
     /// Samples that do not make a volume (the message says why).
     #[error("{0}")]
@@ -129,6 +140,11 @@ pub trait SlabReader: Send {
     fn remaining_slices(&self) -> usize;
     /// Fills `out` (a whole number of slices, x fastest) with the next slices.
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError>;
+    /// What a user should know of how the file was read (a spacing the file lacks, a
+    /// resampling), once each.
+    fn notes(&self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
 /// A whole grid in memory, x fastest, then y, then z.
@@ -227,20 +243,115 @@ impl SlabReader for VolumeSlabs<'_> {
     }
 }
 
+/// What opening a volume may need besides its path: raw geometry, or the choices of formats
+/// that hold more than one volume.
+#[derive(Clone, Debug, Default)]
+pub struct OpenOptions {
+    /// Read the file as raw samples of this geometry.
+    pub raw: Option<RawOptions>,
+    /// DICOM: the series (SeriesInstanceUID) of a folder holding several.
+    pub series: Option<String>,
+    /// DICOM: resample uneven slice gaps instead of refusing them.
+    pub allow_uneven: bool,
+    /// OME-Zarr: the stored scale (0: full resolution).
+    pub scale: usize,
+    /// OME-Zarr: the channel of an image with a channel axis.
+    pub channel: usize,
+    /// OME-Zarr: the time point of an image with a time axis.
+    pub time: usize,
+    /// Zarr without OME metadata: the array's axes, slowest first (`zyx`, the default for three).
+    pub axes: Option<String>,
+}
+
+/// The formats a path can hold.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    /// NRRD, attached or detached.
+    Nrrd,
+    /// NIfTI-1.
+    Nifti,
+    /// A DICOM series.
+    Dicom,
+    /// A TIFF stack.
+    Tiff,
+    /// A Zarr array or an OME-Zarr image.
+    Zarr,
+}
+
+/// The format of `path`, from its name, and for folders from what they hold.
+pub fn detect_format(path: &Path) -> Option<Format> {
+    let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    let trimmed = name.trim_end_matches('/');
+    if trimmed.ends_with(".zarr") || ["zarr.json", ".zgroup", ".zarray"].iter().any(|f| path.join(f).is_file()) {
+        return Some(Format::Zarr);
+    }
+    if path.is_dir() {
+        let entries: Vec<PathBuf> = std::fs::read_dir(path).ok()?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file()).collect();
+        if entries.iter().any(|p| self::tiff::is_tiff_name(p)) {
+            return Some(Format::Tiff);
+        }
+        #[cfg(feature = "dicom")]
+        if entries.iter().any(|p| is_dicom_file(p)) {
+            return Some(Format::Dicom);
+        }
+        return None;
+    }
+    if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
+        Some(Format::Nrrd)
+    } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
+        Some(Format::Nifti)
+    } else if self::tiff::is_tiff_name(path) {
+        Some(Format::Tiff)
+    } else if name.ends_with(".dcm") || dicom_marker(path) {
+        Some(Format::Dicom)
+    } else {
+        None
+    }
+}
+
+#[cfg(feature = "dicom")]
+fn dicom_marker(path: &Path) -> bool {
+    is_dicom_file(path)
+}
+
+#[cfg(not(feature = "dicom"))]
+fn dicom_marker(_: &Path) -> bool {
+    false
+}
+
 /// Opens a volume file by its name: `.nrrd`/`.nhdr` (NRRD), `.nii`/`.nii.gz` (NIfTI-1), or raw
 /// when `raw` options are given.
 pub fn open_volume(path: &Path, raw: Option<&RawOptions>) -> Result<Box<dyn SlabReader>, VolumeError> {
-    if let Some(opts) = raw {
-        return Ok(Box::new(open_raw(path, opts)?));
+    open_volume_with(path, &OpenOptions { raw: raw.cloned(), ..Default::default() })
+}
+
+/// Opens a volume of any format [`detect_format`] knows (raw when `opts.raw` is given).
+pub fn open_volume_with(path: &Path, opts: &OpenOptions) -> Result<Box<dyn SlabReader>, VolumeError> {
+    if let Some(raw) = &opts.raw {
+        return Ok(Box::new(open_raw(path, raw)?));
     }
-    let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
-    if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
-        Ok(Box::new(open_nrrd(path)?))
-    } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
-        Ok(Box::new(open_nifti(path)?))
-    } else {
-        Err(VolumeError::UnknownFormat { file: path.to_path_buf() })
+    if !path.exists() {
+        return Err(VolumeError::Io { file: path.to_path_buf(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder") });
     }
+    match detect_format(path) {
+        Some(Format::Nrrd) => Ok(Box::new(open_nrrd(path)?)),
+        Some(Format::Nifti) => Ok(Box::new(open_nifti(path)?)),
+        Some(Format::Tiff) => Ok(Box::new(open_tiff(path)?)),
+        #[cfg(feature = "dicom")]
+        Some(Format::Dicom) => Ok(Box::new(open_dicom(path, &DicomOptions { series: opts.series.clone(), allow_uneven: opts.allow_uneven })?)),
+        #[cfg(not(feature = "dicom"))]
+        Some(Format::Dicom) => Err(without_feature(path, "DICOM")),
+        #[cfg(feature = "zarr")]
+        Some(Format::Zarr) => Ok(Box::new(open_zarr(path, &ZarrOptions { scale: opts.scale, channel: opts.channel, time: opts.time, axes: opts.axes.clone() })?)),
+        #[cfg(not(feature = "zarr"))]
+        Some(Format::Zarr) => Err(without_feature(path, "Zarr")),
+        None => Err(VolumeError::UnknownFormat { file: path.to_path_buf() }),
+    }
+}
+
+#[cfg_attr(all(feature = "dicom", feature = "zarr"), allow(dead_code, reason = "only builds without a format use it"))]
+fn without_feature(path: &Path, what: &str) -> VolumeError {
+    VolumeError::Unsupported { file: path.to_path_buf(), what: format!("{what} (this build was made without the '{}' feature)", what.to_ascii_lowercase()) }
 }
 
 /// Opens and reads a whole volume.
@@ -276,5 +387,9 @@ impl SlabReader for Respaced {
     }
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
         self.inner.read_slices(out)
+    }
+    fn notes(&self) -> Vec<String> {
+        // The user gave the spacing: notes on how the file lacked it no longer apply.
+        self.inner.notes().into_iter().filter(|n| !n.contains("spacing")).collect()
     }
 }

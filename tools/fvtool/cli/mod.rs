@@ -13,7 +13,7 @@ use crate::cmd::volume::{ConvertArgs, SynthArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use freevoxel::model::synth::{Synth, SynthKind};
-use freevoxel::model::volume::{self, Endian, RawOptions, SampleType, SlabReader};
+use freevoxel::model::volume::{self, Endian, OpenOptions, RawOptions, SampleType, SlabReader};
 use freevoxel::store::image::{read_image, write_image, PngDepth, RgbImage};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -72,8 +72,9 @@ pub enum EndianArg {
 /// Where a volume comes from: a file, raw with its geometry, or a synthetic volume.
 #[derive(Args, Clone)]
 pub struct InputArgs {
-    /// Input: a volume (.nrrd, .nhdr, .nii, .nii.gz, or raw with --dims and --dtype); for
-    /// render also a packed .fv file.
+    /// Input: a volume (.nrrd, .nhdr, .nii, .nii.gz, a DICOM series (its folder or one of its
+    /// files), a TIFF stack (a multi-page .tif or a folder of slices), an OME-Zarr image or Zarr
+    /// array, or raw with --dims and --dtype); for render also a packed .fv file.
     #[arg(required_unless_present = "synthetic")]
     pub input: Option<PathBuf>,
     /// A procedural volume instead of a file: KIND:N (shells, blobs, marschner-lobb; N^3 voxels).
@@ -91,6 +92,24 @@ pub struct InputArgs {
     /// Voxel spacing SX,SY,SZ (raw input; overrides the header otherwise).
     #[arg(long)]
     pub spacing: Option<String>,
+    /// DICOM: the series to read (SeriesInstanceUID) when the folder holds several.
+    #[arg(long)]
+    pub series: Option<String>,
+    /// DICOM: resample uneven slice gaps onto the most common gap instead of refusing them.
+    #[arg(long)]
+    pub allow_uneven: bool,
+    /// OME-Zarr: the stored scale to read (0: full resolution).
+    #[arg(long, default_value_t = 0)]
+    pub scale: usize,
+    /// OME-Zarr: the channel of an image with a channel axis.
+    #[arg(long, default_value_t = 0)]
+    pub channel: usize,
+    /// OME-Zarr: the time point of an image with a time axis.
+    #[arg(long, default_value_t = 0)]
+    pub time: usize,
+    /// Zarr without OME metadata: the array's axes, slowest first (such as zyx or czyx).
+    #[arg(long)]
+    pub axes: Option<String>,
 }
 
 /// A validated input.
@@ -100,6 +119,7 @@ pub struct Input {
     pub synthetic: Option<(SynthKind, usize)>,
     pub raw: Option<RawOptions>,
     pub spacing_override: Option<[f64; 3]>,
+    pub open: OpenOptions,
 }
 
 impl Input {
@@ -111,11 +131,14 @@ impl Input {
     pub fn open(&self) -> Result<Box<dyn SlabReader>> {
         let mut reader: Box<dyn SlabReader> = match (&self.synthetic, &self.path) {
             (Some((kind, n)), _) => Box::new(Synth::new(*kind, *n)?),
-            (None, Some(p)) => volume::open_volume(p, self.raw.as_ref()).with_context(|| format!("reading {}", p.display()))?,
+            (None, Some(p)) => volume::open_volume_with(p, &OpenOptions { raw: self.raw.clone(), ..self.open.clone() }).with_context(|| format!("reading {}", p.display()))?,
             (None, None) => bail!("no input volume"),
         };
         if let Some(s) = self.spacing_override {
             reader = Box::new(volume::Respaced::new(reader, s));
+        }
+        for note in reader.notes() {
+            eprintln!("note: {note}");
         }
         Ok(reader)
     }
@@ -128,6 +151,13 @@ pub(crate) fn parse_input(a: &InputArgs) -> Result<Input> {
             bail!("--spacing: every spacing must be positive");
         }
     }
+    if let Some(axes) = &a.axes {
+        let mut seen = std::collections::HashSet::new();
+        if axes.is_empty() || !axes.chars().all(|c| "tczyx".contains(c.to_ascii_lowercase()) && seen.insert(c.to_ascii_lowercase())) {
+            bail!("--axes {axes}: expected distinct letters of t, c, z, y, x, slowest first (such as zyx)");
+        }
+    }
+    let open = OpenOptions { raw: None, series: a.series.clone(), allow_uneven: a.allow_uneven, scale: a.scale, channel: a.channel, time: a.time, axes: a.axes.clone() };
     let raw = match (&a.dims, a.dtype) {
         (Some(d), Some(t)) => Some(RawOptions {
             dims: parse_dims(d)?,
@@ -166,7 +196,7 @@ pub(crate) fn parse_input(a: &InputArgs) -> Result<Input> {
     };
     // Raw input carries its spacing; other inputs take --spacing as an override.
     let spacing_override = if raw.is_some() { None } else { spacing_override };
-    Ok(Input { label, path: a.input.clone(), synthetic, raw: if synthetic.is_some() { None } else { raw }, spacing_override })
+    Ok(Input { label, path: a.input.clone(), synthetic, raw: if synthetic.is_some() { None } else { raw }, spacing_override, open })
 }
 
 pub(crate) fn triple(flag: &str, s: &str) -> Result<[f64; 3]> {
