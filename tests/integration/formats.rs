@@ -43,3 +43,260 @@ fn shared_copies_equal_their_twins() {
         eprintln!("{copy}: {:?} equal to {twin}, read in {secs:.2} s ({:.1} M voxels/s)", a.info.dims, a.data.len() as f64 / secs / 1e6);
     }
 }
+
+/// A small CT series written with dicom-rs: slices of `cols` x `rows` i16 pixels whose value
+/// encodes (x, y, slice), RescaleIntercept -1024, at the given positions along z.
+#[cfg(feature = "dicom")]
+mod dicom_fixture {
+    use dicom_core::{DataElement, PrimitiveValue, VR};
+    use dicom_dictionary_std::{tags, uids};
+    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+    use std::path::Path;
+
+    pub struct Slice<'a> {
+        pub file: &'a str,
+        pub series: &'a str,
+        pub z: f64,
+        pub instance: i32,
+        pub cols: u16,
+        pub rows: u16,
+        pub syntax: &'a str,
+    }
+
+    /// The stored value at pixel (x, y) of the slice at position z (before rescaling).
+    pub fn stored(x: usize, y: usize, z: f64) -> i16 {
+        (1024 + x as i32 + 10 * y as i32 + 100 * z.round() as i32) as i16
+    }
+
+    pub fn write(dir: &Path, s: &Slice) {
+        let mut obj = InMemDicomObject::new_empty();
+        let sop = format!("2.25.{}{}", 1000 + s.instance, (s.z * 10.0).round() as i64 + 5000);
+        let mut put = |tag, vr, v: PrimitiveValue| {
+            obj.put(DataElement::new(tag, vr, v));
+        };
+        put(tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
+        put(tags::SOP_INSTANCE_UID, VR::UI, sop.as_str().into());
+        put(tags::MODALITY, VR::CS, "CT".into());
+        put(tags::SERIES_INSTANCE_UID, VR::UI, s.series.into());
+        put(tags::SERIES_DESCRIPTION, VR::LO, "fixture".into());
+        put(tags::INSTANCE_NUMBER, VR::IS, s.instance.to_string().as_str().into());
+        put(tags::IMAGE_POSITION_PATIENT, VR::DS, PrimitiveValue::Strs(["-10".to_string(), "-20".to_string(), format!("{}", s.z)].into_iter().collect()));
+        put(tags::IMAGE_ORIENTATION_PATIENT, VR::DS, PrimitiveValue::Strs(["1", "0", "0", "0", "1", "0"].map(String::from).into_iter().collect()));
+        put(tags::PIXEL_SPACING, VR::DS, PrimitiveValue::Strs(["0.5", "0.75"].map(String::from).into_iter().collect()));
+        put(tags::ROWS, VR::US, PrimitiveValue::from(s.rows));
+        put(tags::COLUMNS, VR::US, PrimitiveValue::from(s.cols));
+        put(tags::SAMPLES_PER_PIXEL, VR::US, PrimitiveValue::from(1u16));
+        put(tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2".into());
+        put(tags::BITS_ALLOCATED, VR::US, PrimitiveValue::from(16u16));
+        put(tags::BITS_STORED, VR::US, PrimitiveValue::from(16u16));
+        put(tags::HIGH_BIT, VR::US, PrimitiveValue::from(15u16));
+        put(tags::PIXEL_REPRESENTATION, VR::US, PrimitiveValue::from(1u16));
+        put(tags::RESCALE_INTERCEPT, VR::DS, "-1024".into());
+        put(tags::RESCALE_SLOPE, VR::DS, "1".into());
+        let px: Vec<i16> = (0..s.rows as usize).flat_map(|y| (0..s.cols as usize).map(move |x| (x, y))).map(|(x, y)| stored(x, y, s.z)).collect();
+        if s.syntax == uids::JPEG2000_LOSSLESS {
+            let fragments = dicom_core::value::PixelFragmentSequence::new(vec![], vec![vec![0u8; 16]]);
+            obj.put(DataElement::new(tags::PIXEL_DATA, VR::OB, dicom_core::value::Value::from(fragments)));
+        } else {
+            obj.put(DataElement::new(tags::PIXEL_DATA, VR::OW, PrimitiveValue::I16(px.into_iter().collect())));
+        }
+        let file = obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(s.syntax)).unwrap();
+        file.write_to_file(dir.join(s.file)).unwrap();
+    }
+
+    /// A series of `zs.len()` slices at these positions, files named in reverse order of
+    /// position and instance numbers shuffled, so that only the positions give the order.
+    pub fn series(dir: &Path, uid: &str, zs: &[f64], syntax: &str) {
+        for (i, &z) in zs.iter().enumerate() {
+            let name = format!("{uid}-{:02}.dcm", zs.len() - i);
+            write(dir, &Slice { file: &name, series: uid, z, instance: ((i * 7) % zs.len()) as i32 + 1, cols: 4, rows: 3, syntax });
+        }
+    }
+}
+
+#[cfg(feature = "dicom")]
+#[test]
+fn dicom_series_orders_by_position_and_rescales() {
+    use dicom_dictionary_std::uids;
+    for syntax in [uids::EXPLICIT_VR_LITTLE_ENDIAN, uids::IMPLICIT_VR_LITTLE_ENDIAN, "1.2.840.10008.1.2.2"] {
+        let dir = tempfile::tempdir().unwrap();
+        let zs = [3.0, 1.0, 4.0, 2.0, 0.0];
+        dicom_fixture::series(dir.path(), "1.2.3.4", &zs, syntax);
+        std::fs::write(dir.path().join("README.txt"), "not DICOM").unwrap();
+        for path in [dir.path().to_path_buf(), dir.path().join("1.2.3.4-03.dcm")] {
+            let v = open(&path, &OpenOptions::default()).unwrap_or_else(|e| panic!("{syntax}: {e}"));
+            assert_eq!(v.info.dims, [4, 3, 5]);
+            assert_eq!(v.info.spacing, [0.75, 0.5, 1.0]);
+            for z in 0..5 {
+                for y in 0..3 {
+                    for x in 0..4 {
+                        assert_eq!(v.at(x, y, z), dicom_fixture::stored(x, y, z as f64) as f32 - 1024.0, "{syntax}: voxel ({x}, {y}, {z})");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(feature = "dicom")]
+#[test]
+fn dicom_refuses_what_is_not_one_even_series() {
+    use dicom_dictionary_std::uids;
+    let le = uids::EXPLICIT_VR_LITTLE_ENDIAN;
+    let message = |dir: &Path, opts: &OpenOptions| open(dir, opts).unwrap_err().to_string();
+    // Two series: refused, listed; --series picks one.
+    let dir = tempfile::tempdir().unwrap();
+    dicom_fixture::series(dir.path(), "1.2.3.4", &[0.0, 1.0, 2.0], le);
+    dicom_fixture::series(dir.path(), "1.2.3.5", &[0.0, 2.0], le);
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("2 series") && e.contains("1.2.3.4 (3 slices, fixture)") && e.contains("1.2.3.5 (2 slices"), "{e}");
+    let v = open(dir.path(), &OpenOptions { series: Some("1.2.3.5".into()), ..Default::default() }).unwrap();
+    assert_eq!((v.info.dims, v.info.spacing[2]), ([4, 3, 2], 2.0));
+    let e = message(dir.path(), &OpenOptions { series: Some("9.9".into()), ..Default::default() });
+    assert!(e.contains("no series 9.9"), "{e}");
+    // A missing slice: refused naming the slices either side; --allow-uneven resamples.
+    let dir = tempfile::tempdir().unwrap();
+    dicom_fixture::series(dir.path(), "7", &[0.0, 1.0, 2.0, 4.0, 5.0, 6.0], le);
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("uneven slice gaps") && e.contains("7-04.dcm to 7-03.dcm: 2.0000 (1 slice(s) missing?)") && e.contains("--allow-uneven"), "{e}");
+    let mut r = open_volume_with(dir.path(), &OpenOptions { allow_uneven: true, ..Default::default() }).unwrap();
+    assert!(r.notes()[0].contains("resampled linearly onto 7 slices"), "{:?}", r.notes());
+    let v = Volume::read_all(r.as_mut()).unwrap();
+    assert_eq!(v.info.dims, [4, 3, 7]);
+    // Slice 3 is halfway between the stored 2 and 4: their mean.
+    let mean = (dicom_fixture::stored(1, 2, 2.0) as f32 + dicom_fixture::stored(1, 2, 4.0) as f32) / 2.0 - 1024.0;
+    assert_eq!(v.at(1, 2, 3), mean);
+    assert_eq!(v.at(1, 2, 6), dicom_fixture::stored(1, 2, 6.0) as f32 - 1024.0);
+    // A duplicated slice.
+    let dir = tempfile::tempdir().unwrap();
+    dicom_fixture::series(dir.path(), "8", &[0.0, 1.0, 1.0, 2.0], le);
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("at the same position") && e.contains("duplicated"), "{e}");
+    // A slice of another size.
+    let dir = tempfile::tempdir().unwrap();
+    dicom_fixture::series(dir.path(), "9", &[0.0, 1.0, 2.0], le);
+    dicom_fixture::write(dir.path(), &dicom_fixture::Slice { file: "odd.dcm", series: "9", z: 3.0, instance: 4, cols: 5, rows: 3, syntax: le });
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("odd.dcm: slice size 5x3 differs"), "{e}");
+    // A transfer syntax this build cannot decode, named.
+    let dir = tempfile::tempdir().unwrap();
+    dicom_fixture::series(dir.path(), "10", &[0.0, 1.0], uids::JPEG2000_LOSSLESS);
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("transfer syntax") && e.contains("JPEG 2000"), "{e}");
+    // A truncated slice: the error names its file.
+    let dir = tempfile::tempdir().unwrap();
+    dicom_fixture::series(dir.path(), "11", &[0.0, 1.0, 2.0], le);
+    let f = dir.path().join("11-02.dcm");
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..bytes.len() - 7]).unwrap();
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("11-02.dcm"), "{e}");
+    // A folder with no DICOM in it.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("a.dcm"), "not DICOM").unwrap();
+    let e = message(dir.path(), &OpenOptions::default());
+    assert!(e.contains("not a DICOM file") || e.contains("no DICOM files"), "{e}");
+}
+
+/// TIFF pages written with the tiff crate.
+mod tiff_fixture {
+    use std::path::Path;
+    use tiff::encoder::{colortype, Compression, DeflateLevel, Rational, TiffEncoder};
+    use tiff::tags::{ResolutionUnit, Tag};
+
+    pub fn value(x: usize, y: usize, z: usize) -> f32 {
+        (x + 10 * y + 100 * z) as f32 - 300.0
+    }
+
+    /// One i16 file of `nz` pages (deflate), 0.5 mm pixels (in centimetres), ImageJ's spacing.
+    pub fn multipage(path: &Path, nz: usize) {
+        let mut e = TiffEncoder::new(std::fs::File::create(path).unwrap()).unwrap().with_compression(Compression::Deflate(DeflateLevel::Fast));
+        for z in 0..nz {
+            let mut img = e.new_image::<colortype::GrayI16>(4, 3).unwrap();
+            img.resolution(ResolutionUnit::Centimeter, Rational { n: 20, d: 1 });
+            img.encoder().write_tag(Tag::ImageDescription, format!("ImageJ=1.53\nimages={nz}\nslices={nz}\nspacing=2.5\nunit=mm\n").as_str()).unwrap();
+            let px: Vec<i16> = (0..12).map(|i| value(i % 4, i / 4, z) as i16).collect();
+            img.write_data(&px).unwrap();
+        }
+    }
+
+    /// A single-page f32 slice (LZW), or of another width.
+    pub fn slice(path: &Path, z: usize, width: u32) {
+        let mut e = TiffEncoder::new(std::fs::File::create(path).unwrap()).unwrap().with_compression(Compression::Lzw);
+        let px: Vec<f32> = (0..3 * width as usize).map(|i| value(i % width as usize, i / width as usize, z)).collect();
+        e.write_image::<colortype::Gray32Float>(width, 3, &px).unwrap();
+    }
+
+    /// A single-page 8-bit palette image of indices 0..12 (PackBits) with this palette.
+    pub fn palette(path: &Path, grey: bool) {
+        let mut e = TiffEncoder::new(std::fs::File::create(path).unwrap()).unwrap().with_compression(Compression::Packbits);
+        let mut img = e.new_image::<colortype::Gray8>(4, 3).unwrap();
+        img.encoder().write_tag(Tag::PhotometricInterpretation, 3u16).unwrap();
+        let ramp: Vec<u16> = (0..256u16).map(|i| i * 257).collect();
+        let map: Vec<u16> = ramp.iter().chain(&ramp).chain(ramp.iter().map(|&v| if grey { v } else { 65535 - v }).collect::<Vec<_>>().iter()).copied().collect();
+        img.encoder().write_tag(Tag::ColorMap, &map[..]).unwrap();
+        img.write_data(&(0..12u8).collect::<Vec<_>>()).unwrap();
+    }
+
+    pub fn rgb(path: &Path) {
+        let mut e = TiffEncoder::new(std::fs::File::create(path).unwrap()).unwrap();
+        e.write_image::<colortype::RGB8>(2, 2, &[0u8; 12]).unwrap();
+    }
+}
+
+#[test]
+fn tiff_stacks_of_pages_and_of_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let multi = dir.path().join("stack.tif");
+    tiff_fixture::multipage(&multi, 5);
+    let mut r = open_volume_with(&multi, &OpenOptions::default()).unwrap();
+    assert!(r.notes().is_empty(), "{:?}", r.notes());
+    let v = Volume::read_all(r.as_mut()).unwrap();
+    assert_eq!((v.info.dims, v.info.spacing), ([4, 3, 5], [0.5, 0.5, 2.5]));
+    assert!((0..60).all(|i| v.data[i] == tiff_fixture::value(i % 4, (i / 4) % 3, i / 12)));
+    // A folder of slices in the natural order of their names, which lack the slice spacing.
+    let folder = dir.path().join("slices");
+    std::fs::create_dir(&folder).unwrap();
+    for z in 0..12 {
+        tiff_fixture::slice(&folder.join(format!("s{}.tif", z + 1)), z, 4);
+    }
+    std::fs::write(folder.join("notes.txt"), "not a slice").unwrap();
+    let mut r = open_volume_with(&folder, &OpenOptions::default()).unwrap();
+    assert!(r.notes().iter().any(|n| n.contains("no spacing between slices")), "{:?}", r.notes());
+    let v = Volume::read_all(r.as_mut()).unwrap();
+    assert_eq!(v.info.dims, [4, 3, 12]);
+    assert!((0..144).all(|i| v.data[i] == tiff_fixture::value(i % 4, (i / 4) % 3, i / 12)));
+    // A grey palette is read as its index.
+    let grey = dir.path().join("grey.tif");
+    tiff_fixture::palette(&grey, true);
+    let v = open(&grey, &OpenOptions::default()).unwrap();
+    assert_eq!(v.data, (0..12).map(|i| i as f32).collect::<Vec<_>>());
+}
+
+#[test]
+fn tiff_refuses_mixed_slices_and_colour() {
+    let dir = tempfile::tempdir().unwrap();
+    for z in 0..3 {
+        tiff_fixture::slice(&dir.path().join(format!("a{z}.tif")), z, if z == 2 { 5 } else { 4 });
+    }
+    let e = open(dir.path(), &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("a2.tif") && e.contains("5x3 pixels, but the stack's slices are 4x3"), "{e}");
+    let colour = dir.path().join("colour.tif");
+    tiff_fixture::palette(&colour, false);
+    let e = open(&colour, &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("colour palette"), "{e}");
+    let rgb = dir.path().join("rgb.tif");
+    tiff_fixture::rgb(&rgb);
+    let e = open(&rgb, &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("rgb.tif") && e.contains("grey scalar images only"), "{e}");
+    let cut = dir.path().join("cut.tif");
+    tiff_fixture::multipage(&cut, 3);
+    let bytes = std::fs::read(&cut).unwrap();
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = open(&cut, &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("cut.tif"), "{e}");
+    let empty = tempfile::tempdir().unwrap();
+    std::fs::write(empty.path().join("x.tif"), b"II*\0garbage").unwrap();
+    let e = open(empty.path(), &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("x.tif"), "{e}");
+}

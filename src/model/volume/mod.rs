@@ -290,8 +290,7 @@ pub fn detect_format(path: &Path) -> Option<Format> {
         if entries.iter().any(|p| self::tiff::is_tiff_name(p)) {
             return Some(Format::Tiff);
         }
-        #[cfg(feature = "dicom")]
-        if entries.iter().any(|p| is_dicom_file(p)) {
+        if entries.iter().any(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("dcm")) || dicom_marker(p)) {
             return Some(Format::Dicom);
         }
         return None;

@@ -170,10 +170,12 @@ fn first_page(file: &Path, count_pages: bool) -> Result<FirstPage, VolumeError> 
         tiff::ColorType::Gray(_) => {}
         c => return Err(VolumeError::Unsupported { file: file.to_path_buf(), what: format!("TIFF colour type {c:?} (grey scalar images only)") }),
     }
-    let rational = |t: Tag, d: &mut Decoder<Patched>| -> Option<f64> {
+    // Pixels per unit as (numerator, denominator): the size is unit * m / n, exact for the
+    // decimal sizes writers store as n/m.
+    let rational = |t: Tag, d: &mut Decoder<Patched>| -> Option<(f64, f64)> {
         match d.find_tag(t).ok().flatten()? {
-            tiff::decoder::ifd::Value::Rational(n, m) if n > 0 && m > 0 => Some(n as f64 / m as f64),
-            v => v.into_f64().ok().filter(|v| *v > 0.0),
+            tiff::decoder::ifd::Value::Rational(n, m) if n > 0 && m > 0 => Some((n as f64, m as f64)),
+            v => v.into_f64().ok().filter(|v| v.is_finite() && *v > 0.0).map(|v| (v, 1.0)),
         }
     };
     let unit_mm = match d.find_tag_unsigned::<u16>(Tag::ResolutionUnit).ok().flatten().unwrap_or(2) {
@@ -185,7 +187,7 @@ fn first_page(file: &Path, count_pages: bool) -> Result<FirstPage, VolumeError> 
     };
     let description = d.get_tag_ascii_string(Tag::ImageDescription).unwrap_or_default();
     let pixel = match (rational(Tag::XResolution, &mut d), rational(Tag::YResolution, &mut d), unit_mm) {
-        (Some(x), Some(y), Some(u)) => Some([u / x, u / y]),
+        (Some(x), Some(y), Some(u)) => Some([u * x.1 / x.0, u * y.1 / y.0]),
         _ => None,
     };
     let z = slice_spacing(&description);
@@ -239,7 +241,7 @@ pub fn open_tiff(path: &Path) -> Result<TiffStack, VolumeError> {
     let z = match first.z {
         Some(z) => z,
         None if nz > 1 => {
-            notes.push(format!("{}: the files give no spacing between slices; using {} (set it with --spacing X,Y,Z)", path.display(), pixel[0]));
+            notes.push(format!("{}: the files give no spacing between slices; using the pixel width, {} (set it with --spacing X,Y,Z)", path.display(), pixel[0]));
             pixel[0]
         }
         None => pixel[0],
