@@ -6,6 +6,8 @@ pub mod cache;
 pub mod codec;
 pub mod format;
 pub mod image;
+#[cfg(feature = "zarr")]
+pub mod ome_zarr;
 pub mod pack;
 pub mod reader;
 

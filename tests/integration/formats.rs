@@ -300,3 +300,139 @@ fn tiff_refuses_mixed_slices_and_colour() {
     let e = open(empty.path(), &OpenOptions::default()).unwrap_err().to_string();
     assert!(e.contains("x.tif"), "{e}");
 }
+
+#[cfg(feature = "zarr")]
+mod zarr_cases {
+    use super::*;
+    use freevoxel::model::volume::VolumeInfo;
+    use freevoxel::store::ome_zarr::write_ome_zarr;
+    use std::sync::Arc;
+    use zarrs::array::{codec, data_type, ArrayBuilder, ArraySubset};
+    use zarrs::filesystem::FilesystemStore;
+    use zarrs::group::GroupBuilder;
+
+    fn ramp(dims: [usize; 3]) -> Volume {
+        let data = (0..dims.iter().product::<usize>()).map(|i| ((i * 37) % 1001) as f32 - 500.0).collect();
+        Volume::new(VolumeInfo { dims, spacing: [0.5, 0.75, 2.0], origin: [0.0; 3] }, data).unwrap()
+    }
+
+    #[test]
+    fn written_ome_zarr_reads_back_at_every_scale() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("v.ome.zarr");
+        // Odd sides over a chunk: partial chunks and partial mean blocks.
+        let v = ramp([131, 67, 5]);
+        write_ome_zarr(&out, &mut v.slabs(), "ramp", &|_, _| {}).unwrap();
+        let back = open(&out, &OpenOptions::default()).unwrap();
+        same_voxels(&back, &v);
+        assert_eq!(back.info.spacing, v.info.spacing);
+        let s1 = open(&out, &OpenOptions { scale: 1, ..Default::default() }).unwrap();
+        assert_eq!((s1.info.dims, s1.info.spacing), ([66, 34, 3], [1.0, 1.5, 4.0]));
+        // Scale 1 is the mean of each 2x2x2 block (of what exists at the odd edges).
+        for &(x, y, z) in &[(0, 0, 0), (5, 7, 1), (65, 33, 2), (65, 0, 0), (0, 33, 1)] {
+            let (mut sum, mut n) = (0f64, 0f64);
+            for zz in 2 * z..(2 * z + 2).min(5) {
+                for yy in 2 * y..(2 * y + 2).min(67) {
+                    for xx in 2 * x..(2 * x + 2).min(131) {
+                        sum += v.at(xx, yy, zz) as f64;
+                        n += 1.0;
+                    }
+                }
+            }
+            assert!((s1.at(x, y, z) as f64 - sum / n).abs() < 1e-3, "({x}, {y}, {z}): {} against {}", s1.at(x, y, z), sum / n);
+        }
+        let e = open(&out, &OpenOptions { scale: 9, ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("--scale 9") && e.contains("stores 3 scale(s)"), "{e}");
+        // A second conversion replaces the image whole; a file in the way is refused.
+        write_ome_zarr(&out, &mut ramp([3, 3, 3]).slabs(), "small", &|_, _| {}).unwrap();
+        assert_eq!(open(&out, &OpenOptions::default()).unwrap().info.dims, [3, 3, 3]);
+        let file = dir.path().join("plain.zarr");
+        std::fs::write(&file, "x").unwrap();
+        let e = write_ome_zarr(&file, &mut ramp([3, 3, 3]).slabs(), "x", &|_, _| {}).unwrap_err().to_string();
+        assert!(e.contains("not a Zarr folder"), "{e}");
+    }
+
+    /// An OME-Zarr 0.5 image (Zarr v3) of axes c, z, y, x in one sharded array.
+    fn v3_image(dir: &Path) -> Volume {
+        let store = Arc::new(FilesystemStore::new(dir).unwrap());
+        let mut g = GroupBuilder::new().build(store.clone(), "/").unwrap();
+        let ome = serde_json::json!({"version": "0.5", "multiscales": [{
+            "axes": [{"name": "c", "type": "channel"}, {"name": "z", "type": "space"}, {"name": "y", "type": "space"}, {"name": "x", "type": "space"}],
+            "datasets": [{"path": "s0", "coordinateTransformations": [{"type": "scale", "scale": [1.0, 3.0, 2.0, 1.5]}]}]
+        }]});
+        g.attributes_mut().insert("ome".into(), ome);
+        g.store_metadata().unwrap();
+        let a = ArrayBuilder::new(vec![2, 6, 5, 7], vec![1, 4, 4, 4], data_type::int16(), 0i16)
+            .subchunk_shape(vec![1, 2, 2, 2])
+            .bytes_to_bytes_codecs(vec![Arc::new(codec::GzipCodec::new(5).unwrap())])
+            .build(store, "/s0")
+            .unwrap();
+        a.store_metadata().unwrap();
+        let n = 2 * 6 * 5 * 7;
+        let px: Vec<i16> = (0..n as i16).map(|i| i * 3 - 200).collect();
+        a.store_array_subset(&ArraySubset::new_with_ranges(&[0..2, 0..6, 0..5, 0..7]), &px[..]).unwrap();
+        let data = px[n / 2..].iter().map(|&v| v as f32).collect();
+        Volume::new(VolumeInfo { dims: [7, 5, 6], spacing: [1.5, 2.0, 3.0], origin: [0.0; 3] }, data).unwrap()
+    }
+
+    #[test]
+    fn sharded_v3_image_with_a_channel_axis() {
+        let dir = tempfile::tempdir().unwrap();
+        let expected = v3_image(dir.path());
+        let v = open(dir.path(), &OpenOptions { channel: 1, ..Default::default() }).unwrap();
+        same_voxels(&v, &expected);
+        assert_eq!(v.info.spacing, expected.info.spacing);
+        let e = open(dir.path(), &OpenOptions { channel: 2, ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains("--channel 2") && e.contains("axis 'c' has 2 entries"), "{e}");
+    }
+
+    #[test]
+    fn plain_arrays_and_broken_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Arc::new(FilesystemStore::new(dir.path()).unwrap());
+        // A 3-D array without names: z, y, x, with a note.
+        let a = ArrayBuilder::new(vec![3, 4, 5], vec![2, 4, 5], data_type::float32(), 0f32).bytes_to_bytes_codecs(vec![Arc::new(codec::ZstdCodec::new(3, false))]).build(store.clone(), "/").unwrap();
+        a.store_metadata().unwrap();
+        let px: Vec<f32> = (0..60).map(|i| i as f32 * 0.5).collect();
+        a.store_array_subset(&ArraySubset::new_with_ranges(&[0..3, 0..4, 0..5]), &px[..]).unwrap();
+        let mut r = open_volume_with(dir.path(), &OpenOptions::default()).unwrap();
+        assert!(r.notes()[0].contains("without axis names"), "{:?}", r.notes());
+        let v = Volume::read_all(r.as_mut()).unwrap();
+        assert_eq!((v.info.dims, &v.data), ([5, 4, 3], &px));
+        // --axes xyz reads the same array transposed.
+        let t = open(dir.path(), &OpenOptions { axes: Some("xyz".into()), ..Default::default() }).unwrap();
+        assert_eq!(t.info.dims, [3, 4, 5]);
+        assert_eq!(t.at(2, 1, 4), px[4 + 5 * (1 + 4 * 2)]);
+        // A corrupt chunk: the error names the array and the slices.
+        let chunk = walk(dir.path()).into_iter().find(|p| p.starts_with(dir.path().join("c"))).expect("a chunk file");
+        std::fs::write(&chunk, b"not zstd").unwrap();
+        let e = open(dir.path(), &OpenOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("slices 0..2") || e.contains("slices 2..3"), "{e}");
+        // A group without OME metadata, and a 4-D array without names.
+        let g = tempfile::tempdir().unwrap();
+        let gs = Arc::new(FilesystemStore::new(g.path()).unwrap());
+        GroupBuilder::new().build(gs.clone(), "/").unwrap().store_metadata().unwrap();
+        let e = open(g.path(), &OpenOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("without OME-Zarr 'multiscales'"), "{e}");
+        let f = tempfile::tempdir().unwrap();
+        let fs = Arc::new(FilesystemStore::new(f.path()).unwrap());
+        ArrayBuilder::new(vec![2, 3, 4, 5], vec![1, 3, 4, 5], data_type::uint8(), 0u8).build(fs, "/").unwrap().store_metadata().unwrap();
+        let e = open(f.path(), &OpenOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("--axes"), "{e}");
+        assert_eq!(open(f.path(), &OpenOptions { axes: Some("czyx".into()), channel: 1, ..Default::default() }).unwrap().info.dims, [5, 4, 3]);
+    }
+
+    fn walk(dir: &Path) -> Vec<PathBuf> {
+        let mut out = Vec::new();
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(walk(&p));
+            } else {
+                out.push(p);
+            }
+        }
+        out.sort();
+        out
+    }
+}

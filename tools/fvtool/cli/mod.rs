@@ -51,7 +51,8 @@ pub enum Command {
     Verify(FileArgs),
     /// Write a procedural volume of any size as NRRD, slice by slice.
     Synth(SynthArgs),
-    /// Convert any input volume to a detached float32 NRRD (for other tools), slice by slice.
+    /// Convert any input volume to a detached float32 NRRD or a multiscale OME-Zarr (for other
+    /// tools), slice by slice.
     Convert(Box<ConvertArgs>),
 }
 

@@ -10,7 +10,8 @@ use std::path::PathBuf;
 pub struct ConvertArgs {
     #[command(flatten)]
     pub input: InputArgs,
-    /// Output NRRD header (.nhdr; float32 samples go beside it as .raw).
+    /// Output: a NRRD header (.nhdr; float32 samples go beside it as .raw), or a folder
+    /// ending in .zarr for a multiscale OME-Zarr 0.4 image.
     #[arg(short, long)]
     pub output: PathBuf,
 }
@@ -47,7 +48,23 @@ pub(crate) fn convert_cmd(a: ConvertArgs) -> Result<()> {
     }
     let mut r = input.open()?;
     let bar = progress_bar(r.info().dims[2] as u64, "convert");
-    freevoxel::store::write_nrrd(&a.output, r.as_mut(), &|d, _| bar.set_position(d)).with_context(|| format!("writing {}", a.output.display()))?;
+    let zarr = a.output.to_string_lossy().trim_end_matches('/').to_ascii_lowercase().ends_with(".zarr");
+    if zarr {
+        write_zarr(&a.output, r.as_mut(), &input.label, &|d, _| bar.set_position(d))?;
+    } else {
+        freevoxel::store::write_nrrd(&a.output, r.as_mut(), &|d, _| bar.set_position(d)).with_context(|| format!("writing {}", a.output.display()))?;
+    }
     bar.finish_and_clear();
     Ok(())
+}
+
+#[cfg(feature = "zarr")]
+fn write_zarr(out: &std::path::Path, r: &mut dyn freevoxel::model::volume::SlabReader, name: &str, progress: &dyn Fn(u64, u64)) -> Result<()> {
+    freevoxel::store::ome_zarr::write_ome_zarr(out, r, name, progress).with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+#[cfg(not(feature = "zarr"))]
+fn write_zarr(out: &std::path::Path, _: &mut dyn freevoxel::model::volume::SlabReader, _: &str, _: &dyn Fn(u64, u64)) -> Result<()> {
+    bail!("{}: this build was made without the 'zarr' feature", out.display())
 }
