@@ -107,9 +107,13 @@ mod dicom_fixture {
     /// A series of `zs.len()` slices at these positions, files named in reverse order of
     /// position and instance numbers shuffled, so that only the positions give the order.
     pub fn series(dir: &Path, uid: &str, zs: &[f64], syntax: &str) {
+        series_of(dir, uid, zs, syntax, 4, 3);
+    }
+
+    pub fn series_of(dir: &Path, uid: &str, zs: &[f64], syntax: &str, cols: u16, rows: u16) {
         for (i, &z) in zs.iter().enumerate() {
             let name = format!("{uid}-{:02}.dcm", zs.len() - i);
-            write(dir, &Slice { file: &name, series: uid, z, instance: ((i * 7) % zs.len()) as i32 + 1, cols: 4, rows: 3, syntax });
+            write(dir, &Slice { file: &name, series: uid, z, instance: ((i * 7) % zs.len()) as i32 + 1, cols, rows, syntax });
         }
     }
 }
@@ -435,4 +439,48 @@ mod zarr_cases {
         out.sort();
         out
     }
+}
+
+fn fvtool(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_fvtool")).args(args).output().expect("run fvtool")
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = fvtool(args);
+    let e = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(o.status.success(), "{args:?}: {e}");
+    String::from_utf8_lossy(&o.stdout).to_string() + &e
+}
+
+#[cfg(all(feature = "dicom", feature = "zarr"))]
+#[test]
+fn the_command_line_packs_every_format_as_its_nrrd_twin() {
+    use dicom_dictionary_std::uids;
+    let dir = tempfile::tempdir().unwrap();
+    let series = dir.path().join("series");
+    std::fs::create_dir(&series).unwrap();
+    let zs: Vec<f64> = (0..20).map(|z| z as f64).collect();
+    dicom_fixture::series_of(&series, "1.2.3", &zs, uids::EXPLICIT_VR_LITTLE_ENDIAN, 24, 20);
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let s = series.to_str().unwrap();
+    ok(&["convert", s, "-o", &p("twin.nhdr")]);
+    ok(&["convert", s, "-o", &p("twin.ome.zarr")]);
+    let json: serde_json::Value = serde_json::from_str(ok(&["info", s, "--json"]).lines().next().unwrap()).unwrap();
+    assert_eq!((json["format"].as_str(), json["dims"].clone()), (Some("dicom"), serde_json::json!([24, 20, 20])));
+    let mut packs = Vec::new();
+    for (i, input) in [s.to_string(), p("twin.nhdr"), p("twin.ome.zarr"), p("series/1.2.3-05.dcm")].iter().enumerate() {
+        let out = p(&format!("{i}.fv"));
+        ok(&["pack", input, "--tf", "ct-bone", "--brick", "8", "-o", &out]);
+        packs.push(std::fs::read(&out).unwrap());
+    }
+    assert!(packs.iter().all(|b| *b == packs[0]), "the packs differ");
+    // Two series in one folder: refused by name, nothing written.
+    dicom_fixture::series_of(&series, "1.2.4", &zs[..3], uids::EXPLICIT_VR_LITTLE_ENDIAN, 24, 20);
+    let out = p("mixed.fv");
+    let o = fvtool(&["pack", s, "--tf", "ct-bone", "-o", &out]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("pick one with --series") && e.contains("1.2.4 (3 slices"), "{e}");
+    assert!(!Path::new(&out).exists());
+    ok(&["pack", s, "--series", "1.2.3", "--tf", "ct-bone", "--brick", "8", "-o", &out]);
+    assert_eq!(std::fs::read(&out).unwrap(), packs[0]);
 }

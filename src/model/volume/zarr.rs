@@ -3,7 +3,8 @@
 //!
 //! An OME-Zarr image's `multiscales` metadata names its axes, their order and kinds, and one
 //! array per stored scale with its coordinate transformations: the voxel size is the scale
-//! transformation's factors along x, y and z (times the multiscale's own, if it has one). Time
+//! transformation's factors along x, y and z and the origin its translation (composed with the
+//! multiscale's own, if it has them). Time
 //! and channel axes are fixed at `--time` and `--channel`; any other axis must have one entry.
 //! A plain array without OME metadata takes its axes from `--axes`, else from its dimension
 //! names (Zarr v3), else `zyx` when it has three. Axes may come in any order: the samples are
@@ -59,21 +60,30 @@ fn multiscales(attrs: &serde_json::Map<String, serde_json::Value>) -> Option<&se
     attrs.get("multiscales").or_else(|| attrs.get("ome").and_then(|o| o.get("multiscales")))?.get(0)
 }
 
-/// The product of the `scale` transformations in a list of coordinate transformations.
-fn scale_of(transforms: Option<&serde_json::Value>, n: usize) -> Result<Vec<f64>, String> {
-    let mut s = vec![1.0; n];
-    for t in transforms.and_then(|t| t.as_array()).into_iter().flatten() {
-        if t.get("type").and_then(|v| v.as_str()) == Some("scale") {
-            let v = t.get("scale").and_then(|v| v.as_array()).ok_or("a scale transformation without a 'scale' list")?;
-            if v.len() != n {
-                return Err(format!("a scale transformation of {} values for {n} axes", v.len()));
-            }
-            for (a, x) in s.iter_mut().zip(v) {
-                *a *= x.as_f64().ok_or("a scale factor that is not a number")?;
+/// The scale and translation of a list of coordinate transformations, applied in order (a
+/// scale after a translation scales it too).
+fn transform_of(transforms: Option<&serde_json::Value>, n: usize) -> Result<(Vec<f64>, Vec<f64>), String> {
+    let (mut s, mut t) = (vec![1.0; n], vec![0.0; n]);
+    for tr in transforms.and_then(|t| t.as_array()).into_iter().flatten() {
+        let kind = tr.get("type").and_then(|v| v.as_str()).unwrap_or("");
+        if kind != "scale" && kind != "translation" {
+            continue;
+        }
+        let v = tr.get(kind).and_then(|v| v.as_array()).ok_or_else(|| format!("a {kind} transformation without a '{kind}' list (a 'path' to one is not read)"))?;
+        if v.len() != n {
+            return Err(format!("a {kind} transformation of {} values for {n} axes", v.len()));
+        }
+        for (i, x) in v.iter().enumerate() {
+            let x = x.as_f64().filter(|x| x.is_finite()).ok_or_else(|| format!("a {kind} value that is not a finite number: {x}"))?;
+            if kind == "scale" {
+                s[i] *= x;
+                t[i] *= x;
+            } else {
+                t[i] += x;
             }
         }
     }
-    Ok(s)
+    Ok((s, t))
 }
 
 /// Opens an OME-Zarr image (the group) or a plain Zarr array at `path`.
@@ -100,10 +110,12 @@ pub fn open_zarr(path: &Path, opts: &ZarrOptions) -> Result<ZarrVolume, VolumeEr
                 kinds.push(a.get("type").and_then(|t| t.as_str()).unwrap_or("").to_ascii_lowercase());
             }
             let n = names.len();
-            let own = scale_of(ds.get("coordinateTransformations"), n).map_err(|e| bad(format!("dataset {dpath}: {e}")))?;
-            let top = scale_of(ms.get("coordinateTransformations"), n).map_err(|e| bad(format!("multiscales: {e}")))?;
+            let (own, own_t) = transform_of(ds.get("coordinateTransformations"), n).map_err(|e| bad(format!("dataset {dpath}: {e}")))?;
+            let (top, top_t) = transform_of(ms.get("coordinateTransformations"), n).map_err(|e| bad(format!("multiscales: {e}")))?;
+            // The dataset's transformations, then the multiscale's.
             let spacing: Vec<f64> = own.iter().zip(&top).map(|(a, b)| a * b).collect();
-            (format!("/{}", dpath.trim_matches('/')), names, kinds, Some(spacing))
+            let origin: Vec<f64> = (0..n).map(|i| own_t[i] * top[i] + top_t[i]).collect();
+            (format!("/{}", dpath.trim_matches('/')), names, kinds, Some((spacing, origin)))
         }
         Err(_) => {
             let array = Array::open(store.clone(), "/").map_err(|e| bad(format!("neither an OME-Zarr image nor a Zarr array: {e}")))?;
@@ -150,11 +162,14 @@ pub fn open_zarr(path: &Path, opts: &ZarrOptions) -> Result<ZarrVolume, VolumeEr
         fixed.push((i, at));
     }
     let dims = [shape[ax], shape[ay], shape[az]].map(|d| d as usize);
-    let spacing = match spacing {
-        Some(s) => [s[ax], s[ay], s[az]],
-        None => [1.0; 3],
+    let (spacing, origin) = match spacing {
+        Some((s, o)) => ([s[ax], s[ay], s[az]], [o[ax], o[ay], o[az]]),
+        None => ([1.0; 3], [0.0; 3]),
     };
-    let info = VolumeInfo { dims, spacing, origin: [0.0; 3] };
+    if spacing.iter().any(|&v| v <= 0.0) {
+        return Err(bad(format!("scale {spacing:?} along x, y, z: voxel sizes must be positive")));
+    }
+    let info = VolumeInfo { dims, spacing, origin };
     info.validate(path)?;
     let chunk = array.chunk_shape(&vec![0; shape.len()]).map_err(|e| bad(format!("array {array_path}: {e}")))?;
     let layer = (chunk[az].get() as usize).clamp(1, dims[2]);

@@ -6,7 +6,7 @@
 use crate::cmd::balance::BalanceArgs;
 use crate::cmd::bench::BenchArgs;
 use crate::cmd::compare::{CompareArgs, CompositeArgs};
-use crate::cmd::info::FileArgs;
+use crate::cmd::info::{FileArgs, InfoArgs};
 use crate::cmd::pack::PackArgs;
 use crate::cmd::render::{DemoArgs, RenderArgs};
 use crate::cmd::volume::{ConvertArgs, SynthArgs};
@@ -45,8 +45,9 @@ pub enum Command {
     Balance(BalanceArgs),
     /// Pack a volume and a transfer function into a .fv file of octree bricks.
     Pack(Box<PackArgs>),
-    /// Describe a .fv file: levels, bricks, bytes.
-    Info(FileArgs),
+    /// Describe a .fv file (levels, bricks, bytes) or a source volume (format, geometry, value
+    /// range).
+    Info(InfoArgs),
     /// Check every checksum and frame of a .fv file (exit status 0 only if all hold).
     Verify(FileArgs),
     /// Write a procedural volume of any size as NRRD, slice by slice.

@@ -1,9 +1,20 @@
-//! `fvtool info` and `fvtool verify`: what a `.fv` file holds, and whether every checksum does.
+//! `fvtool info` and `fvtool verify`: what a `.fv` file (or a source volume) holds, and
+//! whether every checksum of a `.fv` file does.
 
+use crate::cli::{parse_input, progress_bar, InputArgs};
 use anyhow::Result;
 use clap::Args;
 use freevoxel::store::reader::FvFile;
 use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct InfoArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
 
 #[derive(Args)]
 pub struct FileArgs {
@@ -14,7 +25,52 @@ pub struct FileArgs {
     pub json: bool,
 }
 
-pub(crate) fn info_cmd(a: FileArgs) -> Result<()> {
+pub(crate) fn info_cmd(a: InfoArgs) -> Result<()> {
+    let input = parse_input(&a.input)?;
+    match &input.path {
+        Some(p) if input.is_fv() => fv_info(FileArgs { file: p.clone(), json: a.json }),
+        _ => source_info(&input, a.json),
+    }
+}
+
+/// A source volume: its geometry, how it was read, and its value range (one pass over it, in
+/// bounded memory), which a transfer function is made for.
+fn source_info(input: &crate::cli::Input, json_out: bool) -> Result<()> {
+    let mut r = input.open()?;
+    let info = r.info().clone();
+    let format = input.path.as_deref().and_then(freevoxel::model::volume::detect_format).map(|f| format!("{f:?}").to_lowercase()).unwrap_or_else(|| if input.raw.is_some() { "raw".into() } else { "synthetic".into() });
+    let bar = progress_bar(info.dims[2] as u64, "reading");
+    let mut slab = vec![0f32; info.slice_len() * 8.min(info.dims[2])];
+    let (mut lo, mut hi, mut sum) = (f32::INFINITY, f32::NEG_INFINITY, 0f64);
+    let mut done = 0;
+    while done < info.dims[2] {
+        let n = 8.min(info.dims[2] - done);
+        let s = &mut slab[..n * info.slice_len()];
+        r.read_slices(s)?;
+        for &v in s.iter() {
+            lo = lo.min(v);
+            hi = hi.max(v);
+            sum += v as f64;
+        }
+        done += n;
+        bar.set_position(done as u64);
+    }
+    bar.finish_and_clear();
+    let voxels = info.voxel_count();
+    let json = serde_json::json!({
+        "input": input.label, "format": format, "dims": info.dims, "spacing": info.spacing, "origin": info.origin,
+        "voxels": voxels, "min": lo, "max": hi, "mean": sum / voxels as f64, "notes": r.notes(),
+    });
+    if json_out {
+        println!("{json}");
+    } else {
+        println!("{}: {} volume, {}x{}x{} voxels, spacing {:?}, origin {:?}", input.label, format, info.dims[0], info.dims[1], info.dims[2], info.spacing, info.origin);
+        println!("  values {lo} to {hi}, mean {:.4}", sum / voxels as f64);
+    }
+    Ok(())
+}
+
+fn fv_info(a: FileArgs) -> Result<()> {
     let f = FvFile::open(&a.file)?;
     let h = &f.header;
     let voxels = h.dims.iter().map(|&d| d as u64).product::<u64>();
