@@ -105,9 +105,24 @@ pub fn open_dicom(path: &Path, opts: &DicomOptions) -> Result<DicomSeries, Volum
 
 /// Reads a file's header (everything before the pixel data), checking what a volume needs.
 fn read_header(file: &Path) -> Result<Slice, VolumeError> {
+    let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(file).map_err(|e| VolumeError::Header { file: file.to_path_buf(), detail: format!("not a readable DICOM file: {e}") })?;
+    header_of(file, &obj)
+}
+
+/// Checks a DICOM Part 10 file in memory (preamble and all) as a slice of a series, for the
+/// fuzz target: the parsing is dicom-rs's, the checks are ours.
+#[doc(hidden)]
+pub fn check_dicom_header(bytes: &[u8]) -> Result<(), VolumeError> {
+    let file = Path::new("<memory>");
+    let body = if bytes.len() >= 132 && &bytes[128..132] == b"DICM" { &bytes[128..] } else { bytes };
+    let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).from_reader(body).map_err(|e| VolumeError::Header { file: file.to_path_buf(), detail: format!("not a readable DICOM file: {e}") })?;
+    header_of(file, &obj).map(|_| ())
+}
+
+/// The slice a parsed header describes.
+fn header_of(file: &Path, obj: &DefaultDicomObject) -> Result<Slice, VolumeError> {
     let bad = |detail: String| VolumeError::Header { file: file.to_path_buf(), detail };
-    let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(file).map_err(|e| bad(format!("not a readable DICOM file: {e}")))?;
-    check_syntax(file, &obj)?;
+    check_syntax(file, obj)?;
     let text = |tag, name: &str| -> Result<String, VolumeError> {
         let e = obj.element_opt(tag).ok().flatten().ok_or_else(|| bad(format!("no {name}")))?;
         Ok(e.to_str().map_err(|e| bad(format!("{name}: {e}")))?.trim_end_matches(['\0', ' ']).to_string())

@@ -21,14 +21,14 @@ mod tiff;
 mod zarr;
 
 #[cfg(feature = "dicom")]
-pub use dicom::{is_dicom_file, open_dicom, DicomOptions, DicomSeries};
+pub use dicom::{check_dicom_header, is_dicom_file, open_dicom, DicomOptions, DicomSeries};
 pub use nifti::{nifti_from_bytes, open_nifti};
 pub use nrrd::open_nrrd;
 pub use raw::{open_raw, RawOptions};
 pub use stream::{Endian, SampleType};
 pub use self::tiff::{open_tiff, TiffStack};
 #[cfg(feature = "zarr")]
-pub use zarr::{open_zarr, ZarrOptions, ZarrVolume};
+pub use zarr::{open_zarr, read_multiscales, Multiscale, Refusal, ZarrOptions, ZarrVolume};
 
 use std::path::{Path, PathBuf};
 
