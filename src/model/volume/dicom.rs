@@ -86,7 +86,8 @@ pub fn open_dicom(path: &Path, opts: &DicomOptions) -> Result<DicomSeries, Volum
     if files.is_empty() {
         return Err(VolumeError::Invalid(format!("{}: no DICOM files (with the DICM marker) in this folder", dir.display())));
     }
-    let mut slices: Vec<Slice> = files.par_iter().map(|f| read_header(f)).collect::<Result<_, _>>()?;
+    // Read in parallel; the first failure in file order is the one reported.
+    let mut slices: Vec<Slice> = files.par_iter().map(|f| read_header(f)).collect::<Vec<_>>().into_iter().collect::<Result<_, _>>()?;
     let mut by_series: BTreeMap<String, Vec<Slice>> = BTreeMap::new();
     for s in slices.drain(..) {
         by_series.entry(s.series.clone()).or_default().push(s);

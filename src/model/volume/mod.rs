@@ -14,6 +14,7 @@
 mod dicom;
 mod nifti;
 mod nrrd;
+mod ome;
 mod raw;
 mod stream;
 mod tiff;
@@ -28,7 +29,8 @@ pub use raw::{open_raw, RawOptions};
 pub use stream::{Endian, SampleType};
 pub use self::tiff::{open_tiff, TiffStack};
 #[cfg(feature = "zarr")]
-pub use zarr::{open_zarr, read_multiscales, Multiscale, Refusal, ZarrOptions, ZarrVolume};
+pub use zarr::{open_zarr, ZarrOptions, ZarrVolume};
+pub use ome::{read_multiscales, Multiscale, Refusal};
 
 use std::path::{Path, PathBuf};
 
