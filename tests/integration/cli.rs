@@ -154,7 +154,11 @@ fn pack_info_verify_and_synth() {
     // Bad input to pack leaves no output.
     fails_with(&["pack", "--synthetic", "cubes:8", "-o", &p("x.fv"), "--tf", "ramp"], "unknown kind", Path::new(&p("x.fv")));
     fails_with(&["pack", "--synthetic", "shells:8", "-o", &p("x.fv"), "--tf", "ramp", "--brick", "12"], "brick size", Path::new(&p("x.fv")));
-    fails_with(&["info", &p("shells.nhdr")], "not a .fv file", Path::new(&p("x.fv")));
+    // info of a source volume describes it; of a damaged .fv file, refuses it.
+    let src = info_json(&p("shells.nhdr"));
+    assert_eq!((src["format"].as_str(), src["dims"].clone()), (Some("nrrd"), serde_json::json!([24, 24, 24])), "{src}");
+    std::fs::write(p("bad.fv"), b"FVOX not really").unwrap();
+    fails_with(&["info", &p("bad.fv")], "bad.fv", Path::new(&p("x.fv")));
     // A denser direction set: said by info, rendered by the stored lookup, refused out of range.
     let o = fvtool(&["pack", "--synthetic", "shells:24", "-o", &p("d.fv"), "--tf", "ramp", "--brick", "8", "--direction-order", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -424,6 +424,12 @@ mod zarr_cases {
         let e = open(f.path(), &OpenOptions::default()).unwrap_err().to_string();
         assert!(e.contains("--axes"), "{e}");
         assert_eq!(open(f.path(), &OpenOptions { axes: Some("czyx".into()), channel: 1, ..Default::default() }).unwrap().info.dims, [5, 4, 3]);
+        // A data type that is not a number.
+        let b = tempfile::tempdir().unwrap();
+        let bs = Arc::new(FilesystemStore::new(b.path()).unwrap());
+        ArrayBuilder::new(vec![2, 2, 2], vec![2, 2, 2], data_type::bool(), zarrs::array::FillValue::from(vec![0u8])).build(bs, "/").unwrap().store_metadata().unwrap();
+        let e = open(b.path(), &OpenOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("data type 'bool'"), "{e}");
     }
 
     fn walk(dir: &Path) -> Vec<PathBuf> {
@@ -483,4 +489,45 @@ fn the_command_line_packs_every_format_as_its_nrrd_twin() {
     assert!(!Path::new(&out).exists());
     ok(&["pack", s, "--series", "1.2.3", "--tf", "ct-bone", "--brick", "8", "-o", &out]);
     assert_eq!(std::fs::read(&out).unwrap(), packs[0]);
+}
+
+#[cfg(feature = "dicom")]
+#[test]
+fn a_failed_conversion_or_pack_leaves_no_output() {
+    use dicom_dictionary_std::uids;
+    let dir = tempfile::tempdir().unwrap();
+    let series = dir.path().join("series");
+    std::fs::create_dir(&series).unwrap();
+    let zs: Vec<f64> = (0..6).map(|z| z as f64).collect();
+    dicom_fixture::series_of(&series, "5", &zs, uids::EXPLICIT_VR_LITTLE_ENDIAN, 16, 16);
+    // The last slice in position order (the first file by name) loses its pixels' end: the
+    // failure comes after the outputs were begun.
+    let f = series.join("5-01.dcm");
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..bytes.len() - 100]).unwrap();
+    let s = series.to_str().unwrap();
+    for (args, out) in [
+        (vec!["convert", s, "-o"], "v.ome.zarr"),
+        (vec!["convert", s, "-o"], "v.nhdr"),
+        (vec!["pack", s, "--tf", "ct-bone", "-o"], "v.fv"),
+    ] {
+        let path = dir.path().join(out);
+        let mut a = args.clone();
+        a.push(path.to_str().unwrap());
+        let o = fvtool(&a);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("5-01.dcm") && !e.contains("panicked"), "{a:?}: {e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).filter(|n| n != "series").collect();
+        assert!(left.is_empty(), "{a:?} left {left:?}");
+    }
+}
+
+#[test]
+fn a_path_of_no_known_format_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("notes.txt"), "x").unwrap();
+    let e = open(dir.path(), &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("unknown volume format") && e.contains("a folder of DICOM or TIFF slices"), "{e}");
+    let e = open(&dir.path().join("missing.tif"), &OpenOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("missing.tif") && e.contains("No such file"), "{e}");
 }

@@ -331,8 +331,8 @@ pub fn open_volume_with(path: &Path, opts: &OpenOptions) -> Result<Box<dyn SlabR
     if let Some(raw) = &opts.raw {
         return Ok(Box::new(open_raw(path, raw)?));
     }
-    if !path.exists() {
-        return Err(VolumeError::Io { file: path.to_path_buf(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder") });
+    if let Err(e) = std::fs::metadata(path) {
+        return Err(VolumeError::Io { file: path.to_path_buf(), source: e });
     }
     match detect_format(path) {
         Some(Format::Nrrd) => Ok(Box::new(open_nrrd(path)?)),
