@@ -531,3 +531,59 @@ fn a_path_of_no_known_format_is_named() {
     let e = open(&dir.path().join("missing.tif"), &OpenOptions::default()).unwrap_err().to_string();
     assert!(e.contains("missing.tif") && e.contains("No such file"), "{e}");
 }
+
+mod random_metadata {
+    use freevoxel::model::volume::{plan_series, read_multiscales, Slice};
+    use proptest::prelude::*;
+    use std::path::{Path, PathBuf};
+
+    /// JSON built from the words OME-Zarr metadata uses, nested a few levels: it reaches the
+    /// reader's branches more often than arbitrary bytes would.
+    fn json() -> impl Strategy<Value = serde_json::Value> {
+        let leaf = prop_oneof![
+            Just(serde_json::Value::Null),
+            any::<bool>().prop_map(serde_json::Value::from),
+            any::<f64>().prop_map(|v| serde_json::json!(v)),
+            (-3i64..300).prop_map(serde_json::Value::from),
+            prop::sample::select(vec!["z", "y", "x", "c", "t", "space", "time", "channel", "scale", "translation", "s0", "0", "../x", ""]).prop_map(serde_json::Value::from),
+        ];
+        leaf.prop_recursive(4, 48, 6, |inner| {
+            prop_oneof![
+                prop::collection::vec(inner.clone(), 0..5).prop_map(serde_json::Value::Array),
+                prop::collection::vec((prop::sample::select(vec!["multiscales", "ome", "datasets", "axes", "path", "name", "type", "coordinateTransformations", "scale", "translation", "version"]), inner), 0..5)
+                    .prop_map(|kv| serde_json::Value::Object(kv.into_iter().map(|(k, v)| (k.to_string(), v)).collect())),
+            ]
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(2000))]
+
+        #[test]
+        fn ome_metadata_is_read_or_refused(attrs in json(), scale in 0usize..3) {
+            if let serde_json::Value::Object(m) = &attrs {
+                let _ = read_multiscales(m, scale);
+            }
+            let wrapped = serde_json::json!({"multiscales": [attrs.clone()], "ome": {"multiscales": [attrs]}});
+            let _ = read_multiscales(wrapped.as_object().unwrap(), scale);
+        }
+
+        #[test]
+        fn series_are_planned_or_refused(recs in prop::collection::vec((0usize..5000, 0usize..5000, prop::array::uniform11(prop_oneof![any::<f64>(), -3.0f64..3.0, Just(0.0), Just(1.0)])), 0..12), uneven in any::<bool>()) {
+            let slices: Vec<Slice> = recs.iter().enumerate().map(|(i, (rows, cols, v))| Slice {
+                file: PathBuf::from(format!("s{i}.dcm")),
+                series: "1".into(),
+                description: String::new(),
+                rows: *rows,
+                cols: *cols,
+                pixel_spacing: [v[0], v[1]],
+                position: [v[2], v[3], v[4]],
+                orientation: [v[5], v[6], v[7], v[8], v[9], v[10]],
+            }).collect();
+            if let Ok(plan) = plan_series(Path::new("random"), slices, uneven) {
+                prop_assert!(plan.info.spacing.iter().all(|s| s.is_finite() && *s > 0.0));
+                prop_assert!(plan.depth.windows(2).all(|w| w[0] < w[1]));
+            }
+        }
+    }
+}

@@ -13,6 +13,7 @@
 //! holds two slices at most. Index space is the series' own (columns, rows, slices in position
 //! order) from the origin: patient orientation is not applied, as for NIfTI.
 
+use super::series::{plan_series, SeriesPlan, Slice};
 use super::{SlabReader, VolumeError, VolumeInfo};
 use dicom_dictionary_std::tags;
 use dicom_encoding::transfer_syntax::TransferSyntaxIndex;
@@ -32,27 +33,12 @@ pub struct DicomOptions {
     pub allow_uneven: bool,
 }
 
-/// Relative tolerance on slice gaps: positions are written with a few decimals.
-const GAP_TOLERANCE: f64 = 0.01;
 
 /// Whether `path` starts as a DICOM Part 10 file does (128 bytes of preamble, then "DICM").
 pub fn is_dicom_file(path: &Path) -> bool {
     use std::io::Read;
     let mut head = [0u8; 132];
     std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut head)).is_ok() && &head[128..] == b"DICM"
-}
-
-/// One slice's header: what ordering and checking the series needs.
-#[derive(Clone, Debug)]
-struct Slice {
-    file: PathBuf,
-    series: String,
-    description: String,
-    rows: usize,
-    cols: usize,
-    pixel_spacing: [f64; 2],
-    position: [f64; 3],
-    orientation: [f64; 6],
 }
 
 /// A DICOM series delivered slab by slab.
@@ -108,16 +94,6 @@ pub fn open_dicom(path: &Path, opts: &DicomOptions) -> Result<DicomSeries, Volum
 fn read_header(file: &Path) -> Result<Slice, VolumeError> {
     let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(file).map_err(|e| VolumeError::Header { file: file.to_path_buf(), detail: format!("not a readable DICOM file: {e}") })?;
     header_of(file, &obj)
-}
-
-/// Checks a DICOM Part 10 file in memory (preamble and all) as a slice of a series, for the
-/// fuzz target: the parsing is dicom-rs's, the checks are ours.
-#[doc(hidden)]
-pub fn check_dicom_header(bytes: &[u8]) -> Result<(), VolumeError> {
-    let file = Path::new("<memory>");
-    let body = if bytes.len() >= 132 && &bytes[128..132] == b"DICM" { &bytes[128..] } else { bytes };
-    let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).from_reader(body).map_err(|e| VolumeError::Header { file: file.to_path_buf(), detail: format!("not a readable DICOM file: {e}") })?;
-    header_of(file, &obj).map(|_| ())
 }
 
 /// The slice a parsed header describes.
@@ -180,81 +156,10 @@ fn check_syntax(file: &Path, obj: &DefaultDicomObject) -> Result<(), VolumeError
     }
 }
 
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
 impl DicomSeries {
-    fn new(dir: PathBuf, mut slices: Vec<Slice>, opts: &DicomOptions) -> Result<Self, VolumeError> {
-        let first = slices[0].clone();
-        let mismatch = |s: &Slice, what: String| VolumeError::Invalid(format!("{}: {what} differs from {}'s in the same series", s.file.display(), first.file.display()));
-        for s in &slices[1..] {
-            if (s.rows, s.cols) != (first.rows, first.cols) {
-                return Err(mismatch(s, format!("slice size {}x{}", s.cols, s.rows)));
-            }
-            if s.orientation.iter().zip(&first.orientation).any(|(a, b)| (a - b).abs() > 1e-4) {
-                return Err(mismatch(s, format!("ImageOrientationPatient {:?}", s.orientation)));
-            }
-            if s.pixel_spacing.iter().zip(&first.pixel_spacing).any(|(a, b)| (a - b).abs() > 1e-6 * b.abs().max(1.0)) {
-                return Err(mismatch(s, format!("PixelSpacing {:?}", s.pixel_spacing)));
-            }
-        }
-        let o = first.orientation;
-        let normal = cross([o[0], o[1], o[2]], [o[3], o[4], o[5]]);
-        let len = dot(normal, normal).sqrt();
-        if !(len > 0.5) {
-            return Err(VolumeError::Header { file: first.file.clone(), detail: format!("ImageOrientationPatient {o:?}: the row and column directions are not orthogonal unit vectors") });
-        }
-        let normal = normal.map(|v| v / len);
-        slices.sort_by(|a, b| dot(a.position, normal).total_cmp(&dot(b.position, normal)).then_with(|| a.file.cmp(&b.file)));
-        let depth: Vec<f64> = slices.iter().map(|s| dot(s.position, normal)).collect();
-        let gaps: Vec<f64> = depth.windows(2).map(|w| w[1] - w[0]).collect();
-        let mut sorted = gaps.clone();
-        sorted.sort_by(f64::total_cmp);
-        let typical = sorted.get(sorted.len() / 2).copied().unwrap_or(1.0);
-        for (i, &g) in gaps.iter().enumerate() {
-            if g.abs() <= 1e-6 * typical.abs().max(1e-3) {
-                return Err(VolumeError::Invalid(format!(
-                    "{} and {}: two slices at the same position {:.4} along the slice normal (a duplicated slice)",
-                    slices[i].file.display(),
-                    slices[i + 1].file.display(),
-                    depth[i]
-                )));
-            }
-        }
-        let uneven: Vec<usize> = (0..gaps.len()).filter(|&i| (gaps[i] - typical).abs() > GAP_TOLERANCE * typical).collect();
-        let mut notes = Vec::new();
-        let resample = if uneven.is_empty() {
-            None
-        } else if opts.allow_uneven {
-            let n = ((depth[depth.len() - 1] - depth[0]) / typical).round() as usize + 1;
-            notes.push(format!("{}: {} uneven slice gap(s); resampled linearly onto {n} slices {typical:.4} apart", dir.display(), uneven.len()));
-            Some((0..n).map(|k| depth[0] + k as f64 * typical).collect())
-        } else {
-            let shown: Vec<String> = uneven
-                .iter()
-                .take(5)
-                .map(|&i| {
-                    let missing = (gaps[i] / typical).round() as i64 - 1;
-                    let what = if missing >= 1 { format!(" ({missing} slice(s) missing?)") } else { String::new() };
-                    format!("{} to {}: {:.4}{what}", slices[i].file.file_name().unwrap_or_default().to_string_lossy(), slices[i + 1].file.file_name().unwrap_or_default().to_string_lossy(), gaps[i])
-                })
-                .collect();
-            return Err(VolumeError::Invalid(format!(
-                "{}: uneven slice gaps (most are {typical:.4}): {}{}; pass --allow-uneven to resample onto even slices",
-                dir.display(),
-                shown.join(", "),
-                if uneven.len() > 5 { format!(" and {} more", uneven.len() - 5) } else { String::new() }
-            )));
-        };
-        let nz = resample.as_ref().map_or(slices.len(), Vec::len);
-        let spacing = [first.pixel_spacing[1], first.pixel_spacing[0], if slices.len() > 1 { typical } else { 1.0 }];
-        let info = VolumeInfo { dims: [first.cols, first.rows, nz], spacing, origin: [0.0; 3] };
-        info.validate(&dir)?;
+    fn new(dir: PathBuf, slices: Vec<Slice>, opts: &DicomOptions) -> Result<Self, VolumeError> {
+        let plan = plan_series(&dir, slices, opts.allow_uneven)?;
+        let SeriesPlan { info, slices, depth, resample, notes } = plan;
         Ok(DicomSeries { dir, info, slices, depth, resample, next: 0, decoded: Vec::new(), notes })
     }
 

@@ -16,13 +16,14 @@ mod nifti;
 mod nrrd;
 mod ome;
 mod raw;
+mod series;
 mod stream;
 mod tiff;
 #[cfg(feature = "zarr")]
 mod zarr;
 
 #[cfg(feature = "dicom")]
-pub use dicom::{check_dicom_header, is_dicom_file, open_dicom, DicomOptions, DicomSeries};
+pub use dicom::{is_dicom_file, open_dicom, DicomOptions, DicomSeries};
 pub use nifti::{nifti_from_bytes, open_nifti};
 pub use nrrd::open_nrrd;
 pub use raw::{open_raw, RawOptions};
@@ -31,6 +32,7 @@ pub use self::tiff::{open_tiff, TiffStack};
 #[cfg(feature = "zarr")]
 pub use zarr::{open_zarr, ZarrOptions, ZarrVolume};
 pub use ome::{read_multiscales, Multiscale, Refusal};
+pub use series::{plan_series, SeriesPlan, Slice};
 
 use std::path::{Path, PathBuf};
 

@@ -11,12 +11,13 @@
 //! rearranged into x fastest as they are read.
 //!
 //! Memory stays bounded: the array is read one layer of chunks along z at a time (the chunks
-//! that hold the next slices, across the whole of x and y), and served slab by slab from it.
+//! that hold the next slices, across the whole of x and y; the inner chunks of a sharded array),
+//! and served slab by slab from it.
 
 use super::{SlabReader, VolumeError, VolumeInfo};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use zarrs::array::{Array, ArraySubset};
+use zarrs::array::{Array, ArrayShardedExt, ArraySubset};
 use zarrs::filesystem::FilesystemStore;
 use zarrs::group::Group;
 use zarrs::plugin::{ExtensionName, ZarrVersion};
@@ -122,7 +123,12 @@ pub fn open_zarr(path: &Path, opts: &ZarrOptions) -> Result<ZarrVolume, VolumeEr
     }
     let info = VolumeInfo { dims, spacing, origin };
     info.validate(path)?;
-    let chunk = array.chunk_shape(&vec![0; shape.len()]).map_err(|e| bad(format!("array {array_path}: {e}")))?;
+    // A sharded array is read by its inner chunks (zarrs decodes parts of a shard): a layer is
+    // one inner chunk deep, however deep the shards are.
+    let chunk = match array.effective_subchunk_shape() {
+        Some(inner) => inner,
+        None => array.chunk_shape(&vec![0; shape.len()]).map_err(|e| bad(format!("array {array_path}: {e}")))?,
+    };
     let layer = (chunk[az].get() as usize).clamp(1, dims[2]);
     let ty = array.data_type().name(ZarrVersion::V3).map(|n| n.to_string()).unwrap_or_default();
     if !matches!(ty.as_str(), "uint8" | "int8" | "uint16" | "int16" | "uint32" | "int32" | "uint64" | "int64" | "float32" | "float64") {

@@ -10,8 +10,8 @@ use std::time::Instant;
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// A small run (the synthetic volume and bonsai; lattice, 22.5 degrees off orthographic,
-    /// perspective and lit; 128^2): a minute or two.
+    /// A small run (the synthetic volume and bonsai at half resolution; lattice, 22.5 degrees
+    /// off orthographic, perspective and lit; 128^2): under a minute.
     #[arg(long)]
     pub quick: bool,
     /// Output directory.
@@ -49,6 +49,32 @@ pub(crate) const BENCH_DATASETS: [(&str, Option<&str>, &str); 6] = [
     ("mni152", Some("mni152_t1.nii.gz"), "mri"),
     ("vhf_pelvis", Some("vhf_pelvis.nhdr"), "ct-bone"),
 ];
+
+/// The 2x2x2 mean of a volume (a partial block at an odd edge averages what it has), twice the
+/// spacing.
+fn halved(v: &Volume) -> Result<Volume> {
+    let [nx, ny, nz] = v.info.dims;
+    let h = [nx.div_ceil(2), ny.div_ceil(2), nz.div_ceil(2)];
+    let mut data = Vec::with_capacity(h[0] * h[1] * h[2]);
+    for z in 0..h[2] {
+        for y in 0..h[1] {
+            for x in 0..h[0] {
+                let (mut sum, mut n) = (0f32, 0f32);
+                for zz in 2 * z..(2 * z + 2).min(nz) {
+                    for yy in 2 * y..(2 * y + 2).min(ny) {
+                        for xx in 2 * x..(2 * x + 2).min(nx) {
+                            sum += v.at(xx, yy, zz);
+                            n += 1.0;
+                        }
+                    }
+                }
+                data.push(sum / n);
+            }
+        }
+    }
+    let info = freevoxel::model::volume::VolumeInfo { dims: h, spacing: v.info.spacing.map(|s| 2.0 * s), origin: v.info.origin };
+    Ok(Volume::new(info, data)?)
+}
 
 pub(crate) fn bench_cmd(a: BenchArgs) -> Result<()> {
     use freevoxel::judge::bench;
@@ -112,7 +138,10 @@ pub(crate) fn bench_cmd(a: BenchArgs) -> Result<()> {
                 let n = if a.quick { 40 } else { 64 };
                 Volume::read_all(&mut freevoxel::model::synth::Synth::new(freevoxel::model::synth::SynthKind::MarschnerLobb, n)?)?
             }
-            ("bonsai", _) => Volume::read_all(&mut volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?)?,
+            ("bonsai", _) => {
+                let v = Volume::read_all(&mut volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?)?;
+                if a.quick { halved(&v)? } else { v }
+            }
             (_, Some(f)) => {
                 let path = a.data.join(f);
                 volume::load_volume(&path, None).with_context(|| format!("dataset {name}: reading {} (give the folder with --data)", path.display()))?

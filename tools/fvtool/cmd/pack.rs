@@ -55,15 +55,63 @@ pub struct PackArgs {
     /// paper's way; 2, the default, gives surfaces under sharp TFs without voxel steps).
     #[arg(long, default_value_t = freevoxel::model::classify::DEFAULT_SAMPLES as u8, value_parser = clap::value_parser!(u8).range(1..=4))]
     pub classify_samples: u8,
-    /// Memory (MiB) the attenuation sweeps plan for; less means more passes over the scratch file.
-    #[arg(long, default_value_t = 512)]
-    pub memory_mb: u64,
+    /// Memory (MiB) the attenuation sweeps plan for; less means more passes over the scratch file
+    /// (and the directions' frames in another order in the file, the same content). Default 512,
+    /// or half the memory limit of the process's control group where that is less.
+    #[arg(long)]
+    pub memory_mb: Option<u64>,
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// Print a JSON report on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// The sweeps' memory budget in bytes: the user's, else 512 MiB or half the control group's
+/// memory limit, whichever is less (a pack under a limit then fits it without a flag).
+fn memory_budget(user_mb: Option<u64>) -> u64 {
+    const DEFAULT: u64 = 512 << 20;
+    if let Some(mb) = user_mb {
+        return mb << 20;
+    }
+    match cgroup_memory_limit() {
+        Some(limit) if limit / 2 < DEFAULT => {
+            let budget = (limit / 2).max(16 << 20);
+            eprintln!("note: a memory limit of {} MiB: the attenuation sweeps plan for {} MiB (--memory-mb to choose)", limit >> 20, budget >> 20);
+            budget
+        }
+        _ => DEFAULT,
+    }
+}
+
+/// The tightest memory limit over this process's control group and its ancestors (cgroup v1's
+/// memory.limit_in_bytes, v2's memory.max), if any.
+fn cgroup_memory_limit() -> Option<u64> {
+    let groups = std::fs::read_to_string("/proc/self/cgroup").ok()?;
+    let mut best: Option<u64> = None;
+    for line in groups.lines() {
+        let mut parts = line.splitn(3, ':');
+        let (_, controllers, path) = (parts.next()?, parts.next()?, parts.next()?);
+        let (root, file) = match controllers {
+            "" => ("/sys/fs/cgroup", "memory.max"),
+            c if c.split(',').any(|k| k == "memory") => ("/sys/fs/cgroup/memory", "memory.limit_in_bytes"),
+            _ => continue,
+        };
+        let mut dir = std::path::PathBuf::from(format!("{root}{path}"));
+        loop {
+            if let Some(v) = std::fs::read_to_string(dir.join(file)).ok().and_then(|t| t.trim().parse::<u64>().ok()) {
+                // cgroup v1 writes "no limit" as a number near 2^63.
+                if v < 1 << 60 {
+                    best = Some(best.map_or(v, |b| b.min(v)));
+                }
+            }
+            if dir.as_os_str().len() <= root.len() || !dir.pop() {
+                break;
+            }
+        }
+    }
+    best
 }
 
 pub(crate) fn pack_cmd(a: PackArgs) -> Result<()> {
@@ -107,7 +155,7 @@ pub(crate) fn pack_cmd(a: PackArgs) -> Result<()> {
                 FilterArg::Energy => Filter::EnergyPreserving,
             })
             .zstd_level(a.zstd_level)
-            .memory_budget(a.memory_mb << 20)
+            .memory_budget(memory_budget(a.memory_mb))
             .directions(Set::of_order(a.direction_order as usize).expect("clap checks the range"))
             .classify_samples(a.classify_samples as usize)
             .build()?;
