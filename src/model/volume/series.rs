@@ -66,7 +66,7 @@ pub fn plan_series(dir: &Path, mut slices: Vec<Slice>, allow_uneven: bool) -> Re
     let o = first.orientation;
     let normal = cross([o[0], o[1], o[2]], [o[3], o[4], o[5]]);
     let len = dot(normal, normal).sqrt();
-    if !(len > 0.5) {
+    if len.is_nan() || len <= 0.5 {
         return Err(VolumeError::Header { file: first.file.clone(), detail: format!("ImageOrientationPatient {o:?}: the row and column directions are not orthogonal unit vectors") });
     }
     let normal = normal.map(|v| v / len);
@@ -96,7 +96,8 @@ pub fn plan_series(dir: &Path, mut slices: Vec<Slice>, allow_uneven: bool) -> Re
     } else if allow_uneven {
         let n = ((depth[depth.len() - 1] - depth[0]) / typical).round() + 1.0;
         // Even slices at the typical gap must stay a volume the rest can hold.
-        if !(n <= (super::MAX_SAMPLES / (first.rows as u64).saturating_mul(first.cols as u64).max(1)).min(1 << 20) as f64) {
+        let most = (super::MAX_SAMPLES / (first.rows as u64).saturating_mul(first.cols as u64).max(1)).min(1 << 20) as f64;
+        if n.is_nan() || n > most {
             return Err(VolumeError::Invalid(format!("{}: resampling onto gaps of {typical} would make {n} slices", dir.display())));
         }
         let n = n as usize;

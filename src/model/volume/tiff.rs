@@ -304,7 +304,7 @@ impl SlabReader for TiffStack {
     }
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
         let s = self.info.slice_len();
-        if out.len() % s != 0 || out.len() / s > self.remaining_slices() {
+        if !out.len().is_multiple_of(s) || out.len() / s > self.remaining_slices() {
             return Err(VolumeError::Invalid(format!("asked for {} samples: not a whole number of the {} slices left", out.len(), self.remaining_slices())));
         }
         let dims = self.info.dims;
