@@ -156,6 +156,9 @@ fn dicom_refuses_what_is_not_one_even_series() {
     assert!(e.contains("2 series") && e.contains("1.2.3.4 (3 slices, fixture)") && e.contains("1.2.3.5 (2 slices"), "{e}");
     let v = open(dir.path(), &OpenOptions { series: Some("1.2.3.5".into()), ..Default::default() }).unwrap();
     assert_eq!((v.info.dims, v.info.spacing[2]), ([4, 3, 2], 2.0));
+    // One file of a folder of several series names its own.
+    let v = open(&dir.path().join("1.2.3.5-01.dcm"), &OpenOptions::default()).unwrap();
+    assert_eq!(v.info.dims, [4, 3, 2]);
     let e = message(dir.path(), &OpenOptions { series: Some("9.9".into()), ..Default::default() });
     assert!(e.contains("no series 9.9"), "{e}");
     // A missing slice: refused naming the slices either side; --allow-uneven resamples.

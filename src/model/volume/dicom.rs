@@ -33,7 +33,6 @@ pub struct DicomOptions {
     pub allow_uneven: bool,
 }
 
-
 /// Whether `path` starts as a DICOM Part 10 file does (128 bytes of preamble, then "DICM").
 pub fn is_dicom_file(path: &Path) -> bool {
     use std::io::Read;
@@ -56,7 +55,8 @@ pub struct DicomSeries {
     notes: Vec<String>,
 }
 
-/// Opens the DICOM series in folder `path` (or the folder of file `path`).
+/// Opens the DICOM series in folder `path`, or the series of file `path` among the files beside
+/// it.
 pub fn open_dicom(path: &Path, opts: &DicomOptions) -> Result<DicomSeries, VolumeError> {
     let io = |file: &Path, e| VolumeError::Io { file: file.to_path_buf(), source: e };
     let dir = if path.is_dir() { path.to_path_buf() } else { path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(".")) };
@@ -79,7 +79,9 @@ pub fn open_dicom(path: &Path, opts: &DicomOptions) -> Result<DicomSeries, Volum
         by_series.entry(s.series.clone()).or_default().push(s);
     }
     let listing = |m: &BTreeMap<String, Vec<Slice>>| m.iter().map(|(uid, v)| format!("{uid} ({} slices{})", v.len(), if v[0].description.is_empty() { String::new() } else { format!(", {}", v[0].description) })).collect::<Vec<_>>().join("; ");
-    let slices = match &opts.series {
+    // One file named: its own series, unless --series says otherwise.
+    let own = if path.is_file() && opts.series.is_none() { Some(read_header(path)?.series) } else { None };
+    let slices = match opts.series.as_ref().or(own.as_ref()) {
         Some(uid) => match by_series.remove(uid.as_str()) {
             Some(v) => v,
             None => return Err(VolumeError::Invalid(format!("{}: no series {uid}; the folder holds {}", dir.display(), listing(&by_series)))),
