@@ -9,7 +9,7 @@
 //! 1.2 layers of the full resolution. The image is built in a sibling folder and renamed into
 //! place when complete: an interrupted conversion leaves nothing under the output's name.
 
-use crate::model::volume::{SlabReader, VolumeInfo};
+use crate::model::volume::{halve_plane, mean_of_pair, SlabReader, VolumeInfo};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use zarrs::array::{Array, ArrayMetadataV2, ArraySubset};
@@ -170,35 +170,15 @@ fn push_slice(scales: &mut [Scale], k: usize, slice: &[f32], zerr: &dyn Fn(Strin
         flush(&mut scales[k], zerr)?;
     }
     if k + 1 < scales.len() {
-        let half = downsample_plane(slice, nx, ny);
+        let half = halve_plane(slice, nx, ny);
         match scales[k].carry.take() {
             None => scales[k].carry = Some(half),
             Some(prev) => {
-                let mean: Vec<f32> = prev.iter().zip(&half).map(|(a, b)| (a + b) * 0.5).collect();
-                push_slice(scales, k + 1, &mean, zerr)?;
+                push_slice(scales, k + 1, &mean_of_pair(&prev, &half), zerr)?;
             }
         }
     }
     Ok(())
-}
-
-/// The 2x2 mean of a plane (a partial block at an odd edge averages what it has).
-fn downsample_plane(p: &[f32], nx: usize, ny: usize) -> Vec<f32> {
-    let (hx, hy) = (nx.div_ceil(2), ny.div_ceil(2));
-    let mut out = vec![0f32; hx * hy];
-    for y in 0..hy {
-        for x in 0..hx {
-            let (mut sum, mut n) = (0f32, 0f32);
-            for yy in 2 * y..(2 * y + 2).min(ny) {
-                for xx in 2 * x..(2 * x + 2).min(nx) {
-                    sum += p[xx + nx * yy];
-                    n += 1.0;
-                }
-            }
-            out[x + hx * y] = sum / n;
-        }
-    }
-    out
 }
 
 /// Writes a scale's gathered slices.

@@ -14,7 +14,7 @@
 //! order) from the origin: patient orientation is not applied, as for NIfTI.
 
 use super::series::{plan_series, SeriesPlan, Slice};
-use super::{SlabReader, VolumeError, VolumeInfo};
+use super::{whole_slices, SlabReader, VolumeError, VolumeInfo};
 use dicom_dictionary_std::tags;
 use dicom_encoding::transfer_syntax::TransferSyntaxIndex;
 use dicom_object::{DefaultDicomObject, OpenFileOptions};
@@ -165,11 +165,6 @@ impl DicomSeries {
         Ok(DicomSeries { dir, info, slices, depth, resample, next: 0, decoded: Vec::new(), notes })
     }
 
-    /// The slice files in position order.
-    pub fn files(&self) -> impl Iterator<Item = &Path> {
-        self.slices.iter().map(|s| s.file.as_path())
-    }
-
     /// Decoded samples of slice `i` (modality LUT applied), kept for the next call.
     fn slice(&mut self, i: usize) -> Result<&[f32], VolumeError> {
         if let Some(k) = self.decoded.iter().position(|(j, _)| *j == i) {
@@ -210,9 +205,7 @@ impl SlabReader for DicomSeries {
     }
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
         let s = self.info.slice_len();
-        if !out.len().is_multiple_of(s) || out.len() / s > self.remaining_slices() {
-            return Err(VolumeError::Invalid(format!("asked for {} samples: not a whole number of the {} slices left", out.len(), self.remaining_slices())));
-        }
+        whole_slices(out.len(), s, self.remaining_slices())?;
         for chunk in out.chunks_mut(s) {
             let k = self.next;
             match self.resample.as_ref().map(|r| r[k]) {

@@ -219,6 +219,53 @@ impl Volume {
     }
 }
 
+/// The slices a reader's `read_slices` is asked for by a buffer of `len` samples: refused unless
+/// a whole number of slices of `slice` samples, at most the `remaining` ones.
+pub(crate) fn whole_slices(len: usize, slice: usize, remaining: usize) -> Result<usize, VolumeError> {
+    let slice = slice.max(1);
+    if !len.is_multiple_of(slice) || len / slice > remaining {
+        return Err(VolumeError::Invalid(format!("asked for {len} samples: not a whole number of the {remaining} slices left")));
+    }
+    Ok(len / slice)
+}
+
+/// The 2x2 mean of a plane of `nx` by `ny` samples (a partial block at an odd edge averages
+/// what it has): one step of every 2x2x2 mean pyramid here, with [`mean_of_pair`].
+pub fn halve_plane(p: &[f32], nx: usize, ny: usize) -> Vec<f32> {
+    let (hx, hy) = (nx.div_ceil(2), ny.div_ceil(2));
+    let mut out = vec![0f32; hx * hy];
+    for y in 0..hy {
+        for x in 0..hx {
+            let (mut sum, mut n) = (0f32, 0f32);
+            for yy in 2 * y..(2 * y + 2).min(ny) {
+                for xx in 2 * x..(2 * x + 2).min(nx) {
+                    sum += p[xx + nx * yy];
+                    n += 1.0;
+                }
+            }
+            out[x + hx * y] = sum / n;
+        }
+    }
+    out
+}
+
+/// The mean of two halved planes: the next coarser slice.
+pub fn mean_of_pair(a: &[f32], b: &[f32]) -> Vec<f32> {
+    a.iter().zip(b).map(|(a, b)| (a + b) * 0.5).collect()
+}
+
+impl Volume {
+    /// The 2x2x2 mean of this volume (a lone slice at an odd end is its own mean), at twice the
+    /// spacing: the same samples as the next scale of `fvtool convert`'s OME-Zarr output.
+    pub fn halved(&self) -> Volume {
+        let [nx, ny, nz] = self.info.dims;
+        let planes: Vec<Vec<f32>> = self.data.chunks(nx * ny).map(|p| halve_plane(p, nx, ny)).collect();
+        let data: Vec<f32> = planes.chunks(2).flat_map(|pair| if pair.len() == 2 { mean_of_pair(&pair[0], &pair[1]) } else { pair[0].clone() }).collect();
+        let info = VolumeInfo { dims: [nx.div_ceil(2), ny.div_ceil(2), nz.div_ceil(2)], spacing: self.info.spacing.map(|s| 2.0 * s), origin: self.info.origin };
+        Volume { info, data }
+    }
+}
+
 /// A [`SlabReader`] over a volume in memory.
 pub struct VolumeSlabs<'a> {
     volume: &'a Volume,
@@ -237,10 +284,7 @@ impl SlabReader for VolumeSlabs<'_> {
     }
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
         let s = self.volume.info.slice_len();
-        let n = out.len() / s.max(1);
-        if out.len() % s.max(1) != 0 || n > self.remaining_slices() {
-            return Err(VolumeError::Invalid(format!("asked for {} samples: not a whole number of the {} slices left", out.len(), self.remaining_slices())));
-        }
+        let n = whole_slices(out.len(), s, self.remaining_slices())?;
         out.copy_from_slice(&self.volume.data[self.next * s..(self.next + n) * s]);
         self.next += n;
         Ok(())

@@ -9,7 +9,7 @@
 //! tifffile's JSON `"spacing"` or OME-XML's `PhysicalSizeZ` in the description, else 1 with a
 //! note. Slices are decoded one at a time as their slab is asked for.
 
-use super::{SlabReader, VolumeError, VolumeInfo};
+use super::{whole_slices, SlabReader, VolumeError, VolumeInfo};
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use tiff::decoder::{Decoder, DecodingResult};
@@ -304,9 +304,7 @@ impl SlabReader for TiffStack {
     }
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
         let s = self.info.slice_len();
-        if !out.len().is_multiple_of(s) || out.len() / s > self.remaining_slices() {
-            return Err(VolumeError::Invalid(format!("asked for {} samples: not a whole number of the {} slices left", out.len(), self.remaining_slices())));
-        }
+        whole_slices(out.len(), s, self.remaining_slices())?;
         let dims = self.info.dims;
         for chunk in out.chunks_mut(s) {
             let k = self.next;

@@ -14,7 +14,7 @@
 //! that hold the next slices, across the whole of x and y; the inner chunks of a sharded array),
 //! and served slab by slab from it.
 
-use super::{SlabReader, VolumeError, VolumeInfo};
+use super::{whole_slices, SlabReader, VolumeError, VolumeInfo};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use zarrs::array::{Array, ArrayShardedExt, ArraySubset};
@@ -49,6 +49,8 @@ pub struct ZarrVolume {
     fixed: Vec<(usize, u64)>,
     /// Slices per layer of chunks along z.
     layer: usize,
+    /// The array's data type, by its Zarr v3 name.
+    dtype: String,
     /// The current layer's samples (z, y, x with x fastest) and its first slice.
     buffer: Vec<f32>,
     buffer_z: usize,
@@ -134,7 +136,7 @@ pub fn open_zarr(path: &Path, opts: &ZarrOptions) -> Result<ZarrVolume, VolumeEr
     if !matches!(ty.as_str(), "uint8" | "int8" | "uint16" | "int16" | "uint32" | "int32" | "uint64" | "int64" | "float32" | "float64") {
         return Err(VolumeError::Unsupported { file: path.to_path_buf(), what: format!("Zarr data type '{ty}' (integers and floats only)") });
     }
-    Ok(ZarrVolume { path: path.to_path_buf(), array, array_path, info, axis: [ax, ay, az], fixed, layer, buffer: Vec::new(), buffer_z: usize::MAX, next: 0, notes })
+    Ok(ZarrVolume { path: path.to_path_buf(), array, array_path, info, axis: [ax, ay, az], fixed, layer, dtype: ty, buffer: Vec::new(), buffer_z: usize::MAX, next: 0, notes })
 }
 
 impl ZarrVolume {
@@ -158,8 +160,7 @@ impl ZarrVolume {
                 self.array.retrieve_array_subset::<Vec<$t>>(&subset).map_err(fail)?.into_iter().map(|v| v as f32).collect::<Vec<f32>>()
             };
         }
-        let ty = self.array.data_type().name(ZarrVersion::V3).map(|n| n.to_string()).unwrap_or_default();
-        let raw: Vec<f32> = match ty.as_str() {
+        let raw: Vec<f32> = match self.dtype.as_str() {
             "uint8" => get!(u8),
             "int8" => get!(i8),
             "uint16" => get!(u16),
@@ -217,9 +218,7 @@ impl SlabReader for ZarrVolume {
     }
     fn read_slices(&mut self, out: &mut [f32]) -> Result<(), VolumeError> {
         let s = self.info.slice_len();
-        if !out.len().is_multiple_of(s) || out.len() / s > self.remaining_slices() {
-            return Err(VolumeError::Invalid(format!("asked for {} samples: not a whole number of the {} slices left", out.len(), self.remaining_slices())));
-        }
+        whole_slices(out.len(), s, self.remaining_slices())?;
         for chunk in out.chunks_mut(s) {
             let z = self.next;
             if self.buffer_z == usize::MAX || z < self.buffer_z || z >= self.buffer_z + self.layer {

@@ -122,6 +122,8 @@ pub struct Input {
     pub raw: Option<RawOptions>,
     pub spacing_override: Option<[f64; 3]>,
     pub open: OpenOptions,
+    /// Whether the reader's notes were printed (a command may open its input twice).
+    notes_shown: std::sync::atomic::AtomicBool,
 }
 
 impl Input {
@@ -139,8 +141,10 @@ impl Input {
         if let Some(s) = self.spacing_override {
             reader = Box::new(volume::Respaced::new(reader, s));
         }
-        for note in reader.notes() {
-            eprintln!("note: {note}");
+        if !self.notes_shown.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            for note in reader.notes() {
+                eprintln!("note: {note}");
+            }
         }
         Ok(reader)
     }
@@ -198,7 +202,7 @@ pub(crate) fn parse_input(a: &InputArgs) -> Result<Input> {
     };
     // Raw input carries its spacing; other inputs take --spacing as an override.
     let spacing_override = if raw.is_some() { None } else { spacing_override };
-    Ok(Input { label, path: a.input.clone(), synthetic, raw: if synthetic.is_some() { None } else { raw }, spacing_override, open })
+    Ok(Input { label, path: a.input.clone(), synthetic, raw: if synthetic.is_some() { None } else { raw }, spacing_override, open, notes_shown: Default::default() })
 }
 
 pub(crate) fn triple(flag: &str, s: &str) -> Result<[f64; 3]> {

@@ -50,32 +50,6 @@ pub(crate) const BENCH_DATASETS: [(&str, Option<&str>, &str); 6] = [
     ("vhf_pelvis", Some("vhf_pelvis.nhdr"), "ct-bone"),
 ];
 
-/// The 2x2x2 mean of a volume (a partial block at an odd edge averages what it has), twice the
-/// spacing.
-fn halved(v: &Volume) -> Result<Volume> {
-    let [nx, ny, nz] = v.info.dims;
-    let h = [nx.div_ceil(2), ny.div_ceil(2), nz.div_ceil(2)];
-    let mut data = Vec::with_capacity(h[0] * h[1] * h[2]);
-    for z in 0..h[2] {
-        for y in 0..h[1] {
-            for x in 0..h[0] {
-                let (mut sum, mut n) = (0f32, 0f32);
-                for zz in 2 * z..(2 * z + 2).min(nz) {
-                    for yy in 2 * y..(2 * y + 2).min(ny) {
-                        for xx in 2 * x..(2 * x + 2).min(nx) {
-                            sum += v.at(xx, yy, zz);
-                            n += 1.0;
-                        }
-                    }
-                }
-                data.push(sum / n);
-            }
-        }
-    }
-    let info = freevoxel::model::volume::VolumeInfo { dims: h, spacing: v.info.spacing.map(|s| 2.0 * s), origin: v.info.origin };
-    Ok(Volume::new(info, data)?)
-}
-
 pub(crate) fn bench_cmd(a: BenchArgs) -> Result<()> {
     use freevoxel::judge::bench;
     use freevoxel::model::tf::TransferFunction;
@@ -140,7 +114,7 @@ pub(crate) fn bench_cmd(a: BenchArgs) -> Result<()> {
             }
             ("bonsai", _) => {
                 let v = Volume::read_all(&mut volume::nifti_from_bytes(Path::new("bonsai.nii.gz (built in)"), DEMO_VOLUME)?)?;
-                if a.quick { halved(&v)? } else { v }
+                if a.quick { v.halved() } else { v }
             }
             (_, Some(f)) => {
                 let path = a.data.join(f);
