@@ -590,3 +590,19 @@ mod random_metadata {
         }
     }
 }
+
+#[test]
+fn a_format_flag_for_another_format_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let stack = dir.path().join("s.tif");
+    tiff_fixture::multipage(&stack, 2);
+    let s = stack.to_str().unwrap();
+    for (flags, needle) in [(vec!["--series", "1.2"], "--series is for a DICOM series"), (vec!["--scale", "1"], "--scale is for Zarr"), (vec!["--axes", "zyx"], "--axes is for Zarr")] {
+        let mut args = vec!["info", s];
+        args.extend(flags);
+        let o = fvtool(&args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(needle), "{args:?}: {e}");
+    }
+    ok(&["info", s]);
+}

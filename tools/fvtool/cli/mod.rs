@@ -131,11 +131,41 @@ impl Input {
         self.path.as_ref().is_some_and(|p| p.extension().is_some_and(|e| e == "fv"))
     }
 
+    /// Refuses a format's flags given for an input of another format (they would be ignored).
+    fn check_format_flags(&self, p: &Path) -> Result<()> {
+        let o = &self.open;
+        let format = if self.raw.is_some() { None } else { volume::detect_format(p) };
+        let given = |dicom: bool| -> Vec<&str> {
+            let flags: [(&str, bool, bool); 6] = [
+                ("--series", o.series.is_some(), true),
+                ("--allow-uneven", o.allow_uneven, true),
+                ("--scale", o.scale != 0, false),
+                ("--channel", o.channel != 0, false),
+                ("--time", o.time != 0, false),
+                ("--axes", o.axes.is_some(), false),
+            ];
+            flags.iter().filter(|f| f.1 && f.2 != dicom).map(|f| f.0).collect()
+        };
+        let wrong = match format {
+            Some(volume::Format::Dicom) => given(true),
+            Some(volume::Format::Zarr) => given(false),
+            _ => given(true).into_iter().chain(given(false)).collect(),
+        };
+        if let Some(flag) = wrong.first() {
+            let kind = if ["--series", "--allow-uneven"].contains(flag) { "a DICOM series" } else { "Zarr" };
+            bail!("{flag} is for {kind}; {} is not one", p.display());
+        }
+        Ok(())
+    }
+
     /// Opens the volume for streaming.
     pub fn open(&self) -> Result<Box<dyn SlabReader>> {
         let mut reader: Box<dyn SlabReader> = match (&self.synthetic, &self.path) {
             (Some((kind, n)), _) => Box::new(Synth::new(*kind, *n)?),
-            (None, Some(p)) => volume::open_volume_with(p, &OpenOptions { raw: self.raw.clone(), ..self.open.clone() }).with_context(|| format!("reading {}", p.display()))?,
+            (None, Some(p)) => {
+                self.check_format_flags(p)?;
+                volume::open_volume_with(p, &OpenOptions { raw: self.raw.clone(), ..self.open.clone() }).with_context(|| format!("reading {}", p.display()))?
+            }
             (None, None) => bail!("no input volume"),
         };
         if let Some(s) = self.spacing_override {
