@@ -26,6 +26,7 @@ mod parallel;
 mod rows;
 
 pub use axes::{GridSpans, SweepTag};
+pub use parallel::SlabSweep;
 pub(crate) use coarsen::coarsen;
 
 use glam::DVec3;

@@ -891,3 +891,79 @@ mod timing {
         eprintln!("persp {:.3}", t.elapsed().as_secs_f64());
     }
 }
+
+/// The slices `range` along axis `a` of a grid, as a grid of their own.
+pub(crate) fn slices_of(data: &[f32], dims: [usize; 3], a: usize, range: &std::ops::Range<usize>) -> Vec<f32> {
+    let mut sub = dims;
+    sub[a] = range.len();
+    let mut out = Vec::with_capacity(sub.iter().product());
+    for z in 0..sub[2] {
+        for y in 0..sub[1] {
+            for x in 0..sub[0] {
+                let mut v = [x, y, z];
+                v[a] += range.start;
+                out.push(data[v[0] + dims[0] * (v[1] + dims[1] * v[2])]);
+            }
+        }
+    }
+    out
+}
+
+/// An orthographic field swept a slab of `thick` slices at a time, the slabs' own slices put
+/// together; every slab's other cells are checked to be zero.
+fn swept_in_slabs(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, thick: usize) -> TauField {
+    let mut sweep = SlabSweep::new(dims, spacing, toward, cells);
+    let a = sweep.axis();
+    let mut slabs: Vec<std::ops::Range<usize>> = (0..dims[a]).step_by(thick).map(|lo| lo..(lo + thick).min(dims[a])).collect();
+    if sweep.falling() {
+        slabs.reverse();
+    }
+    let mut data = vec![f32::NAN; sigma.len()];
+    for own in slabs {
+        let input = sweep.input(&own);
+        assert!(input.start <= own.start && own.end <= input.end);
+        let part = sweep.run(&own, &slices_of(sigma, dims, a, &input), Vec::new());
+        for (i, &v) in part.data.iter().enumerate() {
+            let mut g = [i % part.dims[0], i / part.dims[0] % part.dims[1], i / (part.dims[0] * part.dims[1])];
+            g[a] += input.start;
+            if own.contains(&g[a]) {
+                data[g[0] + dims[0] * (g[1] + dims[1] * g[2])] = v;
+            } else {
+                assert_eq!(v, 0.0, "a cell of the slab's input outside it is left at zero");
+            }
+        }
+    }
+    TauField { dims, data }
+}
+
+/// The sweep taken slab by slab gives every cell the bits of the whole sweep: along each axis
+/// both ways, off the axes and near them (a longer near field, reaching over several slabs
+/// of one slice), for every cell and near material only, with slabs thinner and thicker than
+/// a batch, the last one partial.
+#[test]
+fn a_sweep_slab_by_slab_is_the_whole_sweep() {
+    let dims = [43, 51, 39];
+    let spacing = [1.0, 0.8, 1.3];
+    let sigma = sparse_blobs(dims);
+    let mut dirs = vec![];
+    for a in 0..3 {
+        for sign in [1.0, -1.0] {
+            for (u, w) in [(0.37, -0.21), (0.05, 0.02)] {
+                let mut d = [0.0; 3];
+                d[(a + 1) % 3] = u;
+                d[(a + 2) % 3] = w;
+                d[a] = sign;
+                dirs.push(DVec3::from_array(d).normalize());
+            }
+        }
+    }
+    for toward in dirs {
+        for cells in [Cells::All, Cells::NearMaterial] {
+            let whole = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Direction(toward)).cells(cells).run();
+            for thick in [1, 5, 16, 21] {
+                let slabs = swept_in_slabs(&sigma, dims, spacing, toward, cells, thick);
+                same_bits(&whole, &slabs, &format!("toward {toward}, {cells:?}, slabs of {thick}"));
+            }
+        }
+    }
+}
