@@ -72,6 +72,8 @@ pub enum FastSplat {
 pub struct BlockField<'a> {
     pub(crate) data: &'a [f32],
     pub(crate) dims: [usize; 3],
+    /// The level's cell at the field's first (a slab's field starts at its first slice).
+    pub(crate) origin: [usize; 3],
 }
 
 impl BlockField<'_> {
@@ -80,6 +82,8 @@ impl BlockField<'_> {
     #[inline]
     pub fn at(&self, g: [usize; 3]) -> f32 {
         let d = self.dims;
+        // Cells before the origin wrap past the end.
+        let g = [0, 1, 2].map(|k| g[k].wrapping_sub(self.origin[k]));
         if g[0] < d[0] && g[1] < d[1] && g[2] < d[2] {
             self.data[g[0] + d[0] * (g[1] + d[1] * g[2])]
         } else {
@@ -97,6 +101,7 @@ impl BlockField<'_> {
         let d = self.dims;
         out.clear();
         out.extend(cells.map(|g| {
+            let g = [0, 1, 2].map(|k| g[k].wrapping_sub(self.origin[k]));
             if g[0] < d[0] && g[1] < d[1] && g[2] < d[2] {
                 let i = g[0] + d[0] * (g[1] + d[1] * g[2]);
                 crate::simd::prefetch(self.data.as_ptr().wrapping_add(i + AHEAD_ROWS * d[0]));

@@ -175,9 +175,12 @@ pub struct FrameContext<'a> {
     pub(crate) ortho_shapes: Vec<Shape>,
 }
 
-/// A refined field with its coarser levels (for the blocks of coarser octree levels).
+/// A refined field with its coarser levels (for the blocks of coarser octree levels), each
+/// covering its level's cells from `origins` on (the whole grid's from zero; a slab's from its
+/// first slice).
 pub(crate) struct Refined {
     pub(crate) levels: Vec<crate::model::attenuation::refined::TauField>,
+    pub(crate) origins: Vec<[usize; 3]>,
 }
 
 impl Refined {
@@ -186,7 +189,8 @@ impl Refined {
         let coarse = crate::model::attenuation::refined::coarsen(&field, sigma, coarse_levels, spans);
         levels.push(field);
         levels.extend(coarse);
-        Refined { levels }
+        let origins = vec![[0; 3]; levels.len()];
+        Refined { levels, origins }
     }
 
     /// Optical depth for a block at index-space point `p` (voxels) of `scale` voxels, the
@@ -195,7 +199,8 @@ impl Refined {
     pub(crate) fn sample(&self, p: DVec3, scale: f64, cell: f64) -> f64 {
         // Blocks of the field's own level (the common case) without the logarithm.
         let k = if scale <= cell { 0 } else { ((scale / cell).log2().round() as usize).min(self.levels.len() - 1) };
-        self.levels[k].sample(p / (cell * (1u64 << k) as f64))
+        let o = self.origins[k].map(|v| v as f64);
+        self.levels[k].sample(p / (cell * (1u64 << k) as f64) - DVec3::from_array(o))
     }
 }
 
@@ -412,7 +417,7 @@ impl<'a> FrameContext<'a> {
         let (field, cell) = self.refined.as_ref().filter(|_| !self.ortho_inside)?;
         let k = power_of_two(scale / cell).map(|k| k as usize).filter(|&k| k < field.levels.len() && scale == cell * (1u64 << k) as f64)?;
         let level = &field.levels[k];
-        Some(BlockField { data: &level.data, dims: level.dims })
+        Some(BlockField { data: &level.data, dims: level.dims, origin: field.origins[k] })
     }
 
     /// The emission whose gain blocks take: the chosen one with attenuation along true rays,

@@ -479,19 +479,95 @@ fn a_denser_direction_set_is_exact_along_its_own_directions() {
 
 #[test]
 fn a_grid_over_its_cap_is_swept_on_a_coarser_level_and_still_shadows() {
-    // The grid is the finest level within `grid_max_cells`: level 0 of a 48^3 file by default,
-    // level 1 (24^3 cells) under a cap between the two. Refined, level-0 blocks read the
-    // coarser grid between its cells; the image stays near the level-0 grid's.
+    // Where a grid over `grid_max_cells` cannot go slab by slab (perspective, lit), the grid
+    // is the finest level within the cap: level 0 of a 48^3 file by default, level 1 (24^3
+    // cells) under a cap between the two. Refined, level-0 blocks read the coarser grid
+    // between its cells; the image stays near the level-0 grid's.
     let (_d, f, vol) = packed(48, Quant::U8, 8);
     let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, progress: None, workers: 2, ..StreamOptions::default() };
-    for cam in [Camera::orbit(&vol.info, 25.0, 20.0, 1.0, None, 64, 64), Camera::orbit(&vol.info, -50.0, 30.0, 1.2, Some(40.0), 64, 64)] {
+    let lit_opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..lit() }, ..opts.clone() };
+    for (cam, opts) in [(Camera::orbit(&vol.info, -50.0, 30.0, 1.2, Some(40.0), 64, 64), &opts), (Camera::orbit(&vol.info, 25.0, 20.0, 1.0, None, 64, 64), &lit_opts)] {
         let render = |cells: u64| render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &StreamOptions { grid_max_cells: cells, ..opts.clone() }).unwrap();
         let ((fine, fs), (coarse, cs)) = (render(48 * 48 * 48), render(48 * 48 * 48 - 1));
-        assert_eq!((fs.grid_level, cs.grid_level), (Some(0), Some(1)));
+        assert_eq!((fs.grid_level, cs.grid_level, cs.grid_slabs), (Some(0), Some(1), 0));
         let (fine, coarse) = (fine.to_rgb(), coarse.to_rgb());
         assert!(fine != coarse, "the cap changed nothing");
         let p = freevoxel::judge::metrics::psnr(&fine, &coarse);
         // Smooth blobs: about 50 dB here (thin sheets lose more: BENCHMARKS.md).
         assert!(p > 40.0, "coarse grid {p} dB from the level-0 grid's image");
+    }
+}
+
+#[test]
+fn a_grid_over_its_cap_is_read_and_swept_in_slabs_and_the_image_is_the_same() {
+    // Orthographic and unlit, a level-0 grid over the cap goes a layer of bricks at a time:
+    // the films are the whole level-0 grid's, bit for bit, along each axis both ways and off
+    // them; at level 0, with occlusion culling, and with coarser levels whose layers span
+    // several slabs; for any workers, loaders, cache budget and order, on the general path and
+    // with every brick read; on a volume whose last layer of bricks is partial too.
+    for n in [48, 44] {
+        let (_d, f, vol) = packed(n, Quant::U8, 8);
+        let cells = (n * n * n) as u64;
+        let views = [(0.0, 0.0), (90.0, 0.0), (180.0, 0.0), (270.0, 0.0), (10.0, 80.0), (-20.0, -80.0), (30.0, 20.0), (-130.0, -35.0)];
+        let mut coarse = 0;
+        for (az, el) in views {
+            let cam = Camera::orbit(&vol.info, az, el, 1.0, None, 64, 64);
+            for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01), (8.0, 0.0)] {
+                let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, grid_max_cells: cells, ..StreamOptions::default() };
+                let (whole, ws) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
+                assert_eq!((ws.grid_level, ws.grid_slabs), (Some(0), 0));
+                coarse += ws.bricks_per_level[1..].iter().sum::<u64>();
+                let over = StreamOptions { grid_max_cells: cells - 1, ..opts.clone() };
+                for (workers, loaders, budget, shuffle, twins) in [
+                    (2, 1, 1u64 << 30, None, Twins::default()),
+                    (1, 3, 60_000, Some(7), Twins::default()),
+                    (3, 2, 0, Some(11), Twins::default()),
+                    (2, 1, 1 << 30, Some(3), Twins { general_path: true, ..Twins::default() }),
+                    (2, 2, 1 << 30, None, Twins { full_grid: true, ..Twins::default() }),
+                ] {
+                    let o = StreamOptions { workers, loaders, shuffle, twins, ..over.clone() };
+                    let (film, st) = render_stream(&CachedFile::new(f.clone(), budget), &cam, &o).unwrap();
+                    let case = format!("{n}^3, view {az},{el}, lod {lod_pixels}, occlusion {occlusion}, workers {workers}, budget {budget}, {twins:?}");
+                    assert!(st.grid_slabs > 1 && st.grid_level == Some(0), "{case}: not in slabs: {} slabs", st.grid_slabs);
+                    assert!(film == whole, "{case}: the slabs changed the image");
+                    assert_eq!((st.blocks_splatted, st.blocks_occluded, st.bricks_rendered), (ws.blocks_splatted, ws.blocks_occluded, ws.bricks_rendered), "{case}");
+                }
+            }
+        }
+        assert!(coarse > 20, "{n}^3: coarser levels were rendered ({coarse} bricks)");
+    }
+}
+
+#[test]
+fn in_slabs_a_failing_brick_stops_the_render_and_is_named() {
+    // A brick of a middle slab fails as the slab's grid is read: the render stops there and
+    // names it.
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    let cam = Camera::orbit(&vol.info, 0.0, 0.0, 1.0, None, 64, 64);
+    let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 0.0, occlusion: 0.0 }, workers: 2, grid_max_cells: 1000, ..StreamOptions::default() };
+    let (_, st) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
+    assert!(st.grid_slabs == 5, "{} slabs", st.grid_slabs);
+    let bad = f.entries.iter().enumerate().filter(|(_, e)| !e.is_empty() && e.level == 0).map(|(i, _)| i as u64).find(|&i| f.layout.brick_at(i).1 == [2, 2, 2]).unwrap();
+    let faulty = Faulty { inner: CachedFile::new(f.clone(), 1 << 30), bad };
+    let e = render_stream(&faulty, &cam, &opts).unwrap_err();
+    assert!(e.to_string().contains(&format!("brick {bad}")) && e.to_string().contains("injected"), "{e}");
+}
+
+#[test]
+fn in_slabs_the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
+    // Each rank sweeps the slabs in front of its own last brick: the depths its blocks read
+    // are the whole grid's, so the partials add up to the one-process film.
+    let (_d, f, vol) = packed(40, Quant::U8, 8);
+    let cam = Camera::orbit(&vol.info, 30.0, 20.0, 1.0, None, 64, 64);
+    let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels: 2.5, occlusion: 1.0 / 1024.0 }, grid_max_cells: 1000, ..StreamOptions::default() };
+    let (whole, ws) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
+    assert!(ws.grid_slabs > 1);
+    for (ranks, distribution) in [(2u32, Distribution::Weighted), (3, Distribution::RoundRobin), (5, Distribution::Weighted)] {
+        let mut sum = freevoxel::render::splat::Film::new(cam.width, cam.height);
+        for rank in 0..ranks {
+            let o = StreamOptions { part: Part::new(rank, ranks).unwrap(), distribution, shuffle: Some(rank as u64), ..opts.clone() };
+            sum.merge(&render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &o).unwrap().0);
+        }
+        assert!(sum == whole, "{ranks} ranks, {distribution:?}: the partials do not sum to the whole image");
     }
 }

@@ -9,7 +9,7 @@ fn a_gathered_block_field_reads_what_reading_cell_by_cell_does() {
     // brick's order and in a scattered one.
     let dims = [7, 5, 4];
     let data: Vec<f32> = (0..7 * 5 * 4).map(|i| (i as f32 * 0.37).sin() + 1.5).collect();
-    let field = BlockField { data: &data, dims };
+    let field = BlockField { data: &data, dims, origin: [0; 3] };
     let brick: Vec<[usize; 3]> = (0..8).flat_map(|z| (0..8).flat_map(move |y| (0..8).map(move |x| [x, y, z]))).collect();
     let scattered: Vec<[usize; 3]> = (0..200).map(|i| [(i * 7) % 9, (i * 3) % 6, (i * 5) % 5]).collect();
     for cells in [brick, scattered] {

@@ -21,6 +21,8 @@ pub(super) struct Refined {
     pub(super) grid_bricks_left_out: u64,
     /// The level the grid was swept at.
     pub(super) grid_level: Option<u64>,
+    /// Slabs the grid was read and swept in (0: whole).
+    pub(super) grid_slabs: u64,
     pub(super) seconds_read: f64,
     pub(super) seconds_sweep: f64,
     /// The grid the fields were swept from (kept with them for the next frame).
@@ -106,6 +108,7 @@ pub(super) fn refine(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         grid_bricks: wanted.len() as u64,
         grid_bricks_left_out: (with_material - wanted.len()) as u64,
         grid_level: Some(l as u64),
+        grid_slabs: 0,
         seconds_read,
         seconds_sweep: ts.elapsed().as_secs_f64(),
         swept_from: Some(grid),

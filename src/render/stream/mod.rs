@@ -10,6 +10,7 @@
 
 mod grid;
 mod reuse;
+mod slabs;
 mod source;
 mod workers;
 
@@ -114,6 +115,11 @@ pub struct StreamStats {
     /// The octree level the grid was swept at (the finest within `grid_max_cells`; None
     /// without refined attenuation).
     pub grid_level: Option<u64>,
+    /// Slabs the level-0 grid was read and swept in, each splatted as it was swept (0: the
+    /// grid was read whole). A grid over `grid_max_cells` goes slab by slab where it can
+    /// (orthographic, unlit, the eye plane clear of the volume), else the grid is the finest
+    /// level within the cap.
+    pub grid_slabs: u64,
     /// Seconds of selection and refined attenuation, before any splat.
     pub seconds_select: f64,
     /// Of which: reading the grid and sweeping the refined fields (view and lights).
@@ -132,11 +138,23 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let mut ctx = frame_context(source, &info, camera, opts)?;
     let selection = select_share(file, camera, &ctx, opts);
     let mut spare = source.take_buffers();
-    let refined = if opts.splat.attenuation == super::Attenuation::Refined { grid::refine(source, camera, opts, &mut ctx, &selection, &mut spare)? } else { grid::Refined::default() };
-    let seconds_select = t0.elapsed().as_secs_f64();
     let order = loading_order(file, &selection.bricks, opts.shuffle);
-    let t1 = Instant::now();
-    let (films, counters) = workers::splat_bricks(source, camera, &ctx, opts, &order, &mut spare)?;
+    let counters = workers::Counters::default();
+    let (films, refined, seconds_select, seconds_render) = if slabs::applies(file, opts, &ctx, &selection) {
+        // Read, swept and splatted a slab at a time: the render's time is the slabs' but
+        // for their reading and sweeping.
+        let seconds_select = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let (films, refined) = slabs::render(source, camera, opts, &mut ctx, &selection, &order, &counters, &mut spare)?;
+        let seconds_render = t1.elapsed().as_secs_f64() - refined.seconds_read - refined.seconds_sweep;
+        (films, refined, seconds_select, seconds_render)
+    } else {
+        let refined = if opts.splat.attenuation == super::Attenuation::Refined { grid::refine(source, camera, opts, &mut ctx, &selection, &mut spare)? } else { grid::Refined::default() };
+        let seconds_select = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let films = workers::splat_bricks(source, camera, &ctx, opts, &order, order.len() as u64, &counters, Vec::new(), &mut spare)?;
+        (films, refined, seconds_select, t1.elapsed().as_secs_f64())
+    };
     // Sum the workers' films into the first (no extra image-sized buffer: at 16384^2 a film is
     // 6.4 GB).
     let mut films = films.into_iter();
@@ -158,10 +176,11 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         grid_bricks: refined.grid_bricks,
         grid_bricks_left_out: refined.grid_bricks_left_out,
         grid_level: refined.grid_level,
+        grid_slabs: refined.grid_slabs,
         seconds_select,
         seconds_refine_read: refined.seconds_read,
         seconds_refine_sweep: refined.seconds_sweep,
-        seconds_render: t1.elapsed().as_secs_f64(),
+        seconds_render,
     };
     kept.fields = ctx.into_fields();
     if refined.swept_from.is_some() {

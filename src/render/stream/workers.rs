@@ -71,10 +71,13 @@ impl Frame<'_> {
 }
 
 /// Splats the bricks of `order` on `opts.workers` threads, fed by `opts.loaders` loaders, each
-/// worker into its own film (reusing `spare`'s films first); the films and the frame's counters,
-/// or the first read error.
-pub(super) fn splat_bricks(source: &dyn BrickSource, camera: &Camera, ctx: &FrameContext, opts: &StreamOptions, order: &[u64], spare: &mut Buffers) -> Result<(Vec<Film>, Counters), ReadError> {
-    let (counters, first_error) = (Counters::default(), Mutex::new(None));
+/// worker into its own film (one of `films` first, to add to what it holds; else one of
+/// `spare`'s, cleared); the films, or the first read error. The frame's counters go to
+/// `counters`; `total` is the frame's bricks, for its progress (a frame may splat its bricks in
+/// several calls).
+#[expect(clippy::too_many_arguments, reason = "a frame's parts, shared by every call of it")]
+pub(super) fn splat_bricks(source: &dyn BrickSource, camera: &Camera, ctx: &FrameContext, opts: &StreamOptions, order: &[u64], total: u64, counters: &Counters, films: Vec<Film>, spare: &mut Buffers) -> Result<Vec<Film>, ReadError> {
+    let first_error = Mutex::new(None);
     let file = source.file();
     let info = crate::store::format::volume_info(&file.header);
     let workers = if opts.workers == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { opts.workers };
@@ -84,17 +87,18 @@ pub(super) fn splat_bricks(source: &dyn BrickSource, camera: &Camera, ctx: &Fram
         info: &info,
         ctx,
         opts,
-        counters: &counters,
+        counters,
         cancel: AtomicBool::new(false),
         first_error: &first_error,
         occluded_tau: if opts.lod.occlusion > 0.0 { -opts.lod.occlusion.ln() } else { f64::INFINITY },
         perspective: camera.is_perspective(),
         normals: opts.splat.lighting.is_lit() || ctx.gain_mode() == Emission::Facing,
-        total: order.len() as u64,
+        total,
     };
     let next = AtomicUsize::new(0);
     let (tx, rx) = crossbeam_channel::bounded::<Loaded>(2 * workers);
     let spare_films = Mutex::new(std::mem::take(&mut spare.films));
+    let carried = Mutex::new(films);
     let films = std::thread::scope(|s| {
         for _ in 0..opts.loaders.max(1) {
             let (tx, frame, next) = (tx.clone(), &frame, &next);
@@ -103,22 +107,28 @@ pub(super) fn splat_bricks(source: &dyn BrickSource, camera: &Camera, ctx: &Fram
         drop(tx);
         let handles: Vec<_> = (0..workers)
             .map(|_| {
-                let (rx, frame, spare_films) = (rx.clone(), &frame, &spare_films);
+                let (rx, frame, spare_films, carried) = (rx.clone(), &frame, &spare_films, &carried);
                 s.spawn(move || {
-                    let reused = spare_films.lock().expect("film lock").pop();
-                    let film = match reused {
-                        Some((counts, zeroed)) => Film::reusing(camera.width, camera.height, counts, zeroed),
-                        None => Film::new(camera.width, camera.height),
+                    let film = match carried.lock().expect("film lock").pop() {
+                        Some(film) => film,
+                        None => match spare_films.lock().expect("film lock").pop() {
+                            Some((counts, zeroed)) => Film::reusing(camera.width, camera.height, counts, zeroed),
+                            None => Film::new(camera.width, camera.height),
+                        },
                     };
                     work(frame, rx, film)
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().expect("a splat worker panicked")).collect()
+        let mut films: Vec<Film> = handles.into_iter().map(|h| h.join().expect("a splat worker panicked")).collect();
+        // Films no worker took (fewer workers than films carried) are still part of the image.
+        films.extend(carried.lock().expect("film lock").drain(..));
+        films
     });
+    spare.films = spare_films.into_inner().expect("film lock");
     match first_error.into_inner().unwrap() {
         Some(e) => Err(e),
-        None => Ok((films, counters)),
+        None => Ok(films),
     }
 }
 

@@ -131,9 +131,11 @@ pub struct RenderArgs {
     /// .fv input: brick cache budget in MiB.
     #[arg(long, default_value_t = 1024)]
     pub cache_mb: u64,
-    /// .fv input, refined attenuation: the most cells the extinction grid may have; it is the
-    /// finest level within this (8 bytes a cell while a frame is swept). A volume over it is
-    /// swept on a coarser level, with less accurate shadows of thin structures.
+    /// .fv input, refined attenuation: the most cells the extinction grid may have whole (8
+    /// bytes a cell while a frame is swept). A volume over it is read and swept at level 0 a
+    /// slab of bricks at a time where the view allows (orthographic, unlit, the eye plane
+    /// clear of the volume); otherwise it is swept on the finest level within this, with less
+    /// accurate shadows of thin structures.
     #[arg(long, default_value_t = freevoxel::render::stream::REFINE_MAX_CELLS)]
     pub grid_cells: u64,
     /// .fv input: attenuation toward the viewer below which a brick (stored lookup) or a
@@ -560,6 +562,7 @@ pub(crate) fn render_fv_ranks(cmd: &RenderCmd, cluster: Option<&crate::cluster::
         "grid_bricks": st.grid_bricks,
         "grid_bricks_left_out": st.grid_bricks_left_out,
         "grid_level": st.grid_level,
+        "grid_slabs": st.grid_slabs,
         "seconds_select": st.seconds_select,
         "seconds_refine_read": st.seconds_refine_read,
         "seconds_refine_sweep": st.seconds_refine_sweep,

@@ -1,0 +1,232 @@
+//! A frame whose level-0 grid is over the cap, orthographic and unlit, refined and splatted a
+//! slab at a time: the slabs are the level-0 brick layers along the sweep's slice axis, taken
+//! from the viewer's side. Each slab's extinction is read from the cache (with the near
+//! field's slices in front of it and the slice behind), swept with the rays carried from the
+//! slab before, and its level-0 bricks are splatted. A coarser level's field is coarsened from
+//! each slab (its cells lie in one slab, so the sums are the whole grid's) and gathered into
+//! that level's brick layer, whose bricks are splatted when the layer is complete.
+//!
+//! Every block reads the depth the whole grid's sweep gives it, and the films are summed in
+//! integers: the image is the whole grid's, bit for bit, in about one slab's memory.
+
+use crate::model::attenuation::refined::{coarsen, recycle, scratch_any, slice_axis, Cells, GridSpans, SlabSweep, TauField};
+use crate::render::camera::Camera;
+use crate::render::frame::Refined as Fields;
+use crate::render::lod::{grown_corners, off_view, Selection};
+use crate::render::splat::Film;
+use crate::render::{Attenuation, FrameContext};
+use crate::store::reader::{BrickVoxels, FvFile, ReadError};
+use super::grid::Refined;
+use super::reuse::Buffers;
+use super::workers::{splat_bricks, Counters};
+use super::{BrickSource, StreamOptions};
+use rayon::prelude::*;
+use std::ops::Range;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Whether the frame goes slab by slab: refined, orthographic and unlit with the eye plane
+/// clear of the volume, a level-0 grid over the cap, and every rendered level's cells within
+/// one slab (the coarsest rendered no coarser than a brick's width, the volume wider than one
+/// of its cells across the slabs).
+pub(super) fn applies(file: &FvFile, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> bool {
+    let layout = &file.layout;
+    let Some((dir, _)) = ctx.fixed_view else { return false };
+    if opts.splat.attenuation != Attenuation::Refined || opts.splat.lighting.is_lit() || ctx.ortho_inside || selection.bricks.is_empty() {
+        return false;
+    }
+    if layout.level_dims[0].iter().product::<u64>() <= opts.grid_max_cells {
+        return false;
+    }
+    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
+    let a = slice_axis(dir);
+    top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| layout.level_dims[0][k] > 1 << top)
+}
+
+/// Renders the frame's bricks (`order`, the loading order) slab by slab into the workers'
+/// films; what the refinement did, for the frame's statistics.
+#[expect(clippy::too_many_arguments, reason = "the frame's parts, as the whole-grid path takes them")]
+pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, order: &[u64], counters: &Counters, spare: &mut Buffers) -> Result<(Vec<Film>, Refined), ReadError> {
+    let file = source.file();
+    let layout = &file.layout;
+    let b = layout.brick as usize;
+    let (dir, _) = ctx.fixed_view.expect("slabs are orthographic");
+    let d = layout.level_dims[0].map(|v| v as usize);
+    let mut sweep = SlabSweep::new(d, ctx.info.spacing, dir, Cells::NearMaterial);
+    let a = sweep.axis();
+    let falling = sweep.falling();
+    let nl = d[a].div_ceil(b);
+    let slab = |j: usize| j * b..((j + 1) * b).min(d[a]);
+    // The slab at which a brick of level `l` in layer `m` along the axis is complete: the last
+    // of its slabs from the viewer's side.
+    let completing = |l: usize, m: usize| if falling { m << l } else { ((m + 1) << l).min(nl) - 1 };
+    let mut groups: Vec<Vec<u64>> = vec![Vec::new(); nl];
+    for &brick in order {
+        let (l, c) = layout.brick_at(brick);
+        groups[completing(l, c[a] as usize)].push(brick);
+    }
+    let views: Vec<usize> = if falling { (0..nl).rev().collect() } else { (0..nl).collect() };
+    // Slabs behind the last one with bricks to splat are not swept.
+    let last = views.iter().rposition(|&j| !groups[j].is_empty()).expect("a frame with bricks");
+    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
+    // The level-0 bricks with material that a rendered block's ray can meet, per layer along
+    // the axis (as the whole grid reads them: see `grid::refine`).
+    let lb = layout.level_bricks[0];
+    let margin = b as f64 + 3.0 * opts.splat.kernel_sigma;
+    let mut layers: Vec<Vec<[u64; 3]>> = vec![Vec::new(); nl];
+    let (mut with_material, mut wanted) = (0u64, 0u64);
+    for z in 0..lb[2] {
+        for y in 0..lb[1] {
+            for x in 0..lb[0] {
+                let c = [x, y, z];
+                if file.entries[layout.brick_index(0, c) as usize].is_empty() {
+                    continue;
+                }
+                with_material += 1;
+                if opts.twins.full_grid || off_view(camera, &grown_corners(file, 0, c, margin)).is_none() {
+                    wanted += 1;
+                    layers[c[a] as usize].push(c);
+                }
+            }
+        }
+    }
+    // Each coarser level's cells, and the layer of its bricks being gathered.
+    let level_dims: Vec<[usize; 3]> = (0..=top).scan(d, |dk, k| {
+        if k > 0 {
+            *dk = dk.map(|n| n.div_ceil(2));
+        }
+        Some(*dk)
+    }).collect();
+    let mut gathering: Vec<Option<(usize, TauField)>> = (0..=top).map(|_| None).collect();
+    let (mut seconds_read, mut seconds_sweep) = (0.0, 0.0);
+    let mut films = Vec::new();
+    let mut grid = Vec::new();
+    let mut out = Vec::new();
+    for &j in &views[..=last] {
+        let own = slab(j);
+        let input = sweep.input(&own);
+        let tr = Instant::now();
+        let mut ld = d;
+        ld[a] = input.len();
+        let bricks: Vec<[u64; 3]> = (input.start / b..=(input.end - 1) / b).flat_map(|m| layers[m].iter().copied()).collect();
+        grid = fill(source, &bricks, b, d, a, &input, grid)?;
+        seconds_read += tr.elapsed().as_secs_f64();
+        let ts = Instant::now();
+        let field = sweep.run(&own, &grid, std::mem::take(&mut out));
+        // The coarser levels' cells of this slab, into their layers.
+        if top > 0 {
+            let mut od = d;
+            od[a] = own.len();
+            let from = own.start - input.start;
+            let own_sigma = slices(&grid, ld, a, from, own.len(), od);
+            let own_field = TauField { dims: od, data: slices(&field.data, ld, a, from, own.len(), od) };
+            let coarse = coarsen(&own_field, &own_sigma, top, &GridSpans::default());
+            recycle([own_sigma, own_field.data]);
+            for (k, piece) in (1..=top).zip(coarse) {
+                let (s0, m) = (own.start >> k, (own.start >> k) / b);
+                let layer = m * b..(m * b + b).min(level_dims[k][a]);
+                if gathering[k].as_ref().is_none_or(|(at, _)| *at != m) {
+                    let mut dims = level_dims[k];
+                    dims[a] = layer.len();
+                    gathering[k] = Some((m, TauField { dims, data: crate::model::attenuation::refined::scratch(dims.iter().product()) }));
+                }
+                let (_, target) = gathering[k].as_mut().expect("a layer being gathered");
+                put_slices(&piece.data, piece.dims, &mut target.data, target.dims, a, s0 - layer.start);
+                recycle([piece.data]);
+            }
+        }
+        seconds_sweep += ts.elapsed().as_secs_f64();
+        // The level-0 field from the input's first slice, and the layers complete here.
+        let mut levels = vec![field];
+        let mut origins = vec![axis_point(a, input.start)];
+        for (k, g) in gathering.iter_mut().enumerate().skip(1) {
+            let done = g.as_ref().is_some_and(|(m, _)| completing(k, *m) == j);
+            let (m, field) = if done { g.take().expect("a complete layer") } else { (0, TauField { dims: [0; 3], data: Vec::new() }) };
+            levels.push(field);
+            origins.push(axis_point(a, m * b));
+        }
+        ctx.refined = Some((Fields { levels, origins }, 1.0));
+        let splatted = splat_bricks(source, camera, ctx, opts, &groups[j], order.len() as u64, counters, films, spare);
+        let (fields, _) = ctx.refined.take().expect("the slab's fields");
+        let mut levels = fields.levels.into_iter();
+        out = levels.next().expect("the slab's field").data;
+        recycle(levels.map(|f| f.data));
+        films = splatted?;
+    }
+    recycle([grid, out]);
+    let refined = Refined { grid_bricks: wanted, grid_bricks_left_out: with_material - wanted, grid_level: Some(0), grid_slabs: (last + 1) as u64, seconds_read, seconds_sweep, swept_from: None };
+    Ok((films, refined))
+}
+
+/// The point `at` along axis `a`, zero on the others.
+fn axis_point(a: usize, at: usize) -> [usize; 3] {
+    let mut p = [0; 3];
+    p[a] = at;
+    p
+}
+
+/// The extinction of the level-0 grid's slices `input` along axis `a` (a grid of the whole
+/// grid's `d` cells but for those slices), from the bricks `bricks` (the others are empty or
+/// unseen), decoded in parallel through the source, into `buf`'s memory.
+fn fill(source: &dyn BrickSource, bricks: &[[u64; 3]], b: usize, d: [usize; 3], a: usize, input: &Range<usize>, buf: Vec<f32>) -> Result<Vec<f32>, ReadError> {
+    let layout = &source.file().layout;
+    let mut ld = d;
+    ld[a] = input.len();
+    let off = axis_point(a, input.start);
+    let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks.par_iter().map(|&c| source.voxels(layout.brick_index(0, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
+    let mut by_z: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); d[2].div_ceil(b)];
+    for (c, v) in &decoded {
+        by_z[c[2] as usize].push((*c, v));
+    }
+    let mut grid = crate::model::attenuation::refined::zeroed(buf, ld.iter().product());
+    // A plane at a time, in parallel: each from the bricks of its layer, clipped to the slices.
+    grid.par_chunks_mut(ld[0] * ld[1]).enumerate().for_each(|(lz, plane)| {
+        let gz = lz + off[2];
+        let z = gz % b;
+        for &([bx, by, _], v) in &by_z[gz / b] {
+            let (x0, x1) = ((bx as usize * b).max(off[0]), (bx as usize * b + b).min(d[0]).min(off[0] + ld[0]));
+            let (y0, y1) = ((by as usize * b).max(off[1]), (by as usize * b + b).min(d[1]).min(off[1] + ld[1]));
+            for y in y0..y1 {
+                let row = &mut plane[ld[0] * (y - off[1])..][..ld[0]];
+                let base = b * (y % b + b * z);
+                for x in x0..x1 {
+                    row[x - off[0]] = v.sigma(base + x % b);
+                }
+            }
+        }
+    });
+    Ok(grid)
+}
+
+/// The `n` slices from `from` along axis `a` of a grid of `dims` cells, as a grid of `out`
+/// cells (`dims` but for `n` along `a`), in a pooled buffer.
+fn slices(data: &[f32], dims: [usize; 3], a: usize, from: usize, n: usize, out: [usize; 3]) -> Vec<f32> {
+    debug_assert_eq!(out[a], n);
+    let mut v = scratch_any(out.iter().product());
+    copy_slices(data, dims, from, &mut v, out, 0, n, a);
+    v
+}
+
+/// Writes a grid of `dims` cells into the grid `target` (of `tdims`: the same but along axis
+/// `a`) from its slice `at` on.
+fn put_slices(data: &[f32], dims: [usize; 3], target: &mut [f32], tdims: [usize; 3], a: usize, at: usize) {
+    copy_slices(data, dims, 0, target, tdims, at, dims[a], a);
+}
+
+/// Copies the `n` slices from `src_from` along axis `a` of `src` (`sd` cells) to the slices
+/// from `dst_from` of `dst` (`dd` cells; the same as `sd` on the other axes), row by row.
+#[expect(clippy::too_many_arguments, reason = "two grids and where along the axis")]
+fn copy_slices(src: &[f32], sd: [usize; 3], src_from: usize, dst: &mut [f32], dd: [usize; 3], dst_from: usize, n: usize, a: usize) {
+    let (rows_y, rows_z) = (if a == 1 { n } else { dd[1] }, if a == 2 { n } else { dd[2] });
+    let (sx, dx, len) = if a == 0 { (src_from, dst_from, n) } else { (0, 0, dd[0]) };
+    for z in 0..rows_z {
+        for y in 0..rows_y {
+            let (sy, sz, dy, dz) = match a {
+                1 => (y + src_from, z, y + dst_from, z),
+                2 => (y, z + src_from, y, z + dst_from),
+                _ => (y, z, y, z),
+            };
+            dst[dx + dd[0] * (dy + dd[1] * dz)..][..len].copy_from_slice(&src[sx + sd[0] * (sy + sd[1] * sz)..][..len]);
+        }
+    }
+}
