@@ -500,18 +500,20 @@ fn a_grid_over_its_cap_is_swept_on_a_coarser_level_and_still_shadows() {
 
 #[test]
 fn a_grid_over_its_cap_is_read_and_swept_in_slabs_and_the_image_is_the_same() {
-    // Orthographic and unlit, a level-0 grid over the cap goes a layer of bricks at a time:
-    // the films are the whole level-0 grid's, bit for bit, along each axis both ways and off
-    // them; at level 0, with occlusion culling, and with coarser levels whose layers span
-    // several slabs; for any workers, loaders, cache budget and order, on the general path and
-    // with every brick read; on a volume whose last layer of bricks is partial too.
+    // Unlit, a level-0 grid over the cap goes a layer of bricks at a time: the films are the
+    // whole level-0 grid's, bit for bit, orthographic along each axis both ways and off them,
+    // and in perspective from eyes that see the volume within one pyramid; at level 0, with
+    // occlusion culling, and with coarser levels whose layers span several slabs; for any
+    // workers, loaders, cache budget and order, on the general path and with every brick
+    // read; on a volume whose last layer of bricks is partial too.
     for n in [48, 44] {
         let (_d, f, vol) = packed(n, Quant::U8, 8);
         let cells = (n * n * n) as u64;
-        let views = [(0.0, 0.0), (90.0, 0.0), (180.0, 0.0), (270.0, 0.0), (10.0, 80.0), (-20.0, -80.0), (30.0, 20.0), (-130.0, -35.0)];
+        let ortho = [(0.0, 0.0), (90.0, 0.0), (180.0, 0.0), (270.0, 0.0), (10.0, 80.0), (-20.0, -80.0), (30.0, 20.0), (-130.0, -35.0)].map(|(az, el)| (az, el, None));
+        let persp = [(0.0, 0.0), (200.0, 10.0), (80.0, -15.0), (20.0, 10.0), (5.0, 85.0)].map(|(az, el)| (az, el, Some(40.0)));
         let mut coarse = 0;
-        for (az, el) in views {
-            let cam = Camera::orbit(&vol.info, az, el, 1.0, None, 64, 64);
+        for (az, el, fov) in ortho.into_iter().chain(persp) {
+            let cam = Camera::orbit(&vol.info, az, el, 1.0, fov, 64, 64);
             for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01), (8.0, 0.0)] {
                 let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, grid_max_cells: cells, ..StreamOptions::default() };
                 let (whole, ws) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
@@ -527,7 +529,7 @@ fn a_grid_over_its_cap_is_read_and_swept_in_slabs_and_the_image_is_the_same() {
                 ] {
                     let o = StreamOptions { workers, loaders, shuffle, twins, ..over.clone() };
                     let (film, st) = render_stream(&CachedFile::new(f.clone(), budget), &cam, &o).unwrap();
-                    let case = format!("{n}^3, view {az},{el}, lod {lod_pixels}, occlusion {occlusion}, workers {workers}, budget {budget}, {twins:?}");
+                    let case = format!("{n}^3, view {az},{el} {fov:?}, lod {lod_pixels}, occlusion {occlusion}, workers {workers}, budget {budget}, {twins:?}");
                     assert!(st.grid_slabs > 1 && st.grid_level == Some(0), "{case}: not in slabs: {} slabs", st.grid_slabs);
                     assert!(film == whole, "{case}: the slabs changed the image");
                     assert_eq!((st.blocks_splatted, st.blocks_occluded, st.bricks_rendered), (ws.blocks_splatted, ws.blocks_occluded, ws.bricks_rendered), "{case}");

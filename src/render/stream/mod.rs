@@ -117,8 +117,9 @@ pub struct StreamStats {
     pub grid_level: Option<u64>,
     /// Slabs the level-0 grid was read and swept in, each splatted as it was swept (0: the
     /// grid was read whole). A grid over `grid_max_cells` goes slab by slab where it can
-    /// (orthographic, unlit, the eye plane clear of the volume), else the grid is the finest
-    /// level within the cap.
+    /// (unlit; orthographic with the eye plane clear of the volume, or perspective with the
+    /// eye outside it and every cell within one pyramid of the eye), else the grid is the
+    /// finest level within the cap.
     pub grid_slabs: u64,
     /// Seconds of selection and refined attenuation, before any splat.
     pub seconds_select: f64,
@@ -140,12 +141,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let mut spare = source.take_buffers();
     let order = loading_order(file, &selection.bricks, opts.shuffle);
     let counters = workers::Counters::default();
-    let (films, refined, seconds_select, seconds_render) = if slabs::applies(file, opts, &ctx, &selection) {
+    let (films, refined, seconds_select, seconds_render) = if let Some(sweep) = slabs::plan(file, camera, opts, &ctx, &selection) {
         // Read, swept and splatted a slab at a time: the render's time is the slabs' but
         // for their reading and sweeping.
         let seconds_select = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let (films, refined) = slabs::render(source, camera, opts, &mut ctx, &selection, &order, &counters, &mut spare)?;
+        let (films, refined) = slabs::render(source, camera, opts, &mut ctx, &selection, &order, &counters, &mut spare, sweep)?;
         let seconds_render = t1.elapsed().as_secs_f64() - refined.seconds_read - refined.seconds_sweep;
         (films, refined, seconds_select, seconds_render)
     } else {

@@ -1,5 +1,5 @@
-//! A frame whose level-0 grid is over the cap, orthographic and unlit, refined and splatted a
-//! slab at a time: the slabs are the level-0 brick layers along the sweep's slice axis, taken
+//! A frame whose level-0 grid is over the cap, unlit, orthographic or seen from an eye outside
+//! it within one pyramid of its fan, refined and splatted a slab at a time: the slabs are the level-0 brick layers along the sweep's slice axis, taken
 //! from the viewer's side. Each slab's extinction is read from the cache (with the near
 //! field's slices in front of it and the slice behind), swept with the rays carried from the
 //! slab before, and its level-0 bricks are splatted. A coarser level's field is coarsened from
@@ -9,7 +9,8 @@
 //! Every block reads the depth the whole grid's sweep gives it, and the films are summed in
 //! integers: the image is the whole grid's, bit for bit, in about one slab's memory.
 
-use crate::model::attenuation::refined::{coarsen, recycle, scratch_any, slice_axis, Cells, GridSpans, SlabSweep, TauField};
+use crate::model::attenuation::refined::{coarsen, recycle, scratch_any, Cells, GridSpans, SlabSweep, TauField, Toward};
+use crate::render::geometry::to_index_pos;
 use crate::render::camera::Camera;
 use crate::render::frame::Refined as Fields;
 use crate::render::lod::{grown_corners, off_view, Selection};
@@ -25,34 +26,40 @@ use std::ops::Range;
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Whether the frame goes slab by slab: refined, orthographic and unlit with the eye plane
-/// clear of the volume, a level-0 grid over the cap, and every rendered level's cells within
-/// one slab (the coarsest rendered no coarser than a brick's width, the volume wider than one
-/// of its cells across the slabs).
-pub(super) fn applies(file: &FvFile, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> bool {
+/// The sweep of the frame's view field slab by slab, if the frame goes so: refined and
+/// unlit with a level-0 grid over the cap; orthographic with the eye plane clear of the
+/// volume, or perspective with the eye outside the volume seeing all of it within one pyramid
+/// of its fan (`SlabSweep::new`); and every rendered level's cells within one slab (the
+/// coarsest rendered no coarser than a brick's width, the volume wider than one of its cells
+/// across the slabs).
+pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> Option<SlabSweep> {
     let layout = &file.layout;
-    let Some((dir, _)) = ctx.fixed_view else { return false };
     if opts.splat.attenuation != Attenuation::Refined || opts.splat.lighting.is_lit() || ctx.ortho_inside || selection.bricks.is_empty() {
-        return false;
+        return None;
     }
     if layout.level_dims[0].iter().product::<u64>() <= opts.grid_max_cells {
-        return false;
+        return None;
     }
+    let d = layout.level_dims[0].map(|v| v as usize);
+    let toward = match ctx.fixed_view {
+        Some((dir, _)) => Toward::Direction(dir),
+        None => Toward::Point(to_index_pos(ctx.info, camera.eye)),
+    };
+    let sweep = SlabSweep::new(d, ctx.info.spacing, toward, Cells::NearMaterial)?;
     let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
-    let a = slice_axis(dir);
-    top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| layout.level_dims[0][k] > 1 << top)
+    let a = sweep.axis();
+    (top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| d[k] > 1 << top)).then_some(sweep)
 }
 
-/// Renders the frame's bricks (`order`, the loading order) slab by slab into the workers'
-/// films; what the refinement did, for the frame's statistics.
+/// Renders the frame's bricks (`order`, the loading order) slab by slab with `sweep` (the
+/// frame's [`plan`]) into the workers' films; what the refinement did, for the frame's
+/// statistics.
 #[expect(clippy::too_many_arguments, reason = "the frame's parts, as the whole-grid path takes them")]
-pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, order: &[u64], counters: &Counters, spare: &mut Buffers) -> Result<(Vec<Film>, Refined), ReadError> {
+pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, order: &[u64], counters: &Counters, spare: &mut Buffers, mut sweep: SlabSweep) -> Result<(Vec<Film>, Refined), ReadError> {
     let file = source.file();
     let layout = &file.layout;
     let b = layout.brick as usize;
-    let (dir, _) = ctx.fixed_view.expect("slabs are orthographic");
     let d = layout.level_dims[0].map(|v| v as usize);
-    let mut sweep = SlabSweep::new(d, ctx.info.spacing, dir, Cells::NearMaterial);
     let a = sweep.axis();
     let falling = sweep.falling();
     let nl = d[a].div_ceil(b);

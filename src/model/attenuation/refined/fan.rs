@@ -285,13 +285,34 @@ struct Pyramid<'a> {
     group: usize,
     ring: usize,
     eye_in_span: bool,
+    /// The given slice of each step (an index into `sigma`; `usize::MAX` for steps not given).
     ia_of: Vec<usize>,
+    /// The steps written, and the first step given (the whole pyramid's, or a slab's window:
+    /// see [`FanWindow`]).
+    steps: std::ops::Range<usize>,
+    first: usize,
+}
+
+/// A window of a pyramid's steps, swept on its own with the rays carried from the window
+/// before: the given slices' extinction (`sigma`, of `dims` cells, its slices from
+/// `first_slice` on the slice axis, and its spans), the steps written, and the first step
+/// given (the near field's slices in front of the steps, and the slice behind them last).
+pub(crate) struct FanWindow<'a> {
+    pub(crate) sigma: &'a [f32],
+    pub(crate) dims: [usize; 3],
+    pub(crate) spans: &'a Spans,
+    pub(crate) steps: std::ops::Range<usize>,
+    pub(crate) first: usize,
+    pub(crate) first_slice: usize,
 }
 
 impl<'a> Pyramid<'a> {
     /// The pyramid along `a` on side `positive`, if it meets any slice; `spans`, the grid's
     /// spans along `a`, are taken from `grid_spans` the first time a pyramid needs them.
-    fn new(grid: Grid<'a>, cells: Cells, e: [f64; 3], (a, positive): (usize, bool), spans: &mut Option<&'a Spans>, grid_spans: &'a GridSpans, ring_bytes: usize) -> Option<Pyramid<'a>> {
+    /// With `window`, the geometry is that of `grid`'s dims (the whole grid's; its `sigma`
+    /// is not read) and the slices are the window's.
+    #[expect(clippy::too_many_arguments, reason = "the pyramid's parts, as its sweep holds them")]
+    fn new(grid: Grid<'a>, cells: Cells, e: [f64; 3], (a, positive): (usize, bool), spans: &mut Option<&'a Spans>, grid_spans: &'a GridSpans, ring_bytes: usize, window: Option<&FanWindow<'a>>) -> Option<Pyramid<'a>> {
         let Grid { sigma, dims, spacing } = grid;
         let ax = SliceAxes::new(a, dims);
         let (b, c) = (ax.b, ax.c);
@@ -306,7 +327,10 @@ impl<'a> Pyramid<'a> {
             .collect();
         slices.sort_by(|x, y| x.1.total_cmp(&y.1));
         let &(_, far) = slices.last()?;
-        let spans = *spans.get_or_insert_with(|| grid_spans.along(&ax, sigma));
+        let spans = match window {
+            Some(w) => w.spans,
+            None => *spans.get_or_insert_with(|| grid_spans.along(&ax, sigma)),
+        };
         // The fan: a ray per lattice point (u, w) of the farthest slice's plane; at distance
         // delta it crosses the plane at e + (u - e) * delta / far. Its extent covers every
         // cell of the pyramid (|offset| <= delta on both axes, so |u - e| <= far).
@@ -328,9 +352,7 @@ impl<'a> Pyramid<'a> {
         let ray_sc2: Vec<f32> = (0..rc).map(|k| (((uc + k as f64 + 0.5 - e[c]) / far * spacing[c]).powi(2) + spacing[a].powi(2)) as f32).collect();
         // Near-field depth from the drift of the ray toward the volume's centre (the
         // pyramid's rays drift more toward its edges, and need fewer slices there).
-        let centre = dims.map(|n| n as f64 / 2.0);
-        let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
-        let near_max = near_slices(drift);
+        let near_max = pyramid_near(dims, e, a);
         // Steps are taken `group` at a time (fewer when a slot is large), and the far fields
         // wait in a ring of slots, each written at step t - near_max and read at step t.
         let group = (ring_bytes / (4 * nb * nc)).saturating_sub(near_max).clamp(1, BATCH);
@@ -342,8 +364,15 @@ impl<'a> Pyramid<'a> {
         // they are read where they are: a tap reads only columns within one of a row's
         // material, where a gathered copy holds the same values.
         let eye_in_span = e[a] > 0.0 && e[a] < na as f64;
-        let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
-        Some(Pyramid { sigma, dims, spacing, cells, e, a, b, c, nb, nc, positive, ax, slices, far, spans, ub, rb, uc, rc, ray_sb2, ray_sc2, near_max, group, ring, eye_in_span, ia_of })
+        let Some(w) = window else {
+            let ia_of: Vec<usize> = slices.iter().map(|s| s.0).collect();
+            let steps = 0..slices.len();
+            return Some(Pyramid { sigma, dims, spacing, cells, e, a, b, c, nb, nc, positive, ax, slices, far, spans, ub, rb, uc, rc, ray_sb2, ray_sc2, near_max, group, ring, eye_in_span, ia_of, steps, first: 0 });
+        };
+        let given = w.first..w.first + w.dims[a];
+        let ia_of: Vec<usize> = slices.iter().enumerate().map(|(t, s)| if given.contains(&t) { s.0 - w.first_slice } else { usize::MAX }).collect();
+        let ax = SliceAxes::new(a, w.dims);
+        Some(Pyramid { sigma: w.sigma, dims: w.dims, spacing, cells, e, a, b, c, nb, nc, positive, ax, slices, far, spans, ub, rb, uc, rc, ray_sb2, ray_sc2, near_max, group, ring, eye_in_span, ia_of, steps: w.steps.clone(), first: w.first })
     }
 
     /// Whether the slices are read where they are (see `new`).
@@ -354,13 +383,13 @@ impl<'a> Pyramid<'a> {
     /// The cells of row `ic` of step `t`'s slice in this pyramid and asked for: |db| <=
     /// delta (an interval), the pyramid's own among ties, none if |dc| > delta.
     fn pyramid_row(&self, t: usize, ic: usize) -> Option<(usize, usize)> {
-        let &Pyramid { cells, e, a, b, c, positive, ref slices, spans, .. } = self;
-        let (ia, delta) = slices[t];
+        let &Pyramid { cells, e, a, b, c, positive, ref slices, spans, ref ia_of, .. } = self;
+        let delta = slices[t].1;
         let dc = ic as f64 + 0.5 - e[c];
         if dc.abs() > delta {
             return None;
         }
-        let (lo, hi) = spans.wanted(cells, ia, ic);
+        let (lo, hi) = spans.wanted(cells, ia_of[t], ic);
         let mine = |ib: usize| {
             let mut d = [0.0; 3];
             d[a] = if positive { delta } else { -delta };
@@ -440,12 +469,13 @@ impl<'a> Pyramid<'a> {
     }
 
     fn step_of(&self, t: usize, u: usize) -> FanStep {
-        let &Pyramid { e, b, c, nb, nc, ref slices, far, ub, rb, uc, rc, near_max, .. } = self;
-        let (ia, delta) = slices[t];
+        let &Pyramid { e, b, c, nb, nc, ref slices, far, ub, rb, uc, rc, near_max, ref ia_of, ref steps, .. } = self;
+        let (ia, delta) = (ia_of[t], slices[t].1);
         let k = far / delta;
         let (nears, step_b) = self.cells_of(u);
+        // Only the written steps' far fields (a later window gives the rest).
         let tn = t + near_max;
-        let far = (tn < slices.len()).then(|| {
+        let far = (tn < slices.len() && tn < steps.end).then(|| {
             let kn = far / slices[tn].1;
             let tb: Vec<PadTap> = (0..nb).map(|ib| PadTap::at(e[b] - ub + (ib as f64 + 0.5 - e[b]) * kn, rb)).collect();
             let tc: Vec<PadTap> = (0..nc).map(|ic| PadTap::at(e[c] - uc + (ic as f64 + 0.5 - e[c]) * kn, rc)).collect();
@@ -461,14 +491,14 @@ impl<'a> Pyramid<'a> {
         };
         let (jb, jc) = (ray_range(nb, e[b], ub, rb), ray_range(nc, e[c], uc, rc));
         let ray_taps = jb.clone().map(|j| PadTap::at(e[b] + (ub + j as f64 + 0.5 - e[b]) * inv, nb)).collect();
-        let far_step_b = (tn < slices.len() && tn != u).then(|| self.step_b_of(tn));
+        let far_step_b = (tn < slices.len() && tn < steps.end && tn != u).then(|| self.step_b_of(tn));
         FanStep { t, ia, u, nears, far, step_b, far_step_b, jb, jc, ray_taps, inv }
     }
 
     /// Slices whose rows are contiguous in `sigma` (a is not x), read where they are, a cell
     /// finished in the step that gives its far field (see the comments within).
     fn in_place_sweep(&self, out: &mut [f32], rays: &mut [f32]) {
-        let &Pyramid { ref ray_sc2, ref ray_sb2, sigma, dims, e, a, c, nb, nc, ref ax, ref slices, spans, rb, uc, rc, near_max, group, ref ia_of, .. } = self;
+        let &Pyramid { ref ray_sc2, ref ray_sb2, sigma, dims, e, a, c, nb, nc, ref ax, ref slices, spans, rb, uc, rc, near_max, group, ref ia_of, ref steps, .. } = self;
         let ray_steps = (&ray_sb2[..], &ray_sc2[..]);
         // Slices whose rows are contiguous in `sigma` (a is not x), read where they are
         // (a tap reads only columns within one of a row's material, where a gathered
@@ -484,7 +514,7 @@ impl<'a> Pyramid<'a> {
             let at = if a == 1 { dims[0] * (ia + dims[1] * y) } else { dims[0] * (y + dims[1] * ia) };
             (l < h).then(|| (&sigma[at..][..nb], l, h))
         };
-        for u in 0..near_max.min(slices.len()) {
+        for u in steps.start..steps.end.min(near_max) {
             let (nears, step_b) = self.cells_of(u);
             ax.slice_rows(out, &[ia_of[u]]).pop().expect("one slice").into_par_iter().enumerate().with_min_len(8).for_each(|(ic, row)| {
                 if let Some((lo, hi)) = self.pyramid_row(u, ic) {
@@ -493,12 +523,14 @@ impl<'a> Pyramid<'a> {
                 }
             });
         }
-        let steps_needed = slices.len().saturating_sub(near_max);
+        // Step t finishes the slice of step t + near_max (and gathers step t's): the written
+        // steps' from the near field's depth in front of them.
+        let (s0, s1) = (steps.start.max(near_max) - near_max, steps.end.saturating_sub(near_max));
         // A group's steps (their taps: a tenth of the work, in small tasks) are built
         // while the group before runs, filling the gaps its uneven bands leave.
-        let build = |g0: usize| -> Vec<FanStep> { (g0..steps_needed.min(g0 + group)).into_par_iter().map(|t| self.step_of(t, t + near_max)).collect() };
-        let mut next = build(0);
-        for g0 in (0..steps_needed).step_by(group) {
+        let build = |g0: usize| -> Vec<FanStep> { (g0..s1.min(g0 + group)).into_par_iter().map(|t| self.step_of(t, t + near_max)).collect() };
+        let mut next = build(s0);
+        for g0 in (s0..s1).step_by(group) {
             let steps = std::mem::take(&mut next);
             let (built, ()) = rayon::join(|| build(g0 + group), || {
                 let us: Vec<usize> = steps.iter().map(|st| ia_of[st.u]).collect();
@@ -552,11 +584,13 @@ impl<'a> Pyramid<'a> {
     /// Slices gathered in batches (along x, or with the eye within the slice axis's span), their
     /// far fields kept in the ring of `pending` slots until their step.
     fn gathered(&self, out: &mut [f32], rays: &mut [f32], pending: &mut [Vec<f32>], planes: &mut [Vec<f32>; 2]) {
-        let &Pyramid { ref ray_sc2, ref ray_sb2, sigma, e, c, nb, nc, ref ax, ref slices, spans, rb, uc, rc, near_max, group, ring, eye_in_span, ref ia_of, .. } = self;
+        let &Pyramid { ref ray_sc2, ref ray_sb2, sigma, e, c, nb, nc, ref ax, ref slices, spans, rb, uc, rc, near_max, group, ring, eye_in_span, ref ia_of, steps: ref written, first, .. } = self;
         let ray_steps = (&ray_sb2[..], &ray_sc2[..]);
-        for (bi, ias) in ia_of.chunks(BATCH).enumerate() {
+        // The slices given, but for the one behind the written steps (read only for the
+        // cells it asks for).
+        for (bi, ias) in ia_of[first..written.end].chunks(BATCH).enumerate() {
             let (prev, cur) = if bi % 2 == 0 { let (x, y) = planes.split_at_mut(1); (&y[0], &mut x[0]) } else { let (x, y) = planes.split_at_mut(1); (&x[0], &mut y[0]) };
-            let t0 = bi * BATCH;
+            let t0 = first + bi * BATCH;
             // Only the columns of each row that taps can read: its material and one column
             // either side (a tap's two samples straddle the span's ends; rows without
             // material are never read).
@@ -628,11 +662,14 @@ impl<'a> Pyramid<'a> {
                                 }
                             }
                         }
-                        for (j, row) in band.chunks_mut(rb).enumerate() {
-                            gather_ray(row, r0 + j, st);
-                        }
-                        if let Some(g) = &mut ghost {
-                            gather_ray(g, r0 + BAND, st);
+                        // The rays need step t only for the written steps' far fields.
+                        if st.t + near_max < written.end {
+                            for (j, row) in band.chunks_mut(rb).enumerate() {
+                                gather_ray(row, r0 + j, st);
+                            }
+                            if let Some(g) = &mut ghost {
+                                gather_ray(g, r0 + BAND, st);
+                            }
                         }
                     }
                 });
@@ -643,7 +680,7 @@ impl<'a> Pyramid<'a> {
                 let pending: &[Vec<f32>] = &pending;
                 let group_ias: Vec<usize> = steps.iter().map(|st| st.ia).collect();
                 ax.out_rows(out, &group_ias).into_par_iter().enumerate().with_min_len(2).for_each_init(|| vec![0f32; nb], |row, (ic, mut target)| {
-                    for (k, st) in steps.iter().enumerate() {
+                    for (k, st) in steps.iter().enumerate().filter(|(_, st)| written.contains(&st.t)) {
                         let t = st.t;
                         // Each row is written and read only over its pyramid's cells.
                         let Some((lo, hi)) = self.pyramid_row(t, ic) else { continue };
@@ -661,6 +698,56 @@ impl<'a> Pyramid<'a> {
     }
 }
 
+/// The near field's depth of the pyramid along `a` of an eye at `e` over a grid of `dims`
+/// cells: from the drift of the ray toward the volume's centre (the pyramid's rays drift more
+/// toward its edges, and need fewer slices there).
+fn pyramid_near(dims: [usize; 3], e: [f64; 3], a: usize) -> usize {
+    let ax = SliceAxes::new(a, dims);
+    let (b, c) = (ax.b, ax.c);
+    let centre = dims.map(|n| n as f64 / 2.0);
+    let drift = ((centre[b] - e[b]).abs().max((centre[c] - e[c]).abs()) / (centre[a] - e[a]).abs().max(1e-9)).min(1.0);
+    near_slices(drift)
+}
+
+/// The one pyramid of the eye at `e` that holds every cell of a grid of `dims`, with its near
+/// field's depth, if there is one and the eye lies outside the grid's span along its axis:
+/// then its steps are the grid's slices in order from the eye, and a window of them can be
+/// swept on its own ([`sweep_window`]). The pyramids' regions are convex, so the corner
+/// cells decide.
+pub(crate) fn single_pyramid(dims: [usize; 3], e: [f64; 3]) -> Option<(usize, bool, usize)> {
+    if dims.contains(&0) {
+        return None;
+    }
+    let corner = |k: usize| -> [f64; 3] { [0, 1, 2].map(|i| if k >> i & 1 == 0 { 0.5 } else { dims[i] as f64 - 0.5 } - e[i]) };
+    let (a, positive) = pyramid_of(corner(0))?;
+    let all = (1..8).all(|k| pyramid_of(corner(k)) == Some((a, positive)));
+    let outside = e[a] <= 0.0 || e[a] >= dims[a] as f64;
+    (all && outside).then(|| (a, positive, pyramid_near(dims, e, a)))
+}
+
+/// Sweeps the window `w` of the [`single_pyramid`] `(a, positive)` of the eye at `e` over the
+/// grid of `dims` cells of `spacing`, its rays `rays` (of the fan's lattice, as
+/// its lattice sizes it, allocated on the first window) carried from the window before, into `out` (the window's cells,
+/// zeroed).
+#[expect(clippy::too_many_arguments, reason = "the window and the grid it is of")]
+pub(crate) fn sweep_window(dims: [usize; 3], spacing: [f64; 3], e: [f64; 3], (a, positive): (usize, bool), cells: Cells, w: &FanWindow<'_>, rays: &mut Vec<f32>, out: &mut [f32]) {
+    let none = GridSpans::default();
+    let p = Pyramid::new(Grid { sigma: &[], dims, spacing }, cells, e, (a, positive), &mut None, &none, super::RING_BYTES, Some(w)).expect("a single pyramid meets every slice");
+    if rays.len() != p.rb * p.rc {
+        *rays = scratch(p.rb * p.rc);
+    }
+    if p.in_place() {
+        p.in_place_sweep(out, rays);
+    } else {
+        let plane_len = p.nc * BATCH * p.nb;
+        let mut planes = [scratch_any(plane_len), scratch_any(plane_len)];
+        let mut pending: Vec<Vec<f32>> = (0..p.ring).map(|_| scratch_any(p.nb * p.nc)).collect();
+        p.gathered(out, rays, &mut pending, &mut planes);
+        let [p0, p1] = planes;
+        recycle(pending.into_iter().chain([p0, p1]));
+    }
+}
+
 /// [`Sweep::run`] toward a point. Slices are read and written as toward a direction (in place,
 /// cells finished with their far field along y and z, unless the eye lies within the volume's
 /// span along the slice axis; gathered in batches otherwise, far-field slots kept only there),
@@ -675,7 +762,7 @@ pub(super) fn sweep_fan(sweep: Sweep<'_>, eye: DVec3, grid_spans: &GridSpans) ->
     for a in 0..3 {
         let mut spans: Option<&Spans> = None;
         for positive in [true, false] {
-            let Some(p) = Pyramid::new(Grid { sigma, dims, spacing }, cells, e, (a, positive), &mut spans, grid_spans, ring_bytes) else { continue };
+            let Some(p) = Pyramid::new(Grid { sigma, dims, spacing }, cells, e, (a, positive), &mut spans, grid_spans, ring_bytes, None) else { continue };
             // The fan's depths, updated in place; for the slices near_max steps ahead, their
             // far field (taken from the rays as they are then), and the batches as in the
             // orthographic sweep.

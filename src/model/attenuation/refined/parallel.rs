@@ -72,14 +72,15 @@ impl Lattice {
     }
 }
 
-/// An orthographic sweep taken a slab of slices at a time along its slice axis, from the
-/// viewer's side: each slab is given with the slices in front of it that its near field
-/// reaches and the one behind it ([`SlabSweep::input`]), and the rays are carried to the
-/// next. Every cell gets the bits the whole grid's sweep gives it; only one slab's
+/// A sweep taken a slab of slices at a time along its slice axis, from the viewer's side:
+/// orthographic, or toward an eye outside the grid that sees all of it within one pyramid of
+/// its fan (`fan::single_pyramid`). Each slab is given with the slices in front of it that its
+/// near field reaches and the one behind it ([`SlabSweep::input`]), and the rays are carried
+/// to the next. Every cell gets the bits the whole grid's sweep gives it; only one slab's
 /// extinction and depth need be held at a time.
 #[derive(Debug)]
 pub struct SlabSweep {
-    lattice: Lattice,
+    kind: SlabKind,
     dims: [usize; 3],
     spacing: [f64; 3],
     cells: Cells,
@@ -88,29 +89,65 @@ pub struct SlabSweep {
     next: usize,
 }
 
+#[derive(Debug)]
+enum SlabKind {
+    Direction(Lattice),
+    /// The eye, and its one pyramid's axis, side and near field; steps are the slices in
+    /// order from the eye.
+    Point { e: [f64; 3], a: usize, positive: bool, near: usize },
+}
+
 impl SlabSweep {
-    /// A sweep of a grid of `dims` cells of `spacing` toward unit index direction `toward`,
-    /// for the cells `cells` asks for.
-    pub fn new(dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells) -> SlabSweep {
-        let lattice = Lattice::new(dims, spacing, toward);
-        let rays = scratch(lattice.rb * lattice.rc);
-        SlabSweep { lattice, dims, spacing, cells, rays, next: 0 }
+    /// A sweep of a grid of `dims` cells of `spacing` toward `toward` (index space), for the
+    /// cells `cells` asks for; None toward a point that does not see the grid within one
+    /// pyramid from outside its span.
+    pub fn new(dims: [usize; 3], spacing: [f64; 3], toward: super::Toward, cells: Cells) -> Option<SlabSweep> {
+        let kind = match toward {
+            super::Toward::Direction(d) => SlabKind::Direction(Lattice::new(dims, spacing, d)),
+            super::Toward::Point(eye) => {
+                let e = eye.to_array();
+                let (a, positive, near) = super::fan::single_pyramid(dims, e)?;
+                SlabKind::Point { e, a, positive, near }
+            }
+        };
+        let rays = match &kind {
+            SlabKind::Direction(lat) => scratch(lat.rb * lat.rc),
+            SlabKind::Point { .. } => Vec::new(),
+        };
+        Some(SlabSweep { kind, dims, spacing, cells, rays, next: 0 })
     }
 
     /// The slice axis (slabs are ranges of slices along it).
     pub fn axis(&self) -> usize {
-        self.lattice.a
+        match self.kind {
+            SlabKind::Direction(ref lat) => lat.a,
+            SlabKind::Point { a, .. } => a,
+        }
     }
 
     /// Whether slabs go from the high slice index down (else up).
     pub fn falling(&self) -> bool {
-        self.lattice.falling
+        match self.kind {
+            SlabKind::Direction(ref lat) => lat.falling,
+            SlabKind::Point { positive, .. } => !positive,
+        }
+    }
+
+    /// The steps' geometry: slices, order and near field, as an orthographic lattice has
+    /// them (a single pyramid's steps are its slices in order from the eye too).
+    fn order(&self) -> Lattice {
+        match self.kind {
+            SlabKind::Direction(ref lat) => lat.clone(),
+            SlabKind::Point { a, positive, near, .. } => {
+                Lattice { a, na: self.dims[a], l: 0.0, sb: 0.0, sc: 0.0, falling: !positive, ub0: 0, uc0: 0, rb: 0, rc: 0, near }
+            }
+        }
     }
 
     /// The slices (indices along the slice axis) whose extinction sweeping the slab `own`
     /// reads.
     pub fn input(&self, own: &Range<usize>) -> Range<usize> {
-        let lat = &self.lattice;
+        let lat = self.order();
         lat.slices_of(&lat.read_steps(&lat.steps_of(own)))
     }
 
@@ -119,7 +156,7 @@ impl SlabSweep {
     /// along the slice axis) into `out` (any contents). The field has the input's cells; only
     /// those of `own` are written, the others are zero.
     pub fn run(&mut self, own: &Range<usize>, sigma: &[f32], out: Vec<f32>) -> TauField {
-        let lat = self.lattice.clone();
+        let lat = self.order();
         let steps = lat.steps_of(own);
         assert_eq!(steps.start, self.next, "slabs are swept in order from the viewer's side");
         assert!(steps.end <= lat.na && steps.start < steps.end, "a slab of the grid's slices");
@@ -129,10 +166,19 @@ impl SlabSweep {
         let mut dims = self.dims;
         dims[lat.a] = slices.len();
         assert_eq!(sigma.len(), dims.iter().product::<usize>(), "the slab's input slices");
-        let out = zeroed(out, sigma.len());
-        let spans = GridSpans::default();
-        let window = Window { steps, first: read.start, first_slice: slices.start };
-        run_window(Grid { sigma, dims, spacing: self.spacing }, &lat, &window, self.cells, out, &spans, RING_BYTES, &mut self.rays)
+        let mut out = zeroed(out, sigma.len());
+        match self.kind {
+            SlabKind::Direction(_) => {
+                let window = Window { steps, first: read.start, first_slice: slices.start };
+                run_window(Grid { sigma, dims, spacing: self.spacing }, &lat, &window, self.cells, out, &GridSpans::default(), RING_BYTES, &mut self.rays)
+            }
+            SlabKind::Point { e, a, positive, .. } => {
+                let spans = SliceAxes::new(a, dims).spans(sigma);
+                let window = super::fan::FanWindow { sigma, dims, spans: &spans, steps, first: read.start, first_slice: slices.start };
+                super::fan::sweep_window(self.dims, self.spacing, e, (a, positive), self.cells, &window, &mut self.rays, &mut out);
+                TauField { dims, data: out }
+            }
+        }
     }
 }
 

@@ -911,8 +911,8 @@ pub(crate) fn slices_of(data: &[f32], dims: [usize; 3], a: usize, range: &std::o
 
 /// An orthographic field swept a slab of `thick` slices at a time, the slabs' own slices put
 /// together; every slab's other cells are checked to be zero.
-fn swept_in_slabs(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: DVec3, cells: Cells, thick: usize) -> TauField {
-    let mut sweep = SlabSweep::new(dims, spacing, toward, cells);
+fn swept_in_slabs(sigma: &[f32], dims: [usize; 3], spacing: [f64; 3], toward: Toward, cells: Cells, thick: usize) -> TauField {
+    let mut sweep = SlabSweep::new(dims, spacing, toward, cells).expect("a sweep that goes slab by slab");
     let a = sweep.axis();
     let mut slabs: Vec<std::ops::Range<usize>> = (0..dims[a]).step_by(thick).map(|lo| lo..(lo + thick).min(dims[a])).collect();
     if sweep.falling() {
@@ -961,9 +961,42 @@ fn a_sweep_slab_by_slab_is_the_whole_sweep() {
         for cells in [Cells::All, Cells::NearMaterial] {
             let whole = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Direction(toward)).cells(cells).run();
             for thick in [1, 5, 16, 21] {
-                let slabs = swept_in_slabs(&sigma, dims, spacing, toward, cells, thick);
+                let slabs = swept_in_slabs(&sigma, dims, spacing, Toward::Direction(toward), cells, thick);
                 same_bits(&whole, &slabs, &format!("toward {toward}, {cells:?}, slabs of {thick}"));
             }
         }
+    }
+}
+
+/// Toward an eye outside the grid that sees all of it within one pyramid, the fan swept slab
+/// by slab gives every cell the bits of the whole fan: beyond each face both ways, near the
+/// axis (the longest near field) and off it, the slices read in place and gathered (along x).
+#[test]
+fn a_fan_swept_slab_by_slab_is_the_whole_fan() {
+    let dims = [43, 51, 39];
+    let spacing = [1.0, 0.8, 1.3];
+    let sigma = sparse_blobs(dims);
+    let eyes = [
+        DVec3::new(21.0, 25.0, 150.0),
+        DVec3::new(30.0, 18.0, -90.0),
+        DVec3::new(-100.0, 25.0, 19.0),
+        DVec3::new(150.0, 33.0, 10.0),
+        DVec3::new(20.0, -120.0, 20.0),
+        DVec3::new(22.3, 400.0, 19.1),
+        DVec3::new(24.0, 28.0, 92.0),
+    ];
+    for eye in eyes {
+        assert!(fan::single_pyramid(dims, eye.to_array()).is_some(), "eye {eye}: one pyramid");
+        for cells in [Cells::All, Cells::NearMaterial] {
+            let whole = Sweep::new(Grid::new(&sigma, dims, spacing), Toward::Point(eye)).cells(cells).run();
+            for thick in [1, 5, 16, 21] {
+                let slabs = swept_in_slabs(&sigma, dims, spacing, Toward::Point(eye), cells, thick);
+                same_bits(&whole, &slabs, &format!("eye {eye}, {cells:?}, slabs of {thick}"));
+            }
+        }
+    }
+    // Near a corner, or inside the grid's span, the grid lies in several pyramids.
+    for eye in [DVec3::new(-60.0, -70.0, 19.0), DVec3::new(21.0, 25.0, 20.0), DVec3::new(21.0, 25.0, 38.0)] {
+        assert!(SlabSweep::new(dims, spacing, Toward::Point(eye), Cells::All).is_none(), "eye {eye}");
     }
 }
