@@ -129,6 +129,9 @@ pub struct RenderJob {
     pub cache_bytes: u64,
     /// Packed files, refined attenuation: the most cells of the extinction grid.
     pub grid_cells: u64,
+    /// Packed files, refined attenuation: how many levels finer than the finest rendered the
+    /// fields are swept at.
+    pub field_finer: usize,
     /// Packed files: loader threads.
     pub loaders: usize,
     /// Splat kernel standard deviation, in voxel spacings.
@@ -165,6 +168,7 @@ impl Default for RenderJobBuilder {
             lod: LodOptions::default(),
             cache_bytes: 1 << 30,
             grid_cells: REFINE_MAX_CELLS,
+            field_finer: 0,
             loaders: 1,
             kernel_sigma: DEFAULT_KERNEL_SIGMA,
             exact_footprints: false,
@@ -247,6 +251,12 @@ impl RenderJobBuilder {
     /// Packed files, refined attenuation: the most cells the extinction grid may have.
     pub fn grid_cells(mut self, n: u64) -> Self {
         self.0.grid_cells = n;
+        self
+    }
+    /// Packed files, refined attenuation: sweep the fields `n` levels finer than the finest
+    /// level rendered (down to level 0; by default 0, at the finest level rendered).
+    pub fn field_finer(mut self, n: usize) -> Self {
+        self.0.field_finer = n;
         self
     }
     /// Packed files: loader threads (1 to 64).
@@ -402,6 +412,7 @@ impl RenderJob {
             part: self.part,
             distribution: self.distribution,
             grid_max_cells: self.grid_cells,
+            field_finer: self.field_finer,
             ..StreamOptions::default()
         }
     }

@@ -173,6 +173,28 @@ pub struct FrameContext<'a> {
     pub(crate) ortho_inside: bool,
     /// Orthographic: the footprint shape of the blocks of each level (2^l voxels wide).
     pub(crate) ortho_shapes: Vec<Shape>,
+    /// A voxel's step along the view's ray (orthographic) and each light's, world length
+    /// ([`RayGeometry::step`]): what [`own_cell_tau`] takes.
+    pub(crate) view_step: Option<f64>,
+    pub(crate) light_steps: Vec<f64>,
+}
+
+/// The optical depth between a block's light and the near face of the field cell it fills,
+/// where the refined field's cells are `n` voxels deep (`n` > 1: a field swept on a coarser
+/// level than level 0). A cell's depth counts the cells in front of it and none of its own,
+/// as is right for a voxel, whose own extinction is in its classified emission; a coarser
+/// cell holds `n` layers of voxels that shade one another. Taken as `n` layers of the block's
+/// mean extinction `sigma`, each `step` long along the ray: the light of a layer `k` layers
+/// deep is attenuated by `e^(-k x)`, `x = sigma * step`, and the cell sends out the mean of
+/// the layers' light, `(1 - e^(-n x)) / (n (1 - e^(-x)))`, whose depth this is. Zero for
+/// cells of one voxel.
+#[inline]
+pub(crate) fn own_cell_tau(sigma: f64, n: f64, step: f64) -> f64 {
+    let x = sigma * step;
+    if n <= 1.0 || !(x > 0.0) {
+        return 0.0;
+    }
+    -((-n * x).exp_m1() / (n * (-x).exp_m1())).ln()
 }
 
 /// A refined field with its coarser levels (for the blocks of coarser octree levels), each
@@ -329,7 +351,9 @@ impl<'a> FrameContext<'a> {
         };
         // The orthographic Jacobian is the same everywhere (any point will do).
         let ortho_shapes = if camera.is_perspective() { Vec::new() } else { (0..32).map(|l| Shape::of(screen_cov(camera, camera.eye, kernel_variances(info, opts, (1u64 << l) as f64)))).collect() };
-        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), field_tags: Vec::new(), near_map, ortho_inside: plane_cuts, ortho_shapes })
+        let view_step = (!camera.is_perspective()).then(|| RayGeometry::along(info.spacing, -camera.forward).step);
+        let light_steps = opts.lighting.lights.iter().map(|l| RayGeometry::along(info.spacing, l.toward).step).collect();
+        Ok(FrameContext { camera, info, opts, set, eye_tau, light_weights, light_index_dir, fixed_view, edge: voxel_edge(info), refined: None, refined_lights: Vec::new(), field_tags: Vec::new(), near_map, ortho_inside: plane_cuts, ortho_shapes, view_step, light_steps })
     }
 
     /// Computes the view-refined fields (view and lights) from an extinction grid of `dims`
@@ -407,6 +431,27 @@ impl<'a> FrameContext<'a> {
                 Some(field.sample(fine_sample_point(centre, scale, *cell, toward), scale, *cell))
             }
             _ => None,
+        }
+    }
+
+    /// [`own_cell_tau`] toward the viewer of a block of mean extinction `sigma` and `scale`
+    /// voxels at world point `centre`, where the refined field's cells are coarser than a
+    /// voxel and the block no finer than them (else 0: a finer block reads the field toward
+    /// the eye within its cell, [`fine_sample_point`]). Added to what the field gives.
+    #[inline]
+    pub(crate) fn own_view_tau(&self, sigma: f64, scale: f64, centre: DVec3) -> f64 {
+        match &self.refined {
+            Some((_, cell)) if *cell > 1.0 && scale >= *cell => own_cell_tau(sigma, *cell, self.view_step.unwrap_or_else(|| self.ray_at(centre).step)),
+            _ => 0.0,
+        }
+    }
+
+    /// [`FrameContext::own_view_tau`] toward light `li`.
+    #[inline]
+    fn own_light_tau(&self, li: usize, sigma: f64, scale: f64) -> f64 {
+        match &self.refined {
+            Some((_, cell)) if *cell > 1.0 && scale >= *cell => own_cell_tau(sigma, *cell, self.light_steps[li]),
+            _ => 0.0,
         }
     }
 
@@ -605,7 +650,7 @@ impl<'a> FrameContext<'a> {
         };
         let tau_view = match (oracle, &self.refined) {
             (None, Some((field, cell))) => {
-                let t = b.view_tau.unwrap_or_else(|| field.sample(fine_sample_point(b.centre, b.scale, *cell, view_dir), b.scale, *cell));
+                let t = b.view_tau.unwrap_or_else(|| field.sample(fine_sample_point(b.centre, b.scale, *cell, view_dir), b.scale, *cell) + self.own_view_tau(b.sigma, b.scale, centre));
                 if self.ortho_inside {
                     // Subtract what lies beyond the eye plane, if the plane point is inside.
                     let q = to_index_pos(info, centre - cam.forward * z);
@@ -656,7 +701,7 @@ impl<'a> FrameContext<'a> {
             self.opts.lighting.shade(b.colour, b.normal, |li| {
                 let t = match (oracle, self.refined_lights.get(li), &self.refined) {
                     (Some(march), _, _) => march(b.centre, self.light_index_dir[li], f64::INFINITY),
-                    (None, Some(field), Some((_, cell))) => field.sample(fine_sample_point(b.centre, b.scale, *cell, self.light_index_dir[li]), b.scale, *cell),
+                    (None, Some(field), Some((_, cell))) => field.sample(fine_sample_point(b.centre, b.scale, *cell, self.light_index_dir[li]), b.scale, *cell) + self.own_light_tau(li, b.sigma, b.scale),
                     (None, _, _) => self.light_weights[li].tau(tau),
                 };
                 (-t).exp()

@@ -511,13 +511,18 @@ fn a_grid_over_its_cap_is_read_and_swept_in_slabs_and_the_image_is_the_same() {
         let cells = (n * n * n) as u64;
         let ortho = [(0.0, 0.0), (90.0, 0.0), (180.0, 0.0), (270.0, 0.0), (10.0, 80.0), (-20.0, -80.0), (30.0, 20.0), (-130.0, -35.0)].map(|(az, el)| (az, el, None));
         let persp = [(0.0, 0.0), (200.0, 10.0), (80.0, -15.0), (20.0, 10.0), (5.0, 85.0)].map(|(az, el)| (az, el, Some(40.0)));
-        let mut coarse = 0;
+        let (mut coarse, mut slabbed) = (0, 0);
         for (az, el, fov) in ortho.into_iter().chain(persp) {
             let cam = Camera::orbit(&vol.info, az, el, 1.0, fov, 64, 64);
-            for (lod_pixels, occlusion) in [(0.0, 0.0), (0.0, 1.0 / 1024.0), (3.0, 0.01), (8.0, 0.0)] {
-                let opts = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, grid_max_cells: cells, ..StreamOptions::default() };
+            // Fields at the rendered level (its grid in slabs where the finest rendered level is
+            // coarser than 0) and at level 0 under coarser blocks.
+            for (lod_pixels, occlusion, field_finer) in [(0.0, 0.0, 0), (0.0, 1.0 / 1024.0, 0), (3.0, 0.01, 0), (3.0, 0.01, 9), (8.0, 0.0, 0), (8.0, 0.0, 9)] {
+                let base = StreamOptions { splat: SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() }, lod: LodOptions { lod_pixels, occlusion }, progress: None, workers: 2, field_finer, ..StreamOptions::default() };
+                let level = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &base).unwrap().1.grid_level.unwrap() as usize;
+                let cells = f.layout.level_dims[level].iter().product::<u64>();
+                let opts = StreamOptions { grid_max_cells: cells, ..base };
                 let (whole, ws) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &opts).unwrap();
-                assert_eq!((ws.grid_level, ws.grid_slabs), (Some(0), 0));
+                assert_eq!((ws.grid_level, ws.grid_slabs), (Some(level as u64), 0));
                 coarse += ws.bricks_per_level[1..].iter().sum::<u64>();
                 let over = StreamOptions { grid_max_cells: cells - 1, ..opts.clone() };
                 for (workers, loaders, budget, shuffle, twins) in [
@@ -529,14 +534,21 @@ fn a_grid_over_its_cap_is_read_and_swept_in_slabs_and_the_image_is_the_same() {
                 ] {
                     let o = StreamOptions { workers, loaders, shuffle, twins, ..over.clone() };
                     let (film, st) = render_stream(&CachedFile::new(f.clone(), budget), &cam, &o).unwrap();
-                    let case = format!("{n}^3, view {az},{el} {fov:?}, lod {lod_pixels}, occlusion {occlusion}, workers {workers}, budget {budget}, {twins:?}");
-                    assert!(st.grid_slabs > 1 && st.grid_level == Some(0), "{case}: not in slabs: {} slabs", st.grid_slabs);
+                    let case = format!("{n}^3, view {az},{el} {fov:?}, lod {lod_pixels}, occlusion {occlusion}, field level {level}, workers {workers}, budget {budget}, {twins:?}");
+                    // The coarsest fields are too thin across the slabs to go slab by slab.
+                    if st.grid_slabs == 0 {
+                        assert!(level > 0 && st.grid_level > Some(level as u64), "{case}: neither in slabs nor coarser");
+                        continue;
+                    }
+                    slabbed += 1;
+                    assert_eq!(st.grid_level, Some(level as u64), "{case}: slabs at another level");
                     assert!(film == whole, "{case}: the slabs changed the image");
                     assert_eq!((st.blocks_splatted, st.blocks_occluded, st.bricks_rendered), (ws.blocks_splatted, ws.blocks_occluded, ws.bricks_rendered), "{case}");
                 }
             }
         }
         assert!(coarse > 20, "{n}^3: coarser levels were rendered ({coarse} bricks)");
+        assert!(slabbed > 300, "{n}^3: {slabbed} frames in slabs");
     }
 }
 
@@ -571,5 +583,49 @@ fn in_slabs_the_partial_images_of_any_rank_count_sum_to_the_whole_image() {
             sum.merge(&render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &o).unwrap().0);
         }
         assert!(sum == whole, "{ranks} ranks, {distribution:?}: the partials do not sum to the whole image");
+    }
+}
+
+#[test]
+fn a_coarse_view_sweeps_its_field_at_the_level_it_renders_and_reads_less() {
+    // Refined attenuation, rendered at level 1 and coarser only: the field is swept over the
+    // finest level rendered (no level-0 brick is read), each coarse cell shading itself; it
+    // stays near the image of the field swept at level 0 (`field_finer`), and each step
+    // coarser reads fewer bytes. Orthographic and perspective, lit and unlit.
+    let (_d, f, vol) = packed(64, Quant::U8, 8);
+    let refined = SplatOptions { attenuation: Attenuation::Refined, ..SplatOptions::default() };
+    let lit_refined = SplatOptions { attenuation: Attenuation::Refined, ..lit() };
+    for (k, (cam, splat)) in [
+        (Camera::orbit(&vol.info, 30.0, 20.0, 0.5, None, 64, 64), &refined),
+        (Camera::orbit(&vol.info, -40.0, 15.0, 0.5, Some(40.0), 64, 64), &refined),
+        (Camera::orbit(&vol.info, 30.0, 20.0, 0.5, None, 64, 64), &lit_refined),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (mut last_read, mut last_levels, mut steps) = (u64::MAX, Vec::new(), 0);
+        for lod_pixels in [1.5, 3.0, 6.0] {
+            let opts = StreamOptions { splat: splat.clone(), lod: LodOptions { lod_pixels, occlusion: 0.0 }, ..StreamOptions::default() };
+            let source = Recording { inner: CachedFile::new(f.clone(), 1 << 30), read: Default::default() };
+            let (film, st) = render_stream(&source, &cam, &opts).unwrap();
+            let finest = st.bricks_per_level.iter().position(|&n| n > 0).unwrap();
+            assert!(finest > 0, "lod {lod_pixels}: {:?}", st.bricks_per_level);
+            assert_eq!(st.grid_level, Some(finest as u64), "lod {lod_pixels}");
+            let mut read = source.read.lock().unwrap().clone();
+            read.sort_unstable();
+            read.dedup();
+            assert!(read.iter().all(|&b| f.layout.brick_at(b).0 >= finest), "lod {lod_pixels}: a finer brick was read");
+            let bytes: u64 = read.iter().map(|&b| f.entries[b as usize].frames.iter().map(|fr| fr.len as u64).sum::<u64>()).sum();
+            if st.bricks_per_level != last_levels {
+                assert!(bytes < last_read, "lod {lod_pixels}: {bytes} bytes read, {last_read} a step finer");
+                steps += 1;
+            }
+            (last_read, last_levels) = (bytes, st.bricks_per_level.clone());
+            let (fine, fs) = render_stream(&CachedFile::new(f.clone(), 1 << 30), &cam, &StreamOptions { field_finer: 9, ..opts.clone() }).unwrap();
+            assert_eq!(fs.grid_level, Some(0));
+            let p = psnr(&fine.to_rgb(), &film.to_rgb());
+            assert!(p > 30.0, "lod {lod_pixels}, view {k}: {p:.1} dB from the level-0 field's image");
+        }
+        assert!(steps >= 2, "view {k}: {steps} steps changed the levels rendered");
     }
 }

@@ -301,3 +301,24 @@ fn a_shape_tile_stands_for_its_blocks_within_its_stated_spread_and_only_far_from
     assert!(shared > 1000 && own > 100, "shared {shared}, own {own}");
     eprintln!("worst relative difference {worst:.4} (spread {SHAPE_TILE_SPREAD})");
 }
+
+/// A coarse cell's own depth is that of the mean light of its layers, each attenuated by the
+/// layers in front of it, summed layer by layer: zero for a voxel and for no extinction,
+/// `ln n` when only the front layer shows, and finite at every extinction.
+#[test]
+fn a_coarse_cell_s_own_depth_is_its_layers_mean_light() {
+    for n in [2.0, 4.0, 8.0, 32.0] {
+        for sigma in [1e-12, 1e-6, 0.01, 0.3, 2.0, 40.0] {
+            for step in [0.5, 1.0, 1.7] {
+                let layers: f64 = (0..n as usize).map(|k| (-(k as f64) * sigma * step).exp()).sum::<f64>() / n;
+                let want = -layers.ln();
+                let got = own_cell_tau(sigma, n, step);
+                assert!((got - want).abs() <= 1e-9 * want.max(1.0), "n {n} sigma {sigma} step {step}: {got} vs {want}");
+            }
+        }
+        assert!((own_cell_tau(1e6, n, 1.0) - n.ln()).abs() < 1e-12);
+        assert_eq!(own_cell_tau(0.0, n, 1.0), 0.0);
+        assert!((own_cell_tau(f64::INFINITY, n, 1.0) - n.ln()).abs() < 1e-12);
+    }
+    assert_eq!(own_cell_tau(5.0, 1.0, 1.0), 0.0);
+}

@@ -29,6 +29,13 @@ pub(super) struct Refined {
     pub(super) swept_from: Option<Arc<Vec<f32>>>,
 }
 
+/// The level whose grid the frame's fields are swept over when it fits the cap: that of the
+/// finest blocks rendered, whose cells are then those blocks' (their own occlusion is
+/// [`crate::render::frame::own_cell_tau`]'s), or `field_finer` levels finer (at most level 0).
+pub(super) fn field_level(file: &crate::store::reader::FvFile, opts: &StreamOptions, selection: &Selection) -> usize {
+    selection.bricks.iter().map(|&b| file.layout.brick_at(b).0).min().unwrap_or(0).saturating_sub(opts.field_finer)
+}
+
 /// Reads the grid and sweeps `ctx`'s refined fields (view and lights), into `spare`'s buffers
 /// where they fit.
 pub(super) fn refine(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, spare: &mut Buffers) -> Result<Refined, ReadError> {
@@ -36,10 +43,11 @@ pub(super) fn refine(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let layout = &file.layout;
     let b = layout.brick as usize;
     let tr = Instant::now();
-    // The finest level whose grid fits the budget, read whole (extinction only) and swept
-    // along the true direction. Even when coarser levels are splatted: a coarse field
-    // smears thin occluders (BENCHMARKS.md, "Where coarse levels serve").
-    let l = (0..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= opts.grid_max_cells).unwrap_or(layout.levels() - 1);
+    // The level the frame's finest blocks are rendered at (or `field_finer` finer), or the
+    // finest coarser one whose grid fits the budget, read whole (extinction only) and swept
+    // along the true direction: a frame's work and bytes follow the levels it renders.
+    let l = field_level(file, opts, selection);
+    let l = (l..layout.levels()).find(|&l| layout.level_dims[l].iter().product::<u64>() <= opts.grid_max_cells).unwrap_or(layout.levels() - 1);
     let d = layout.level_dims[l].map(|v| v as usize);
     let lb = layout.level_bricks[l];
     let material: Vec<[u64; 3]> = (0..lb[2])

@@ -65,14 +65,20 @@ pub struct StreamOptions {
     /// The fast paths' brute-force twins, for tests.
     #[doc(hidden)]
     pub twins: crate::testing::Twins,
-    /// The most cells the refined grid may have: it is the finest level within this
-    /// ([`REFINE_MAX_CELLS`] by default; 8 bytes a cell while a frame is swept).
+    /// The most cells the refined grid may have whole ([`REFINE_MAX_CELLS`] by default; 8
+    /// bytes a cell while a frame is swept): a grid over it goes slab by slab where the view
+    /// allows, else the grid is the finest coarser level within this.
     pub grid_max_cells: u64,
+    /// How many levels finer than the finest level rendered the refined fields are swept at
+    /// (down to level 0; 0 by default: a frame's work and bytes then follow the levels it
+    /// renders, and each coarse cell shades itself as a homogeneous block; one finer costs 8
+    /// times the grid for a more accurate coarse view).
+    pub field_finer: usize,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), twins: Default::default(), grid_max_cells: REFINE_MAX_CELLS }
+        StreamOptions { splat: SplatOptions::default(), lod: LodOptions::default(), loaders: 1, workers: 0, shuffle: None, progress: None, part: Part::WHOLE, distribution: Distribution::default(), twins: Default::default(), grid_max_cells: REFINE_MAX_CELLS, field_finer: 0 }
     }
 }
 

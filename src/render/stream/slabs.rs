@@ -26,59 +26,62 @@ use std::ops::Range;
 use std::sync::Arc;
 use std::time::Instant;
 
-/// The sweep of the frame's view field slab by slab, if the frame goes so: refined and
-/// unlit with a level-0 grid over the cap; orthographic with the eye plane clear of the
+/// The level and the sweep of the frame's view field slab by slab, if the frame goes so:
+/// refined and unlit with the grid of its field's level ([`super::grid::field_level`]) over
+/// the cap; orthographic with the eye plane clear of the
 /// volume, or perspective with the eye outside the volume seeing all of it within one pyramid
 /// of its fan (`SlabSweep::new`); and every rendered level's cells within one slab (the
 /// coarsest rendered no coarser than a brick's width, the volume wider than one of its cells
 /// across the slabs).
-pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> Option<SlabSweep> {
+pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> Option<(usize, SlabSweep)> {
     let layout = &file.layout;
     if opts.splat.attenuation != Attenuation::Refined || opts.splat.lighting.is_lit() || ctx.ortho_inside || selection.bricks.is_empty() {
         return None;
     }
-    if layout.level_dims[0].iter().product::<u64>() <= opts.grid_max_cells {
+    let l0 = super::grid::field_level(file, opts, selection);
+    if layout.level_dims[l0].iter().product::<u64>() <= opts.grid_max_cells {
         return None;
     }
-    let d = layout.level_dims[0].map(|v| v as usize);
+    let d = layout.level_dims[l0].map(|v| v as usize);
+    let cell = (1u64 << l0) as f64;
     let toward = match ctx.fixed_view {
         Some((dir, _)) => Toward::Direction(dir),
-        None => Toward::Point(to_index_pos(ctx.info, camera.eye)),
+        None => Toward::Point(to_index_pos(ctx.info, camera.eye) / cell),
     };
-    let sweep = SlabSweep::new(d, ctx.info.spacing, toward, Cells::NearMaterial)?;
-    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
+    let sweep = SlabSweep::new(d, ctx.info.spacing.map(|s| s * cell), toward, Cells::NearMaterial)?;
+    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0) - l0;
     let a = sweep.axis();
-    (top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| d[k] > 1 << top)).then_some(sweep)
+    (top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| d[k] > 1 << top)).then_some((l0, sweep))
 }
 
 /// Renders the frame's bricks (`order`, the loading order) slab by slab with `sweep` (the
 /// frame's [`plan`]) into the workers' films; what the refinement did, for the frame's
 /// statistics.
 #[expect(clippy::too_many_arguments, reason = "the frame's parts, as the whole-grid path takes them")]
-pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, order: &[u64], counters: &Counters, spare: &mut Buffers, mut sweep: SlabSweep) -> Result<(Vec<Film>, Refined), ReadError> {
+pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, order: &[u64], counters: &Counters, spare: &mut Buffers, (l0, mut sweep): (usize, SlabSweep)) -> Result<(Vec<Film>, Refined), ReadError> {
     let file = source.file();
     let layout = &file.layout;
     let b = layout.brick as usize;
-    let d = layout.level_dims[0].map(|v| v as usize);
+    let d = layout.level_dims[l0].map(|v| v as usize);
     let a = sweep.axis();
     let falling = sweep.falling();
     let nl = d[a].div_ceil(b);
     let slab = |j: usize| j * b..((j + 1) * b).min(d[a]);
-    // The slab at which a brick of level `l` in layer `m` along the axis is complete: the last
-    // of its slabs from the viewer's side.
+    // The slab at which a brick `l` levels above the field's in layer `m` along the axis is
+    // complete: the last of its slabs from the viewer's side.
     let completing = |l: usize, m: usize| if falling { m << l } else { ((m + 1) << l).min(nl) - 1 };
     let mut groups: Vec<Vec<u64>> = vec![Vec::new(); nl];
     for &brick in order {
         let (l, c) = layout.brick_at(brick);
-        groups[completing(l, c[a] as usize)].push(brick);
+        groups[completing(l - l0, c[a] as usize)].push(brick);
     }
     let views: Vec<usize> = if falling { (0..nl).rev().collect() } else { (0..nl).collect() };
     // Slabs behind the last one with bricks to splat are not swept.
     let last = views.iter().rposition(|&j| !groups[j].is_empty()).expect("a frame with bricks");
-    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0);
-    // The level-0 bricks with material that a rendered block's ray can meet, per layer along
-    // the axis (as the whole grid reads them: see `grid::refine`).
-    let lb = layout.level_bricks[0];
+    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0) - l0;
+    // The field level's bricks with material that a rendered block's ray can meet, per layer
+    // along the axis (as the whole grid reads them: see `grid::refine`).
+    let lb = layout.level_bricks[l0];
     let margin = b as f64 + 3.0 * opts.splat.kernel_sigma;
     let mut layers: Vec<Vec<[u64; 3]>> = vec![Vec::new(); nl];
     let (mut with_material, mut wanted) = (0u64, 0u64);
@@ -86,11 +89,11 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         for y in 0..lb[1] {
             for x in 0..lb[0] {
                 let c = [x, y, z];
-                if file.entries[layout.brick_index(0, c) as usize].is_empty() {
+                if file.entries[layout.brick_index(l0, c) as usize].is_empty() {
                     continue;
                 }
                 with_material += 1;
-                if opts.twins.full_grid || off_view(camera, &grown_corners(file, 0, c, margin)).is_none() {
+                if opts.twins.full_grid || off_view(camera, &grown_corners(file, l0, c, margin)).is_none() {
                     wanted += 1;
                     layers[c[a] as usize].push(c);
                 }
@@ -116,7 +119,7 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let mut ld = d;
         ld[a] = input.len();
         let bricks: Vec<[u64; 3]> = (input.start / b..=(input.end - 1) / b).flat_map(|m| layers[m].iter().copied()).collect();
-        grid = fill(source, &bricks, b, d, a, &input, grid)?;
+        grid = fill(source, l0, &bricks, b, d, a, &input, grid)?;
         seconds_read += tr.elapsed().as_secs_f64();
         let ts = Instant::now();
         let field = sweep.run(&own, &grid, std::mem::take(&mut out));
@@ -152,7 +155,7 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             levels.push(field);
             origins.push(axis_point(a, m * b));
         }
-        ctx.refined = Some((Fields { levels, origins }, 1.0));
+        ctx.refined = Some((Fields { levels, origins }, (1u64 << l0) as f64));
         let splatted = splat_bricks(source, camera, ctx, opts, &groups[j], order.len() as u64, counters, films, spare);
         let (fields, _) = ctx.refined.take().expect("the slab's fields");
         let mut levels = fields.levels.into_iter();
@@ -161,7 +164,7 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         films = splatted?;
     }
     recycle([grid, out]);
-    let refined = Refined { grid_bricks: wanted, grid_bricks_left_out: with_material - wanted, grid_level: Some(0), grid_slabs: (last + 1) as u64, seconds_read, seconds_sweep, swept_from: None };
+    let refined = Refined { grid_bricks: wanted, grid_bricks_left_out: with_material - wanted, grid_level: Some(l0 as u64), grid_slabs: (last + 1) as u64, seconds_read, seconds_sweep, swept_from: None };
     Ok((films, refined))
 }
 
@@ -172,15 +175,16 @@ fn axis_point(a: usize, at: usize) -> [usize; 3] {
     p
 }
 
-/// The extinction of the level-0 grid's slices `input` along axis `a` (a grid of the whole
-/// grid's `d` cells but for those slices), from the bricks `bricks` (the others are empty or
-/// unseen), decoded in parallel through the source, into `buf`'s memory.
-fn fill(source: &dyn BrickSource, bricks: &[[u64; 3]], b: usize, d: [usize; 3], a: usize, input: &Range<usize>, buf: Vec<f32>) -> Result<Vec<f32>, ReadError> {
+/// The extinction of level `l`'s grid's slices `input` along axis `a` (a grid of the whole
+/// grid's `d` cells but for those slices), from the level's bricks `bricks` (the others are
+/// empty or unseen), decoded in parallel through the source, into `buf`'s memory.
+#[expect(clippy::too_many_arguments, reason = "the grid, its slices and the bricks they come from")]
+fn fill(source: &dyn BrickSource, l: usize, bricks: &[[u64; 3]], b: usize, d: [usize; 3], a: usize, input: &Range<usize>, buf: Vec<f32>) -> Result<Vec<f32>, ReadError> {
     let layout = &source.file().layout;
     let mut ld = d;
     ld[a] = input.len();
     let off = axis_point(a, input.start);
-    let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks.par_iter().map(|&c| source.voxels(layout.brick_index(0, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
+    let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
     let mut by_z: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); d[2].div_ceil(b)];
     for (c, v) in &decoded {
         by_z[c[2] as usize].push((*c, v));

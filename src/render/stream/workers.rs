@@ -280,7 +280,7 @@ fn splat_fast(frame: &Frame, w: &mut Worker, item: &Loaded, brick: &BrickBlocks,
     for (&i, &tau) in active.iter().zip(&w.active_taus) {
         let i = i as usize;
         let (g, centre, world) = brick.place(i);
-        let tau = tau as f64;
+        let tau = tau as f64 + ctx.own_view_tau(voxels.sigma(i) as f64, scale, world);
         if tau > frame.occluded_tau {
             occluded += 1;
             continue;
@@ -375,7 +375,8 @@ fn splat_general(frame: &Frame, w: &mut Worker, item: &mut Loaded, brick: &Brick
         let view_tau = match block_field {
             Some(f) => Some(f.at(g) as f64),
             None => ctx.refined_view_tau(centre, scale),
-        };
+        }
+        .map(|t| t + ctx.own_view_tau(voxels.sigma(i) as f64, scale, world));
         if view_tau.is_some_and(|t| t > frame.occluded_tau) {
             occluded += 1;
             continue;

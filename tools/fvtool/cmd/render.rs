@@ -138,6 +138,13 @@ pub struct RenderArgs {
     /// accurate shadows of thin structures.
     #[arg(long, default_value_t = freevoxel::render::stream::REFINE_MAX_CELLS)]
     pub grid_cells: u64,
+    /// .fv input, refined attenuation: sweep the fields this many levels finer than the
+    /// finest level the view renders (down to level 0). At 0 a coarser view reads and sweeps
+    /// less at each step, each coarse cell shading itself as a homogeneous block; 1 costs 8
+    /// times the grid for 1 to 3 dB more on coarse views of the shipped CTs (BENCHMARKS.md,
+    /// "Coarse views"); a large value always sweeps level 0.
+    #[arg(long, default_value_t = 0)]
+    pub field_finer: usize,
     /// .fv input: attenuation toward the viewer below which a brick (stored lookup) or a
     /// block (refined attenuation) counts as occluded and is skipped (0: no occlusion culling).
     /// VTK's fixed-point ray caster ends its rays at 255/32767 (0.0077822).
@@ -342,6 +349,7 @@ pub(crate) fn parse_render(a: &RenderArgs) -> Result<RenderCmd> {
         .occlusion(a.occlusion)
         .cache_bytes(a.cache_mb << 20)
         .grid_cells(a.grid_cells)
+        .field_finer(a.field_finer)
         .loaders(a.loaders)
         .kernel_sigma(a.kernel_sigma)
         .exact_footprints(a.exact_footprints)
