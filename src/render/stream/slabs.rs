@@ -175,37 +175,44 @@ fn axis_point(a: usize, at: usize) -> [usize; 3] {
     p
 }
 
+/// Bricks decoded at a time into a slab's grid: the cache's budget holds the decoded bricks,
+/// and a slab's grid would otherwise hold a layer of bricks or more on top of it.
+const FILL_BATCH: usize = 64;
+
 /// The extinction of level `l`'s grid's slices `input` along axis `a` (a grid of the whole
 /// grid's `d` cells but for those slices), from the level's bricks `bricks` (the others are
-/// empty or unseen), decoded in parallel through the source, into `buf`'s memory.
+/// empty or unseen), decoded through the source [`FILL_BATCH`] at a time, in parallel, into
+/// `buf`'s memory.
 #[expect(clippy::too_many_arguments, reason = "the grid, its slices and the bricks they come from")]
 fn fill(source: &dyn BrickSource, l: usize, bricks: &[[u64; 3]], b: usize, d: [usize; 3], a: usize, input: &Range<usize>, buf: Vec<f32>) -> Result<Vec<f32>, ReadError> {
     let layout = &source.file().layout;
     let mut ld = d;
     ld[a] = input.len();
     let off = axis_point(a, input.start);
-    let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = bricks.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
-    let mut by_z: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); d[2].div_ceil(b)];
-    for (c, v) in &decoded {
-        by_z[c[2] as usize].push((*c, v));
-    }
     let mut grid = crate::model::attenuation::refined::zeroed(buf, ld.iter().product());
-    // A plane at a time, in parallel: each from the bricks of its layer, clipped to the slices.
-    grid.par_chunks_mut(ld[0] * ld[1]).enumerate().for_each(|(lz, plane)| {
-        let gz = lz + off[2];
-        let z = gz % b;
-        for &([bx, by, _], v) in &by_z[gz / b] {
-            let (x0, x1) = ((bx as usize * b).max(off[0]), (bx as usize * b + b).min(d[0]).min(off[0] + ld[0]));
-            let (y0, y1) = ((by as usize * b).max(off[1]), (by as usize * b + b).min(d[1]).min(off[1] + ld[1]));
-            for y in y0..y1 {
-                let row = &mut plane[ld[0] * (y - off[1])..][..ld[0]];
-                let base = b * (y % b + b * z);
-                for x in x0..x1 {
-                    row[x - off[0]] = v.sigma(base + x % b);
+    for batch in bricks.chunks(FILL_BATCH) {
+        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = batch.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
+        // A plane at a time, in parallel: each from the batch's bricks of its layer, clipped
+        // to the slices.
+        grid.par_chunks_mut(ld[0] * ld[1]).enumerate().for_each(|(lz, plane)| {
+            let gz = lz + off[2];
+            let z = gz % b;
+            for ([bx, by, bz], v) in &decoded {
+                if *bz as usize != gz / b {
+                    continue;
+                }
+                let (x0, x1) = ((*bx as usize * b).max(off[0]), (*bx as usize * b + b).min(d[0]).min(off[0] + ld[0]));
+                let (y0, y1) = ((*by as usize * b).max(off[1]), (*by as usize * b + b).min(d[1]).min(off[1] + ld[1]));
+                for y in y0..y1 {
+                    let row = &mut plane[ld[0] * (y - off[1])..][..ld[0]];
+                    let base = b * (y % b + b * z);
+                    for x in x0..x1 {
+                        row[x - off[0]] = v.sigma(base + x % b);
+                    }
                 }
             }
-        }
-    });
+        });
+    }
     Ok(grid)
 }
 
