@@ -59,9 +59,11 @@
 //! detail, culling, a brick cache and workers ([`render::stream`]); view-refined attenuation for
 //! any view and light ([`model::attenuation::refined`]); the LOD-quality benchmark
 //! ([`judge::bench`]); cluster rendering ([`cluster`]; MPI lives in the `fvtool` binary behind
-//! the `mpi` feature). Known limits (the README lists them): volumes over 2^26 voxels render
-//! their refined attenuation on a coarser field; coarse levels still sweep the finest field;
-//! opaque media overshoot at silhouettes, where the kernels of two unoccluded faces overlap.
+//! the `mpi` feature). Refined fields are swept over the finest level a frame renders, a layer
+//! of bricks at a time when that grid is over the cap. Known limits (the README lists them):
+//! level 0 of a large volume costs several times a ray caster's frame; coarse levels lose 3 to
+//! 9 dB to level 0; lit views over the cap sweep a coarser field; opaque media overshoot at
+//! silhouettes, where the kernels of two unoccluded faces overlap.
 
 #![deny(unsafe_code)]
 #![warn(missing_docs)]

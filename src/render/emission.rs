@@ -30,8 +30,9 @@ pub enum Emission {
     /// whose layers the ray crosses over longer steps than `l`: a uniform cube at 30,20 is
     /// right on its face across the dominant axis and darker than before on the other two,
     /// which were already too dark (BENCHMARKS.md's archive). A coarser block takes the
-    /// gain of a voxel of its mean extinction: its depths, read from the coarser field, already
-    /// hold its voxels' shading of each other.
+    /// gain of a voxel of its mean extinction: its depths already hold its voxels' shading of
+    /// each other (a finer field's, coarsened; or, on a field of its own level, its cell's own,
+    /// `own_cell_tau`).
     Chord,
     /// The light of a block leaves through its three faces toward the viewer: each face's
     /// share (its projected area) with the transmittance from its centre (three depths a

@@ -31,7 +31,7 @@ pub(super) struct Refined {
 
 /// The level whose grid the frame's fields are swept over when it fits the cap: that of the
 /// finest blocks rendered, whose cells are then those blocks' (their own occlusion is
-/// [`crate::render::frame::own_cell_tau`]'s), or `field_finer` levels finer (at most level 0).
+/// [`crate::render::frame::own_cell_tau`]'s), or `field_finer` levels finer (down to level 0).
 pub(super) fn field_level(file: &crate::store::reader::FvFile, opts: &StreamOptions, selection: &Selection) -> usize {
     selection.bricks.iter().map(|&b| file.layout.brick_at(b).0).min().unwrap_or(0).saturating_sub(opts.field_finer)
 }

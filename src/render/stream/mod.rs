@@ -118,11 +118,12 @@ pub struct StreamStats {
     pub grid_bricks: u64,
     #[allow(missing_docs, reason = "documented with grid_bricks")]
     pub grid_bricks_left_out: u64,
-    /// The octree level the grid was swept at (the finest within `grid_max_cells`; None
-    /// without refined attenuation).
+    /// The octree level the grid was swept at: the finest rendered (or `field_finer` finer),
+    /// else the finest coarser one within `grid_max_cells` where the grid cannot go slab by
+    /// slab; None without refined attenuation.
     pub grid_level: Option<u64>,
-    /// Slabs the level-0 grid was read and swept in, each splatted as it was swept (0: the
-    /// grid was read whole). A grid over `grid_max_cells` goes slab by slab where it can
+    /// Slabs the grid was read and swept in, each splatted as it was swept (0: the grid was
+    /// read whole). A grid over `grid_max_cells` goes slab by slab where it can
     /// (unlit; orthographic with the eye plane clear of the volume, or perspective with the
     /// eye outside it and every cell within one pyramid of the eye), else the grid is the
     /// finest level within the cap.

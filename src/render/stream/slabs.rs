@@ -1,10 +1,11 @@
-//! A frame whose level-0 grid is over the cap, unlit, orthographic or seen from an eye outside
-//! it within one pyramid of its fan, refined and splatted a slab at a time: the slabs are the level-0 brick layers along the sweep's slice axis, taken
-//! from the viewer's side. Each slab's extinction is read from the cache (with the near
-//! field's slices in front of it and the slice behind), swept with the rays carried from the
-//! slab before, and its level-0 bricks are splatted. A coarser level's field is coarsened from
-//! each slab (its cells lie in one slab, so the sums are the whole grid's) and gathered into
-//! that level's brick layer, whose bricks are splatted when the layer is complete.
+//! A frame whose field's grid is over the cap, unlit, orthographic or seen from an eye outside
+//! the volume within one pyramid of its fan, refined and splatted a slab at a time: the slabs
+//! are the grid level's brick layers along the sweep's slice axis, taken from the viewer's
+//! side. Each slab's extinction is read from the cache (with the near field's slices in front
+//! of it and the slice behind), swept with the rays carried from the slab before, and its
+//! bricks are splatted. A coarser level's field is coarsened from each slab (its cells lie in
+//! one slab, so the sums are the whole grid's) and gathered into that level's brick layer,
+//! whose bricks are splatted when the layer is complete.
 //!
 //! Every block reads the depth the whole grid's sweep gives it, and the films are summed in
 //! integers: the image is the whole grid's, bit for bit, in about one slab's memory.
@@ -28,11 +29,11 @@ use std::time::Instant;
 
 /// The level and the sweep of the frame's view field slab by slab, if the frame goes so:
 /// refined and unlit with the grid of its field's level ([`super::grid::field_level`]) over
-/// the cap; orthographic with the eye plane clear of the
-/// volume, or perspective with the eye outside the volume seeing all of it within one pyramid
-/// of its fan (`SlabSweep::new`); and every rendered level's cells within one slab (the
-/// coarsest rendered no coarser than a brick's width, the volume wider than one of its cells
-/// across the slabs).
+/// the cap; orthographic with the eye plane clear of the volume, or perspective with the eye
+/// outside the volume seeing all of it within one pyramid of its fan (`SlabSweep::new`); and
+/// every rendered level's cells within one slab (the coarsest rendered no more than a brick's
+/// width of levels above the field's, the volume wider than one of its cells across the
+/// slabs).
 pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> Option<(usize, SlabSweep)> {
     let layout = &file.layout;
     if opts.splat.attenuation != Attenuation::Refined || opts.splat.lighting.is_lit() || ctx.ortho_inside || selection.bricks.is_empty() {
@@ -146,7 +147,7 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
             }
         }
         seconds_sweep += ts.elapsed().as_secs_f64();
-        // The level-0 field from the input's first slice, and the layers complete here.
+        // The field's own level from the input's first slice, and the layers complete here.
         let mut levels = vec![field];
         let mut origins = vec![axis_point(a, input.start)];
         for (k, g) in gathering.iter_mut().enumerate().skip(1) {

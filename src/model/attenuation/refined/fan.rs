@@ -350,8 +350,6 @@ impl<'a> Pyramid<'a> {
         // and the rest (per row).
         let ray_sb2: Vec<f32> = (0..rb).map(|j| ((ub + j as f64 + 0.5 - e[b]) / far * spacing[b]).powi(2) as f32).collect();
         let ray_sc2: Vec<f32> = (0..rc).map(|k| (((uc + k as f64 + 0.5 - e[c]) / far * spacing[c]).powi(2) + spacing[a].powi(2)) as f32).collect();
-        // Near-field depth from the drift of the ray toward the volume's centre (the
-        // pyramid's rays drift more toward its edges, and need fewer slices there).
         let near_max = pyramid_near(dims, e, a);
         // Steps are taken `group` at a time (fewer when a slot is large), and the far fields
         // wait in a ring of slots, each written at step t - near_max and read at step t.
@@ -726,9 +724,8 @@ pub(crate) fn single_pyramid(dims: [usize; 3], e: [f64; 3]) -> Option<(usize, bo
 }
 
 /// Sweeps the window `w` of the [`single_pyramid`] `(a, positive)` of the eye at `e` over the
-/// grid of `dims` cells of `spacing`, its rays `rays` (of the fan's lattice, as
-/// its lattice sizes it, allocated on the first window) carried from the window before, into `out` (the window's cells,
-/// zeroed).
+/// grid of `dims` cells of `spacing` into `out` (the window's cells, zeroed), its fan's rays
+/// `rays` carried from the window before (allocated by the first window).
 #[expect(clippy::too_many_arguments, reason = "the window and the grid it is of")]
 pub(crate) fn sweep_window(dims: [usize; 3], spacing: [f64; 3], e: [f64; 3], (a, positive): (usize, bool), cells: Cells, w: &FanWindow<'_>, rays: &mut Vec<f32>, out: &mut [f32]) {
     let none = GridSpans::default();

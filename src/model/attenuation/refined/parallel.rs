@@ -235,6 +235,15 @@ struct Walk<'a> {
 /// Sweeps the steps `window.steps` of the grid `grid` holds (its slices those of the steps
 /// from `window.first`), the rays `rays` having gathered every step before
 /// `window.steps.start - near` and gathering on up to `window.steps.end - near`.
+///
+/// Rays are updated a band of rows at a time through a group of steps (a band stays in
+/// cache). Slices along y or z are read where they are, and a cell is finished in the step
+/// that gives its far field (its near field needs only the slices in front), by the band that
+/// owns its row, straight into the grid; slices along x are gathered in batches of `BATCH`,
+/// their far fields kept in slots (only for x-slices) until their step. For the slices `near`
+/// steps ahead, the far field their cells take from the rays as they are before step t - near
+/// is computed at that step, so no copy of the rays is kept; two batches of extinction planes
+/// are held (the near field reaches back into the previous one).
 #[expect(clippy::too_many_arguments, reason = "the sweep's parts, taken apart by its two callers")]
 fn run_window(grid: Grid<'_>, lat: &Lattice, window: &Window, cells: Cells, mut out: Vec<f32>, spans: &GridSpans, ring_bytes: usize, rays: &mut [f32]) -> TauField {
     let Grid { sigma, dims, .. } = grid;
@@ -409,8 +418,7 @@ fn gathered(w: &Walk, out: &mut [f32], rays: &mut [f32], pending: &mut [Vec<f32>
             let ts = t0 + g0..t0 + ias.len().min(g0 + group);
             // Per step: the far field of slice t + near (its slice and shift), from the rays
             // before step t; the shift at which the rays gather slice t.
-            // Only the window's own slices' far fields, and only the steps whose slices the
-            // rays need for them (later windows gather the rest).
+            // Only the far fields of the window's own slices.
             let fars: Vec<Option<(usize, Shift)>> = ts.clone().map(|t| (t + near < na && steps.contains(&(t + near))).then(|| (at_step(t + near), shift_weights((t + near) as f64 * sb - ub0 as f64, (t + near) as f64 * sc - uc0 as f64)))).collect();
             let gathers: Vec<Shift> = ts.clone().map(|t| shift_weights(ub0 as f64 - t as f64 * sb, uc0 as f64 - t as f64 * sc)).collect();
             // The rays a band of rows at a time through the group's steps, as in the sweep
@@ -453,6 +461,8 @@ fn gathered(w: &Walk, out: &mut [f32], rays: &mut [f32], pending: &mut [Vec<f32>
                             far_row_shifted(far_row, lo, hi, ray_row(0), ray_row(1), ox, w, scratch);
                         }
                     }
+                    // Step t's slice serves only far fields of the steps near on: past the
+                    // window's, the next window gathers it.
                     if t + near < steps.end {
                         for (j, row) in band.chunks_mut(rb).enumerate() {
                             gather_ray(row, r0 + j, t, at_step(t), gathers[s]);
