@@ -500,15 +500,14 @@ fn a_grid_over_its_cap_is_swept_on_a_coarser_level_and_still_shadows() {
 
 #[test]
 fn a_grid_over_its_cap_is_read_and_swept_in_slabs_and_the_image_is_the_same() {
-    // Unlit, a level-0 grid over the cap goes a layer of bricks at a time: the films are the
-    // whole level-0 grid's, bit for bit, orthographic along each axis both ways and off them,
+    // Unlit, a grid over the cap goes a layer of bricks at a time: the films are the whole
+    // grid's, bit for bit, orthographic along each axis both ways and off them,
     // and in perspective from eyes that see the volume within one pyramid; at level 0, with
     // occlusion culling, and with coarser levels whose layers span several slabs; for any
     // workers, loaders, cache budget and order, on the general path and with every brick
     // read; on a volume whose last layer of bricks is partial too.
     for n in [48, 44] {
         let (_d, f, vol) = packed(n, Quant::U8, 8);
-        let cells = (n * n * n) as u64;
         let ortho = [(0.0, 0.0), (90.0, 0.0), (180.0, 0.0), (270.0, 0.0), (10.0, 80.0), (-20.0, -80.0), (30.0, 20.0), (-130.0, -35.0)].map(|(az, el)| (az, el, None));
         let persp = [(0.0, 0.0), (200.0, 10.0), (80.0, -15.0), (20.0, 10.0), (5.0, 85.0)].map(|(az, el)| (az, el, Some(40.0)));
         let (mut coarse, mut slabbed) = (0, 0);
