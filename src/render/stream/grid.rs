@@ -36,6 +36,44 @@ pub(super) fn field_level(file: &crate::store::reader::FvFile, opts: &StreamOpti
     selection.bricks.iter().map(|&b| file.layout.brick_at(b).0).min().unwrap_or(0).saturating_sub(opts.field_finer)
 }
 
+/// Bricks decoded at a time into a grid: the cache's budget holds the decoded bricks, and a
+/// grid would otherwise hold all of its bricks decoded on top of it.
+const FILL_BATCH: usize = 64;
+
+/// Writes into `grid` (zeros) the extinction of the cells of level `l`'s grid (`d` cells)
+/// from `off` on, `gd` of them (the whole grid, or a slab's slices), from the level's bricks
+/// `bricks` (the others are empty or unseen), decoded through the source (so the splat stage
+/// finds them in the cache) [`FILL_BATCH`] at a time in parallel, each batch written a plane
+/// at a time in parallel.
+#[expect(clippy::too_many_arguments, reason = "the grid, the part of it filled and the bricks it comes from")]
+pub(super) fn fill(source: &dyn BrickSource, l: usize, bricks: &[[u64; 3]], d: [usize; 3], off: [usize; 3], gd: [usize; 3], grid: &mut [f32]) -> Result<(), ReadError> {
+    let layout = &source.file().layout;
+    let b = layout.brick as usize;
+    debug_assert_eq!(grid.len(), gd.iter().product::<usize>());
+    for batch in bricks.chunks(FILL_BATCH) {
+        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = batch.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
+        grid.par_chunks_mut(gd[0] * gd[1]).enumerate().for_each(|(lz, plane)| {
+            let gz = lz + off[2];
+            let z = gz % b;
+            for ([bx, by, bz], v) in &decoded {
+                if *bz as usize != gz / b {
+                    continue;
+                }
+                let (x0, x1) = ((*bx as usize * b).max(off[0]), (*bx as usize * b + b).min(d[0]).min(off[0] + gd[0]));
+                let (y0, y1) = ((*by as usize * b).max(off[1]), (*by as usize * b + b).min(d[1]).min(off[1] + gd[1]));
+                for y in y0..y1 {
+                    let row = &mut plane[gd[0] * (y - off[1])..][..gd[0]];
+                    let base = b * (y % b + b * z);
+                    for x in x0..x1 {
+                        row[x - off[0]] = v.sigma(base + x % b);
+                    }
+                }
+            }
+        });
+    }
+    Ok(())
+}
+
 /// Reads the grid and sweeps `ctx`'s refined fields (view and lights), into `spare`'s buffers
 /// where they fit.
 pub(super) fn refine(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, spare: &mut Buffers) -> Result<Refined, ReadError> {
@@ -72,28 +110,7 @@ pub(super) fn refine(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let key = (wanted.len() < with_material).then_some(&ids[..]);
     let build = || -> Result<Vec<f32>, ReadError> {
         let mut grid = vec![0f32; d[0] * d[1] * d[2]];
-        // Decoded in parallel (through the cache, so the splat stage finds them there).
-        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = wanted.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
-        // Into the grid a plane at a time, in parallel: each plane from the bricks of its
-        // layer.
-        let mut layers: Vec<Vec<([u64; 3], &BrickVoxels)>> = vec![Vec::new(); lb[2] as usize];
-        for (c, v) in &decoded {
-            layers[c[2] as usize].push((*c, v));
-        }
-        grid.par_chunks_mut(d[0] * d[1]).enumerate().for_each(|(gz, plane)| {
-            let z = gz % b;
-            for &([bx, by, _], v) in &layers[gz / b] {
-                let (x0, y0) = (bx as usize * b, by as usize * b);
-                let w = b.min(d[0] - x0);
-                for y in 0..b.min(d[1] - y0) {
-                    let row = &mut plane[x0 + d[0] * (y0 + y)..][..w];
-                    let base = b * (y + b * z);
-                    for (x, g) in row.iter_mut().enumerate() {
-                        *g = v.sigma(base + x);
-                    }
-                }
-            }
-        });
+        fill(source, l, &wanted, d, [0; 3], d, &mut grid)?;
         Ok(grid)
     };
     // The grid depends on the file alone: a source may keep it between frames.

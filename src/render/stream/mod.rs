@@ -148,12 +148,12 @@ pub fn render_stream(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let mut spare = source.take_buffers();
     let order = loading_order(file, &selection.bricks, opts.shuffle);
     let counters = workers::Counters::default();
-    let (films, refined, seconds_select, seconds_render) = if let Some(sweep) = slabs::plan(file, camera, opts, &ctx, &selection) {
+    let (films, refined, seconds_select, seconds_render) = if let Some(plan) = slabs::plan(file, camera, opts, &ctx, &selection) {
         // Read, swept and splatted a slab at a time: the render's time is the slabs' but
         // for their reading and sweeping.
         let seconds_select = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let (films, refined) = slabs::render(source, camera, opts, &mut ctx, &selection, &order, &counters, &mut spare, sweep)?;
+        let (films, refined) = slabs::render(source, camera, opts, &mut ctx, &order, &counters, &mut spare, plan)?;
         let seconds_render = t1.elapsed().as_secs_f64() - refined.seconds_read - refined.seconds_sweep;
         (films, refined, seconds_select, seconds_render)
     } else {

@@ -10,21 +10,18 @@
 //! Every block reads the depth the whole grid's sweep gives it, and the films are summed in
 //! integers: the image is the whole grid's, bit for bit, in about one slab's memory.
 
-use crate::model::attenuation::refined::{coarsen, recycle, scratch_any, Cells, GridSpans, SlabSweep, TauField, Toward};
+use crate::model::attenuation::refined::{coarsen, copy_slices, recycle, scratch_any, Cells, GridSpans, SlabSweep, TauField, Toward};
 use crate::render::geometry::to_index_pos;
 use crate::render::camera::Camera;
 use crate::render::frame::Refined as Fields;
 use crate::render::lod::{grown_corners, off_view, Selection};
 use crate::render::splat::Film;
 use crate::render::{Attenuation, FrameContext};
-use crate::store::reader::{BrickVoxels, FvFile, ReadError};
+use crate::store::reader::{FvFile, ReadError};
 use super::grid::Refined;
 use super::reuse::Buffers;
 use super::workers::{splat_bricks, Counters};
 use super::{BrickSource, StreamOptions};
-use rayon::prelude::*;
-use std::ops::Range;
-use std::sync::Arc;
 use std::time::Instant;
 
 /// The level and the sweep of the frame's view field slab by slab, if the frame goes so:
@@ -34,7 +31,7 @@ use std::time::Instant;
 /// every rendered level's cells within one slab (the coarsest rendered no more than a brick's
 /// width of levels above the field's, the volume wider than one of its cells across the
 /// slabs).
-pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> Option<(usize, SlabSweep)> {
+pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &FrameContext, selection: &Selection) -> Option<Plan> {
     let layout = &file.layout;
     if opts.splat.attenuation != Attenuation::Refined || opts.splat.lighting.is_lit() || ctx.ortho_inside || selection.bricks.is_empty() {
         return None;
@@ -52,14 +49,22 @@ pub(super) fn plan(file: &FvFile, camera: &Camera, opts: &StreamOptions, ctx: &F
     let sweep = SlabSweep::new(d, ctx.info.spacing.map(|s| s * cell), toward, Cells::NearMaterial)?;
     let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0) - l0;
     let a = sweep.axis();
-    (top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| d[k] > 1 << top)).then_some((l0, sweep))
+    (top <= layout.brick.trailing_zeros() as usize && (0..3).filter(|&k| k != a).all(|k| d[k] > 1 << top)).then_some(Plan { level: l0, top, sweep })
 }
 
-/// Renders the frame's bricks (`order`, the loading order) slab by slab with `sweep` (the
-/// frame's [`plan`]) into the workers' films; what the refinement did, for the frame's
-/// statistics.
+/// How a frame goes slab by slab: the field's level, how many levels above it the coarsest
+/// rendered is, and the sweep.
+pub(super) struct Plan {
+    level: usize,
+    top: usize,
+    sweep: SlabSweep,
+}
+
+/// Renders the frame's bricks (`order`, the loading order) slab by slab as its [`plan`] says,
+/// into the workers' films; what the refinement did, for the frame's statistics.
 #[expect(clippy::too_many_arguments, reason = "the frame's parts, as the whole-grid path takes them")]
-pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, selection: &Selection, order: &[u64], counters: &Counters, spare: &mut Buffers, (l0, mut sweep): (usize, SlabSweep)) -> Result<(Vec<Film>, Refined), ReadError> {
+pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOptions, ctx: &mut FrameContext, order: &[u64], counters: &Counters, spare: &mut Buffers, plan: Plan) -> Result<(Vec<Film>, Refined), ReadError> {
+    let Plan { level: l0, top, mut sweep } = plan;
     let file = source.file();
     let layout = &file.layout;
     let b = layout.brick as usize;
@@ -79,7 +84,6 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
     let views: Vec<usize> = if falling { (0..nl).rev().collect() } else { (0..nl).collect() };
     // Slabs behind the last one with bricks to splat are not swept.
     let last = views.iter().rposition(|&j| !groups[j].is_empty()).expect("a frame with bricks");
-    let top = selection.bricks.iter().map(|&b| layout.brick_at(b).0).max().unwrap_or(0) - l0;
     // The field level's bricks with material that a rendered block's ray can meet, per layer
     // along the axis (as the whole grid reads them: see `grid::refine`).
     let lb = layout.level_bricks[l0];
@@ -120,7 +124,8 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
         let mut ld = d;
         ld[a] = input.len();
         let bricks: Vec<[u64; 3]> = (input.start / b..=(input.end - 1) / b).flat_map(|m| layers[m].iter().copied()).collect();
-        grid = fill(source, l0, &bricks, b, d, a, &input, grid)?;
+        grid = crate::model::attenuation::refined::zeroed(grid, ld.iter().product());
+        super::grid::fill(source, l0, &bricks, d, axis_point(a, input.start), ld, &mut grid)?;
         seconds_read += tr.elapsed().as_secs_f64();
         let ts = Instant::now();
         let field = sweep.run(&own, &grid, std::mem::take(&mut out));
@@ -142,7 +147,7 @@ pub(super) fn render(source: &dyn BrickSource, camera: &Camera, opts: &StreamOpt
                     gathering[k] = Some((m, TauField { dims, data: crate::model::attenuation::refined::scratch(dims.iter().product()) }));
                 }
                 let (_, target) = gathering[k].as_mut().expect("a layer being gathered");
-                put_slices(&piece.data, piece.dims, &mut target.data, target.dims, a, s0 - layer.start);
+                copy_slices(&piece.data, piece.dims, 0, &mut target.data, target.dims, s0 - layer.start, piece.dims[a], a);
                 recycle([piece.data]);
             }
         }
@@ -176,47 +181,6 @@ fn axis_point(a: usize, at: usize) -> [usize; 3] {
     p
 }
 
-/// Bricks decoded at a time into a slab's grid: the cache's budget holds the decoded bricks,
-/// and a slab's grid would otherwise hold a layer of bricks or more on top of it.
-const FILL_BATCH: usize = 64;
-
-/// The extinction of level `l`'s grid's slices `input` along axis `a` (a grid of the whole
-/// grid's `d` cells but for those slices), from the level's bricks `bricks` (the others are
-/// empty or unseen), decoded through the source [`FILL_BATCH`] at a time, in parallel, into
-/// `buf`'s memory.
-#[expect(clippy::too_many_arguments, reason = "the grid, its slices and the bricks they come from")]
-fn fill(source: &dyn BrickSource, l: usize, bricks: &[[u64; 3]], b: usize, d: [usize; 3], a: usize, input: &Range<usize>, buf: Vec<f32>) -> Result<Vec<f32>, ReadError> {
-    let layout = &source.file().layout;
-    let mut ld = d;
-    ld[a] = input.len();
-    let off = axis_point(a, input.start);
-    let mut grid = crate::model::attenuation::refined::zeroed(buf, ld.iter().product());
-    for batch in bricks.chunks(FILL_BATCH) {
-        let decoded: Vec<([u64; 3], Arc<BrickVoxels>)> = batch.par_iter().map(|&c| source.voxels(layout.brick_index(l, c)).map(|v| (c, v))).collect::<Result<_, _>>()?;
-        // A plane at a time, in parallel: each from the batch's bricks of its layer, clipped
-        // to the slices.
-        grid.par_chunks_mut(ld[0] * ld[1]).enumerate().for_each(|(lz, plane)| {
-            let gz = lz + off[2];
-            let z = gz % b;
-            for ([bx, by, bz], v) in &decoded {
-                if *bz as usize != gz / b {
-                    continue;
-                }
-                let (x0, x1) = ((*bx as usize * b).max(off[0]), (*bx as usize * b + b).min(d[0]).min(off[0] + ld[0]));
-                let (y0, y1) = ((*by as usize * b).max(off[1]), (*by as usize * b + b).min(d[1]).min(off[1] + ld[1]));
-                for y in y0..y1 {
-                    let row = &mut plane[ld[0] * (y - off[1])..][..ld[0]];
-                    let base = b * (y % b + b * z);
-                    for x in x0..x1 {
-                        row[x - off[0]] = v.sigma(base + x % b);
-                    }
-                }
-            }
-        });
-    }
-    Ok(grid)
-}
-
 /// The `n` slices from `from` along axis `a` of a grid of `dims` cells, as a grid of `out`
 /// cells (`dims` but for `n` along `a`), in a pooled buffer.
 fn slices(data: &[f32], dims: [usize; 3], a: usize, from: usize, n: usize, out: [usize; 3]) -> Vec<f32> {
@@ -224,28 +188,4 @@ fn slices(data: &[f32], dims: [usize; 3], a: usize, from: usize, n: usize, out: 
     let mut v = scratch_any(out.iter().product());
     copy_slices(data, dims, from, &mut v, out, 0, n, a);
     v
-}
-
-/// Writes a grid of `dims` cells into the grid `target` (of `tdims`: the same but along axis
-/// `a`) from its slice `at` on.
-fn put_slices(data: &[f32], dims: [usize; 3], target: &mut [f32], tdims: [usize; 3], a: usize, at: usize) {
-    copy_slices(data, dims, 0, target, tdims, at, dims[a], a);
-}
-
-/// Copies the `n` slices from `src_from` along axis `a` of `src` (`sd` cells) to the slices
-/// from `dst_from` of `dst` (`dd` cells; the same as `sd` on the other axes), row by row.
-#[expect(clippy::too_many_arguments, reason = "two grids and where along the axis")]
-fn copy_slices(src: &[f32], sd: [usize; 3], src_from: usize, dst: &mut [f32], dd: [usize; 3], dst_from: usize, n: usize, a: usize) {
-    let (rows_y, rows_z) = (if a == 1 { n } else { dd[1] }, if a == 2 { n } else { dd[2] });
-    let (sx, dx, len) = if a == 0 { (src_from, dst_from, n) } else { (0, 0, dd[0]) };
-    for z in 0..rows_z {
-        for y in 0..rows_y {
-            let (sy, sz, dy, dz) = match a {
-                1 => (y + src_from, z, y + dst_from, z),
-                2 => (y, z + src_from, y, z + dst_from),
-                _ => (y, z, y, z),
-            };
-            dst[dx + dd[0] * (dy + dd[1] * dz)..][..len].copy_from_slice(&src[sx + sd[0] * (sy + sd[1] * sz)..][..len]);
-        }
-    }
 }

@@ -290,3 +290,21 @@ impl RowsOut<'_> {
         }
     }
 }
+
+/// Copies the `n` slices from `src_from` along axis `a` of `src` (`sd` cells) to the slices
+/// from `dst_from` of `dst` (`dd` cells; the same as `sd` on the other axes), row by row.
+#[expect(clippy::too_many_arguments, reason = "two grids and where along the axis")]
+pub(crate) fn copy_slices(src: &[f32], sd: [usize; 3], src_from: usize, dst: &mut [f32], dd: [usize; 3], dst_from: usize, n: usize, a: usize) {
+    let (rows_y, rows_z) = (if a == 1 { n } else { dd[1] }, if a == 2 { n } else { dd[2] });
+    let (sx, dx, len) = if a == 0 { (src_from, dst_from, n) } else { (0, 0, dd[0]) };
+    for z in 0..rows_z {
+        for y in 0..rows_y {
+            let (sy, sz, dy, dz) = match a {
+                1 => (y + src_from, z, y + dst_from, z),
+                2 => (y, z + src_from, y, z + dst_from),
+                _ => (y, z, y, z),
+            };
+            dst[dx + dd[0] * (dy + dd[1] * dz)..][..len].copy_from_slice(&src[sx + sd[0] * (sy + sd[1] * sz)..][..len]);
+        }
+    }
+}

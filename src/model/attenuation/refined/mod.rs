@@ -26,6 +26,7 @@ mod parallel;
 mod rows;
 
 pub use axes::{GridSpans, SweepTag};
+pub(crate) use axes::copy_slices;
 pub use parallel::SlabSweep;
 pub(crate) use coarsen::coarsen;
 

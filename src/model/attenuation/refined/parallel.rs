@@ -11,44 +11,18 @@ use glam::DVec3;
 use rayon::prelude::*;
 use std::ops::Range;
 
-/// What an orthographic sweep toward one direction keeps over the whole grid, whichever
-/// slices it is given at a time: the slice axis and step, the lattice of rays (`rb` by `rc`,
-/// from `ub0, uc0`) and the near field's depth.
-#[derive(Clone, Debug)]
-struct Lattice {
+/// The order in which a sweep crosses a grid's slices: the slice axis and its slices over the
+/// whole grid, from the viewer's side (from the high index down when `falling`), and the near
+/// field's depth. An orthographic sweep's and a single pyramid's alike.
+#[derive(Clone, Copy, Debug)]
+struct SliceOrder {
     a: usize,
-    /// Slices along the slice axis, over the whole grid.
     na: usize,
-    /// World length of one step along the slice axis.
-    l: f64,
-    sb: f64,
-    sc: f64,
-    /// Steps run from the high index down (the viewer is on that side).
     falling: bool,
-    ub0: i64,
-    uc0: i64,
-    rb: usize,
-    rc: usize,
     near: usize,
 }
 
-impl Lattice {
-    fn new(dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> Lattice {
-        let d = toward.to_array();
-        let a = slice_axis(toward);
-        let ax = SliceAxes::new(a, dims);
-        let (b, c) = (ax.b, ax.c);
-        let s = [d[0] / d[a].abs(), d[1] / d[a].abs(), d[2] / d[a].abs()];
-        let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
-        let (na, nb, nc) = (dims[a], dims[b], dims[c]);
-        let (sb, sc) = (s[b], s[c]);
-        let span = (na as f64 - 1.0).max(0.0);
-        let (ub0, ub1) = ((span * sb).min(0.0).floor() as i64 - 1, (nb as f64 - 1.0 + (span * sb).max(0.0)).ceil() as i64 + 1);
-        let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
-        let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
-        Lattice { a, na, l, sb, sc, falling: s[a] > 0.0, ub0, uc0, rb, rc, near: near_slices(sb.abs().max(sc.abs())) }
-    }
-
+impl SliceOrder {
     /// The grid slice crossed at step `t` (steps start on the viewer's side).
     fn slice_of(&self, t: usize) -> usize {
         if self.falling { self.na - 1 - t } else { t }
@@ -72,6 +46,41 @@ impl Lattice {
     }
 }
 
+/// What an orthographic sweep toward one direction keeps over the whole grid, whichever
+/// slices it is given at a time: the order of its slices, the step, and the lattice of rays
+/// (`rb` by `rc`, from `ub0, uc0`).
+#[derive(Clone, Copy, Debug)]
+struct Lattice {
+    slices: SliceOrder,
+    /// World length of one step along the slice axis.
+    l: f64,
+    sb: f64,
+    sc: f64,
+    ub0: i64,
+    uc0: i64,
+    rb: usize,
+    rc: usize,
+}
+
+impl Lattice {
+    fn new(dims: [usize; 3], spacing: [f64; 3], toward: DVec3) -> Lattice {
+        let d = toward.to_array();
+        let a = slice_axis(toward);
+        let ax = SliceAxes::new(a, dims);
+        let (b, c) = (ax.b, ax.c);
+        let s = [d[0] / d[a].abs(), d[1] / d[a].abs(), d[2] / d[a].abs()];
+        let l = ((s[0] * spacing[0]).powi(2) + (s[1] * spacing[1]).powi(2) + (s[2] * spacing[2]).powi(2)).sqrt();
+        let (na, nb, nc) = (dims[a], dims[b], dims[c]);
+        let (sb, sc) = (s[b], s[c]);
+        let span = (na as f64 - 1.0).max(0.0);
+        let (ub0, ub1) = ((span * sb).min(0.0).floor() as i64 - 1, (nb as f64 - 1.0 + (span * sb).max(0.0)).ceil() as i64 + 1);
+        let (uc0, uc1) = ((span * sc).min(0.0).floor() as i64 - 1, (nc as f64 - 1.0 + (span * sc).max(0.0)).ceil() as i64 + 1);
+        let (rb, rc) = ((ub1 - ub0 + 1) as usize, (uc1 - uc0 + 1) as usize);
+        let slices = SliceOrder { a, na, falling: s[a] > 0.0, near: near_slices(sb.abs().max(sc.abs())) };
+        Lattice { slices, l, sb, sc, ub0, uc0, rb, rc }
+    }
+}
+
 /// A sweep taken a slab of slices at a time along its slice axis, from the viewer's side:
 /// orthographic, or toward an eye outside the grid that sees all of it within one pyramid of
 /// its fan (`fan::single_pyramid`). Each slab is given with the slices in front of it that its
@@ -92,9 +101,8 @@ pub struct SlabSweep {
 #[derive(Debug)]
 enum SlabKind {
     Direction(Lattice),
-    /// The eye, and its one pyramid's axis, side and near field; steps are the slices in
-    /// order from the eye.
-    Point { e: [f64; 3], a: usize, positive: bool, near: usize },
+    /// The eye, and its one pyramid's side and slices (in order from the eye).
+    Point { e: [f64; 3], positive: bool, slices: SliceOrder },
 }
 
 impl SlabSweep {
@@ -107,7 +115,7 @@ impl SlabSweep {
             super::Toward::Point(eye) => {
                 let e = eye.to_array();
                 let (a, positive, near) = super::fan::single_pyramid(dims, e)?;
-                SlabKind::Point { e, a, positive, near }
+                SlabKind::Point { e, positive, slices: SliceOrder { a, na: dims[a], falling: !positive, near } }
             }
         };
         let rays = match &kind {
@@ -117,38 +125,29 @@ impl SlabSweep {
         Some(SlabSweep { kind, dims, spacing, cells, rays, next: 0 })
     }
 
+    /// The order of the slices it crosses.
+    fn order(&self) -> SliceOrder {
+        match self.kind {
+            SlabKind::Direction(ref lat) => lat.slices,
+            SlabKind::Point { slices, .. } => slices,
+        }
+    }
+
     /// The slice axis (slabs are ranges of slices along it).
     pub fn axis(&self) -> usize {
-        match self.kind {
-            SlabKind::Direction(ref lat) => lat.a,
-            SlabKind::Point { a, .. } => a,
-        }
+        self.order().a
     }
 
     /// Whether slabs go from the high slice index down (else up).
     pub fn falling(&self) -> bool {
-        match self.kind {
-            SlabKind::Direction(ref lat) => lat.falling,
-            SlabKind::Point { positive, .. } => !positive,
-        }
-    }
-
-    /// The steps' geometry: slices, order and near field, as an orthographic lattice has
-    /// them (a single pyramid's steps are its slices in order from the eye too).
-    fn order(&self) -> Lattice {
-        match self.kind {
-            SlabKind::Direction(ref lat) => lat.clone(),
-            SlabKind::Point { a, positive, near, .. } => {
-                Lattice { a, na: self.dims[a], l: 0.0, sb: 0.0, sc: 0.0, falling: !positive, ub0: 0, uc0: 0, rb: 0, rc: 0, near }
-            }
-        }
+        self.order().falling
     }
 
     /// The slices (indices along the slice axis) whose extinction sweeping the slab `own`
     /// reads.
     pub fn input(&self, own: &Range<usize>) -> Range<usize> {
-        let lat = self.order();
-        lat.slices_of(&lat.read_steps(&lat.steps_of(own)))
+        let order = self.order();
+        order.slices_of(&order.read_steps(&order.steps_of(own)))
     }
 
     /// Sweeps the slab of slices `own`, the next from the viewer's side, given the extinction
@@ -156,23 +155,23 @@ impl SlabSweep {
     /// along the slice axis) into `out` (any contents). The field has the input's cells; only
     /// those of `own` are written, the others are zero.
     pub fn run(&mut self, own: &Range<usize>, sigma: &[f32], out: Vec<f32>) -> TauField {
-        let lat = self.order();
-        let steps = lat.steps_of(own);
+        let order = self.order();
+        let steps = order.steps_of(own);
         assert_eq!(steps.start, self.next, "slabs are swept in order from the viewer's side");
-        assert!(steps.end <= lat.na && steps.start < steps.end, "a slab of the grid's slices");
+        assert!(steps.end <= order.na && steps.start < steps.end, "a slab of the grid's slices");
         self.next = steps.end;
-        let read = lat.read_steps(&steps);
-        let slices = lat.slices_of(&read);
+        let read = order.read_steps(&steps);
+        let slices = order.slices_of(&read);
         let mut dims = self.dims;
-        dims[lat.a] = slices.len();
+        dims[order.a] = slices.len();
         assert_eq!(sigma.len(), dims.iter().product::<usize>(), "the slab's input slices");
         let mut out = zeroed(out, sigma.len());
         match self.kind {
-            SlabKind::Direction(_) => {
+            SlabKind::Direction(ref lat) => {
                 let window = Window { steps, first: read.start, first_slice: slices.start };
-                run_window(Grid { sigma, dims, spacing: self.spacing }, &lat, &window, self.cells, out, &GridSpans::default(), RING_BYTES, &mut self.rays)
+                run_window(Grid { sigma, dims, spacing: self.spacing }, lat, &window, self.cells, out, &GridSpans::default(), RING_BYTES, &mut self.rays)
             }
-            SlabKind::Point { e, a, positive, .. } => {
+            SlabKind::Point { e, positive, slices: SliceOrder { a, .. } } => {
                 let spans = SliceAxes::new(a, dims).spans(sigma);
                 let window = super::fan::FanWindow { sigma, dims, spans: &spans, steps, first: read.start, first_slice: slices.start };
                 super::fan::sweep_window(self.dims, self.spacing, e, (a, positive), self.cells, &window, &mut self.rays, &mut out);
@@ -205,7 +204,7 @@ pub(super) fn sweep_parallel(sweep: Sweep<'_>, toward: DVec3, spans: &GridSpans)
         return TauField { dims: grid.dims, data: out };
     }
     let mut rays = scratch(lat.rb * lat.rc);
-    let window = Window { steps: 0..lat.na, first: 0, first_slice: 0 };
+    let window = Window { steps: 0..lat.slices.na, first: 0, first_slice: 0 };
     let field = run_window(grid, &lat, &window, cells, out, spans, ring_bytes, &mut rays);
     recycle([rays]);
     field
@@ -247,11 +246,11 @@ struct Walk<'a> {
 #[expect(clippy::too_many_arguments, reason = "the sweep's parts, taken apart by its two callers")]
 fn run_window(grid: Grid<'_>, lat: &Lattice, window: &Window, cells: Cells, mut out: Vec<f32>, spans: &GridSpans, ring_bytes: usize, rays: &mut [f32]) -> TauField {
     let Grid { sigma, dims, .. } = grid;
-    let ax = SliceAxes::new(lat.a, dims);
+    let SliceOrder { a, near, .. } = lat.slices;
+    let ax = SliceAxes::new(a, dims);
     let (nb, nc) = (dims[ax.b], dims[ax.c]);
-    let near = lat.near;
-    let given = dims[lat.a];
-    let order: Vec<usize> = (window.first..window.first + given).map(|t| lat.slice_of(t) - window.first_slice).collect();
+    let given = dims[a];
+    let order: Vec<usize> = (window.first..window.first + given).map(|t| lat.slices.slice_of(t) - window.first_slice).collect();
     let spans = spans.along(&ax, sigma);
     // Steps are taken `group` at a time (fewer when a slot is large); the far fields wait in a
     // ring of slots, each written at step t - near and read at step t.
@@ -259,7 +258,7 @@ fn run_window(grid: Grid<'_>, lat: &Lattice, window: &Window, cells: Cells, mut 
     let ring = group + near;
     let nears: Vec<Shift> = (1..=near).map(|j| shift_weights(j as f64 * lat.sb, j as f64 * lat.sc)).collect();
     let walk = Walk { sigma, dims, cells, ax, lat, nb, nc, order, first: window.first, steps: window.steps.clone(), spans, nears, group, ring };
-    if lat.a != 0 {
+    if a != 0 {
         in_place(&walk, &mut out, rays);
     } else {
         let mut pending: Vec<Vec<f32>> = (0..ring).map(|_| scratch_any(nb * nc)).collect();
@@ -279,7 +278,7 @@ fn run_window(grid: Grid<'_>, lat: &Lattice, window: &Window, cells: Cells, mut 
 /// toward a point); the first `near` slices have no far field.
 fn in_place(w: &Walk, out: &mut [f32], rays: &mut [f32]) {
     let Walk { sigma, dims, cells, ref ax, lat, nb, nc, ref order, first, ref steps, spans, ref nears, group, .. } = *w;
-    let Lattice { a, na, l, sb, sc, ub0, uc0, rb, rc, near, .. } = *lat;
+    let Lattice { slices: SliceOrder { a, na, near, .. }, l, sb, sc, ub0, uc0, rb, rc } = *lat;
     let at_step = |t: usize| order[t - first];
     let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
     let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);
@@ -374,7 +373,7 @@ fn in_place(w: &Walk, out: &mut [f32], rays: &mut [f32]) {
 /// their step.
 fn gathered(w: &Walk, out: &mut [f32], rays: &mut [f32], pending: &mut [Vec<f32>], planes: &mut [Vec<f32>; 2]) {
     let Walk { sigma, cells, ref ax, lat, nb, nc, ref order, first, ref steps, spans, ref nears, group, ring, .. } = *w;
-    let Lattice { na, l, sb, sc, ub0, uc0, rb, rc, near, .. } = *lat;
+    let Lattice { slices: SliceOrder { na, near, .. }, l, sb, sc, ub0, uc0, rb, rc } = *lat;
     let at_step = |t: usize| order[t - first];
     let span_of = |ia: usize, ic: usize| spans.of(ia, ic);
     let wanted = |ia: usize, ic: usize| spans.wanted(cells, ia, ic);

@@ -896,16 +896,8 @@ mod timing {
 pub(crate) fn slices_of(data: &[f32], dims: [usize; 3], a: usize, range: &std::ops::Range<usize>) -> Vec<f32> {
     let mut sub = dims;
     sub[a] = range.len();
-    let mut out = Vec::with_capacity(sub.iter().product());
-    for z in 0..sub[2] {
-        for y in 0..sub[1] {
-            for x in 0..sub[0] {
-                let mut v = [x, y, z];
-                v[a] += range.start;
-                out.push(data[v[0] + dims[0] * (v[1] + dims[1] * v[2])]);
-            }
-        }
-    }
+    let mut out = vec![0.0; sub.iter().product()];
+    copy_slices(data, dims, range.start, &mut out, sub, 0, range.len(), a);
     out
 }
 
