@@ -140,8 +140,8 @@ pub struct RenderArgs {
     pub grid_cells: u64,
     /// .fv input, refined attenuation: sweep the fields this many levels finer than the
     /// finest level the view renders (down to level 0). At 0 a coarser view reads and sweeps
-    /// less at each step, each coarse cell shading itself as a homogeneous block; 1 costs 8
-    /// times the grid for 1 to 3 dB more on coarse views of the shipped CTs (BENCHMARKS.md,
+    /// less at each step, each coarse cell shading itself as a homogeneous block; 1 sweeps 8
+    /// times the cells for 0.8 to 3.4 dB more on coarse views of the shipped CTs (BENCHMARKS.md,
     /// "Coarse views"); a large value always sweeps level 0.
     #[arg(long, default_value_t = 0)]
     pub field_finer: usize,
